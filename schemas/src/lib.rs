@@ -1,0 +1,21 @@
+//! # temu-schemas: TEMU's contract crate
+//!
+//! The one place where TEMU defines what crosses a process or file boundary:
+//!
+//! - [`messages`]: the message type of every PoseIt stream;
+//! - [`wire`]: their compact binary encoding on Zenoh (tagged with message type
+//!   and schema version; decoding untrusted bytes never panics);
+//! - [`keys`]: the Zenoh key-expression layout of a robot fleet, with builders
+//!   and a parser — no other code writes a key string by hand;
+//! - [`batches`]: the Arrow schema of each stream and message ↔ `RecordBatch`;
+//! - [`episodes`]: the episodes table of an archive;
+//! - [`archive`]: the on-disk archive layout and its manifest.
+
+pub mod archive;
+pub mod batches;
+pub mod episodes;
+pub mod keys;
+pub mod messages;
+pub mod wire;
+
+pub use messages::*;

@@ -1,0 +1,267 @@
+//! Simulator configuration. Every field has a PoseIt-faithful default; a TOML
+//! or JSON file may override any subset (`deny_unknown_fields`, so a typo is
+//! an error, not a silently ignored setting).
+
+use serde::{Deserialize, Serialize};
+
+/// Rates of the sensor streams, hertz. Defaults are PoseIt's measured medians.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Rates {
+    pub tactile_hz: f64,
+    pub rgb_hz: f64,
+    pub side_cam_hz: f64,
+    pub top_cam_hz: f64,
+    pub ft_hz: f64,
+    pub gripper_hz: f64,
+    pub joints_hz: f64,
+}
+
+impl Default for Rates {
+    fn default() -> Self {
+        Rates {
+            tactile_hz: 30.0,
+            rgb_hz: 5.0,
+            side_cam_hz: 30.0,
+            top_cam_hz: 30.0,
+            ft_hz: 100.0,
+            gripper_hz: 10.0,
+            joints_hz: 125.0,
+        }
+    }
+}
+
+/// Width and height of an image stream, pixels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImageSize {
+    pub width: u32,
+    pub height: u32,
+}
+
+/// Image resolutions. Small by default so that a PoseIt-sized run (1,840
+/// episodes) fits in a few GB; configurable up to PoseIt's 1280×720.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Resolutions {
+    pub tactile: ImageSize,
+    pub rgb: ImageSize,
+    pub side_cam: ImageSize,
+    pub top_cam: ImageSize,
+}
+
+impl Default for Resolutions {
+    fn default() -> Self {
+        Resolutions {
+            tactile: ImageSize { width: 32, height: 32 },
+            rgb: ImageSize { width: 32, height: 24 },
+            side_cam: ImageSize { width: 32, height: 24 },
+            top_cam: ImageSize { width: 32, height: 24 },
+        }
+    }
+}
+
+/// Nominal phase durations, seconds; each episode jitters them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Phases {
+    pub grasping_s: f64,
+    pub pose_s: f64,
+    pub stability_s: f64,
+    pub retract_s: f64,
+    pub release_s: f64,
+    /// Uniform jitter, ± seconds, applied to each phase.
+    pub jitter_s: f64,
+}
+
+impl Default for Phases {
+    fn default() -> Self {
+        Phases { grasping_s: 5.0, pose_s: 5.0, stability_s: 9.0, retract_s: 2.0, release_s: 1.5, jitter_s: 0.3 }
+    }
+}
+
+/// The hidden physics' tunables. Defaults are calibrated to PoseIt's label
+/// balance (see the crate docs and `temu sim --stats`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Physics {
+    /// Kinetic / static friction ratio.
+    pub kinetic_ratio: f64,
+    /// Contact radius at 10 N normal force, metres (grows as N^(1/3)).
+    pub contact_radius_10n_m: f64,
+    /// Translational slip speed per unit of excess load ratio, m/s.
+    pub slip_speed_mps: f64,
+    /// Rotational slip speed per unit of excess load ratio, rad/s.
+    pub twist_speed_radps: f64,
+    /// Sideways grasp-placement spread (standard deviation), metres.
+    pub placement_sigma_m: f64,
+    /// Lever-arm spread along the approach axis (standard deviation), metres.
+    pub lever_sigma_m: f64,
+    /// Median vertical shake acceleration amplitude in the stability phase, m/s².
+    pub shake_accel_mps2: f64,
+    /// Median wrist-roll shake amplitude, radians.
+    pub shake_roll_rad: f64,
+    /// Log-normal sigma of the shake amplitudes between rollouts (shake noise).
+    pub shake_sigma: f64,
+    /// Shake frequency range, hertz.
+    pub shake_hz_min: f64,
+    pub shake_hz_max: f64,
+    /// Slip displacement in a phase that labels it `slip`, metres.
+    pub slip_threshold_m: f64,
+    /// Slip rotation in a phase that labels it `slip`, radians.
+    pub slip_threshold_rad: f64,
+    /// Cumulative displacement at which the object leaves the fingers, metres.
+    pub drop_threshold_m: f64,
+    /// Cumulative rotation at which the object twists out, radians.
+    pub drop_threshold_rad: f64,
+}
+
+impl Default for Physics {
+    fn default() -> Self {
+        Physics {
+            kinetic_ratio: 0.8,
+            contact_radius_10n_m: 0.0062,
+            slip_speed_mps: 0.006,
+            twist_speed_radps: 0.25,
+            placement_sigma_m: 0.004,
+            lever_sigma_m: 0.008,
+            shake_accel_mps2: 30.0,
+            shake_roll_rad: 0.5,
+            shake_sigma: 0.5,
+            shake_hz_min: 1.5,
+            shake_hz_max: 2.5,
+            slip_threshold_m: 0.002,
+            slip_threshold_rad: 0.06,
+            drop_threshold_m: 0.02,
+            drop_threshold_rad: 0.8,
+        }
+    }
+}
+
+/// The whole simulator configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    pub rates: Rates,
+    pub resolutions: Resolutions,
+    pub phases: Phases,
+    pub physics: Physics,
+    /// Shake re-simulations per episode for the oracle's P(unstable).
+    pub oracle_rollouts: u32,
+}
+
+/// A configuration that cannot be simulated; names the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid simulator config: `{field}` {problem}")]
+pub struct ConfigError {
+    pub field: &'static str,
+    pub problem: String,
+}
+
+/// Longest image side the simulator renders.
+pub const MAX_IMAGE_SIDE: u32 = 4096;
+/// Highest sensor rate the simulator produces (its physics runs at 1 kHz).
+pub const MAX_RATE_HZ: f64 = 1000.0;
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            rates: Rates::default(),
+            resolutions: Resolutions::default(),
+            phases: Phases::default(),
+            physics: Physics::default(),
+            oracle_rollouts: 32,
+        }
+    }
+}
+
+impl SimConfig {
+
+    /// Checks every field; the first problem found is returned.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field: &'static str, problem: String| Err(ConfigError { field, problem });
+        let r = &self.rates;
+        for (field, v) in [
+            ("rates.tactile_hz", r.tactile_hz),
+            ("rates.rgb_hz", r.rgb_hz),
+            ("rates.side_cam_hz", r.side_cam_hz),
+            ("rates.top_cam_hz", r.top_cam_hz),
+            ("rates.ft_hz", r.ft_hz),
+            ("rates.gripper_hz", r.gripper_hz),
+            ("rates.joints_hz", r.joints_hz),
+        ] {
+            if !(v.is_finite() && v > 0.0 && v <= MAX_RATE_HZ) {
+                return bad(field, format!("must be a rate in (0, {MAX_RATE_HZ}] Hz, got {v}"));
+            }
+        }
+        let s = &self.resolutions;
+        for (field, sz) in [
+            ("resolutions.tactile", s.tactile),
+            ("resolutions.rgb", s.rgb),
+            ("resolutions.side_cam", s.side_cam),
+            ("resolutions.top_cam", s.top_cam),
+        ] {
+            if sz.width == 0 || sz.height == 0 || sz.width > MAX_IMAGE_SIDE || sz.height > MAX_IMAGE_SIDE {
+                return bad(field, format!("must be 1..={MAX_IMAGE_SIDE} pixels a side, got {}x{}", sz.width, sz.height));
+            }
+        }
+        let p = &self.phases;
+        for (field, v) in [
+            ("phases.grasping_s", p.grasping_s),
+            ("phases.pose_s", p.pose_s),
+            ("phases.stability_s", p.stability_s),
+            ("phases.retract_s", p.retract_s),
+            ("phases.release_s", p.release_s),
+        ] {
+            if !(v.is_finite() && v >= 0.5 && v <= 600.0) {
+                return bad(field, format!("must be a duration in [0.5, 600] s, got {v}"));
+            }
+        }
+        let min_phase = p.grasping_s.min(p.pose_s).min(p.stability_s).min(p.retract_s).min(p.release_s);
+        if !(p.jitter_s.is_finite() && p.jitter_s >= 0.0 && p.jitter_s < min_phase / 2.0) {
+            return bad("phases.jitter_s", format!("must be in [0, half the shortest phase), got {}", p.jitter_s));
+        }
+        let ph = &self.physics;
+        for (field, v) in [
+            ("physics.contact_radius_10n_m", ph.contact_radius_10n_m),
+            ("physics.slip_speed_mps", ph.slip_speed_mps),
+            ("physics.twist_speed_radps", ph.twist_speed_radps),
+            ("physics.shake_hz_min", ph.shake_hz_min),
+            ("physics.slip_threshold_m", ph.slip_threshold_m),
+            ("physics.slip_threshold_rad", ph.slip_threshold_rad),
+            ("physics.drop_threshold_m", ph.drop_threshold_m),
+            ("physics.drop_threshold_rad", ph.drop_threshold_rad),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(field, format!("must be positive, got {v}"));
+            }
+        }
+        for (field, v) in [
+            ("physics.placement_sigma_m", ph.placement_sigma_m),
+            ("physics.lever_sigma_m", ph.lever_sigma_m),
+            ("physics.shake_accel_mps2", ph.shake_accel_mps2),
+            ("physics.shake_roll_rad", ph.shake_roll_rad),
+            ("physics.shake_sigma", ph.shake_sigma),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(field, format!("must be zero or positive, got {v}"));
+            }
+        }
+        if !(ph.kinetic_ratio > 0.0 && ph.kinetic_ratio <= 1.0) {
+            return bad("physics.kinetic_ratio", format!("must be in (0, 1], got {}", ph.kinetic_ratio));
+        }
+        if !(ph.shake_hz_max.is_finite() && ph.shake_hz_max >= ph.shake_hz_min && ph.shake_hz_max <= 20.0) {
+            return bad("physics.shake_hz_max", format!("must be in [shake_hz_min, 20], got {}", ph.shake_hz_max));
+        }
+        if ph.drop_threshold_m <= ph.slip_threshold_m {
+            return bad("physics.drop_threshold_m", "must exceed physics.slip_threshold_m".into());
+        }
+        if ph.drop_threshold_rad <= ph.slip_threshold_rad {
+            return bad("physics.drop_threshold_rad", "must exceed physics.slip_threshold_rad".into());
+        }
+        if self.oracle_rollouts == 0 || self.oracle_rollouts > 10_000 {
+            return bad("oracle_rollouts", format!("must be 1..=10000, got {}", self.oracle_rollouts));
+        }
+        Ok(())
+    }
+}

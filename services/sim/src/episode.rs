@@ -1,0 +1,279 @@
+//! Episodes: planning (what and when), physics, and the messages every sensor
+//! publishes.
+//!
+//! Determinism: every random draw comes from a stream derived from
+//! (seed, robot, episode, purpose), so an episode's messages do not depend on
+//! which thread generated it or on which other episodes were generated.
+//! Sensor samples lie on a fixed per-stream grid of the robot's clock
+//! (`k · period`), and episodes follow each other without gaps, so a sensor
+//! message's `seq` is its grid index `k`. Event sequence numbers depend on
+//! earlier episodes' outcomes and are assigned in order by [`EventSeq`].
+
+use temu_schemas::episodes::{EpisodeRecord, HiddenPhysics};
+use temu_schemas::{EpisodeEvent, EventKind, Header, Message, Phase, Stream};
+
+use crate::catalog::{pose, FORCE_LEVELS_N, NUM_POSES, OBJECTS};
+use crate::config::{ConfigError, SimConfig};
+use crate::physics::{self, Hidden, Shake, Timing, Trajectory};
+use crate::rng::Rng;
+use crate::sensors::{self, EpisodeBias, SensorRig, View};
+
+const PURPOSE_PLAN: u64 = 1;
+const PURPOSE_HIDDEN: u64 = 2;
+const PURPOSE_SHAKE: u64 = 3;
+const PURPOSE_ORACLE: u64 = 4;
+const PURPOSE_BIAS: u64 = 5;
+const PURPOSE_RIG: u64 = 6;
+const PURPOSE_SENSOR: u64 = 100;
+
+/// What an episode is and when it runs, decided before any physics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EpisodePlan {
+    pub index: u64,
+    pub timing: Timing,
+    /// Index into [`OBJECTS`].
+    pub object: usize,
+    pub force_level_n: f64,
+    pub pose: u8,
+}
+
+/// A simulated episode: its summary row and every message, sorted by sensor
+/// time (ties by stream tag, then production order).
+#[derive(Debug, Clone)]
+pub struct Episode {
+    pub plan: EpisodePlan,
+    pub record: EpisodeRecord,
+    pub messages: Vec<Message>,
+}
+
+/// Assigns event sequence numbers across consecutive episodes of a robot.
+#[derive(Debug, Clone, Default)]
+pub struct EventSeq {
+    next: u64,
+}
+
+impl EventSeq {
+    /// Numbers the episode's events; episodes must be given in order.
+    pub fn assign(&mut self, episode: &mut Episode) {
+        for m in &mut episode.messages {
+            if let Message::Event(e) = m {
+                e.header.seq = self.next;
+                self.next += 1;
+            }
+        }
+    }
+}
+
+/// Period of a rate on the nanosecond clock.
+pub fn period_ns(rate_hz: f64) -> i64 {
+    (1e9 / rate_hz).round() as i64
+}
+
+/// The simulator of one robot.
+#[derive(Debug, Clone)]
+pub struct Simulator {
+    cfg: SimConfig,
+    seed: u64,
+    robot: u64,
+    rig: SensorRig,
+}
+
+impl Simulator {
+    /// A robot's simulator. Robots with different `robot` indices under one
+    /// seed are independent.
+    pub fn new(cfg: SimConfig, seed: u64, robot: u64) -> Result<Simulator, ConfigError> {
+        cfg.validate()?;
+        let rig = SensorRig::new(&mut Rng::derive(seed, &[robot, PURPOSE_RIG]));
+        Ok(Simulator { cfg, seed, robot, rig })
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+
+    fn rng(&self, episode: u64, purpose: u64) -> Rng {
+        Rng::derive(self.seed, &[self.robot, episode, purpose])
+    }
+
+    /// The plan of episode `index` given when it starts.
+    fn plan_at(&self, index: u64, start_ns: i64) -> EpisodePlan {
+        let mut rng = self.rng(index, PURPOSE_PLAN);
+        let p = &self.cfg.phases;
+        let mut durations_ns = [0i64; 5];
+        for (d, nominal) in durations_ns.iter_mut().zip([p.grasping_s, p.pose_s, p.stability_s, p.retract_s, p.release_s]) {
+            let s = nominal + rng.range(-p.jitter_s, p.jitter_s);
+            *d = (s * 1e3).round() as i64 * physics::DT_NS;
+        }
+        EpisodePlan {
+            index,
+            timing: Timing { start_ns, durations_ns },
+            object: rng.below(OBJECTS.len() as u64) as usize,
+            force_level_n: FORCE_LEVELS_N[rng.below(FORCE_LEVELS_N.len() as u64) as usize],
+            pose: rng.below(NUM_POSES as u64) as u8,
+        }
+    }
+
+    /// Plans of episodes 0, 1, 2, …, back to back from time 0. Cheap: no physics.
+    pub fn plans(&self) -> impl Iterator<Item = EpisodePlan> + '_ {
+        let mut start = 0i64;
+        (0u64..).map(move |i| {
+            let plan = self.plan_at(i, start);
+            start = plan.timing.end_ns();
+            plan
+        })
+    }
+
+    /// Simulates one planned episode. Event `seq`s are left at 0: see [`EventSeq`].
+    pub fn generate(&self, plan: &EpisodePlan) -> Episode {
+        let cfg = &self.cfg;
+        let object = OBJECTS[plan.object];
+        let pose_spec = pose(plan.pose).expect("plans draw poses below NUM_POSES");
+        let hidden =
+            Hidden::draw(object, pose_spec, plan.force_level_n, &cfg.physics, &mut self.rng(plan.index, PURPOSE_HIDDEN));
+        let shake = Shake::draw(&cfg.physics, &mut self.rng(plan.index, PURPOSE_SHAKE));
+        let traj = physics::simulate(&hidden, cfg, &plan.timing, shake);
+        let oracle =
+            physics::oracle(&hidden, cfg, &plan.timing, traj.at_stability, &mut self.rng(plan.index, PURPOSE_ORACLE));
+
+        let mut messages = self.events(plan, &hidden, &traj, oracle);
+        let events: Vec<EpisodeEvent> = messages
+            .iter()
+            .filter_map(|m| if let Message::Event(e) = m { Some(e.clone()) } else { None })
+            .collect();
+        let mut record = EpisodeRecord::from_events(&events).expect("an episode always has events");
+        record.hidden = Some(HiddenPhysics {
+            mass_kg: object.mass_kg as f32,
+            friction: hidden.friction as f32,
+            lever_arm_m: hidden.lever_arm_m() as f32,
+            shake_accel_mps2: shake.accel_mps2 as f32,
+        });
+        self.sensor_messages(plan, &hidden, &traj, &mut messages);
+        // Stable sort: events keep their production order at equal stamps.
+        messages.sort_by_key(|m| (m.header().stamp_ns, m.stream().tag()));
+        Episode { plan: *plan, record, messages }
+    }
+
+    fn events(&self, plan: &EpisodePlan, h: &Hidden, traj: &Trajectory, oracle: Option<f64>) -> Vec<Message> {
+        let p = &self.cfg.physics;
+        let t = &plan.timing;
+        let mut out = Vec::with_capacity(12);
+        let mut push = |stamp_ns: i64, kind: EventKind| {
+            out.push(Message::Event(EpisodeEvent {
+                header: Header { stamp_ns, seq: 0 },
+                episode: plan.index,
+                object: h.object.name.to_string(),
+                force_level_n: plan.force_level_n as f32,
+                pose: plan.pose,
+                kind,
+            }))
+        };
+        for (i, phase) in [Phase::Grasping, Phase::Pose, Phase::Stability, Phase::Retract, Phase::Release]
+            .into_iter()
+            .enumerate()
+        {
+            if i > 0 && i <= 4 {
+                let prev = [Phase::Grasping, Phase::Pose, Phase::Stability, Phase::Retract][i - 1];
+                if let Some(outcome) = traj.tallies[i - 1].outcome(p) {
+                    push(t.phase_start_ns(i), EventKind::PhaseOutcome { phase: prev, outcome });
+                }
+            }
+            push(t.phase_start_ns(i), EventKind::PhaseStart { phase });
+        }
+        let last = t.end_ns() - physics::DT_NS;
+        push(last, EventKind::PhaseStart { phase: Phase::Done });
+        let stability = traj.tallies[2].outcome(p);
+        let unstable = stability.map(|o| o.is_unstable());
+        let slip_onset_ns = match unstable {
+            Some(true) => Some(traj.tallies[2].first_slip_ns.unwrap_or(t.phase_start_ns(2))),
+            _ => None,
+        };
+        push(last, EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable: oracle.map(|p| p as f32) });
+        out
+    }
+
+    fn sensor_messages(&self, plan: &EpisodePlan, h: &Hidden, traj: &Trajectory, out: &mut Vec<Message>) {
+        let cfg = &self.cfg;
+        let t = &plan.timing;
+        let bias = EpisodeBias::draw(&mut self.rng(plan.index, PURPOSE_BIAS));
+        let r = &cfg.rates;
+        let res = &cfg.resolutions;
+        for (stream, rate) in [
+            (Stream::Tactile, r.tactile_hz),
+            (Stream::Rgb, r.rgb_hz),
+            (Stream::SideCam, r.side_cam_hz),
+            (Stream::TopCam, r.top_cam_hz),
+            (Stream::ForceTorque, r.ft_hz),
+            (Stream::Gripper, r.gripper_hz),
+            (Stream::Joints, r.joints_hz),
+        ] {
+            let mut rng = self.rng(plan.index, PURPOSE_SENSOR + stream.tag() as u64);
+            let period = period_ns(rate);
+            // Grid samples k with start <= k·period < end.
+            let k0 = (t.start_ns + period - 1).div_euclid(period);
+            let k1 = (t.end_ns() + period - 1).div_euclid(period);
+            for k in k0..k1 {
+                let stamp_ns = k * period;
+                let header = Header { stamp_ns, seq: k as u64 };
+                let s = traj.at(t, stamp_ns);
+                let msg = match stream {
+                    Stream::Tactile => Message::Tactile(sensors::tactile(&self.rig, h, s, res.tactile, header, &mut rng)),
+                    Stream::Rgb => Message::Rgb(sensors::camera(View::Full, h, s, res.rgb, header, &mut rng)),
+                    Stream::SideCam => Message::SideCam(sensors::camera(View::Side, h, s, res.side_cam, header, &mut rng)),
+                    Stream::TopCam => Message::TopCam(sensors::camera(View::Top, h, s, res.top_cam, header, &mut rng)),
+                    Stream::ForceTorque => {
+                        Message::ForceTorque(sensors::force_torque(h, s, &bias, stamp_ns as f64 * 1e-9, header, &mut rng))
+                    }
+                    Stream::Gripper => Message::Gripper(sensors::gripper(h, s, header, &mut rng)),
+                    Stream::Joints => Message::Joints(sensors::joints(s, header, &mut rng)),
+                    Stream::Events => unreachable!("events are not sampled"),
+                };
+                out.push(msg);
+            }
+        }
+    }
+}
+
+/// Label statistics of a set of episodes, as PoseIt reports them.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize)]
+pub struct LabelStats {
+    pub episodes: u64,
+    /// Episodes whose object was lost before the stability phase (no label).
+    pub failed_before_stability: u64,
+    pub stability_pass: u64,
+    pub stability_slip: u64,
+    pub stability_drop: u64,
+    /// Fraction of labelled episodes the oracle (P ≥ 0.5) classifies right.
+    pub oracle_accuracy: f64,
+}
+
+impl LabelStats {
+    pub fn of(records: &[EpisodeRecord]) -> LabelStats {
+        use temu_schemas::Outcome;
+        let mut s = LabelStats { episodes: records.len() as u64, ..Default::default() };
+        let mut right = 0u64;
+        for r in records {
+            match r.outcome(Phase::Stability) {
+                None => s.failed_before_stability += 1,
+                Some(Outcome::Pass) => s.stability_pass += 1,
+                Some(Outcome::Slip) => s.stability_slip += 1,
+                Some(Outcome::Drop) => s.stability_drop += 1,
+            }
+            if let (Some(u), Some(p)) = (r.unstable, r.oracle_p_unstable) {
+                if (p >= 0.5) == u {
+                    right += 1;
+                }
+            }
+        }
+        let labelled = s.stability_pass + s.stability_slip + s.stability_drop;
+        s.oracle_accuracy = if labelled == 0 { f64::NAN } else { right as f64 / labelled as f64 };
+        s
+    }
+
+    pub fn labelled(&self) -> u64 {
+        self.stability_pass + self.stability_slip + self.stability_drop
+    }
+
+    pub fn unstable_rate(&self) -> f64 {
+        (self.stability_slip + self.stability_drop) as f64 / self.labelled().max(1) as f64
+    }
+}

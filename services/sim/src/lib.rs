@@ -1,0 +1,31 @@
+//! # temu-sim: a physics-based simulator of PoseIt-style grasps
+//!
+//! TEMU's embedded default data source: with it, every service, the dataset
+//! builder and training run on a machine with no robot.
+//!
+//! Per episode a robot picks an object from a catalog of 26 ([`catalog`]), a
+//! grasp force from PoseIt's {5, 15, 40, 80} N and one of 16 holding poses,
+//! then runs PoseIt's phases: grasping (~5 s) → pose (~5 s) → stability, a
+//! shake (~9 s) → retract → release. Whether the object slips follows from
+//! contact mechanics ([`physics`]): translational slip when the shear exceeds
+//! μN, rotational slip when the torque exceeds the torsional friction limit,
+//! incipient slip at the rim as the load ratio rises — plus the shake's noise.
+//! Every sensor ([`sensors`]) sees that hidden state partially and noisily;
+//! no single modality determines the label.
+//!
+//! The oracle re-simulates each episode's shake with fresh noise to estimate
+//! P(unstable | hidden physics): the ceiling models are judged against.
+//!
+//! Output is deterministic: the same seed and config give byte-identical
+//! messages ([`rng`] is a fixed generator, and every random draw has its own
+//! derived stream).
+
+pub mod catalog;
+pub mod config;
+pub mod episode;
+pub mod physics;
+pub mod rng;
+pub mod sensors;
+
+pub use config::{ConfigError, SimConfig};
+pub use episode::{Episode, EpisodePlan, EventSeq, LabelStats, Simulator};
