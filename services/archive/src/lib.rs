@@ -1,1 +1,47 @@
+//! # temu-archive: writing and reading TEMU archives
+//!
+//! The layout and its invariants are defined in [`temu_schemas::archive`];
+//! this crate implements them with Parquet (zstd). In short: one folder per
+//! (robot, stream) holding numbered segments, each written under a temporary
+//! dot-name and published by a no-replace hard link once closed; an episodes
+//! table per robot; `manifest.json` last.
 
+mod reader;
+mod writer;
+
+pub use reader::{list_segments, Archive, SegmentReader};
+pub use writer::{ArchiveWriter, WriterOptions};
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong with an archive, naming the file involved.
+#[derive(Debug, thiserror::Error)]
+pub enum ArchiveError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: parquet: {source}")]
+    Parquet { path: PathBuf, source: parquet::errors::ParquetError },
+    #[error("{path}: {source}")]
+    Batch { path: PathBuf, source: temu_schemas::batches::BatchError },
+    #[error("{path}: {source}")]
+    Episodes { path: PathBuf, source: temu_schemas::episodes::EpisodesTableError },
+    #[error("{path}: arrow: {source}")]
+    Arrow { path: PathBuf, source: arrow::error::ArrowError },
+    #[error("{0}: output directory exists and is not empty; choose a new directory (nothing was overwritten)")]
+    NotEmpty(PathBuf),
+    #[error("{0}: segment already exists; refusing to overwrite it")]
+    SegmentExists(PathBuf),
+    #[error("{0}: no manifest.json: not a TEMU archive, or an incomplete one")]
+    NoManifest(PathBuf),
+    #[error("{path}: bad manifest: {detail}")]
+    Manifest { path: PathBuf, detail: String },
+    #[error("{path}: {detail}")]
+    Layout { path: PathBuf, detail: String },
+}
+
+pub type Result<T> = std::result::Result<T, ArchiveError>;
+
+pub(crate) fn io_err(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> ArchiveError {
+    let path = path.into();
+    move |source| ArchiveError::Io { path, source }
+}

@@ -242,7 +242,8 @@ pub struct LabelStats {
     pub stability_pass: u64,
     pub stability_slip: u64,
     pub stability_drop: u64,
-    /// Fraction of labelled episodes the oracle (P ≥ 0.5) classifies right.
+    /// Fraction of labelled episodes with an oracle estimate that the oracle
+    /// (P ≥ 0.5) classifies right; NaN when no episode has one (not simulated).
     pub oracle_accuracy: f64,
 }
 
@@ -250,7 +251,7 @@ impl LabelStats {
     pub fn of(records: &[EpisodeRecord]) -> LabelStats {
         use temu_schemas::Outcome;
         let mut s = LabelStats { episodes: records.len() as u64, ..Default::default() };
-        let mut right = 0u64;
+        let (mut right, mut judged) = (0u64, 0u64);
         for r in records {
             match r.outcome(Phase::Stability) {
                 None => s.failed_before_stability += 1,
@@ -259,13 +260,11 @@ impl LabelStats {
                 Some(Outcome::Drop) => s.stability_drop += 1,
             }
             if let (Some(u), Some(p)) = (r.unstable, r.oracle_p_unstable) {
-                if (p >= 0.5) == u {
-                    right += 1;
-                }
+                judged += 1;
+                right += ((p >= 0.5) == u) as u64;
             }
         }
-        let labelled = s.stability_pass + s.stability_slip + s.stability_drop;
-        s.oracle_accuracy = if labelled == 0 { f64::NAN } else { right as f64 / labelled as f64 };
+        s.oracle_accuracy = if judged == 0 { f64::NAN } else { right as f64 / judged as f64 };
         s
     }
 

@@ -85,18 +85,14 @@ impl Canvas {
         Canvas { w, h, px: vec![[0.0; 3]; w * h] }
     }
 
-    fn finish(self, header: Header, noise_sigma: f32, rng: &mut Rng) -> ImageFrame {
+    /// Quantises to RGB8 under a per-frame exposure gain. Noise is per frame
+    /// (exposure) and per feature (marker jitter), not per pixel: per-pixel
+    /// noise carries no information about slip and would triple the archive.
+    fn finish(self, header: Header, gain: f32) -> ImageFrame {
         let mut data = Vec::with_capacity(self.w * self.h * 3);
-        let mut noise = [0f32; 4];
-        let mut k = 4;
         for p in &self.px {
             for c in p {
-                if k == 4 {
-                    noise = rng.pixel_noise4();
-                    k = 0;
-                }
-                data.push(to_u8(c + noise_sigma * noise[k]));
-                k += 1;
+                data.push(to_u8(c * gain));
             }
         }
         ImageFrame { header, width: self.w as u32, height: self.h as u32, encoding: ImageEncoding::Rgb8, data }
@@ -233,7 +229,8 @@ pub fn tactile(rig: &SensorRig, h: &Hidden, s: &Sample, size: ImageSize, header:
             } * relax;
             let ux = share * (shear_px[0] - twist * ry);
             let uy = share * (shear_px[1] + twist * rx);
-            let (px, py) = (mx + ux, my + uy);
+            // Marker jitter: gel and tracking noise, ~0.15 px.
+            let (px, py) = (mx + ux + 0.15 * rng.normal(), my + uy + 0.15 * rng.normal());
             let reach = (3.0 * sigma).ceil() as i64;
             for yy in (py as i64 - reach).max(0)..=(py as i64 + reach).min(c.h as i64 - 1) {
                 for xx in (px as i64 - reach).max(0)..=(px as i64 + reach).min(c.w as i64 - 1) {
@@ -248,7 +245,7 @@ pub fn tactile(rig: &SensorRig, h: &Hidden, s: &Sample, size: ImageSize, header:
             }
         }
     }
-    c.finish(header, 1.5, rng)
+    c.finish(header, (1.0 + 0.01 * rng.normal()) as f32)
 }
 
 /// Camera views.
@@ -328,7 +325,7 @@ pub fn camera(view: View, h: &Hidden, s: &Sample, size: ImageSize, header: Heade
         let f = add(k.pos, mat_vec(&rot, [side * (opening / 2.0 + 0.006), 0.0, -0.01]));
         c.fill_convex(&proj(box_corners(f, [0.006, 0.012, 0.025], &rot)), [40.0, 40.0, 45.0]);
     }
-    c.finish(header, 2.0, rng)
+    c.finish(header, (1.0 + 0.02 * rng.normal()) as f32)
 }
 
 /// Wrist force/torque reading.

@@ -1,0 +1,182 @@
+//! Archive reader: the manifest, robots, streams and their segments in order.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
+use temu_schemas::archive::{self, Manifest};
+use temu_schemas::batches;
+use temu_schemas::episodes::{self, EpisodeRecord};
+use temu_schemas::keys::RobotId;
+use temu_schemas::{Message, Stream};
+
+use crate::{io_err, ArchiveError, Result};
+
+/// An archive opened for reading.
+#[derive(Debug, Clone)]
+pub struct Archive {
+    root: PathBuf,
+    manifest: Manifest,
+}
+
+/// Final segment files of a folder, in segment order (temporary files skipped).
+pub fn list_segments(dir: &Path) -> Result<Vec<PathBuf>> {
+    let rd = match std::fs::read_dir(dir) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io_err(dir)(e)),
+    };
+    let mut segs = Vec::new();
+    for entry in rd {
+        let entry = entry.map_err(io_err(dir))?;
+        if let Some(i) = archive::parse_segment_name(&entry.file_name().to_string_lossy()) {
+            segs.push((i, entry.path()));
+        }
+    }
+    segs.sort();
+    Ok(segs.into_iter().map(|(_, p)| p).collect())
+}
+
+fn open_parquet(path: &Path, batch_size: usize) -> Result<ParquetRecordBatchReader> {
+    let file = File::open(path).map_err(io_err(path))?;
+    ParquetRecordBatchReaderBuilder::try_new(file)
+        .and_then(|b| b.with_batch_size(batch_size).build())
+        .map_err(|source| ArchiveError::Parquet { path: path.to_path_buf(), source })
+}
+
+impl Archive {
+    /// Opens an archive; it must have a manifest of a supported version.
+    pub fn open(root: impl Into<PathBuf>) -> Result<Archive> {
+        let root = root.into();
+        let path = root.join(archive::MANIFEST_FILE);
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(ArchiveError::NoManifest(root)),
+            Err(e) => return Err(io_err(&path)(e)),
+        };
+        let manifest: Manifest = serde_json::from_slice(&bytes)
+            .map_err(|e| ArchiveError::Manifest { path: path.clone(), detail: e.to_string() })?;
+        if manifest.format != Manifest::FORMAT {
+            return Err(ArchiveError::Manifest { path, detail: format!("format is `{}`, not `{}`", manifest.format, Manifest::FORMAT) });
+        }
+        if manifest.format_version != archive::ARCHIVE_FORMAT_VERSION {
+            return Err(ArchiveError::Manifest {
+                path,
+                detail: format!(
+                    "format version {} is not supported (this build reads {})",
+                    manifest.format_version,
+                    archive::ARCHIVE_FORMAT_VERSION
+                ),
+            });
+        }
+        if manifest.schema_version != temu_schemas::SCHEMA_VERSION {
+            return Err(ArchiveError::Manifest {
+                path,
+                detail: format!(
+                    "message schema version {} is not supported (this build reads {})",
+                    manifest.schema_version,
+                    temu_schemas::SCHEMA_VERSION
+                ),
+            });
+        }
+        Ok(Archive { root, manifest })
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn manifest(&self) -> &Manifest {
+        &self.manifest
+    }
+
+    /// Robots with data, from the folders (sorted).
+    pub fn robots(&self) -> Result<Vec<RobotId>> {
+        let mut out = Vec::new();
+        for entry in std::fs::read_dir(&self.root).map_err(io_err(&self.root))? {
+            let entry = entry.map_err(io_err(&self.root))?;
+            let name = entry.file_name();
+            if let Some(id) = archive::parse_partition(&name.to_string_lossy(), "robot") {
+                let id = RobotId::new(id).map_err(|e| ArchiveError::Layout { path: entry.path(), detail: e.to_string() })?;
+                out.push(id);
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+
+    /// Streams a robot has folders for, in tag order.
+    pub fn streams(&self, robot: &RobotId) -> Vec<Stream> {
+        Stream::ALL.into_iter().filter(|s| archive::stream_dir(&self.root, robot, *s).is_dir()).collect()
+    }
+
+    /// Final segments of one (robot, stream), in order.
+    pub fn segments(&self, robot: &RobotId, stream: Stream) -> Result<Vec<PathBuf>> {
+        list_segments(&archive::stream_dir(&self.root, robot, stream))
+    }
+
+    /// Reads one (robot, stream) batch by batch.
+    pub fn stream_reader(&self, robot: &RobotId, stream: Stream) -> Result<SegmentReader> {
+        Ok(SegmentReader { stream, segments: self.segments(robot, stream)?.into(), current: None, batch_rows: 1024 })
+    }
+
+    /// Reads one (robot, stream) whole.
+    pub fn read_stream(&self, robot: &RobotId, stream: Stream) -> Result<Vec<Message>> {
+        let mut out = Vec::new();
+        for batch in self.stream_reader(robot, stream)? {
+            out.extend(batch?);
+        }
+        Ok(out)
+    }
+
+    /// The robot's episodes table, in episode order.
+    pub fn read_episodes(&self, robot: &RobotId) -> Result<Vec<EpisodeRecord>> {
+        let mut out = Vec::new();
+        for path in list_segments(&archive::episodes_dir(&self.root, robot))? {
+            for batch in open_parquet(&path, 4096)? {
+                let batch = batch.map_err(|source| ArchiveError::Arrow { path: path.clone(), source })?;
+                out.extend(
+                    episodes::episodes_from_batch(&batch)
+                        .map_err(|source| ArchiveError::Episodes { path: path.clone(), source })?,
+                );
+            }
+        }
+        out.sort_by_key(|r| r.episode);
+        Ok(out)
+    }
+}
+
+/// Iterates the messages of one (robot, stream) a batch at a time, across
+/// its segments in order. Memory stays at one batch.
+pub struct SegmentReader {
+    stream: Stream,
+    segments: std::collections::VecDeque<PathBuf>,
+    current: Option<(PathBuf, ParquetRecordBatchReader)>,
+    batch_rows: usize,
+}
+
+impl Iterator for SegmentReader {
+    type Item = Result<Vec<Message>>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            if let Some((path, reader)) = &mut self.current {
+                match reader.next() {
+                    Some(Ok(batch)) => {
+                        return Some(
+                            batches::from_record_batch(self.stream, &batch)
+                                .map_err(|source| ArchiveError::Batch { path: path.clone(), source }),
+                        )
+                    }
+                    Some(Err(source)) => return Some(Err(ArchiveError::Arrow { path: path.clone(), source })),
+                    None => self.current = None,
+                }
+            }
+            let path = self.segments.pop_front()?;
+            match open_parquet(&path, self.batch_rows) {
+                Ok(r) => self.current = Some((path, r)),
+                Err(e) => return Some(Err(e)),
+            }
+        }
+    }
+}

@@ -1,0 +1,200 @@
+//! The simulator's physics behaves like grasping does: what users of the
+//! simulated data (and its labels) rely on.
+
+use temu_schemas::{EventKind, Message, Outcome, Phase, Stream};
+use temu_sim::catalog::{self, OBJECTS};
+use temu_sim::physics::{self, Hidden, Shake};
+use temu_sim::rng::Rng;
+use temu_sim::{EventSeq, LabelStats, SimConfig, Simulator};
+
+/// Physics-only outcomes of many planned episodes: (force, mass, lever, outcome).
+fn physics_outcomes(n: usize, seed: u64) -> Vec<(f64, f64, f64, Option<Outcome>)> {
+    let cfg = SimConfig::default();
+    let sim = Simulator::new(cfg.clone(), seed, 0).unwrap();
+    sim.plans()
+        .take(n)
+        .map(|plan| {
+            let h = Hidden::draw(
+                OBJECTS[plan.object],
+                catalog::pose(plan.pose).unwrap(),
+                plan.force_level_n,
+                &cfg.physics,
+                &mut Rng::derive(seed, &[0, plan.index, 2]),
+            );
+            let shake = Shake::draw(&cfg.physics, &mut Rng::derive(seed, &[0, plan.index, 3]));
+            let traj = physics::simulate(&h, &cfg, &plan.timing, shake);
+            (plan.force_level_n, h.object.mass_kg, h.lever_arm_m(), traj.tallies[2].outcome(&cfg.physics))
+        })
+        .collect()
+}
+
+fn unstable_rate<'a>(rows: impl Iterator<Item = &'a (f64, f64, f64, Option<Outcome>)>) -> (f64, usize) {
+    let labelled: Vec<bool> = rows.filter_map(|r| r.3.map(|o| o.is_unstable())).collect();
+    (labelled.iter().filter(|u| **u).count() as f64 / labelled.len() as f64, labelled.len())
+}
+
+#[test]
+fn unstable_rate_rises_as_grasp_force_falls() {
+    let rows = physics_outcomes(1600, 11);
+    let rates: Vec<f64> = catalog::FORCE_LEVELS_N
+        .iter()
+        .map(|f| unstable_rate(rows.iter().filter(|r| r.0 == *f)).0)
+        .collect();
+    for w in rates.windows(2) {
+        assert!(w[0] > w[1] + 0.05, "unstable rate by force 5/15/40/80 N should fall: {rates:?}");
+    }
+}
+
+#[test]
+fn unstable_rate_rises_with_mass_and_lever_arm() {
+    let rows = physics_outcomes(1600, 12);
+    let tercile = |key: fn(&(f64, f64, f64, Option<Outcome>)) -> f64| {
+        let mut v: Vec<f64> = rows.iter().map(key).collect();
+        v.sort_by(f64::total_cmp);
+        (v[v.len() / 3], v[2 * v.len() / 3])
+    };
+    let (m_lo, m_hi) = tercile(|r| r.1);
+    let (light, _) = unstable_rate(rows.iter().filter(|r| r.1 <= m_lo));
+    let (heavy, _) = unstable_rate(rows.iter().filter(|r| r.1 >= m_hi));
+    assert!(heavy > light + 0.05, "heavy {heavy} vs light {light}");
+    let (l_lo, l_hi) = tercile(|r| r.2);
+    let (short, _) = unstable_rate(rows.iter().filter(|r| r.2 <= l_lo));
+    let (long, _) = unstable_rate(rows.iter().filter(|r| r.2 >= l_hi));
+    assert!(long > short + 0.05, "long lever {long} vs short {short}");
+}
+
+#[test]
+fn controlled_changes_move_the_load_ratio_the_right_way() {
+    // Same object, pose and shake: more mass or a longer lever loads the pads
+    // more; more grip force loads them less.
+    let cfg = SimConfig::default();
+    let sim = Simulator::new(cfg.clone(), 3, 0).unwrap();
+    let plan = sim.plans().next().unwrap();
+    let base = Hidden::draw(OBJECTS[7], catalog::pose(3).unwrap(), 15.0, &cfg.physics, &mut Rng::new(5));
+    let shake = Shake::draw(&cfg.physics, &mut Rng::new(6));
+    let peak = |h: &Hidden| {
+        let t = physics::simulate(h, &cfg, &plan.timing, shake);
+        t.tallies[1].max_ratio.max(t.tallies[2].max_ratio)
+    };
+    let mut heavy = base;
+    heavy.object.mass_kg *= 1.5;
+    heavy.inertia_x *= 1.5;
+    let mut long = base;
+    long.lever[2] *= 1.5;
+    let mut firm = base;
+    firm.force_level_n = 40.0;
+    let b = peak(&base);
+    assert!(peak(&heavy) > b, "mass");
+    assert!(peak(&long) > b, "lever arm");
+    assert!(peak(&firm) < b, "grip force");
+}
+
+fn episodes(n: usize, seed: u64) -> Vec<temu_sim::Episode> {
+    let sim = Simulator::new(SimConfig::default(), seed, 0).unwrap();
+    let mut seq = EventSeq::default();
+    sim.plans()
+        .take(n)
+        .map(|p| {
+            let mut e = sim.generate(&p);
+            seq.assign(&mut e);
+            e
+        })
+        .collect()
+}
+
+#[test]
+fn slip_onsets_only_in_unstable_episodes_and_within_the_shake() {
+    let eps = episodes(60, 21);
+    let mut unstable = 0;
+    for e in &eps {
+        let r = &e.record;
+        match r.unstable {
+            Some(true) => {
+                unstable += 1;
+                let onset = r.slip_onset_ns.expect("an unstable episode has an onset");
+                let start = r.phase_start(Phase::Stability).unwrap();
+                let end = r.phase_start(Phase::Retract).unwrap();
+                assert!(onset >= start && onset < end, "onset {onset} outside the stability phase [{start}, {end})");
+            }
+            _ => assert_eq!(r.slip_onset_ns, None, "episode {} has an onset but is not unstable", r.episode),
+        }
+        assert_eq!(r.unstable, r.outcome(Phase::Stability).map(|o| o.is_unstable()));
+    }
+    assert!(unstable > 5, "expected some unstable episodes in 60, got {unstable}");
+}
+
+#[test]
+fn oracle_accuracy_is_informative_but_not_perfect() {
+    let eps = episodes(150, 31);
+    let stats = LabelStats::of(&eps.iter().map(|e| e.record.clone()).collect::<Vec<_>>());
+    assert!(stats.labelled() > 100);
+    assert!(stats.oracle_accuracy > 0.5 && stats.oracle_accuracy < 1.0, "oracle accuracy {}", stats.oracle_accuracy);
+    // Label balance near PoseIt's (62 % pass of labelled).
+    let pass = stats.stability_pass as f64 / stats.labelled() as f64;
+    assert!((0.45..0.8).contains(&pass), "pass share {pass}");
+}
+
+#[test]
+fn same_seed_same_bytes_other_seed_other_data() {
+    let a = episodes(3, 7);
+    let b = episodes(3, 7);
+    let c = episodes(3, 8);
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.messages, y.messages);
+        assert_eq!(x.record, y.record);
+    }
+    assert_ne!(a[0].messages, c[0].messages);
+}
+
+#[test]
+fn episodes_follow_poseit_phases_and_rates() {
+    let cfg = SimConfig::default();
+    let eps = episodes(2, 41);
+    let e = &eps[0];
+    let t = &e.plan.timing;
+    let secs = t.duration_ns() as f64 * 1e-9;
+    let count = |s: Stream| e.messages.iter().filter(|m| m.stream() == s).count() as f64;
+    for (s, hz) in [
+        (Stream::Tactile, cfg.rates.tactile_hz),
+        (Stream::Rgb, cfg.rates.rgb_hz),
+        (Stream::ForceTorque, cfg.rates.ft_hz),
+        (Stream::Gripper, cfg.rates.gripper_hz),
+        (Stream::Joints, cfg.rates.joints_hz),
+    ] {
+        assert!((count(s) - hz * secs).abs() <= 1.0, "{s}: {} messages in {secs} s at {hz} Hz", count(s));
+    }
+    let phases: Vec<Phase> = e
+        .messages
+        .iter()
+        .filter_map(|m| match m {
+            Message::Event(ev) => match ev.kind {
+                EventKind::PhaseStart { phase } => Some(phase),
+                _ => None,
+            },
+            _ => None,
+        })
+        .collect();
+    assert_eq!(phases, vec![Phase::Grasping, Phase::Pose, Phase::Stability, Phase::Retract, Phase::Release, Phase::Done]);
+    // Messages are time-ordered, within the episode, with sensor seq = grid index.
+    assert!(e.messages.windows(2).all(|w| w[0].header().stamp_ns <= w[1].header().stamp_ns));
+    assert!(e.messages.iter().all(|m| m.header().stamp_ns >= t.start_ns && m.header().stamp_ns < t.end_ns()));
+    // Episodes are back to back.
+    assert_eq!(eps[1].plan.timing.start_ns, t.end_ns());
+}
+
+#[test]
+fn bad_configs_are_rejected_with_the_field_named() {
+    let mut cfg = SimConfig::default();
+    cfg.rates.ft_hz = -100.0;
+    let err = Simulator::new(cfg, 0, 0).unwrap_err();
+    assert_eq!(err.field, "rates.ft_hz");
+    let mut cfg = SimConfig::default();
+    cfg.resolutions.tactile.width = 0;
+    assert_eq!(cfg.validate().unwrap_err().field, "resolutions.tactile");
+    let mut cfg = SimConfig::default();
+    cfg.phases.stability_s = f64::NAN;
+    assert_eq!(cfg.validate().unwrap_err().field, "phases.stability_s");
+    let mut cfg = SimConfig::default();
+    cfg.physics.drop_threshold_m = cfg.physics.slip_threshold_m / 2.0;
+    assert_eq!(cfg.validate().unwrap_err().field, "physics.drop_threshold_m");
+}

@@ -1,0 +1,111 @@
+//! `temu bench`: throughput of the simulator and the archive, as a table.
+//!
+//! Numbers are measured here and now, on this machine; compare ratios taken
+//! in one run rather than figures from different machines.
+
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::Args;
+use rayon::prelude::*;
+use temu_archive::{Archive, ArchiveWriter, WriterOptions};
+use temu_schemas::{wire, Message, Stream};
+use temu_sim::{EventSeq, SimConfig, Simulator};
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Episodes to simulate for the measurements.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    pub episodes: u64,
+    /// A short run (8 episodes) for a quick look.
+    #[arg(long)]
+    pub quick: bool,
+}
+
+pub fn run(args: BenchArgs) -> Result<()> {
+    let n = if args.quick { 8 } else { args.episodes } as usize;
+    let cfg = SimConfig::default();
+    let sim = Simulator::new(cfg, 0, 0)?;
+    let plans: Vec<_> = sim.plans().take(n).collect();
+    let threads = rayon::current_num_threads();
+
+    let t = Instant::now();
+    let one: Vec<_> = plans.iter().take(n.min(16)).map(|p| sim.generate(p)).collect();
+    let single_eps = one.len() as f64 / t.elapsed().as_secs_f64();
+    drop(one);
+
+    let t = Instant::now();
+    let mut episodes: Vec<_> = plans.par_iter().map(|p| sim.generate(p)).collect();
+    let par_eps = n as f64 / t.elapsed().as_secs_f64();
+    let mut seq = EventSeq::default();
+    for ep in &mut episodes {
+        seq.assign(ep);
+    }
+    let messages: Vec<Message> = episodes.into_iter().flat_map(|e| e.messages).collect();
+    let payload: u64 = messages.iter().map(|m| wire::encoded_len(m) as u64).sum();
+    let sim_seconds: f64 = plans.iter().map(|p| p.timing.duration_ns() as f64 * 1e-9).sum();
+
+    let t = Instant::now();
+    let mut buf = Vec::with_capacity(1 << 16);
+    for m in &messages {
+        buf.clear();
+        wire::encode_into(m, &mut buf);
+        std::hint::black_box(&buf);
+    }
+    let enc_mbs = payload as f64 / 1e6 / t.elapsed().as_secs_f64();
+    let encoded: Vec<Vec<u8>> = messages.iter().map(wire::encode).collect();
+    let t = Instant::now();
+    for b in &encoded {
+        std::hint::black_box(wire::decode(b)?);
+    }
+    let dec_mbs = payload as f64 / 1e6 / t.elapsed().as_secs_f64();
+    drop(encoded);
+
+    let dir = tempfile::tempdir()?;
+    let root = dir.path().join("archive");
+    let robot = crate::sim_cmd::robot_id(0);
+    let t = Instant::now();
+    let mut w = ArchiveWriter::create(&root, WriterOptions::default(), serde_json::json!({"kind": "bench"}))?;
+    for m in messages {
+        w.write(&robot, m)?;
+    }
+    w.finish()?;
+    let write_s = t.elapsed().as_secs_f64();
+    let disk: u64 = walk_size(&root);
+
+    let t = Instant::now();
+    let archive = Archive::open(&root)?;
+    let mut read = 0usize;
+    for s in Stream::ALL {
+        for batch in archive.stream_reader(&robot, s)? {
+            read += batch?.len();
+        }
+    }
+    let read_s = t.elapsed().as_secs_f64();
+    std::hint::black_box(read);
+
+    println!("| benchmark | value | unit |");
+    println!("|---|---:|---|");
+    println!("| simulator, 1 thread | {single_eps:.1} | episodes/s |");
+    println!("| simulator, {threads} threads | {par_eps:.1} | episodes/s |");
+    println!("| simulator speed, {threads} threads | {:.0} | × real time |", par_eps * sim_seconds / n as f64);
+    println!("| wire encode | {enc_mbs:.0} | MB/s payload |");
+    println!("| wire decode | {dec_mbs:.0} | MB/s payload |");
+    println!("| archive write (Parquet zstd-1, 1 thread) | {:.0} | MB/s payload |", payload as f64 / 1e6 / write_s);
+    println!("| archive read | {:.0} | MB/s payload |", payload as f64 / 1e6 / read_s);
+    println!("| archive size | {:.2} | bytes on disk per payload byte |", disk as f64 / payload as f64);
+    println!("| payload | {:.1} | MB per episode |", payload as f64 / 1e6 / n as f64);
+    println!("\n{n} episodes ({sim_seconds:.0} s of simulated time), {} CPU threads", threads);
+    Ok(())
+}
+
+fn walk_size(dir: &std::path::Path) -> u64 {
+    let mut total = 0;
+    if let Ok(rd) = std::fs::read_dir(dir) {
+        for e in rd.flatten() {
+            let p = e.path();
+            total += if p.is_dir() { walk_size(&p) } else { e.metadata().map(|m| m.len()).unwrap_or(0) };
+        }
+    }
+    total
+}
