@@ -32,6 +32,7 @@ use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use arrow::error::ArrowError;
 use serde::{Deserialize, Serialize};
 
+use crate::batches::BatchError;
 use crate::messages::{EpisodeEvent, EventKind, Outcome, Phase};
 
 /// Version of the episodes-table layout.
@@ -231,39 +232,26 @@ pub fn episodes_to_batch(recs: &[EpisodeRecord]) -> Result<RecordBatch, ArrowErr
     RecordBatch::try_new(episodes_schema(), cols)
 }
 
-/// Why a RecordBatch is not a valid episodes table.
-#[derive(Debug, thiserror::Error)]
-pub enum EpisodesTableError {
-    #[error("episodes table: missing column `{0}`")]
-    MissingColumn(String),
-    #[error("episodes table: column `{column}` has type {found}, expected {expected}")]
-    ColumnType { column: String, expected: DataType, found: DataType },
-    #[error("episodes table: null in non-null column `{column}` at row {row}")]
-    UnexpectedNull { column: String, row: usize },
-    #[error("episodes table: invalid value in `{column}` at row {row}: {detail}")]
-    InvalidValue { column: String, row: usize, detail: String },
-}
-
-fn col<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Result<&'a T, EpisodesTableError> {
+fn col<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Result<&'a T, BatchError> {
     let expected = episodes_schema().field_with_name(name).map(|f| f.data_type().clone()).unwrap_or(DataType::Null);
-    let c = batch.column_by_name(name).ok_or_else(|| EpisodesTableError::MissingColumn(name.into()))?;
-    c.as_any().downcast_ref::<T>().ok_or_else(|| EpisodesTableError::ColumnType {
+    let c = batch.column_by_name(name).ok_or_else(|| BatchError::MissingColumn(name.into()))?;
+    c.as_any().downcast_ref::<T>().ok_or_else(|| BatchError::ColumnType {
         column: name.into(),
         expected,
         found: c.data_type().clone(),
     })
 }
 
-fn required<A: Array>(a: &A, name: &str, row: usize) -> Result<(), EpisodesTableError> {
+fn required<A: Array>(a: &A, name: &str, row: usize) -> Result<(), BatchError> {
     if a.is_null(row) {
-        Err(EpisodesTableError::UnexpectedNull { column: name.into(), row })
+        Err(BatchError::UnexpectedNull { column: name.into(), row })
     } else {
         Ok(())
     }
 }
 
 /// One RecordBatch → episodes. Validates column types, nulls and outcome names.
-pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, EpisodesTableError> {
+pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, BatchError> {
     let episode: &UInt64Array = col(batch, "episode")?;
     let object: &StringArray = col(batch, "object")?;
     let force: &Float32Array = col(batch, "force_level_n")?;
@@ -298,7 +286,7 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, Ep
         for (k, a) in outcomes.iter().enumerate() {
             if !a.is_null(i) {
                 let v = a.value(i);
-                outs[k] = Some(Outcome::from_name(v).ok_or_else(|| EpisodesTableError::InvalidValue {
+                outs[k] = Some(Outcome::from_name(v).ok_or_else(|| BatchError::InvalidValue {
                     column: outcome_names[k].clone(),
                     row: i,
                     detail: format!("unknown outcome `{v}`"),

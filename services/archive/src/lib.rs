@@ -24,7 +24,7 @@ pub enum ArchiveError {
     #[error("{path}: {source}")]
     Batch { path: PathBuf, source: temu_schemas::batches::BatchError },
     #[error("{path}: {source}")]
-    Episodes { path: PathBuf, source: temu_schemas::episodes::EpisodesTableError },
+    Episodes { path: PathBuf, source: temu_schemas::batches::BatchError },
     #[error("{path}: arrow: {source}")]
     Arrow { path: PathBuf, source: arrow::error::ArrowError },
     #[error("{0}: output directory exists and is not empty; choose a new directory (nothing was overwritten)")]
