@@ -23,7 +23,28 @@
 //!   skip dot-files. A writer never replaces an existing final segment.
 //! - `manifest.json` is written last (also via a temporary name), so an archive
 //!   with a manifest is complete; [`Manifest::format_version`] changes with any
-//!   layout change.
+//!   layout change. Its counts are derived from the segment files themselves
+//!   (row counts from the Parquet footers, payload bytes from each segment's
+//!   `temu.payload_bytes` key-value metadata), so it can always be rebuilt.
+//!
+//! ## Live recording: write-ahead segments
+//!
+//! The recorder appends each (robot, stream)'s messages to a write-ahead log
+//! `.part-<NNNNNN>.wal` ([`wal_segment_name`]) and converts it to the Parquet
+//! segment of the same number when the segment rotates (by time or size):
+//! Parquet is built under `.part-<NNNNNN>.parquet.inprogress`, published, and
+//! only then is the log deleted. A killed recorder therefore leaves at most
+//! the open logs (and perhaps a half-built `.inprogress` file); `temu archive
+//! recover` converts every log's valid prefix into its segment and removes the
+//! leftovers. Log format, little-endian:
+//!
+//! ```text
+//! header: "TEMUWAL" 0x01 | schema version u16 | stream tag u8 | robot id length u8 | robot id
+//! frame*: payload length u32 | CRC-32 (IEEE) of payload u32 | payload = one wire-encoded message
+//! ```
+//!
+//! A frame that is truncated, fails its CRC or does not decode ends the valid
+//! prefix (a crash can only tear the last frame).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -43,6 +64,8 @@ pub const EPISODES_DIR: &str = "episodes";
 pub const SEGMENT_EXT: &str = "parquet";
 /// Extension of segments still being written.
 pub const TEMP_EXT: &str = "inprogress";
+/// Extension of the recorder's write-ahead logs.
+pub const WAL_EXT: &str = "wal";
 
 /// `DIR/robot=<id>`
 pub fn robot_dir(root: &Path, robot: &RobotId) -> PathBuf {
@@ -68,6 +91,21 @@ pub fn segment_name(index: u32) -> String {
 pub fn temp_segment_name(index: u32) -> String {
     format!(".{}.{TEMP_EXT}", segment_name(index))
 }
+
+/// `.part-<NNNNNN>.wal`: the recorder's write-ahead log of a segment.
+pub fn wal_segment_name(index: u32) -> String {
+    format!(".part-{index:06}.{WAL_EXT}")
+}
+
+/// Segment index of a write-ahead log file name.
+pub fn parse_wal_segment_name(name: &str) -> Option<u32> {
+    parse_segment_name(&format!("{}.{SEGMENT_EXT}", name.strip_prefix('.')?.strip_suffix(&format!(".{WAL_EXT}"))?))
+}
+
+/// Magic bytes that open a write-ahead log.
+pub const WAL_MAGIC: [u8; 8] = *b"TEMUWAL\x01";
+/// Key-value metadata key of a segment's payload bytes (wire-encoding size).
+pub const PAYLOAD_BYTES_KEY: &str = "temu.payload_bytes";
 
 /// Segment index of a final segment file name, `None` for anything else.
 pub fn parse_segment_name(name: &str) -> Option<u32> {

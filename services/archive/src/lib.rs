@@ -7,10 +7,12 @@
 //! table per robot; `manifest.json` last.
 
 mod reader;
+pub mod repair;
+pub mod wal;
 mod writer;
 
 pub use reader::{list_segments, Archive, SegmentReader};
-pub use writer::{ArchiveWriter, WriterOptions};
+pub use writer::{next_free_index, write_manifest, writer_properties, ArchiveWriter, WriterOptions};
 
 use std::path::PathBuf;
 

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use temu_schemas::archive::{self, Manifest, StreamCount};
 use temu_schemas::batches;
@@ -47,6 +48,7 @@ impl Default for WriterOptions {
 /// One open segment: a Parquet file under its temporary name.
 struct OpenSegment {
     writer: ArrowWriter<File>,
+    payload_bytes: u64,
     temp: PathBuf,
     final_path: PathBuf,
 }
@@ -62,11 +64,12 @@ struct StreamState {
     count: StreamCount,
 }
 
-fn props(opts: &WriterOptions) -> Result<WriterProperties> {
-    let level = ZstdLevel::try_new(opts.zstd_level).map_err(|source| ArchiveError::Parquet { path: PathBuf::new(), source })?;
+/// Parquet settings of every segment TEMU writes.
+pub fn writer_properties(zstd_level: i32, row_group_rows: usize) -> Result<WriterProperties> {
+    let level = ZstdLevel::try_new(zstd_level).map_err(|source| ArchiveError::Parquet { path: PathBuf::new(), source })?;
     Ok(WriterProperties::builder()
         .set_compression(Compression::ZSTD(level))
-        .set_max_row_group_row_count(Some(opts.row_group_rows.max(1)))
+        .set_max_row_group_row_count(Some(row_group_rows.max(1)))
         .set_created_by(format!("temu {}", env!("CARGO_PKG_VERSION")))
         // Image blobs never repeat: a dictionary only costs time.
         .set_column_dictionary_enabled("data".into(), false)
@@ -75,7 +78,7 @@ fn props(opts: &WriterOptions) -> Result<WriterProperties> {
 
 /// Smallest segment index not used by any final or temporary segment in `dir`,
 /// so a writer never reuses (and so never overwrites) a name.
-fn next_free_index(dir: &Path) -> Result<u32> {
+pub fn next_free_index(dir: &Path) -> Result<u32> {
     let mut next = 0u32;
     let rd = match std::fs::read_dir(dir) {
         Ok(rd) => rd,
@@ -86,7 +89,10 @@ fn next_free_index(dir: &Path) -> Result<u32> {
         let entry = entry.map_err(io_err(dir))?;
         let name = entry.file_name();
         let name = name.to_string_lossy();
-        if let Some(i) = archive::parse_segment_name(&name).or_else(|| archive::parse_temp_segment_name(&name)) {
+        if let Some(i) = archive::parse_segment_name(&name)
+            .or_else(|| archive::parse_temp_segment_name(&name))
+            .or_else(|| archive::parse_wal_segment_name(&name))
+        {
             next = next.max(i.saturating_add(1));
         }
     }
@@ -115,6 +121,7 @@ impl StreamState {
         if self.buffer.is_empty() {
             return Ok(());
         }
+        let payload = self.buffered_bytes as u64;
         let batch = batches::to_record_batch(self.stream, &self.buffer)
             .map_err(|source| ArchiveError::Batch { path: self.dir.clone(), source })?;
         self.buffer.clear();
@@ -131,10 +138,11 @@ impl StreamState {
             let file = File::options().write(true).create_new(true).open(&temp).map_err(io_err(&temp))?;
             let writer = ArrowWriter::try_new(file, batches::arrow_schema(self.stream), Some(props.clone()))
                 .map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
-            self.open = Some(OpenSegment { writer, temp, final_path });
+            self.open = Some(OpenSegment { writer, temp, final_path, payload_bytes: 0 });
             self.count.segments += 1;
         }
         let seg = self.open.as_mut().expect("opened above");
+        seg.payload_bytes += payload;
         seg.writer.write(&batch).map_err(|source| ArchiveError::Parquet { path: seg.temp.clone(), source })?;
         if seg.writer.in_progress_size() > 64 << 20 {
             seg.writer.flush().map_err(|source| ArchiveError::Parquet { path: seg.temp.clone(), source })?;
@@ -147,7 +155,11 @@ impl StreamState {
     }
 
     fn close_segment(&mut self) -> Result<()> {
-        if let Some(seg) = self.open.take() {
+        if let Some(mut seg) = self.open.take() {
+            seg.writer.append_key_value_metadata(KeyValue::new(
+                archive::PAYLOAD_BYTES_KEY.to_string(),
+                seg.payload_bytes.to_string(),
+            ));
             let file = seg
                 .writer
                 .into_inner()
@@ -186,7 +198,7 @@ impl ArchiveWriter {
             }
             Err(e) => return Err(io_err(&root)(e)),
         }
-        let props = props(&opts)?;
+        let props = writer_properties(opts.zstd_level, opts.row_group_rows)?;
         let manifest = Manifest::new(format!("temu {}", env!("CARGO_PKG_VERSION")), source);
         Ok(ArchiveWriter { root, opts, props, manifest, streams: BTreeMap::new(), episodes: BTreeMap::new() })
     }
@@ -263,13 +275,15 @@ impl ArchiveWriter {
     }
 }
 
-/// Writes `manifest.json` atomically (temporary name, fsync, no-replace publish).
-pub(crate) fn write_manifest(root: &Path, manifest: &Manifest) -> Result<()> {
+/// Writes `manifest.json` atomically (temporary name, fsync, rename). The
+/// manifest is the one file TEMU replaces: it is derived from the segments.
+pub fn write_manifest(root: &Path, manifest: &Manifest) -> Result<()> {
     let path = root.join(archive::MANIFEST_FILE);
     let temp = root.join(format!(".{}.{}", archive::MANIFEST_FILE, archive::TEMP_EXT));
     let json = serde_json::to_vec_pretty(manifest).map_err(|e| ArchiveError::Manifest { path: path.clone(), detail: e.to_string() })?;
-    let mut f = File::options().write(true).create_new(true).open(&temp).map_err(io_err(&temp))?;
+    let mut f = File::create(&temp).map_err(io_err(&temp))?;
     f.write_all(&json).and_then(|_| f.write_all(b"\n")).and_then(|_| f.sync_all()).map_err(io_err(&temp))?;
     drop(f);
-    publish(&temp, &path)
+    std::fs::rename(&temp, &path).map_err(io_err(&path))?;
+    File::open(root).and_then(|d| d.sync_all()).map_err(io_err(root))
 }

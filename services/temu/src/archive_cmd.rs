@@ -28,3 +28,44 @@ pub fn info(dir: &Path) -> Result<()> {
     }
     Ok(())
 }
+
+/// `check` found problems (already printed).
+#[derive(Debug)]
+pub struct ProblemsFound;
+
+impl std::fmt::Display for ProblemsFound {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("problems found")
+    }
+}
+
+impl std::error::Error for ProblemsFound {}
+
+pub fn check(dir: &Path) -> Result<()> {
+    let rep = temu_archive::repair::check(dir)?;
+    println!("{}: {} segments, {} messages read back", dir.display(), rep.segments, rep.messages);
+    if rep.findings.is_empty() {
+        println!("ok: every segment reads back whole; nothing left over");
+        return Ok(());
+    }
+    for f in &rep.findings {
+        println!("problem: {f}");
+    }
+    println!("{} problems; `temu archive recover {}` salvages interrupted recordings", rep.findings.len(), dir.display());
+    Err(ProblemsFound.into())
+}
+
+pub fn recover(dir: &Path) -> Result<()> {
+    let props = temu_archive::writer_properties(1, 8192)?;
+    let rep = temu_archive::repair::recover(dir, &props)?;
+    println!(
+        "recovered {}: {} write-ahead logs converted ({} messages salvaged, {} bytes of torn tail dropped), {} half-written files removed, {} episodes added; manifest rewritten",
+        dir.display(),
+        rep.logs_converted,
+        rep.messages_salvaged,
+        rep.tail_bytes_dropped,
+        rep.leftovers_removed,
+        rep.episodes_added
+    );
+    Ok(())
+}

@@ -3,6 +3,7 @@
 
 mod archive_cmd;
 mod bench;
+mod router_cmd;
 mod sim_cmd;
 
 use std::path::PathBuf;
@@ -26,6 +27,10 @@ enum Command {
     Archive(ArchiveCommand),
     /// Benchmarks: print a table of throughput figures.
     Bench(bench::BenchArgs),
+    /// Record streams from Zenoh into an archive (the recorder service).
+    Record(temu_recorder::cli::RecordArgs),
+    /// A Zenoh router in-process, for networks without zenohd.
+    Router(router_cmd::RouterArgs),
 }
 
 #[derive(Subcommand)]
@@ -35,23 +40,33 @@ enum ArchiveCommand {
         /// Archive folder.
         dir: PathBuf,
     },
+    /// Verify every segment reads back whole and report what an interrupted
+    /// recording left; exits 1 if anything needs attention.
+    Check {
+        dir: PathBuf,
+    },
+    /// Salvage an interrupted recording: convert write-ahead logs into
+    /// segments, remove half-written files, rebuild episodes and manifest.
+    Recover {
+        dir: PathBuf,
+    },
 }
 
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    temu_runtime::telemetry::init_tracing();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(args) => sim_cmd::run(args),
         Command::Archive(ArchiveCommand::Info { dir }) => archive_cmd::info(&dir),
+        Command::Archive(ArchiveCommand::Check { dir }) => archive_cmd::check(&dir),
+        Command::Archive(ArchiveCommand::Recover { dir }) => archive_cmd::recover(&dir),
         Command::Bench(args) => bench::run(args),
+        Command::Record(args) => temu_recorder::cli::main(args),
+        Command::Router(args) => router_cmd::run(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.downcast_ref::<archive_cmd::ProblemsFound>().is_some() => ExitCode::FAILURE,
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE

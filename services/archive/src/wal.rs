@@ -1,0 +1,233 @@
+//! The recorder's write-ahead segment logs (format: [`temu_schemas::archive`])
+//! and their conversion into Parquet segments.
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter, Read, Write};
+use std::path::{Path, PathBuf};
+
+use parquet::arrow::ArrowWriter;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use temu_schemas::archive::{self, PAYLOAD_BYTES_KEY, WAL_MAGIC};
+use temu_schemas::keys::RobotId;
+use temu_schemas::{batches, wire, Message, Stream};
+
+use crate::writer::publish;
+use crate::{io_err, ArchiveError, Result};
+
+/// Largest frame a log may hold: one wire message (image limit plus headers).
+const MAX_FRAME: usize = wire::MAX_IMAGE_BYTES + 4096;
+
+/// Appends messages of one (robot, stream) to `.part-<N>.wal`.
+pub struct WalWriter {
+    path: PathBuf,
+    out: BufWriter<File>,
+    bytes: u64,
+    frames: u64,
+}
+
+impl WalWriter {
+    /// Creates the log (never replacing an existing file).
+    pub fn create(path: impl Into<PathBuf>, robot: &RobotId, stream: Stream) -> Result<WalWriter> {
+        let path = path.into();
+        let file = File::options().write(true).create_new(true).open(&path).map_err(io_err(&path))?;
+        let mut out = BufWriter::with_capacity(1 << 20, file);
+        let id = robot.as_str().as_bytes();
+        let mut header = Vec::with_capacity(12 + id.len());
+        header.extend_from_slice(&WAL_MAGIC);
+        header.extend_from_slice(&temu_schemas::SCHEMA_VERSION.to_le_bytes());
+        header.push(stream.tag());
+        header.push(id.len() as u8);
+        header.extend_from_slice(id);
+        out.write_all(&header).map_err(io_err(&path))?;
+        Ok(WalWriter { bytes: header.len() as u64, path, out, frames: 0 })
+    }
+
+    /// Appends one wire-encoded message.
+    pub fn append(&mut self, payload: &[u8]) -> Result<()> {
+        let mut head = [0u8; 8];
+        head[..4].copy_from_slice(&(payload.len() as u32).to_le_bytes());
+        head[4..].copy_from_slice(&crc32fast::hash(payload).to_le_bytes());
+        self.out.write_all(&head).and_then(|_| self.out.write_all(payload)).map_err(io_err(&self.path))?;
+        self.bytes += 8 + payload.len() as u64;
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Hands buffered frames to the OS: they survive the process being killed.
+    pub fn flush(&mut self) -> Result<()> {
+        self.out.flush().map_err(io_err(&self.path))
+    }
+
+    /// Flushes and fsyncs; returns the log's path.
+    pub fn finish(mut self) -> Result<PathBuf> {
+        self.out.flush().map_err(io_err(&self.path))?;
+        self.out.get_ref().sync_all().map_err(io_err(&self.path))?;
+        Ok(self.path)
+    }
+
+    pub fn bytes(&self) -> u64 {
+        self.bytes
+    }
+
+    pub fn frames(&self) -> u64 {
+        self.frames
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+/// What reading a log found.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WalScan {
+    pub robot: RobotId,
+    pub stream: Stream,
+    /// Frames in the valid prefix.
+    pub frames: u64,
+    /// Bytes after the valid prefix (a torn or corrupt tail), dropped on recovery.
+    pub tail_bytes: u64,
+    /// Why the valid prefix ended early, if it did.
+    pub tail_problem: Option<String>,
+}
+
+/// Reads a log: its header, then frames until the end or the first bad one.
+/// `each` sees every valid message.
+pub fn read_wal(path: &Path, mut each: impl FnMut(Message, usize) -> Result<()>) -> Result<WalScan> {
+    let file = File::open(path).map_err(io_err(path))?;
+    let total = file.metadata().map_err(io_err(path))?.len();
+    let mut r = BufReader::with_capacity(1 << 20, file);
+    let bad = |detail: String| ArchiveError::Layout { path: path.to_path_buf(), detail };
+    let mut head = [0u8; 12];
+    r.read_exact(&mut head).map_err(|_| bad("write-ahead log shorter than its header".into()))?;
+    if head[..8] != WAL_MAGIC {
+        return Err(bad("not a TEMU write-ahead log (bad magic)".into()));
+    }
+    let version = u16::from_le_bytes([head[8], head[9]]);
+    if version != temu_schemas::SCHEMA_VERSION {
+        return Err(bad(format!("write-ahead log of schema version {version}, this build reads {}", temu_schemas::SCHEMA_VERSION)));
+    }
+    let stream = Stream::from_tag(head[10]).ok_or_else(|| bad(format!("unknown stream tag {}", head[10])))?;
+    let mut id = vec![0u8; head[11] as usize];
+    r.read_exact(&mut id).map_err(|_| bad("truncated robot id in header".into()))?;
+    let robot = std::str::from_utf8(&id)
+        .ok()
+        .and_then(|s| RobotId::new(s).ok())
+        .ok_or_else(|| bad("invalid robot id in header".into()))?;
+    let mut pos = 12 + id.len() as u64;
+    let mut frames = 0u64;
+    let mut payload = Vec::new();
+    let problem = loop {
+        let mut fh = [0u8; 8];
+        match read_full(&mut r, &mut fh) {
+            Ok(0) => break None,
+            Ok(8) => {}
+            Ok(_) => break Some("torn frame header".to_string()),
+            Err(e) => return Err(io_err(path)(e)),
+        }
+        let len = u32::from_le_bytes([fh[0], fh[1], fh[2], fh[3]]) as usize;
+        let crc = u32::from_le_bytes([fh[4], fh[5], fh[6], fh[7]]);
+        if len > MAX_FRAME || pos + 8 + len as u64 > total {
+            break Some(format!("frame of {len} bytes runs past the end of the log"));
+        }
+        payload.resize(len, 0);
+        r.read_exact(&mut payload).map_err(io_err(path))?;
+        if crc32fast::hash(&payload) != crc {
+            break Some("frame fails its CRC".to_string());
+        }
+        let msg = match wire::decode(&payload) {
+            Ok(m) if m.stream() == stream => m,
+            Ok(m) => break Some(format!("frame holds a {} message in a {stream} log", m.stream())),
+            Err(e) => break Some(format!("frame does not decode: {e}")),
+        };
+        each(msg, len)?;
+        pos += 8 + len as u64;
+        frames += 1;
+    };
+    Ok(WalScan { robot, stream, frames, tail_bytes: total - pos, tail_problem: problem })
+}
+
+fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match r.read(&mut buf[n..])? {
+            0 => break,
+            k => n += k,
+        }
+    }
+    Ok(n)
+}
+
+/// Converts a log into the Parquet segment of the same index in the same
+/// folder, publishes it, then deletes the log. A log with no valid frame is
+/// deleted without a segment. Returns the scan and the segment written.
+pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Option<PathBuf>)> {
+    let dir = wal.parent().unwrap_or(Path::new("."));
+    let name = wal.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let index = archive::parse_wal_segment_name(&name)
+        .ok_or_else(|| ArchiveError::Layout { path: wal.to_path_buf(), detail: "not a write-ahead log name".into() })?;
+    let temp = dir.join(archive::temp_segment_name(index));
+    let final_path = dir.join(archive::segment_name(index));
+    if final_path.exists() {
+        return Err(ArchiveError::SegmentExists(final_path));
+    }
+    // A half-built conversion from an earlier crash: the log is the truth.
+    if temp.exists() {
+        std::fs::remove_file(&temp).map_err(io_err(&temp))?;
+    }
+    let mut writer: Option<ArrowWriter<File>> = None;
+    let mut buf: Vec<Message> = Vec::new();
+    let mut buf_bytes = 0usize;
+    let mut payload_total = 0u64;
+    let mut stream_of = None;
+    let flush = |writer: &mut Option<ArrowWriter<File>>, buf: &mut Vec<Message>, stream: Stream| -> Result<()> {
+        if buf.is_empty() {
+            return Ok(());
+        }
+        let batch =
+            batches::to_record_batch(stream, buf).map_err(|source| ArchiveError::Batch { path: wal.to_path_buf(), source })?;
+        buf.clear();
+        if writer.is_none() {
+            let file = File::options().write(true).create_new(true).open(&temp).map_err(io_err(&temp))?;
+            *writer = Some(
+                ArrowWriter::try_new(file, batches::arrow_schema(stream), Some(props.clone()))
+                    .map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?,
+            );
+        }
+        writer
+            .as_mut()
+            .expect("created above")
+            .write(&batch)
+            .map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })
+    };
+    let scan = read_wal(wal, |msg, len| {
+        let stream = msg.stream();
+        stream_of = Some(stream);
+        payload_total += len as u64;
+        buf_bytes += len;
+        buf.push(msg);
+        if buf.len() >= 2048 || buf_bytes >= 8 << 20 {
+            buf_bytes = 0;
+            flush(&mut writer, &mut buf, stream)?;
+        }
+        Ok(())
+    })?;
+    if let Some(stream) = stream_of {
+        flush(&mut writer, &mut buf, stream)?;
+    }
+    let segment = match writer {
+        Some(mut w) => {
+            w.append_key_value_metadata(KeyValue::new(PAYLOAD_BYTES_KEY.to_string(), payload_total.to_string()));
+            let file = w.into_inner().map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
+            file.sync_all().map_err(io_err(&temp))?;
+            drop(file);
+            publish(&temp, &final_path)?;
+            Some(final_path)
+        }
+        None => None,
+    };
+    std::fs::remove_file(wal).map_err(io_err(wal))?;
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io_err(dir))?;
+    Ok((scan, segment))
+}

@@ -1,0 +1,168 @@
+//! The recorder over real Zenoh sessions on loopback TCP: what it writes is
+//! what was published, rotation keeps every segment whole, and malformed
+//! payloads are counted, never written.
+
+use std::time::Duration;
+
+use temu_archive::{repair, Archive};
+use temu_recorder::{run, RecorderConfig};
+use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
+use temu_schemas::keys::{self, RobotId};
+use temu_schemas::{wire, Message, Stream};
+use temu_sim::{EventSeq, SimConfig, Simulator};
+
+fn short_sim() -> SimConfig {
+    let mut c = SimConfig::default();
+    c.phases.grasping_s = 1.0;
+    c.phases.pose_s = 1.0;
+    c.phases.stability_s = 1.0;
+    c.phases.retract_s = 0.5;
+    c.phases.release_s = 0.5;
+    c.phases.jitter_s = 0.1;
+    c.oracle_rollouts = 4;
+    c
+}
+
+fn episodes(robot: u64, n: usize) -> Vec<Message> {
+    let sim = Simulator::new(short_sim(), 4, robot).unwrap();
+    let mut seq = EventSeq::default();
+    sim.plans()
+        .take(n)
+        .flat_map(|p| {
+            let mut e = sim.generate(&p);
+            seq.assign(&mut e);
+            e.messages
+        })
+        .collect()
+}
+
+/// Waits until `session` sees a subscriber on `key` (so nothing published is lost).
+async fn wait_for_subscriber(publisher: &zenoh::pubsub::Publisher<'_>) {
+    for _ in 0..200 {
+        if publisher.matching_status().await.map(|s| s.matching()).unwrap_or(false) {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(25)).await;
+    }
+    panic!("recorder never subscribed");
+}
+
+struct Rig {
+    out: std::path::PathBuf,
+    trigger: temu_runtime::ShutdownTrigger,
+    recorder: tokio::task::JoinHandle<anyhow::Result<temu_recorder::RecordSummary>>,
+    publisher_session: zenoh::Session,
+    _dir: tempfile::TempDir,
+}
+
+async fn start(mut cfg: RecorderConfig) -> Rig {
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port().unwrap();
+    cfg.zenoh = ZenohConfig::loopback(Some(port), &[]);
+    cfg.out = dir.path().join("rec");
+    let (trigger, shutdown) = Shutdown::new();
+    let ctx = ServiceContext::start("recorder", Some("test"), &cfg.zenoh, shutdown).await.unwrap();
+    let out = cfg.out.clone();
+    let recorder = tokio::spawn(async move {
+        let r = run(cfg, &ctx).await;
+        ctx.close().await.unwrap();
+        r
+    });
+    let publisher_session = ZenohConfig::loopback(None, &[port]).open().await.unwrap();
+    Rig { out, trigger, recorder, publisher_session, _dir: dir }
+}
+
+async fn publish_all(session: &zenoh::Session, robot: &RobotId, msgs: &[Message]) {
+    let mut pubs = std::collections::BTreeMap::new();
+    for s in Stream::ALL {
+        let p = temu_runtime::qos::declare_stream_publisher(session, robot, s, temu_runtime::qos::QosProfile::Lossless)
+            .await
+            .unwrap();
+        pubs.insert(s, p);
+    }
+    wait_for_subscriber(&pubs[&Stream::ForceTorque]).await;
+    wait_for_subscriber(&pubs[&Stream::Events]).await;
+    for m in msgs {
+        pubs[&m.stream()].put(wire::encode(m)).await.unwrap();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn records_exactly_what_was_published_with_rotation() {
+    let cfg = RecorderConfig { rotate_bytes: 256 * 1024, ..Default::default() };
+    let rig = start(cfg).await;
+    let r0 = RobotId::new("r0").unwrap();
+    let r3 = RobotId::new("r3").unwrap();
+    let a = episodes(0, 2);
+    let b = episodes(3, 1);
+    publish_all(&rig.publisher_session, &r0, &a).await;
+    publish_all(&rig.publisher_session, &r3, &b).await;
+    rig.trigger.trigger();
+    let summary = rig.recorder.await.unwrap().unwrap();
+    assert_eq!(summary.messages as usize, a.len() + b.len());
+    assert_eq!(summary.malformed, 0);
+
+    let archive = Archive::open(&rig.out).unwrap();
+    assert_eq!(archive.robots().unwrap(), vec![r0.clone(), r3.clone()]);
+    for (robot, msgs) in [(&r0, &a), (&r3, &b)] {
+        for s in Stream::ALL {
+            let want: Vec<&Message> = msgs.iter().filter(|m| m.stream() == s).collect();
+            let got = archive.read_stream(robot, s).unwrap();
+            assert_eq!(got.len(), want.len(), "{robot}/{s}");
+            assert!(got.iter().zip(&want).all(|(g, w)| g == *w), "{robot}/{s} differs");
+        }
+        let eps = archive.read_episodes(robot).unwrap();
+        let n = msgs.iter().filter_map(|m| if let Message::Event(e) = m { Some(e.episode) } else { None }).max().unwrap() + 1;
+        assert_eq!(eps.len() as u64, n);
+    }
+    // Size rotation split the big streams; every segment reads back whole.
+    assert!(archive.segments(&r0, Stream::Tactile).unwrap().len() > 1);
+    let report = repair::check(&rig.out).unwrap();
+    assert!(report.findings.is_empty(), "{:?}", report.findings);
+    assert_eq!(report.messages as usize, a.len() + b.len());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn malformed_payloads_are_counted_and_never_written() {
+    let rig = start(RecorderConfig::default()).await;
+    let robot = RobotId::new("r1").unwrap();
+    let good = episodes(1, 1);
+    let s = &rig.publisher_session;
+    let ft_key = keys::stream_key(&robot, Stream::ForceTorque);
+    let bad_pub = s.declare_publisher(ft_key).await.unwrap();
+    wait_for_subscriber(&bad_pub).await;
+    // Garbage, a truncated message, and a tactile frame on the F/T key.
+    let tactile = good.iter().find(|m| m.stream() == Stream::Tactile).unwrap();
+    let ft = good.iter().find(|m| m.stream() == Stream::ForceTorque).unwrap();
+    bad_pub.put(vec![0xFFu8; 37]).await.unwrap();
+    let enc = wire::encode(ft);
+    bad_pub.put(enc[..enc.len() - 3].to_vec()).await.unwrap();
+    bad_pub.put(wire::encode(tactile)).await.unwrap();
+    // A key outside the stream layout under the recorded prefix.
+    s.put("temu/v1/r1/sensor/sonar", vec![1u8, 2, 3]).await.unwrap();
+    publish_all(s, &robot, &good).await;
+    rig.trigger.trigger();
+    let summary = rig.recorder.await.unwrap().unwrap();
+    assert_eq!(summary.malformed, 4, "{summary:?}");
+    assert_eq!(summary.messages as usize, good.len());
+    let archive = Archive::open(&rig.out).unwrap();
+    let got = archive.read_stream(&robot, Stream::ForceTorque).unwrap();
+    let want: Vec<&Message> = good.iter().filter(|m| m.stream() == Stream::ForceTorque).collect();
+    assert_eq!(got.len(), want.len());
+    assert!(got.iter().zip(&want).all(|(g, w)| g == *w));
+}
+
+#[test]
+fn invalid_configs_are_refused() {
+    let ok = RecorderConfig { out: "x".into(), ..Default::default() };
+    ok.validate().unwrap();
+    for (cfg, needle) in [
+        (RecorderConfig::default(), "out"),
+        (RecorderConfig { rotate_secs: 0.0, ..ok.clone() }, "rotate_secs"),
+        (RecorderConfig { rotate_bytes: 10, ..ok.clone() }, "rotate_bytes"),
+        (RecorderConfig { selectors: vec![], ..ok.clone() }, "selectors"),
+    ] {
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains(needle), "{e}");
+    }
+}

@@ -1,0 +1,80 @@
+//! Command-line pieces every service binary shares: the Zenoh flags, and the
+//! one way a service process starts and stops.
+
+use std::future::Future;
+use std::path::PathBuf;
+
+use anyhow::Result;
+
+use crate::config::{Mode, ZenohOverrides};
+use crate::{ServiceContext, Shutdown, ZenohConfig};
+
+/// Zenoh flags, flattened into each service's arguments; they override the
+/// config file's `[zenoh]` table.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ZenohArgs {
+    /// Zenoh mode: peer, client (of a router) or router.
+    #[arg(long, value_parser = parse_mode)]
+    pub mode: Option<Mode>,
+    /// Endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.
+    #[arg(long = "listen", value_name = "ENDPOINT")]
+    pub listen: Vec<String>,
+    /// Endpoint to connect to (repeatable), e.g. tcp/192.168.1.10:7447.
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    pub connect: Vec<String>,
+    /// Turn multicast scouting off (use explicit endpoints only).
+    #[arg(long)]
+    pub no_multicast: bool,
+    /// Service instance name in its liveliness token (default <host>-<pid>).
+    #[arg(long)]
+    pub instance: Option<String>,
+}
+
+fn parse_mode(s: &str) -> Result<Mode, String> {
+    match s {
+        "peer" => Ok(Mode::Peer),
+        "client" => Ok(Mode::Client),
+        "router" => Ok(Mode::Router),
+        _ => Err(format!("unknown mode `{s}` (peer, client or router)")),
+    }
+}
+
+impl ZenohArgs {
+    pub fn overrides(&self) -> ZenohOverrides {
+        ZenohOverrides {
+            mode: self.mode,
+            listen: self.listen.clone(),
+            connect: self.connect.clone(),
+            no_multicast: self.no_multicast,
+        }
+    }
+}
+
+/// A service config file flag.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ConfigArg {
+    /// Service config (TOML); command-line flags override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+}
+
+/// Runs a service process: tracing, a multi-threaded runtime, SIGINT/SIGTERM
+/// as the shutdown signal, the Zenoh session and liveliness token, `body`, and
+/// a clean close (token undeclared, session closed) whatever `body` returned.
+pub fn run_service<T, F, Fut>(service: &str, zenoh: &ZenohConfig, instance: Option<&str>, body: F) -> Result<T>
+where
+    F: FnOnce(ServiceContext) -> Fut,
+    Fut: Future<Output = (ServiceContext, Result<T>)>,
+{
+    crate::telemetry::init_tracing();
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(async {
+        let shutdown = Shutdown::on_signals();
+        let ctx = ServiceContext::start(service, instance, zenoh, shutdown).await?;
+        let (ctx, result) = body(ctx).await;
+        let closed = ctx.close().await;
+        let value = result?;
+        closed?;
+        Ok(value)
+    })
+}

@@ -1,0 +1,73 @@
+//! # temu-runtime: what every TEMU service shares
+//!
+//! Every service crate has the same shape: a `Config` (serde,
+//! `deny_unknown_fields`) that embeds [`ZenohConfig`], and
+//! `run(config, ctx: ServiceContext) -> Result<_>`. [`ServiceContext::start`]
+//! opens the Zenoh session, declares the service's liveliness token
+//! (`temu/v1/@service/<service>/<instance>`) and hands in the [`Shutdown`]
+//! signal; a thin `main` (or `temu <service>`) wires the signal to
+//! SIGINT/SIGTERM. Tests drive the same `run` with their own shutdown trigger.
+
+pub mod cli;
+pub mod config;
+pub mod qos;
+pub mod shutdown;
+pub mod telemetry;
+
+use anyhow::{Context, Result};
+use temu_schemas::keys;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::Session;
+
+pub use config::{load_toml, ConfigError, Mode, ZenohConfig};
+pub use shutdown::{Shutdown, ShutdownTrigger};
+
+/// Converts a Zenoh error (boxed, not `std::error::Error + Sync` in all
+/// versions) into anyhow.
+pub fn zerr(e: zenoh::Error) -> anyhow::Error {
+    anyhow::anyhow!("zenoh: {e}")
+}
+
+/// A running service's handles.
+pub struct ServiceContext {
+    pub session: Session,
+    pub shutdown: Shutdown,
+    pub service: String,
+    pub instance: String,
+    _token: LivelinessToken,
+}
+
+impl ServiceContext {
+    /// Opens the Zenoh session and announces the service.
+    pub async fn start(service: &str, instance: Option<&str>, zenoh: &ZenohConfig, shutdown: Shutdown) -> Result<ServiceContext> {
+        let instance = instance.map(str::to_string).unwrap_or_else(default_instance);
+        let key = keys::liveliness_key(service, &instance).context("service liveliness key")?;
+        let session = zenoh.open().await?;
+        let token = session.liveliness().declare_token(key.clone()).await.map_err(zerr).context("declaring liveliness token")?;
+        tracing::info!(service, instance = %instance, zid = %session.zid(), "service started");
+        Ok(ServiceContext { session, shutdown, service: service.to_string(), instance, _token: token })
+    }
+
+    /// Undeclares the liveliness token and closes the session.
+    pub async fn close(self) -> Result<()> {
+        let ServiceContext { session, _token, service, .. } = self;
+        _token.undeclare().await.map_err(zerr)?;
+        session.close().await.map_err(zerr)?;
+        tracing::info!(service, "service stopped");
+        Ok(())
+    }
+}
+
+/// `<host>-<pid>`, restricted to the characters a key chunk allows.
+pub fn default_instance() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_else(|_| "host".into());
+    let host: String =
+        host.trim().chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '_' { c } else { '_' }).take(40).collect();
+    format!("{}-{}", if host.is_empty() { "host".into() } else { host }, std::process::id())
+}
+
+/// A TCP port on 127.0.0.1 that was free a moment ago (for tests and demos
+/// that wire services together on loopback).
+pub fn free_port() -> std::io::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
+}

@@ -1,0 +1,71 @@
+//! Zenoh quality of service per stream: the one place it is decided.
+//!
+//! Zenoh keeps a transmission queue per priority and drains higher
+//! priorities first, so priority is what keeps a 2 MB camera frame from
+//! delaying a 40-byte F/T reading: images go out at `DataLow`, the small
+//! proprioceptive streams at `DataHigh` with `express` (no batching delay),
+//! episode events at `InteractiveHigh`. Congestion control decides what
+//! happens when a queue is full:
+//!
+//! - [`QosProfile::Realtime`] (live sources): images `Drop` — a stale frame
+//!   is worth less than a fresh one, and a blocked image put must never hold
+//!   up the small messages published after it — while F/T, gripper, joints
+//!   and events `Block`, so they are never lost.
+//! - [`QosProfile::Lossless`] (replay, and anything feeding the recorder from
+//!   an archive): everything `Block`s; the publisher slows down instead of
+//!   losing data.
+//!
+//! Alerts (a later stage) are `Block` at `InteractiveHigh`.
+
+use serde::{Deserialize, Serialize};
+use temu_schemas::Stream;
+use zenoh::qos::{CongestionControl, Priority};
+
+/// Which trade-off a publisher makes under congestion.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum QosProfile {
+    #[default]
+    Realtime,
+    Lossless,
+}
+
+/// Publisher settings of one stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreamQos {
+    pub priority: Priority,
+    pub congestion: CongestionControl,
+    pub express: bool,
+}
+
+pub fn stream_qos(stream: Stream, profile: QosProfile) -> StreamQos {
+    let lossless = profile == QosProfile::Lossless;
+    match stream {
+        Stream::Tactile | Stream::Rgb | Stream::SideCam | Stream::TopCam => StreamQos {
+            priority: Priority::DataLow,
+            congestion: if lossless { CongestionControl::Block } else { CongestionControl::Drop },
+            express: false,
+        },
+        Stream::ForceTorque | Stream::Gripper | Stream::Joints => {
+            StreamQos { priority: Priority::DataHigh, congestion: CongestionControl::Block, express: true }
+        }
+        Stream::Events => StreamQos { priority: Priority::InteractiveHigh, congestion: CongestionControl::Block, express: true },
+    }
+}
+
+/// Declares the publisher of one (robot, stream) with its QoS.
+pub async fn declare_stream_publisher(
+    session: &zenoh::Session,
+    robot: &temu_schemas::keys::RobotId,
+    stream: Stream,
+    profile: QosProfile,
+) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    let q = stream_qos(stream, profile);
+    session
+        .declare_publisher(temu_schemas::keys::stream_key(robot, stream))
+        .priority(q.priority)
+        .congestion_control(q.congestion)
+        .express(q.express)
+        .await
+        .map_err(crate::zerr)
+}

@@ -1,0 +1,47 @@
+//! Logging set-up and counted, rate-limited reporting of dropped input.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// tracing to stderr, filtered by `RUST_LOG` (default `info`). Safe to call twice.
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
+/// A counter of dropped or rejected input whose log lines are rate-limited:
+/// the first occurrence is logged at once, then at most one line per
+/// interval saying how many more happened.
+#[derive(Debug)]
+pub struct DropCounter {
+    what: &'static str,
+    total: AtomicU64,
+    interval: Duration,
+    last: Mutex<(Option<Instant>, u64)>,
+}
+
+impl DropCounter {
+    pub const fn new(what: &'static str) -> DropCounter {
+        DropCounter { what, total: AtomicU64::new(0), interval: Duration::from_secs(5), last: Mutex::new((None, 0)) }
+    }
+
+    /// Counts one drop; logs `detail` if the interval allows.
+    pub fn record(&self, detail: &dyn std::fmt::Display) {
+        let total = self.total.fetch_add(1, Ordering::Relaxed) + 1;
+        let mut last = self.last.lock().unwrap_or_else(|p| p.into_inner());
+        let now = Instant::now();
+        let due = last.0.is_none_or(|t| now.duration_since(t) >= self.interval);
+        if due {
+            let suppressed = last.1;
+            tracing::warn!(what = self.what, total, suppressed, "{detail}");
+            *last = (Some(now), 0);
+        } else {
+            last.1 += 1;
+        }
+    }
+
+    pub fn total(&self) -> u64 {
+        self.total.load(Ordering::Relaxed)
+    }
+}
