@@ -166,3 +166,41 @@ fn invalid_configs_are_refused() {
         assert!(e.contains(needle), "{e}");
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn services_talk_through_a_router_in_client_mode() {
+    use temu_runtime::Mode;
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port().unwrap();
+    let router_cfg = ZenohConfig { mode: Mode::Router, ..ZenohConfig::loopback(Some(port), &[]) };
+    let router = router_cfg.open().await.unwrap();
+    let client = ZenohConfig { mode: Mode::Client, ..ZenohConfig::loopback(None, &[port]) };
+    let cfg = RecorderConfig { zenoh: client.clone(), out: dir.path().join("rec"), ..Default::default() };
+    let (trigger, shutdown) = Shutdown::new();
+    let ctx = ServiceContext::start("recorder", Some("via-router"), &cfg.zenoh, shutdown).await.unwrap();
+    let out = cfg.out.clone();
+    let recorder = tokio::spawn(async move {
+        let r = run(cfg, &ctx).await;
+        ctx.close().await.unwrap();
+        r
+    });
+    let publisher = client.open().await.unwrap();
+    // The recorder's liveliness token is visible through the router.
+    let tokens = publisher.liveliness().get(keys::liveliness_selector(Some("recorder")).unwrap()).await.unwrap();
+    let mut seen = Vec::new();
+    while let Ok(reply) = tokens.recv_async().await {
+        if let Ok(s) = reply.result() {
+            seen.push(s.key_expr().as_str().to_string());
+        }
+    }
+    assert_eq!(seen, vec![keys::liveliness_key("recorder", "via-router").unwrap()]);
+    let robot = RobotId::new("r2").unwrap();
+    let msgs = episodes(2, 1);
+    publish_all(&publisher, &robot, &msgs).await;
+    trigger.trigger();
+    let summary = recorder.await.unwrap().unwrap();
+    assert_eq!(summary.messages as usize, msgs.len());
+    let archive = Archive::open(&out).unwrap();
+    assert_eq!(archive.read_stream(&robot, Stream::Joints).unwrap().len(), msgs.iter().filter(|m| m.stream() == Stream::Joints).count());
+    router.close().await.unwrap();
+}
