@@ -21,12 +21,14 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use temu_archive::wal::{convert_wal, WalWriter};
+use parquet::file::properties::WriterProperties;
 use temu_archive::{next_free_index, repair, writer_properties};
 use temu_runtime::telemetry::DropCounter;
 use temu_runtime::{zerr, ServiceContext, ZenohConfig};
@@ -145,17 +147,57 @@ impl OpenLogs {
     }
 }
 
+/// The state of a running recording.
+struct Recording {
+    logs: OpenLogs,
+    converting: Vec<JoinHandle<Result<()>>>,
+    props: Arc<WriterProperties>,
+    summary: RecordSummary,
+    malformed: DropCounter,
+    progress: Arc<AtomicU64>,
+}
+
+impl Recording {
+    /// Validates and appends one sample; rotates its log when full.
+    fn accept(&mut self, key: &str, payload: &[u8]) -> Result<()> {
+        let Some((robot, stream)) = classify(key, payload, &self.malformed) else { return Ok(()) };
+        self.summary.messages += 1;
+        self.summary.payload_bytes += payload.len() as u64;
+        self.progress.fetch_add(1, Ordering::Relaxed);
+        if let Some(full) = self.logs.append(robot, stream, payload)? {
+            self.close(full);
+        }
+        Ok(())
+    }
+
+    /// Fsyncs a log and converts it into its Parquet segment on a blocking thread.
+    fn close(&mut self, log: OpenLog) {
+        let props = self.props.clone();
+        self.converting.push(tokio::task::spawn_blocking(move || {
+            let path = log.wal.finish()?;
+            convert_wal(&path, &props)?;
+            Ok(())
+        }));
+        self.summary.segments += 1;
+    }
+}
+
 /// Records until `ctx.shutdown`; then closes every segment, adds the episodes
 /// and writes the manifest.
 pub async fn run(cfg: RecorderConfig, ctx: &ServiceContext) -> Result<RecordSummary> {
+    run_with_progress(cfg, ctx, Arc::new(AtomicU64::new(0))).await
+}
+
+/// [`run`], counting recorded messages into `progress` as they arrive (for
+/// benchmarks and supervisors).
+pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progress: Arc<AtomicU64>) -> Result<RecordSummary> {
     cfg.validate()?;
     let root = cfg.out.clone();
     std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
     let props = Arc::new(writer_properties(cfg.zstd_level, 8192)?);
     let mut summary = RecordSummary::default();
-    let malformed = DropCounter::new("malformed payload");
     // Whatever an earlier crash left is salvaged before anything new is written.
-    if root.join(archive::MANIFEST_FILE).exists() || std::fs::read_dir(&root)?.next().is_some() {
+    if std::fs::read_dir(&root)?.next().is_some() {
         let p = props.clone();
         let r = root.clone();
         let rep = tokio::task::spawn_blocking(move || repair::recover(&r, &p)).await??;
@@ -189,42 +231,33 @@ pub async fn run(cfg: RecorderConfig, ctx: &ServiceContext) -> Result<RecordSumm
     drop(tx);
     tracing::info!(out = %root.display(), selectors = ?cfg.selectors, "recording");
 
-    let mut logs = OpenLogs { root: root.clone(), logs: BTreeMap::new(), robots: BTreeSet::new(), rotate_bytes: cfg.rotate_bytes };
-    let mut converting: Vec<JoinHandle<Result<()>>> = Vec::new();
+    let mut rec = Recording {
+        logs: OpenLogs { root: root.clone(), logs: BTreeMap::new(), robots: BTreeSet::new(), rotate_bytes: cfg.rotate_bytes },
+        converting: Vec::new(),
+        props: props.clone(),
+        summary,
+        malformed: DropCounter::new("malformed payload"),
+        progress,
+    };
     let mut flush = tokio::time::interval(Duration::from_millis(cfg.flush_ms));
     let mut shutdown = ctx.shutdown.clone();
     let rotate_after = Duration::from_secs_f64(cfg.rotate_secs);
-    let close = |log: OpenLog, props: Arc<parquet::file::properties::WriterProperties>| -> JoinHandle<Result<()>> {
-        tokio::task::spawn_blocking(move || {
-            let path = log.wal.finish()?;
-            convert_wal(&path, &props)?;
-            Ok(())
-        })
-    };
-
     loop {
         tokio::select! {
             biased;
             _ = shutdown.wait() => break,
             msg = rx.recv() => {
                 let Some((key, payload)) = msg else { break };
-                let Some((robot, stream)) = classify(&key, &payload, &malformed) else { continue };
-                summary.messages += 1;
-                summary.payload_bytes += payload.len() as u64;
-                if let Some(full) = logs.append(robot, stream, &payload)? {
-                    converting.push(close(full, props.clone()));
-                    summary.segments += 1;
-                }
+                rec.accept(&key, &payload)?;
             }
             _ = flush.tick() => {
-                for log in logs.take_older_than(rotate_after) {
-                    converting.push(close(log, props.clone()));
-                    summary.segments += 1;
+                for log in rec.logs.take_older_than(rotate_after) {
+                    rec.close(log);
                 }
-                for log in logs.logs.values_mut() {
+                for log in rec.logs.logs.values_mut() {
                     log.wal.flush()?;
                 }
-                converting.retain(|h| !h.is_finished());
+                rec.converting.retain(|h| !h.is_finished());
             }
         }
     }
@@ -233,42 +266,34 @@ pub async fn run(cfg: RecorderConfig, ctx: &ServiceContext) -> Result<RecordSumm
     // `drain_ms` (at most 5 s), then stop receiving.
     let deadline = Instant::now() + Duration::from_secs(5);
     while Instant::now() < deadline {
-        let Ok(Some((key, payload))) = tokio::time::timeout(Duration::from_millis(cfg.drain_ms), rx.recv()).await else {
-            break;
-        };
-        if let Some((robot, stream)) = classify(&key, &payload, &malformed) {
-            summary.messages += 1;
-            summary.payload_bytes += payload.len() as u64;
-            if let Some(full) = logs.append(robot, stream, &payload)? {
-                converting.push(close(full, props.clone()));
-                summary.segments += 1;
-            }
+        match tokio::time::timeout(Duration::from_millis(cfg.drain_ms), rx.recv()).await {
+            Ok(Some((key, payload))) => rec.accept(&key, &payload)?,
+            _ => break,
         }
     }
     for s in &subscribers {
         s.abort();
     }
-    for log in logs.take_older_than(Duration::ZERO) {
-        converting.push(close(log, props.clone()));
-        summary.segments += 1;
+    for log in rec.logs.take_older_than(Duration::ZERO) {
+        rec.close(log);
     }
-    let robots = logs.robots;
-    for h in converting {
+    for h in std::mem::take(&mut rec.converting) {
         h.await.context("segment conversion task")??;
     }
-    let p = props.clone();
+    let robots = std::mem::take(&mut rec.logs.robots);
     let r = root.clone();
     let added = tokio::task::spawn_blocking(move || -> Result<u64> {
         let mut added = 0;
         for robot in &robots {
-            added += repair::sync_episodes(&r, robot, &p)?;
+            added += repair::sync_episodes(&r, robot, &props)?;
         }
         repair::refresh_manifest(&r, serde_json::json!({"kind": "record"}))?;
         Ok(added)
     })
     .await??;
+    let mut summary = rec.summary;
     summary.episodes_added = added;
-    summary.malformed = malformed.total();
+    summary.malformed = rec.malformed.total();
     tracing::info!(messages = summary.messages, segments = summary.segments, malformed = summary.malformed, "recording closed");
     Ok(summary)
 }
