@@ -3,8 +3,8 @@
 //! Zenoh keeps a transmission queue per priority and drains higher
 //! priorities first, so priority is what keeps a 2 MB camera frame from
 //! delaying a 40-byte F/T reading: images go out at `DataLow`, the small
-//! proprioceptive streams at `DataHigh` with `express` (no batching delay),
-//! episode events at `InteractiveHigh`. Congestion control decides what
+//! proprioceptive streams at `DataHigh` with `express` in the realtime
+//! profile (no batching delay), episode events at `InteractiveHigh`. Congestion control decides what
 //! happens when a queue is full:
 //!
 //! - [`QosProfile::Realtime`] (live sources): images `Drop` — a stale frame
@@ -13,7 +13,8 @@
 //!   and events `Block`, so they are never lost.
 //! - [`QosProfile::Lossless`] (replay, and anything feeding the recorder from
 //!   an archive): everything `Block`s; the publisher slows down instead of
-//!   losing data.
+//!   losing data. Nothing is `express`: throughput matters more than the
+//!   latency of one message, and Zenoh's batching saves a syscall per message.
 //!
 //! Alerts (a later stage) are `Block` at `InteractiveHigh`.
 
@@ -47,9 +48,9 @@ pub fn stream_qos(stream: Stream, profile: QosProfile) -> StreamQos {
             express: false,
         },
         Stream::ForceTorque | Stream::Gripper | Stream::Joints => {
-            StreamQos { priority: Priority::DataHigh, congestion: CongestionControl::Block, express: true }
+            StreamQos { priority: Priority::DataHigh, congestion: CongestionControl::Block, express: !lossless }
         }
-        Stream::Events => StreamQos { priority: Priority::InteractiveHigh, congestion: CongestionControl::Block, express: true },
+        Stream::Events => StreamQos { priority: Priority::InteractiveHigh, congestion: CongestionControl::Block, express: !lossless },
     }
 }
 

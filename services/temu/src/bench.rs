@@ -61,6 +61,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let dec_mbs = payload as f64 / 1e6 / t.elapsed().as_secs_f64();
     drop(encoded);
 
+    let encoded_all: Vec<(Stream, Vec<u8>)> = messages.iter().map(|m| (m.stream(), wire::encode(m))).collect();
     let dir = tempfile::tempdir()?;
     let root = dir.path().join("archive");
     let robot = crate::sim_cmd::robot_id(0);
@@ -84,6 +85,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let read_s = t.elapsed().as_secs_f64();
     std::hint::black_box(read);
 
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    let rec_mbs = rt.block_on(recorder_throughput(&encoded_all, payload, &dir.path().join("recorded")))?;
+    drop(encoded_all);
+
     println!("| benchmark | value | unit |");
     println!("|---|---:|---|");
     println!("| simulator, 1 thread | {single_eps:.1} | episodes/s |");
@@ -94,6 +99,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     println!("| archive write (Parquet zstd-1, 1 thread) | {:.0} | MB/s payload |", payload as f64 / 1e6 / write_s);
     println!("| archive read | {:.0} | MB/s payload |", payload as f64 / 1e6 / read_s);
     println!("| archive size | {:.2} | bytes on disk per payload byte |", disk as f64 / payload as f64);
+    println!("| recorder over Zenoh loopback TCP (publish → segment) | {rec_mbs:.0} | MB/s payload |");
     println!("| payload | {:.1} | MB per episode |", payload as f64 / 1e6 / n as f64);
     println!("\n{n} episodes ({sim_seconds:.0} s of simulated time), {} CPU threads", threads);
     Ok(())
@@ -108,4 +114,54 @@ fn walk_size(dir: &std::path::Path) -> u64 {
         }
     }
     total
+}
+
+/// Payload MB/s the recorder sustains: one publisher session pushes every
+/// message (lossless QoS, so it is paced by the recorder's backpressure) to a
+/// recorder in this process over loopback TCP; timed from the first put until
+/// the recorder has taken the last message.
+async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std::path::Path) -> Result<f64> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::Arc;
+    use temu_runtime::qos::{declare_stream_publisher, QosProfile};
+    use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
+
+    let port = free_port()?;
+    let zenoh = ZenohConfig::loopback(Some(port), &[]);
+    let cfg = temu_recorder::RecorderConfig { zenoh: zenoh.clone(), out: out.to_path_buf(), ..Default::default() };
+    let (trigger, shutdown) = Shutdown::new();
+    let ctx = ServiceContext::start("recorder", Some("bench"), &zenoh, shutdown).await?;
+    let progress = Arc::new(AtomicU64::new(0));
+    let p = progress.clone();
+    let recorder = tokio::spawn(async move {
+        let r = temu_recorder::run_with_progress(cfg, &ctx, p).await;
+        let _ = ctx.close().await;
+        r
+    });
+    let session = ZenohConfig::loopback(None, &[port]).open().await?;
+    let robot = crate::sim_cmd::robot_id(0);
+    let mut pubs = std::collections::BTreeMap::new();
+    for s in Stream::ALL {
+        pubs.insert(s, declare_stream_publisher(&session, &robot, s, QosProfile::Lossless).await?);
+    }
+    let deadline = Instant::now() + std::time::Duration::from_secs(10);
+    for p in pubs.values() {
+        while !p.matching_status().await.map_err(temu_runtime::zerr)?.matching() {
+            anyhow::ensure!(Instant::now() < deadline, "recorder did not subscribe");
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+    }
+    let t = Instant::now();
+    for (s, bytes) in msgs {
+        pubs[s].put(bytes.clone()).await.map_err(temu_runtime::zerr)?;
+    }
+    while progress.load(Ordering::Relaxed) < msgs.len() as u64 {
+        anyhow::ensure!(t.elapsed().as_secs() < 300, "recorder stalled");
+        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+    }
+    let secs = t.elapsed().as_secs_f64();
+    trigger.trigger();
+    recorder.await??;
+    session.close().await.map_err(temu_runtime::zerr)?;
+    Ok(payload as f64 / 1e6 / secs)
 }
