@@ -1,1 +1,309 @@
+//! # temu-ingest: canonical sensor messages of a robot fleet onto Zenoh
+//!
+//! [`run`] publishes the sensor streams and episode events of one or many
+//! robots from a source, on the keys of [`temu_schemas::keys::stream_key`],
+//! wire-encoded ([`temu_schemas::wire`]), with the per-stream QoS of
+//! [`temu_runtime::qos`] (`qos`, default [`QosProfile::Realtime`]).
+//!
+//! # Sources
+//!
+//! - `sim` (default): robot `i` (0-based) is `RobotId("r{i}")`, simulated by
+//!   `Simulator::new(sim.sim, sim.seed, i)`, episodes 0, 1, 2, … from its
+//!   plans, event seqs numbered by one [`EventSeq`] per robot. That is
+//!   exactly what `temu sim --seed S --robots N` writes offline, so a
+//!   recording of the live stream equals the offline archive message for
+//!   message (same messages, seqs and stamps). Each episode's messages are
+//!   published in the simulator's order (sensor time, then stream tag).
+//! - `replay`: [`temu_replay::run`] with `replay` (which has its own `qos`,
+//!   default lossless; the top-level `qos` applies to the sim source).
+//!
+//! # Invariants
+//!
+//! - Sensor timestamps come from the source (the simulator's clock starts at
+//!   0 for each robot); they are never the publication moment.
+//! - Pacing: per robot, the first message goes out at once at `t0`, a message
+//!   stamped `s` at `t0 + (s − s_first) / rate` ([`Pacer`]); `fast` does
+//!   not wait.
+//! - One task per robot; it publishes episode `k` while episode `k+1` is
+//!   generated on a blocking thread (at most two episodes per robot in
+//!   memory).
+//! - Stops after `sim.episodes` episodes per robot, or on shutdown (promptly,
+//!   mid-sleep included).
+//! - A failed put is logged (rate-limited), counted and skipped; a closed
+//!   session ends the run with an error.
 
+use std::sync::Arc;
+
+use anyhow::{anyhow, Context, Result};
+use serde::{Deserialize, Serialize};
+use temu_replay::publish::{put_message, Pacer};
+use temu_replay::{ReplayConfig, ReplaySummary};
+use temu_runtime::qos::{declare_stream_publisher, QosProfile};
+use temu_runtime::telemetry::DropCounter;
+use temu_runtime::{ServiceContext, Shutdown, ZenohConfig};
+use temu_schemas::keys::RobotId;
+use temu_schemas::Stream;
+use temu_sim::{Episode, EpisodePlan, EventSeq, SimConfig, Simulator};
+use tokio::task::JoinHandle;
+use tokio::time::Instant;
+use zenoh::pubsub::Publisher;
+use zenoh::Session;
+
+/// The service name (liveliness token `temu/v1/@service/ingest/<instance>`).
+pub const SERVICE: &str = "ingest";
+
+/// Most robots one ingest instance simulates (as `temu sim --robots`).
+pub const MAX_ROBOTS: u64 = 1024;
+
+/// Where the messages come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SourceKind {
+    /// The embedded grasp simulator.
+    #[default]
+    Sim,
+    /// An archive, through `temu-replay`.
+    Replay,
+}
+
+/// The ingest configuration; unknown keys are errors.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IngestConfig {
+    pub zenoh: ZenohConfig,
+    pub source: SourceKind,
+    /// Settings of the `sim` source.
+    pub sim: SimSourceConfig,
+    /// Settings of the `replay` source (its `zenoh` table is not used: the
+    /// session is the service's).
+    pub replay: ReplayConfig,
+    /// QoS profile of the sim source's publishers.
+    pub qos: QosProfile,
+}
+
+/// The simulator source.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimSourceConfig {
+    /// Robots `r0 … r{robots-1}`; 1..=[`MAX_ROBOTS`].
+    pub robots: u64,
+    pub seed: u64,
+    /// Episodes per robot; `None` = until shutdown.
+    pub episodes: Option<u64>,
+    /// Speed: 1.0 = real time. Finite, > 0.
+    pub rate: f64,
+    /// As fast as possible (ignores `rate`).
+    pub fast: bool,
+    /// The simulator's own configuration.
+    pub sim: SimConfig,
+}
+
+impl Default for SimSourceConfig {
+    fn default() -> Self {
+        SimSourceConfig { robots: 1, seed: 0, episodes: None, rate: 1.0, fast: false, sim: SimConfig::default() }
+    }
+}
+
+/// An ingest config value that cannot be used; names the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid ingest config: `{field}` {problem}")]
+pub struct InvalidConfig {
+    pub field: &'static str,
+    pub problem: String,
+}
+
+impl SimSourceConfig {
+    /// Checks every field (the simulator config included).
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field: &'static str, problem: String| Err(InvalidConfig { field, problem }.into());
+        if self.robots == 0 || self.robots > MAX_ROBOTS {
+            return bad("sim.robots", format!("must be 1..={MAX_ROBOTS}, got {}", self.robots));
+        }
+        if self.episodes == Some(0) {
+            return bad("sim.episodes", "must be at least 1 (leave it out to run until shutdown)".into());
+        }
+        if !(self.rate.is_finite() && self.rate > 0.0) {
+            return bad("sim.rate", format!("must be a finite number > 0 (1.0 = real time), got {}", self.rate));
+        }
+        self.sim.validate().map_err(|e| anyhow!(e)).context("invalid ingest config: `sim.sim`")
+    }
+}
+
+impl IngestConfig {
+    /// Checks the settings of the selected source.
+    pub fn validate(&self) -> Result<()> {
+        match self.source {
+            SourceKind::Sim => self.sim.validate(),
+            SourceKind::Replay => self.replay.validate().context("invalid ingest config: `replay`"),
+        }
+    }
+}
+
+/// What an ingest run did.
+#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+pub struct IngestSummary {
+    /// Messages published (puts that succeeded).
+    pub messages: u64,
+    /// Episodes published completely (every robot; 0 for the replay source).
+    pub episodes: u64,
+    /// Wire-encoded size of the published messages.
+    pub payload_bytes: u64,
+    /// Puts that failed and were skipped.
+    pub publish_errors: u64,
+    /// Wall time of [`run`], seconds.
+    pub wall_s: f64,
+    /// The replay's own summary, for the replay source.
+    pub replay: Option<ReplaySummary>,
+}
+
+/// Robot `i` of the sim source (as `temu sim` names them).
+pub fn robot_id(i: u64) -> RobotId {
+    RobotId::new(format!("r{i}")).expect("r<digits> is a valid robot id")
+}
+
+/// Publishes from the configured source until it ends or `ctx.shutdown`.
+/// `cfg.zenoh` is not used here: the session is the context's.
+pub async fn run(cfg: IngestConfig, ctx: &ServiceContext) -> Result<IngestSummary> {
+    cfg.validate()?;
+    match cfg.source {
+        SourceKind::Sim => run_sim(&cfg.sim, cfg.qos, ctx).await,
+        SourceKind::Replay => {
+            let r = temu_replay::run(cfg.replay, ctx).await?;
+            Ok(IngestSummary {
+                messages: r.messages,
+                episodes: 0,
+                payload_bytes: r.payload_bytes,
+                publish_errors: r.publish_errors,
+                wall_s: r.wall_s,
+                replay: Some(r),
+            })
+        }
+    }
+}
+
+/// What one robot task did.
+#[derive(Debug, Default)]
+struct RobotStats {
+    messages: u64,
+    episodes: u64,
+    payload_bytes: u64,
+}
+
+async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, ctx: &ServiceContext) -> Result<IngestSummary> {
+    let started = Instant::now();
+    let drops = Arc::new(DropCounter::new("ingest publish"));
+    let mut tasks = tokio::task::JoinSet::new();
+    for i in 0..cfg.robots {
+        let robot = robot_id(i);
+        let sim = Simulator::new(cfg.sim.clone(), cfg.seed, i)
+            .map_err(|e| anyhow!(e))
+            .context("invalid ingest config: `sim.sim`")?;
+        // Indexed by stream tag − 1 (Stream::ALL is in tag order).
+        let mut publishers = Vec::with_capacity(Stream::ALL.len());
+        for s in Stream::ALL {
+            let p = declare_stream_publisher(&ctx.session, &robot, s, qos)
+                .await
+                .with_context(|| format!("declaring the publisher of robot {robot}, stream {s}"))?;
+            publishers.push(p);
+        }
+        let task = RobotTask {
+            robot,
+            sim: Arc::new(sim),
+            publishers,
+            episodes: cfg.episodes,
+            pacer: Pacer::new(cfg.rate, cfg.fast),
+            session: ctx.session.clone(),
+            shutdown: ctx.shutdown.clone(),
+            drops: Arc::clone(&drops),
+        };
+        tasks.spawn(task.run());
+    }
+    tracing::info!(robots = cfg.robots, seed = cfg.seed, episodes = ?cfg.episodes, rate = cfg.rate, fast = cfg.fast, "ingest (sim) started");
+    let mut summary = IngestSummary::default();
+    // An error of one robot returns at once; dropping the JoinSet aborts the others.
+    while let Some(joined) = tasks.join_next().await {
+        let stats = joined.context("ingest: robot task failed")??;
+        summary.messages += stats.messages;
+        summary.episodes += stats.episodes;
+        summary.payload_bytes += stats.payload_bytes;
+    }
+    summary.publish_errors = drops.total();
+    summary.wall_s = started.elapsed().as_secs_f64();
+    tracing::info!(
+        messages = summary.messages,
+        episodes = summary.episodes,
+        publish_errors = summary.publish_errors,
+        wall_s = summary.wall_s,
+        "ingest (sim) finished"
+    );
+    Ok(summary)
+}
+
+/// One simulated robot: its simulator, publishers and clock.
+struct RobotTask {
+    robot: RobotId,
+    sim: Arc<Simulator>,
+    publishers: Vec<Publisher<'static>>,
+    episodes: Option<u64>,
+    pacer: Pacer,
+    session: Session,
+    shutdown: Shutdown,
+    drops: Arc<DropCounter>,
+}
+
+/// Simulates one episode on a blocking thread (the physics and rendering
+/// are CPU-bound).
+fn generate(sim: &Arc<Simulator>, plan: EpisodePlan) -> JoinHandle<Episode> {
+    let sim = Arc::clone(sim);
+    tokio::task::spawn_blocking(move || sim.generate(&plan))
+}
+
+impl RobotTask {
+    async fn run(mut self) -> Result<RobotStats> {
+        let mut stats = RobotStats::default();
+        let limit = self.episodes.unwrap_or(u64::MAX);
+        let sim = Arc::clone(&self.sim);
+        let mut plans = sim.plans();
+        let mut issued = 0u64;
+        let mut next_episode = |issued: &mut u64| {
+            if *issued >= limit {
+                return None;
+            }
+            *issued += 1;
+            plans.next().map(|plan| generate(&sim, plan))
+        };
+        let mut pending = next_episode(&mut issued);
+        let mut seqs = EventSeq::default();
+        let mut buf = Vec::with_capacity(64 << 10);
+        'episodes: while let Some(handle) = pending.take() {
+            let mut episode = tokio::select! {
+                biased;
+                _ = self.shutdown.wait() => break 'episodes,
+                done = handle => done.with_context(|| format!("robot {}: simulator thread failed", self.robot))?,
+            };
+            // Pipelining: the next episode is simulated while this one is published.
+            pending = next_episode(&mut issued);
+            seqs.assign(&mut episode);
+            for msg in &episode.messages {
+                if self.shutdown.is_triggered() {
+                    break 'episodes;
+                }
+                if let Some(due) = self.pacer.due(msg.header().stamp_ns) {
+                    tokio::select! {
+                        biased;
+                        _ = self.shutdown.wait() => break 'episodes,
+                        _ = tokio::time::sleep_until(due) => {}
+                    }
+                }
+                let publisher = &self.publishers[usize::from(msg.stream().tag()) - 1];
+                if let Some(n) = put_message(&self.session, publisher, msg, &mut buf, &self.drops).await? {
+                    stats.messages += 1;
+                    stats.payload_bytes += n as u64;
+                }
+            }
+            stats.episodes += 1;
+            tracing::debug!(robot = %self.robot, episode = episode.plan.index, "episode published");
+        }
+        Ok(stats)
+    }
+}
