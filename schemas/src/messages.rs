@@ -32,6 +32,7 @@ pub enum Stream {
     /// Top RGB camera.
     TopCam,
     /// Wrist force/torque sensor.
+    #[serde(rename = "ft")]
     ForceTorque,
     /// Gripper width, measured force and grasp-force command.
     Gripper,

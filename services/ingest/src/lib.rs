@@ -32,6 +32,8 @@
 //! - A failed put is logged (rate-limited), counted and skipped; a closed
 //!   session ends the run with an error.
 
+pub mod cli;
+
 use std::sync::Arc;
 
 use anyhow::{anyhow, Context, Result};
@@ -94,13 +96,16 @@ pub struct SimSourceConfig {
     pub rate: f64,
     /// As fast as possible (ignores `rate`).
     pub fast: bool,
+    /// Before the first message, wait up to this many seconds for every
+    /// publisher to have a subscriber (0 = start at once).
+    pub await_subscribers_s: f64,
     /// The simulator's own configuration.
     pub sim: SimConfig,
 }
 
 impl Default for SimSourceConfig {
     fn default() -> Self {
-        SimSourceConfig { robots: 1, seed: 0, episodes: None, rate: 1.0, fast: false, sim: SimConfig::default() }
+        SimSourceConfig { robots: 1, seed: 0, episodes: None, rate: 1.0, fast: false, await_subscribers_s: 0.0, sim: SimConfig::default() }
     }
 }
 
@@ -121,6 +126,9 @@ impl SimSourceConfig {
         }
         if self.episodes == Some(0) {
             return bad("sim.episodes", "must be at least 1 (leave it out to run until shutdown)".into());
+        }
+        if !(self.await_subscribers_s.is_finite() && self.await_subscribers_s >= 0.0) {
+            return bad("sim.await_subscribers_s", format!("must be a finite number of seconds >= 0, got {}", self.await_subscribers_s));
         }
         if !(self.rate.is_finite() && self.rate > 0.0) {
             return bad("sim.rate", format!("must be a finite number > 0 (1.0 = real time), got {}", self.rate));
@@ -205,6 +213,10 @@ async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, ctx: &ServiceContext) -
                 .await
                 .with_context(|| format!("declaring the publisher of robot {robot}, stream {s}"))?;
             publishers.push(p);
+        }
+        if cfg.await_subscribers_s > 0.0 {
+            let wait = std::time::Duration::from_secs_f64(cfg.await_subscribers_s);
+            temu_replay::publish::await_subscribers(&publishers, wait, &ctx.shutdown).await;
         }
         let task = RobotTask {
             robot,

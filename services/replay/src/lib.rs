@@ -53,6 +53,7 @@
 //! chunks, whatever the archive's size. A batch that fails to read or decode
 //! ends the replay with an error naming the segment file.
 
+pub mod cli;
 mod merge;
 pub mod publish;
 
@@ -109,6 +110,9 @@ pub struct ReplayConfig {
     pub remap: BTreeMap<RobotId, RobotId>,
     /// QoS profile of the publishers.
     pub qos: QosProfile,
+    /// Before the first message, wait up to this many seconds for every
+    /// publisher to have a subscriber (0 = start at once).
+    pub await_subscribers_s: f64,
 }
 
 impl Default for ReplayConfig {
@@ -125,6 +129,7 @@ impl Default for ReplayConfig {
             robots: Vec::new(),
             remap: BTreeMap::new(),
             qos: QosProfile::Lossless,
+            await_subscribers_s: 0.0,
         }
     }
 }
@@ -147,6 +152,9 @@ impl ReplayConfig {
         }
         if !(self.rate.is_finite() && self.rate > 0.0) {
             return bad("rate", format!("must be a finite number > 0 (1.0 = recorded timing), got {}", self.rate));
+        }
+        if !(self.await_subscribers_s.is_finite() && self.await_subscribers_s >= 0.0) {
+            return bad("await_subscribers_s", format!("must be a finite number of seconds >= 0, got {}", self.await_subscribers_s));
         }
         if !(self.start_s.is_finite() && self.start_s >= 0.0) {
             return bad("start_s", format!("must be a finite number of seconds >= 0, got {}", self.start_s));
@@ -221,6 +229,9 @@ pub async fn run(cfg: ReplayConfig, ctx: &ServiceContext) -> Result<ReplaySummar
             .await
             .with_context(|| format!("declaring the publisher of robot {}, stream {}", s.published, s.stream))?;
         publishers.push(p);
+    }
+    if cfg.await_subscribers_s > 0.0 {
+        publish::await_subscribers(&publishers, std::time::Duration::from_secs_f64(cfg.await_subscribers_s), &ctx.shutdown).await;
     }
     tracing::info!(
         archive = %cfg.archive.display(),

@@ -78,6 +78,27 @@ pub async fn put_message(
     }
 }
 
+/// Waits until every publisher has a matching subscriber, at most `timeout`
+/// (or until shutdown), so a recording started just before a source misses
+/// nothing. Returns whether all matched; a timeout is logged, not an error:
+/// a source publishes whether or not anyone listens.
+pub async fn await_subscribers(publishers: &[Publisher<'_>], timeout: Duration, shutdown: &temu_runtime::Shutdown) -> bool {
+    let deadline = Instant::now() + timeout;
+    for p in publishers {
+        loop {
+            if p.matching_status().await.map(|m| m.matching()).unwrap_or(false) {
+                break;
+            }
+            if Instant::now() >= deadline || shutdown.is_triggered() {
+                tracing::warn!(key = %p.key_expr(), waited_s = timeout.as_secs_f64(), "no subscriber yet; publishing anyway");
+                return false;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+    true
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

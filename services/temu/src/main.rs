@@ -27,8 +27,12 @@ enum Command {
     Archive(ArchiveCommand),
     /// Benchmarks: print a table of throughput figures.
     Bench(bench::BenchArgs),
+    /// Publish sensor streams of simulated robots (or an archive) onto Zenoh (the ingest service).
+    Ingest(temu_ingest::cli::IngestArgs),
     /// Record streams from Zenoh into an archive (the recorder service).
     Record(temu_recorder::cli::RecordArgs),
+    /// Publish an archive back onto Zenoh with its recorded timing.
+    Replay(temu_replay::cli::ReplayArgs),
     /// A Zenoh router in-process, for networks without zenohd.
     Router(router_cmd::RouterArgs),
 }
@@ -61,7 +65,9 @@ fn main() -> ExitCode {
         Command::Archive(ArchiveCommand::Check { dir }) => archive_cmd::check(&dir),
         Command::Archive(ArchiveCommand::Recover { dir }) => archive_cmd::recover(&dir),
         Command::Bench(args) => bench::run(args),
+        Command::Ingest(args) => temu_ingest::cli::main(args),
         Command::Record(args) => temu_recorder::cli::main(args),
+        Command::Replay(args) => temu_replay::cli::main(args),
         Command::Router(args) => router_cmd::run(args),
     };
     match result {

@@ -1,0 +1,163 @@
+//! The services as real processes over Zenoh on loopback TCP (multicast off,
+//! free ports): a live simulation recorded equals `temu sim` offline with the
+//! same seed, message for message; an archive replayed and recorded comes
+//! back the same.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+use temu_archive::{repair, Archive};
+use temu_runtime::free_port;
+use temu_schemas::Stream;
+
+fn temu_bin() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    exe.parent().and_then(Path::parent).unwrap().join("temu")
+}
+
+fn temu(args: &[&str]) -> Output {
+    Command::new(temu_bin()).args(args).env("RUST_LOG", "warn").output().unwrap()
+}
+
+fn spawn(args: &[&str]) -> Child {
+    Command::new(temu_bin()).args(args).env("RUST_LOG", "warn").stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap()
+}
+
+fn recorder(out: &Path, port: u16) -> Child {
+    spawn(&["record", "--out", out.to_str().unwrap(), "--listen", &format!("tcp/127.0.0.1:{port}"), "--no-multicast"])
+}
+
+/// SIGTERM, then wait (bounded) for a clean exit.
+fn stop(mut child: Child) -> Output {
+    let pid = child.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if child.try_wait().unwrap().is_some() {
+            return child.wait_with_output().unwrap();
+        }
+        assert!(Instant::now() < deadline, "service did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn run_to_end(child: Child, what: &str) -> Output {
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{what} failed");
+    out
+}
+
+/// Every stream and the episodes of `a` equal those of `b` (ignoring the
+/// simulator-only hidden physics columns, which live events cannot carry).
+fn assert_same_archive(a: &Path, b: &Path) {
+    let a = Archive::open(a).unwrap();
+    let b = Archive::open(b).unwrap();
+    let robots = a.robots().unwrap();
+    assert_eq!(robots, b.robots().unwrap());
+    for robot in &robots {
+        for s in Stream::ALL {
+            let x = a.read_stream(robot, s).unwrap();
+            let y = b.read_stream(robot, s).unwrap();
+            assert_eq!(x.len(), y.len(), "{robot}/{s}: message count");
+            assert!(x == y, "{robot}/{s}: messages differ");
+        }
+        let strip = |mut v: Vec<temu_schemas::episodes::EpisodeRecord>| {
+            v.iter_mut().for_each(|r| r.hidden = None);
+            v
+        };
+        assert_eq!(strip(a.read_episodes(robot).unwrap()), strip(b.read_episodes(robot).unwrap()), "{robot}: episodes");
+    }
+}
+
+#[test]
+fn live_simulation_recorded_equals_offline_simulation() {
+    let tmp = tempfile::tempdir().unwrap();
+    let offline = tmp.path().join("offline");
+    let live = tmp.path().join("live");
+    let o = temu(&["sim", "--episodes", "2", "--robots", "2", "--seed", "5", "--out", offline.to_str().unwrap()]);
+    assert!(o.status.success());
+
+    let port = free_port().unwrap();
+    let rec = recorder(&live, port);
+    let connect = format!("tcp/127.0.0.1:{port}");
+    let ingest = spawn(&[
+        "ingest", "--robots", "2", "--seed", "5", "--episodes", "2", "--fast", "--qos", "lossless",
+        "--await-subscribers", "20", "--connect", &connect, "--no-multicast",
+    ]);
+    let out = run_to_end(ingest, "temu ingest");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("4 episodes"), "{}", String::from_utf8_lossy(&out.stdout));
+    let out = stop(rec);
+    assert!(out.status.success(), "recorder exit");
+    assert_same_archive(&offline, &live);
+    let report = repair::check(&live).unwrap();
+    assert!(report.findings.is_empty(), "{:?}", report.findings);
+}
+
+#[test]
+fn archive_replayed_and_recorded_comes_back_the_same() {
+    let tmp = tempfile::tempdir().unwrap();
+    let original = tmp.path().join("original");
+    let again = tmp.path().join("again");
+    let o = temu(&["sim", "--episodes", "2", "--robots", "2", "--seed", "6", "--out", original.to_str().unwrap()]);
+    assert!(o.status.success());
+    let port = free_port().unwrap();
+    let rec = recorder(&again, port);
+    let connect = format!("tcp/127.0.0.1:{port}");
+    let replay = spawn(&[
+        "replay", original.to_str().unwrap(), "--fast", "--await-subscribers", "20", "--connect", &connect, "--no-multicast",
+    ]);
+    let out = run_to_end(replay, "temu replay");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("replayed"), "{}", String::from_utf8_lossy(&out.stdout));
+    let out = stop(rec);
+    assert!(out.status.success());
+    assert_same_archive(&original, &again);
+}
+
+#[test]
+fn replay_remaps_robots_and_filters_streams() {
+    let tmp = tempfile::tempdir().unwrap();
+    let original = tmp.path().join("original");
+    let again = tmp.path().join("again");
+    let o = temu(&["sim", "--episodes", "1", "--robots", "2", "--seed", "7", "--out", original.to_str().unwrap()]);
+    assert!(o.status.success());
+    let port = free_port().unwrap();
+    let rec = recorder(&again, port);
+    let connect = format!("tcp/127.0.0.1:{port}");
+    let replay = spawn(&[
+        "replay", original.to_str().unwrap(), "--fast", "--robot", "r1", "--remap", "r1=r7", "--stream", "ft", "--stream", "events",
+        "--await-subscribers", "20", "--connect", &connect, "--no-multicast",
+    ]);
+    run_to_end(replay, "temu replay");
+    stop(rec);
+    let a = Archive::open(&original).unwrap();
+    let b = Archive::open(&again).unwrap();
+    let r1 = temu_schemas::keys::RobotId::new("r1").unwrap();
+    let r7 = temu_schemas::keys::RobotId::new("r7").unwrap();
+    assert_eq!(b.robots().unwrap(), vec![r7.clone()]);
+    assert_eq!(b.streams(&r7), vec![Stream::ForceTorque, Stream::Events]);
+    assert_eq!(a.read_stream(&r1, Stream::ForceTorque).unwrap(), b.read_stream(&r7, Stream::ForceTorque).unwrap());
+}
+
+#[test]
+fn bad_service_flags_are_refused_clearly() {
+    let o = temu(&["replay", "/nonexistent/archive", "--fast"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/nonexistent/archive"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = temu(&["ingest", "--rate", "0"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("sim.rate"), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = temu(&["replay", "x", "--stream", "sonar"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("sonar"));
+    let o = temu(&["record"]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("out"), "{}", String::from_utf8_lossy(&o.stderr));
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("rec.toml");
+    std::fs::write(&cfg, "out = \"x\"\nrotate_sec = 5\n").unwrap();
+    let o = temu(&["record", "--config", cfg.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("rec.toml") && e.contains("rotate_sec"), "{e}");
+}
