@@ -42,6 +42,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         seq.assign(ep);
     }
     let messages: Vec<Message> = episodes.into_iter().flat_map(|e| e.messages).collect();
+    let messages_total = messages.len() as u64;
     let payload: u64 = messages.iter().map(|m| wire::encoded_len(m) as u64).sum();
     let sim_seconds: f64 = plans.iter().map(|p| p.timing.duration_ns() as f64 * 1e-9).sum();
 
@@ -87,6 +88,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
 
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let rec_mbs = rt.block_on(recorder_throughput(&encoded_all, payload, &dir.path().join("recorded")))?;
+    let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds))?;
     drop(encoded_all);
 
     println!("| benchmark | value | unit |");
@@ -100,6 +102,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
     println!("| archive read | {:.0} | MB/s payload |", payload as f64 / 1e6 / read_s);
     println!("| archive size | {:.2} | bytes on disk per payload byte |", disk as f64 / payload as f64);
     println!("| recorder over Zenoh loopback TCP (publish → segment) | {rec_mbs:.0} | MB/s payload |");
+    println!("| replay --fast over Zenoh loopback TCP (archive → subscriber) | {replay_x:.0} | × real time |");
+    println!("| replay --fast | {replay_mbs:.0} | MB/s payload |");
     println!("| payload | {:.1} | MB per episode |", payload as f64 / 1e6 / n as f64);
     println!("\n{n} episodes ({sim_seconds:.0} s of simulated time), {} CPU threads", threads);
     Ok(())
@@ -164,4 +168,50 @@ async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std
     recorder.await??;
     session.close().await.map_err(temu_runtime::zerr)?;
     Ok(payload as f64 / 1e6 / secs)
+}
+
+/// Replay `--fast` of the bench archive to a subscriber in this process:
+/// (× real time, MB/s payload), timed until the subscriber has every message.
+async fn replay_speed(archive: &std::path::Path, total: u64, payload: u64, sim_seconds: f64) -> Result<(f64, f64)> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::Arc;
+    use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
+
+    let port = free_port()?;
+    let sub_session = ZenohConfig::loopback(Some(port), &[]).open().await?;
+    let got = Arc::new(AtomicU64::new(0));
+    let mut subs = Vec::new();
+    for sel in temu_schemas::keys::all_streams(None) {
+        let g = got.clone();
+        subs.push(
+            sub_session
+                .declare_subscriber(sel)
+                .callback(move |_| {
+                    g.fetch_add(1, Ordering::Relaxed);
+                })
+                .await
+                .map_err(temu_runtime::zerr)?,
+        );
+    }
+    let zenoh = ZenohConfig::loopback(None, &[port]);
+    let (_trigger, shutdown) = Shutdown::new();
+    let ctx = ServiceContext::start("replay", Some("bench"), &zenoh, shutdown).await?;
+    let cfg = temu_replay::ReplayConfig {
+        zenoh,
+        archive: archive.to_path_buf(),
+        fast: true,
+        await_subscribers_s: 10.0,
+        ..Default::default()
+    };
+    let t = Instant::now();
+    temu_replay::run(cfg, &ctx).await?;
+    while got.load(Ordering::Relaxed) < total {
+        anyhow::ensure!(t.elapsed().as_secs() < 300, "subscriber stalled at {} of {total}", got.load(Ordering::Relaxed));
+        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+    }
+    let secs = t.elapsed().as_secs_f64();
+    ctx.close().await?;
+    drop(subs);
+    sub_session.close().await.map_err(temu_runtime::zerr)?;
+    Ok((sim_seconds / secs, payload as f64 / 1e6 / secs))
 }
