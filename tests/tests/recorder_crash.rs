@@ -11,7 +11,6 @@ use temu_archive::{list_segments, Archive};
 use temu_runtime::{free_port, ZenohConfig};
 use temu_schemas::keys::RobotId;
 use temu_schemas::{wire, Message, Stream};
-use temu_sim::{EventSeq, SimConfig, Simulator};
 
 fn temu_bin() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
@@ -19,24 +18,7 @@ fn temu_bin() -> PathBuf {
 }
 
 fn messages(n_episodes: usize) -> Vec<Message> {
-    let mut c = SimConfig::default();
-    c.phases.grasping_s = 1.0;
-    c.phases.pose_s = 1.0;
-    c.phases.stability_s = 1.0;
-    c.phases.retract_s = 0.5;
-    c.phases.release_s = 0.5;
-    c.phases.jitter_s = 0.1;
-    c.oracle_rollouts = 2;
-    let sim = Simulator::new(c, 8, 0).unwrap();
-    let mut seq = EventSeq::default();
-    sim.plans()
-        .take(n_episodes)
-        .flat_map(|p| {
-            let mut e = sim.generate(&p);
-            seq.assign(&mut e);
-            e.messages
-        })
-        .collect()
+    temu_tests::simulate(&temu_tests::short_sim(), 8, 0, n_episodes)
 }
 
 fn spawn_recorder(out: &Path, port: u16) -> Child {

@@ -2,7 +2,7 @@
 //! offline simulator message for message, paces against sensor stamps, stops
 //! on shutdown; the replay source delegates; bad configs name the field.
 
-mod common;
+use temu_tests as common;
 
 use std::collections::BTreeMap;
 use std::time::Duration;

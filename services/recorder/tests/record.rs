@@ -9,31 +9,9 @@ use temu_recorder::{run, RecorderConfig};
 use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
 use temu_schemas::keys::{self, RobotId};
 use temu_schemas::{wire, Message, Stream};
-use temu_sim::{EventSeq, SimConfig, Simulator};
-
-fn short_sim() -> SimConfig {
-    let mut c = SimConfig::default();
-    c.phases.grasping_s = 1.0;
-    c.phases.pose_s = 1.0;
-    c.phases.stability_s = 1.0;
-    c.phases.retract_s = 0.5;
-    c.phases.release_s = 0.5;
-    c.phases.jitter_s = 0.1;
-    c.oracle_rollouts = 4;
-    c
-}
 
 fn episodes(robot: u64, n: usize) -> Vec<Message> {
-    let sim = Simulator::new(short_sim(), 4, robot).unwrap();
-    let mut seq = EventSeq::default();
-    sim.plans()
-        .take(n)
-        .flat_map(|p| {
-            let mut e = sim.generate(&p);
-            seq.assign(&mut e);
-            e.messages
-        })
-        .collect()
+    temu_tests::simulate(&temu_tests::short_sim(), 4, robot, n)
 }
 
 /// Waits until `session` sees a subscriber on `key` (so nothing published is lost).

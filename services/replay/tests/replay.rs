@@ -1,7 +1,7 @@
 //! Replay over real Zenoh sessions (loopback TCP): content, order,
 //! selection, window, loop, timing, shutdown and errors.
 
-mod common;
+use temu_tests as common;
 
 use std::collections::BTreeMap;
 use std::time::Duration;
