@@ -6,29 +6,33 @@
 //! dot-name and published by a no-replace hard link once closed; an episodes
 //! table per robot; `manifest.json` last.
 
+mod merged;
 mod reader;
 pub mod repair;
 pub mod wal;
 mod writer;
 
+pub use merged::MergedReader;
 pub use reader::{list_segments, Archive, SegmentReader};
 pub use writer::{next_free_index, write_manifest, writer_properties, ArchiveWriter, WriterOptions};
 
 use std::path::PathBuf;
 
 /// Everything that can go wrong with an archive, naming the file involved.
+/// The underlying cause is part of the message (not a separate `source`), so
+/// `{:#}` prints it once.
 #[derive(Debug, thiserror::Error)]
 pub enum ArchiveError {
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
-    #[error("{path}: parquet: {source}")]
-    Parquet { path: PathBuf, source: parquet::errors::ParquetError },
-    #[error("{path}: {source}")]
-    Batch { path: PathBuf, source: temu_schemas::batches::BatchError },
-    #[error("{path}: {source}")]
-    Episodes { path: PathBuf, source: temu_schemas::batches::BatchError },
-    #[error("{path}: arrow: {source}")]
-    Arrow { path: PathBuf, source: arrow::error::ArrowError },
+    #[error("{path}: {cause}")]
+    Io { path: PathBuf, cause: std::io::Error },
+    #[error("{path}: parquet: {cause}")]
+    Parquet { path: PathBuf, cause: parquet::errors::ParquetError },
+    #[error("{path}: {cause}")]
+    Batch { path: PathBuf, cause: temu_schemas::batches::BatchError },
+    #[error("{path}: {cause}")]
+    Episodes { path: PathBuf, cause: temu_schemas::batches::BatchError },
+    #[error("{path}: arrow: {cause}")]
+    Arrow { path: PathBuf, cause: arrow::error::ArrowError },
     #[error("{0}: output directory exists and is not empty; choose a new directory (nothing was overwritten)")]
     NotEmpty(PathBuf),
     #[error("{0}: segment already exists; refusing to overwrite it")]
@@ -45,5 +49,5 @@ pub type Result<T> = std::result::Result<T, ArchiveError>;
 
 pub(crate) fn io_err(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> ArchiveError {
     let path = path.into();
-    move |source| ArchiveError::Io { path, source }
+    move |cause| ArchiveError::Io { path, cause }
 }

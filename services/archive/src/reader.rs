@@ -41,7 +41,7 @@ fn open_parquet(path: &Path, batch_size: usize) -> Result<ParquetRecordBatchRead
     let file = File::open(path).map_err(io_err(path))?;
     ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| b.with_batch_size(batch_size).build())
-        .map_err(|source| ArchiveError::Parquet { path: path.to_path_buf(), source })
+        .map_err(|cause| ArchiveError::Parquet { path: path.to_path_buf(), cause })
 }
 
 impl Archive {
@@ -134,10 +134,10 @@ impl Archive {
         let mut out = Vec::new();
         for path in list_segments(&archive::episodes_dir(&self.root, robot))? {
             for batch in open_parquet(&path, 4096)? {
-                let batch = batch.map_err(|source| ArchiveError::Arrow { path: path.clone(), source })?;
+                let batch = batch.map_err(|cause| ArchiveError::Arrow { path: path.clone(), cause })?;
                 out.extend(
                     episodes::episodes_from_batch(&batch)
-                        .map_err(|source| ArchiveError::Episodes { path: path.clone(), source })?,
+                        .map_err(|cause| ArchiveError::Episodes { path: path.clone(), cause })?,
                 );
             }
         }
@@ -165,10 +165,10 @@ impl Iterator for SegmentReader {
                     Some(Ok(batch)) => {
                         return Some(
                             batches::from_record_batch(self.stream, &batch)
-                                .map_err(|source| ArchiveError::Batch { path: path.clone(), source }),
+                                .map_err(|cause| ArchiveError::Batch { path: path.clone(), cause }),
                         )
                     }
-                    Some(Err(source)) => return Some(Err(ArchiveError::Arrow { path: path.clone(), source })),
+                    Some(Err(cause)) => return Some(Err(ArchiveError::Arrow { path: path.clone(), cause })),
                     None => self.current = None,
                 }
             }

@@ -130,7 +130,7 @@ fn classify(dir: &Path) -> Result<DirFiles> {
 fn footer_counts(path: &Path) -> Result<(u64, u64)> {
     let file = File::open(path).map_err(io_err(path))?;
     let b = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|source| ArchiveError::Parquet { path: path.to_path_buf(), source })?;
+        .map_err(|cause| ArchiveError::Parquet { path: path.to_path_buf(), cause })?;
     let meta = b.metadata().file_metadata();
     let payload = meta
         .key_value_metadata()
@@ -195,11 +195,11 @@ fn episodes_from_events(root: &Path, robot: &RobotId) -> Result<Vec<EpisodeRecor
         let file = File::open(&path).map_err(io_err(&path))?;
         let reader = ParquetRecordBatchReaderBuilder::try_new(file)
             .and_then(|b| b.build())
-            .map_err(|source| ArchiveError::Parquet { path: path.clone(), source })?;
+            .map_err(|cause| ArchiveError::Parquet { path: path.clone(), cause })?;
         for batch in reader {
-            let batch = batch.map_err(|source| ArchiveError::Arrow { path: path.clone(), source })?;
+            let batch = batch.map_err(|cause| ArchiveError::Arrow { path: path.clone(), cause })?;
             for m in batches::from_record_batch(Stream::Events, &batch)
-                .map_err(|source| ArchiveError::Batch { path: path.clone(), source })?
+                .map_err(|cause| ArchiveError::Batch { path: path.clone(), cause })?
             {
                 if let Message::Event(e) = m {
                     by_episode.entry(e.episode).or_default().push(e);
@@ -219,10 +219,10 @@ fn existing_episode_ids(root: &Path, robot: &RobotId) -> Result<BTreeSet<u64>> {
         let file = File::open(&path).map_err(io_err(&path))?;
         let reader = ParquetRecordBatchReaderBuilder::try_new(file)
             .and_then(|b| b.build())
-            .map_err(|source| ArchiveError::Parquet { path: path.clone(), source })?;
+            .map_err(|cause| ArchiveError::Parquet { path: path.clone(), cause })?;
         for batch in reader {
-            let batch = batch.map_err(|source| ArchiveError::Arrow { path: path.clone(), source })?;
-            for r in episodes::episodes_from_batch(&batch).map_err(|source| ArchiveError::Episodes { path: path.clone(), source })? {
+            let batch = batch.map_err(|cause| ArchiveError::Arrow { path: path.clone(), cause })?;
+            for r in episodes::episodes_from_batch(&batch).map_err(|cause| ArchiveError::Episodes { path: path.clone(), cause })? {
                 ids.insert(r.episode);
             }
         }
@@ -244,12 +244,12 @@ pub fn sync_episodes(root: &Path, robot: &RobotId, props: &WriterProperties) -> 
     std::fs::create_dir_all(&dir).map_err(io_err(&dir))?;
     let index = next_free_index(&dir)?;
     let temp = dir.join(archive::temp_segment_name(index));
-    let batch = episodes::episodes_to_batch(&missing).map_err(|source| ArchiveError::Arrow { path: dir.clone(), source })?;
+    let batch = episodes::episodes_to_batch(&missing).map_err(|cause| ArchiveError::Arrow { path: dir.clone(), cause })?;
     let file = File::options().write(true).create_new(true).open(&temp).map_err(io_err(&temp))?;
     let mut w = ArrowWriter::try_new(file, episodes::episodes_schema(), Some(props.clone()))
-        .map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
-    w.write(&batch).map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
-    let file = w.into_inner().map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
+        .map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
+    w.write(&batch).map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
+    let file = w.into_inner().map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
     file.sync_all().map_err(io_err(&temp))?;
     drop(file);
     publish(&temp, &dir.join(archive::segment_name(index)))?;

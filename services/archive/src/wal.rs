@@ -186,20 +186,20 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
             return Ok(());
         }
         let batch =
-            batches::to_record_batch(stream, buf).map_err(|source| ArchiveError::Batch { path: wal.to_path_buf(), source })?;
+            batches::to_record_batch(stream, buf).map_err(|cause| ArchiveError::Batch { path: wal.to_path_buf(), cause })?;
         buf.clear();
         if writer.is_none() {
             let file = File::options().write(true).create_new(true).open(&temp).map_err(io_err(&temp))?;
             *writer = Some(
                 ArrowWriter::try_new(file, batches::arrow_schema(stream), Some(props.clone()))
-                    .map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?,
+                    .map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?,
             );
         }
         writer
             .as_mut()
             .expect("created above")
             .write(&batch)
-            .map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })
+            .map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })
     };
     let scan = read_wal(wal, |msg, len| {
         let stream = msg.stream();
@@ -219,7 +219,7 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
     let segment = match writer {
         Some(mut w) => {
             w.append_key_value_metadata(KeyValue::new(PAYLOAD_BYTES_KEY.to_string(), payload_total.to_string()));
-            let file = w.into_inner().map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
+            let file = w.into_inner().map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
             file.sync_all().map_err(io_err(&temp))?;
             drop(file);
             publish(&temp, &final_path)?;

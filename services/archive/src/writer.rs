@@ -66,7 +66,7 @@ struct StreamState {
 
 /// Parquet settings of every segment TEMU writes.
 pub fn writer_properties(zstd_level: i32, row_group_rows: usize) -> Result<WriterProperties> {
-    let level = ZstdLevel::try_new(zstd_level).map_err(|source| ArchiveError::Parquet { path: PathBuf::new(), source })?;
+    let level = ZstdLevel::try_new(zstd_level).map_err(|cause| ArchiveError::Parquet { path: PathBuf::new(), cause })?;
     Ok(WriterProperties::builder()
         .set_compression(Compression::ZSTD(level))
         .set_max_row_group_row_count(Some(row_group_rows.max(1)))
@@ -123,7 +123,7 @@ impl StreamState {
         }
         let payload = self.buffered_bytes as u64;
         let batch = batches::to_record_batch(self.stream, &self.buffer)
-            .map_err(|source| ArchiveError::Batch { path: self.dir.clone(), source })?;
+            .map_err(|cause| ArchiveError::Batch { path: self.dir.clone(), cause })?;
         self.buffer.clear();
         self.buffered_bytes = 0;
         if self.open.is_none() {
@@ -137,15 +137,15 @@ impl StreamState {
             }
             let file = File::options().write(true).create_new(true).open(&temp).map_err(io_err(&temp))?;
             let writer = ArrowWriter::try_new(file, batches::arrow_schema(self.stream), Some(props.clone()))
-                .map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
+                .map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
             self.open = Some(OpenSegment { writer, temp, final_path, payload_bytes: 0 });
             self.count.segments += 1;
         }
         let seg = self.open.as_mut().expect("opened above");
         seg.payload_bytes += payload;
-        seg.writer.write(&batch).map_err(|source| ArchiveError::Parquet { path: seg.temp.clone(), source })?;
+        seg.writer.write(&batch).map_err(|cause| ArchiveError::Parquet { path: seg.temp.clone(), cause })?;
         if seg.writer.in_progress_size() > 64 << 20 {
-            seg.writer.flush().map_err(|source| ArchiveError::Parquet { path: seg.temp.clone(), source })?;
+            seg.writer.flush().map_err(|cause| ArchiveError::Parquet { path: seg.temp.clone(), cause })?;
         }
         let size = seg.writer.bytes_written() as u64 + seg.writer.in_progress_size() as u64;
         if size >= opts.max_segment_bytes {
@@ -163,7 +163,7 @@ impl StreamState {
             let file = seg
                 .writer
                 .into_inner()
-                .map_err(|source| ArchiveError::Parquet { path: seg.temp.clone(), source })?;
+                .map_err(|cause| ArchiveError::Parquet { path: seg.temp.clone(), cause })?;
             file.sync_all().map_err(io_err(&seg.temp))?;
             drop(file);
             publish(&seg.temp, &seg.final_path)?;
@@ -259,12 +259,12 @@ impl ArchiveWriter {
             let index = next_free_index(&dir)?;
             let temp = dir.join(archive::temp_segment_name(index));
             let final_path = dir.join(archive::segment_name(index));
-            let batch = episodes::episodes_to_batch(recs).map_err(|source| ArchiveError::Arrow { path: dir.clone(), source })?;
+            let batch = episodes::episodes_to_batch(recs).map_err(|cause| ArchiveError::Arrow { path: dir.clone(), cause })?;
             let file = File::options().write(true).create_new(true).open(&temp).map_err(io_err(&temp))?;
             let mut w = ArrowWriter::try_new(file, episodes::episodes_schema(), Some(self.props.clone()))
-                .map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
-            w.write(&batch).map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
-            let file = w.into_inner().map_err(|source| ArchiveError::Parquet { path: temp.clone(), source })?;
+                .map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
+            w.write(&batch).map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
+            let file = w.into_inner().map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
             file.sync_all().map_err(io_err(&temp))?;
             drop(file);
             publish(&temp, &final_path)?;
