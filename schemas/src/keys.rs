@@ -194,11 +194,13 @@ pub enum Topic {
     Prediction,
     /// Slip alerts.
     SlipAlert,
+    /// The windowing service's queryable answering with its window spec.
+    WindowSpec,
 }
 
 impl Topic {
     /// Every topic: the streams in tag order, then window, prediction, alert.
-    pub const ALL: [Topic; 11] = [
+    pub const ALL: [Topic; 12] = [
         Topic::Stream(Stream::Tactile),
         Topic::Stream(Stream::Rgb),
         Topic::Stream(Stream::SideCam),
@@ -210,6 +212,7 @@ impl Topic {
         Topic::Window,
         Topic::Prediction,
         Topic::SlipAlert,
+        Topic::WindowSpec,
     ];
 
     /// The chunks after the robot id, joined by `/`.
@@ -226,6 +229,7 @@ impl Topic {
             Topic::Window => "window",
             Topic::Prediction => "prediction",
             Topic::SlipAlert => "alert/slip",
+            Topic::WindowSpec => "window/spec",
         }
     }
 }
@@ -284,7 +288,13 @@ pub fn parse(key: &str) -> Result<(RobotId, Topic), KeyError> {
             "slip" => Topic::SlipAlert,
             found => return Err(KeyError::UnexpectedChunk { position: 4, found: found.to_owned(), expected: "slip" }),
         },
-        "window" => Topic::Window,
+        "window" => match chunks.next() {
+            None => return Ok((robot, Topic::Window)),
+            Some("spec") => Topic::WindowSpec,
+            Some(found) => {
+                return Err(KeyError::UnexpectedChunk { position: 4, found: found.to_owned(), expected: "spec or nothing" })
+            }
+        },
         "prediction" => Topic::Prediction,
         found => {
             return Err(KeyError::UnexpectedChunk { position: 3, found: found.to_owned(), expected: expected_topic })

@@ -9,13 +9,16 @@
 //!   and a parser — no other code writes a key string by hand;
 //! - [`batches`]: the Arrow schema of each stream and message ↔ `RecordBatch`;
 //! - [`episodes`]: the episodes table of an archive;
-//! - [`archive`]: the on-disk archive layout and its manifest.
+//! - [`archive`]: the on-disk archive layout and its manifest;
+//! - [`window`]: the feature-window spec (versioned JSON) and the window
+//!   message with its binary encoding.
 
 pub mod archive;
 pub mod batches;
 pub mod episodes;
 pub mod keys;
 pub mod messages;
+pub mod window;
 pub mod wire;
 
 pub use messages::*;

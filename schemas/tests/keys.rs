@@ -56,6 +56,7 @@ fn every_topic_has_its_documented_key() {
         "temu/v1/ur5-01/window",
         "temu/v1/ur5-01/prediction",
         "temu/v1/ur5-01/alert/slip",
+        "temu/v1/ur5-01/window/spec",
     ];
     let got: Vec<String> = Topic::ALL.iter().map(|&t| keys::key(&r, t)).collect();
     assert_eq!(got, want);
@@ -138,8 +139,9 @@ fn malformed_keys_are_rejected() {
         ("temu/v1/r/episode", MissingChunk { position: 4, expected: "events" }),
         ("temu/v1/r/episode/start", UnexpectedChunk { position: 4, found: "start".into(), expected: "events" }),
         ("temu/v1/r/alert/drop", UnexpectedChunk { position: 4, found: "drop".into(), expected: "slip" }),
-        ("temu/v1/r/window/extra", TrailingChunks { position: 4, extra: "extra".into() }),
-        ("temu/v1/r/window/", TrailingChunks { position: 4, extra: "".into() }),
+        ("temu/v1/r/window/extra", UnexpectedChunk { position: 4, found: "extra".into(), expected: "spec or nothing" }),
+        ("temu/v1/r/window/spec/x", TrailingChunks { position: 5, extra: "x".into() }),
+        ("temu/v1/r/window/", UnexpectedChunk { position: 4, found: "".into(), expected: "spec or nothing" }),
         ("temu/v1/r/prediction/a/b", TrailingChunks { position: 4, extra: "a/b".into() }),
         ("temu/v1/r/sensor/ft/x", TrailingChunks { position: 5, extra: "x".into() }),
         ("temu/v1/r/episode/events/**", TrailingChunks { position: 5, extra: "**".into() }),

@@ -1,0 +1,655 @@
+//! The [`Assembler`]: per-stream sample buffers and the window function.
+//! The invariants are the crate docs'.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::ops::Bound;
+
+use serde::Serialize;
+use temu_schemas::window::{
+    ImageInput, SpecError, Window, WindowInput, WindowSpec, FT_DIM, FT_INPUT, PROPRIO_DIM, PROPRIO_INPUT,
+};
+use temu_schemas::{Message, Stream};
+
+use crate::image::{self, ImageError};
+
+/// What [`Assembler::push`] did with a message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Push {
+    /// Buffered; it counts for every window whose range holds its stamp.
+    Accepted,
+    /// Same stream and same `seq`, or same adjusted stamp, as a sample already
+    /// buffered (or already dropped as non-finite): ignored.
+    Duplicate,
+    /// Adjusted stamp older than `watermark - lateness_ns`, or older than what
+    /// [`Assembler::evict`] has already let go: dropped.
+    TooLate,
+    /// An F/T, joint or gripper value is NaN or infinite: dropped (and counted
+    /// in the `dropped_non_finite` of windows holding its stamp).
+    NonFinite,
+    /// The stream is not used by the spec (events, or a stream the spec has
+    /// no input for): ignored.
+    Unused,
+    /// The message cannot be used: dropped.
+    Undecodable(Undecodable),
+}
+
+/// Why a message is [`Push::Undecodable`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum Undecodable {
+    /// The frame cannot be turned into a tensor (JPEG, empty, wrong length).
+    #[error("image: {0}")]
+    Image(#[from] ImageError),
+    /// `stamp_ns + clock offset` overflows i64.
+    #[error("stamp {stamp_ns} plus the clock offset {offset_ns} overflows")]
+    StampOverflow { stamp_ns: i64, offset_ns: i64 },
+}
+
+/// What happened to one stream's messages.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct StreamCounters {
+    pub accepted: u64,
+    pub duplicates: u64,
+    pub too_late: u64,
+    pub non_finite: u64,
+    pub undecodable: u64,
+    pub unused: u64,
+}
+
+impl StreamCounters {
+    fn add(&mut self, o: &StreamCounters) {
+        self.accepted += o.accepted;
+        self.duplicates += o.duplicates;
+        self.too_late += o.too_late;
+        self.non_finite += o.non_finite;
+        self.undecodable += o.undecodable;
+        self.unused += o.unused;
+    }
+}
+
+/// Per-stream [`StreamCounters`] of an [`Assembler`].
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct Counters {
+    /// Indexed like [`Stream::ALL`].
+    streams: [StreamCounters; 8],
+}
+
+impl Counters {
+    pub fn stream(&self, s: Stream) -> &StreamCounters {
+        &self.streams[stream_index(s)]
+    }
+
+    /// Every stream, in [`Stream::ALL`] order.
+    pub fn iter(&self) -> impl Iterator<Item = (Stream, &StreamCounters)> {
+        Stream::ALL.into_iter().zip(self.streams.iter())
+    }
+
+    /// The sum over streams.
+    pub fn total(&self) -> StreamCounters {
+        let mut t = StreamCounters::default();
+        for c in &self.streams {
+            t.add(c);
+        }
+        t
+    }
+
+    fn count(&mut self, s: Stream, p: &Push) {
+        let c = &mut self.streams[stream_index(s)];
+        match p {
+            Push::Accepted => c.accepted += 1,
+            Push::Duplicate => c.duplicates += 1,
+            Push::TooLate => c.too_late += 1,
+            Push::NonFinite => c.non_finite += 1,
+            Push::Unused => c.unused += 1,
+            Push::Undecodable(_) => c.undecodable += 1,
+        }
+    }
+}
+
+fn stream_index(s: Stream) -> usize {
+    // Tags are 1..=8 in Stream::ALL order.
+    usize::from(s.tag()).saturating_sub(1).min(7)
+}
+
+/// The pre-contact reference of a window (see the crate docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Reference {
+    /// Stamp of the gripper sample where the force rose to the contact force.
+    pub edge_ns: i64,
+    /// Stamp of the tactile frame used as the reference (<= `edge_ns`).
+    pub frame_ns: i64,
+}
+
+/// One buffered sample.
+#[derive(Debug, Clone)]
+struct Entry<T> {
+    seq: u64,
+    value: T,
+}
+
+/// A stream's samples, keyed by adjusted stamp (unique: a second sample at
+/// the same stamp is a duplicate), with the seq index for duplicate checks
+/// and the (stamp, seq) of dropped non-finite samples.
+#[derive(Debug, Clone)]
+struct Buffer<T> {
+    samples: BTreeMap<i64, Entry<T>>,
+    seqs: BTreeMap<u64, i64>,
+    non_finite: BTreeSet<(i64, u64)>,
+    /// Samples older than this were evicted; later arrivals there are too late.
+    floor: Option<i64>,
+}
+
+impl<T> Default for Buffer<T> {
+    fn default() -> Self {
+        Buffer { samples: BTreeMap::new(), seqs: BTreeMap::new(), non_finite: BTreeSet::new(), floor: None }
+    }
+}
+
+impl<T> Buffer<T> {
+    fn is_duplicate(&self, stamp: i64, seq: u64) -> bool {
+        self.samples.contains_key(&stamp) || self.seqs.contains_key(&seq) || self.non_finite.contains(&(stamp, seq))
+    }
+
+    fn below_floor(&self, stamp: i64) -> bool {
+        self.floor.is_some_and(|f| stamp < f)
+    }
+
+    fn insert(&mut self, stamp: i64, seq: u64, value: T) {
+        self.samples.insert(stamp, Entry { seq, value });
+        self.seqs.insert(seq, stamp);
+    }
+
+    /// Drops everything stamped before `cutoff`.
+    fn evict(&mut self, cutoff: i64) {
+        let kept = self.samples.split_off(&cutoff);
+        let gone = std::mem::replace(&mut self.samples, kept);
+        for e in gone.values() {
+            self.seqs.remove(&e.seq);
+        }
+        self.non_finite = self.non_finite.split_off(&(cutoff, 0));
+        self.floor = Some(self.floor.map_or(cutoff, |f| f.max(cutoff)));
+    }
+
+    fn range(&self, lo: i128, hi: i128) -> impl DoubleEndedIterator<Item = (&i64, &Entry<T>)> {
+        let b = bounds(lo, hi);
+        let empty = b.is_none();
+        // An empty map range stands in for an empty interval (BTreeMap::range
+        // panics on inverted bounds, which `bounds` never returns).
+        let (l, h) = b.unwrap_or((Bound::Excluded(0), Bound::Excluded(1)));
+        self.samples.range((l, h)).filter(move |_| !empty)
+    }
+
+    /// The sample nearest `target` among those stamped in `[lo, hi)`; ties go
+    /// to the earlier stamp.
+    fn nearest(&self, lo: i128, hi: i128, target: i128) -> Option<&T> {
+        let before = self.range(lo, target + 1).next_back();
+        let after = self.range(target + 1, hi).next();
+        match (before, after) {
+            (Some((&sb, b)), Some((&sa, a))) => {
+                if i128::from(sa) - target < target - i128::from(sb) {
+                    Some(&a.value)
+                } else {
+                    Some(&b.value)
+                }
+            }
+            (Some((_, b)), None) => Some(&b.value),
+            (None, Some((_, a))) => Some(&a.value),
+            (None, None) => None,
+        }
+    }
+
+    /// The latest sample stamped in `[lo, hi)`.
+    fn latest(&self, lo: i128, hi: i128) -> Option<&T> {
+        self.range(lo, hi).next_back().map(|(_, e)| &e.value)
+    }
+
+    fn any_in(&self, lo: i128, hi: i128) -> bool {
+        self.range(lo, hi).next().is_some()
+    }
+
+    fn first_in(&self, lo: i128, hi: i128) -> Option<i64> {
+        self.range(lo, hi).next().map(|(s, _)| *s)
+    }
+
+    fn non_finite_in(&self, lo: i128, hi: i128) -> usize {
+        match bounds(lo, hi) {
+            None => 0,
+            Some((l, h)) => {
+                let l = match l {
+                    Bound::Included(v) => Bound::Included((v, 0)),
+                    _ => Bound::Unbounded,
+                };
+                let h = match h {
+                    Bound::Excluded(v) => Bound::Excluded((v, 0)),
+                    Bound::Included(v) => Bound::Included((v, u64::MAX)),
+                    Bound::Unbounded => Bound::Unbounded,
+                };
+                self.non_finite.range((l, h)).count()
+            }
+        }
+    }
+}
+
+/// `[lo, hi)` in i128 as i64 bounds for `BTreeMap::range`; `None` when empty.
+fn bounds(lo: i128, hi: i128) -> Option<(Bound<i64>, Bound<i64>)> {
+    let lo = lo.max(i128::from(i64::MIN));
+    let hi = hi.min(i128::from(i64::MAX) + 1);
+    if hi <= lo {
+        return None;
+    }
+    // lo <= i64::MAX and hi - 1 >= i64::MIN here.
+    let l = Bound::Included(lo as i64);
+    let h = if hi == i128::from(i64::MAX) + 1 { Bound::Included(i64::MAX) } else { Bound::Excluded(hi as i64) };
+    Some((l, h))
+}
+
+/// An image input and its stream's prepared frames (planar `[3, H, W]`).
+#[derive(Debug, Clone)]
+struct ImageSlot {
+    stream: Stream,
+    input: ImageInput,
+    frames: Buffer<Vec<f32>>,
+}
+
+/// Turns pushed sensor messages into windows. Pure: no I/O, no clocks, no
+/// threads. See the crate docs for the invariants.
+#[derive(Debug, Clone)]
+pub struct Assembler {
+    spec: WindowSpec,
+    spec_id: String,
+    span: i64,
+    /// In the order of `Stream::IMAGES` (= the window's input order).
+    images: Vec<ImageSlot>,
+    ft: Buffer<[f32; FT_DIM]>,
+    gripper: Buffer<[f32; 3]>,
+    joints: Buffer<[f32; 12]>,
+    use_gripper: bool,
+    watermark: Option<i64>,
+    counters: Counters,
+}
+
+impl Assembler {
+    /// An assembler for a spec; the spec is validated first.
+    pub fn new(spec: WindowSpec) -> Result<Assembler, SpecError> {
+        spec.validate()?;
+        let images = Stream::IMAGES
+            .into_iter()
+            .filter_map(|s| spec.image(s).map(|i| ImageSlot { stream: s, input: *i, frames: Buffer::default() }))
+            .collect();
+        let use_gripper = spec.proprio || spec.image(Stream::Tactile).is_some();
+        Ok(Assembler {
+            spec_id: spec.id(),
+            span: spec.span_ns(),
+            images,
+            ft: Buffer::default(),
+            gripper: Buffer::default(),
+            joints: Buffer::default(),
+            use_gripper,
+            watermark: None,
+            counters: Counters::default(),
+            spec,
+        })
+    }
+
+    pub fn spec(&self) -> &WindowSpec {
+        &self.spec
+    }
+
+    /// [`WindowSpec::id`] of the spec, as every window carries it.
+    pub fn spec_id(&self) -> &str {
+        &self.spec_id
+    }
+
+    /// Whether the spec uses messages of this stream.
+    pub fn uses(&self, s: Stream) -> bool {
+        match s {
+            Stream::ForceTorque => self.spec.ft.is_some(),
+            Stream::Joints => self.spec.proprio,
+            Stream::Gripper => self.use_gripper,
+            Stream::Events => false,
+            image => self.images.iter().any(|i| i.stream == image),
+        }
+    }
+
+    /// Offers a message; see [`Push`]. Never panics.
+    pub fn push(&mut self, msg: &Message) -> Push {
+        let stream = msg.stream();
+        let p = self.admit(msg, stream);
+        self.counters.count(stream, &p);
+        p
+    }
+
+    fn admit(&mut self, msg: &Message, stream: Stream) -> Push {
+        if !self.uses(stream) {
+            return Push::Unused;
+        }
+        let h = *msg.header();
+        let offset = self.spec.clock_offset_ns(stream);
+        let Some(stamp) = h.stamp_ns.checked_add(offset) else {
+            return Push::Undecodable(Undecodable::StampOverflow { stamp_ns: h.stamp_ns, offset_ns: offset });
+        };
+        if let Some(w) = self.watermark {
+            if i128::from(stamp) < i128::from(w) - i128::from(self.spec.lateness_ns) {
+                return Push::TooLate;
+            }
+        }
+        let seq = h.seq;
+        let p = match msg {
+            Message::Tactile(f) | Message::Rgb(f) | Message::SideCam(f) | Message::TopCam(f) => {
+                let Some(slot) = self.images.iter_mut().find(|i| i.stream == stream) else {
+                    return Push::Unused;
+                };
+                let b = &mut slot.frames;
+                if b.below_floor(stamp) {
+                    return Push::TooLate;
+                }
+                if b.is_duplicate(stamp, seq) {
+                    return Push::Duplicate;
+                }
+                match image::prepare(f, slot.input.width, slot.input.height) {
+                    Ok(px) => {
+                        b.insert(stamp, seq, px);
+                        Push::Accepted
+                    }
+                    Err(e) => Push::Undecodable(e.into()),
+                }
+            }
+            Message::ForceTorque(m) => {
+                let v = [m.force[0], m.force[1], m.force[2], m.torque[0], m.torque[1], m.torque[2]];
+                admit_values(&mut self.ft, stamp, seq, v)
+            }
+            Message::Gripper(m) => {
+                admit_values(&mut self.gripper, stamp, seq, [m.width_m, m.force_n, m.command_force_n])
+            }
+            Message::Joints(m) => {
+                let mut v = [0.0f32; 12];
+                v[..6].copy_from_slice(&m.position);
+                v[6..].copy_from_slice(&m.velocity);
+                admit_values(&mut self.joints, stamp, seq, v)
+            }
+            Message::Event(_) => Push::Unused,
+        };
+        if p == Push::Accepted {
+            self.watermark = Some(self.watermark.map_or(stamp, |w| w.max(stamp)));
+        }
+        p
+    }
+
+    /// The largest adjusted stamp of an accepted sample, over all streams.
+    pub fn watermark(&self) -> Option<i64> {
+        self.watermark
+    }
+
+    /// Whether the window ending at `end_ns` is final: `watermark >= end_ns +
+    /// lateness_ns`, so every sample it could still get would be too late.
+    pub fn ready(&self, end_ns: i64) -> bool {
+        self.watermark.is_some_and(|w| i128::from(w) >= i128::from(end_ns) + i128::from(self.spec.lateness_ns))
+    }
+
+    /// Drops samples that no window ending at or after `before_ns` needs:
+    /// stamps before `before_ns - span` (gripper and tactile: before
+    /// `before_ns - history_ns`). Later arrivals stamped there are
+    /// [`Push::TooLate`]. Windows ending before `before_ns` are no longer
+    /// guaranteed to be what they were.
+    pub fn evict(&mut self, before_ns: i64) {
+        let cut = |keep: i64| {
+            (i128::from(before_ns) - i128::from(keep)).clamp(i128::from(i64::MIN), i128::from(i64::MAX)) as i64
+        };
+        let span_cut = cut(self.span);
+        let history_cut = cut(self.spec.history_ns);
+        for slot in &mut self.images {
+            slot.frames.evict(if slot.stream == Stream::Tactile { history_cut } else { span_cut });
+        }
+        self.ft.evict(span_cut);
+        self.joints.evict(span_cut);
+        self.gripper.evict(history_cut);
+    }
+
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// Samples currently buffered, over all streams (for memory accounting).
+    pub fn buffered(&self) -> usize {
+        self.images.iter().map(|i| i.frames.samples.len()).sum::<usize>()
+            + self.ft.samples.len()
+            + self.gripper.samples.len()
+            + self.joints.samples.len()
+    }
+
+    /// Whether any accepted sample of a used stream is stamped in
+    /// `[end_ns - span, end_ns)`.
+    pub fn has_samples(&self, end_ns: i64) -> bool {
+        let (lo, hi) = (i128::from(end_ns) - i128::from(self.span), i128::from(end_ns));
+        self.images.iter().any(|i| i.frames.any_in(lo, hi))
+            || self.ft.any_in(lo, hi)
+            || self.joints.any_in(lo, hi)
+            || (self.use_gripper && self.gripper.any_in(lo, hi))
+    }
+
+    /// The smallest stamp of an accepted sample `>= from_ns`, over used streams.
+    pub fn next_stamp(&self, from_ns: i64) -> Option<i64> {
+        let (lo, hi) = (i128::from(from_ns), i128::from(i64::MAX) + 1);
+        let gripper = if self.use_gripper { self.gripper.first_in(lo, hi) } else { None };
+        self.images
+            .iter()
+            .filter_map(|i| i.frames.first_in(lo, hi))
+            .chain(self.ft.first_in(lo, hi))
+            .chain(self.joints.first_in(lo, hi))
+            .chain(gripper)
+            .min()
+    }
+
+    /// The pre-contact reference for a window ending at `end_ns`, if any:
+    /// the latest rising edge of the gripper force through
+    /// `reference.contact_force_n` among gripper samples stamped in
+    /// `[end - history_ns, end)` (an edge is a sample with force >= the
+    /// threshold whose previous sample in that set has force < it), and the
+    /// latest tactile frame stamped in `[end - history_ns, edge]`.
+    /// `None` when the spec has no tactile input, or no edge or frame exists.
+    pub fn reference(&self, end_ns: i64) -> Option<Reference> {
+        self.reference_frame(end_ns).map(|(r, _)| r)
+    }
+
+    fn reference_frame(&self, end_ns: i64) -> Option<(Reference, &[f32])> {
+        let tactile = self.images.iter().find(|i| i.stream == Stream::Tactile)?;
+        let hi = i128::from(end_ns);
+        let lo = hi - i128::from(self.spec.history_ns);
+        let c = self.spec.reference.contact_force_n;
+        let mut it = self.gripper.range(lo, hi).rev();
+        let mut cur = it.next()?;
+        let edge = loop {
+            let prev = it.next()?;
+            if cur.1.value[1] >= c && prev.1.value[1] < c {
+                break *cur.0;
+            }
+            cur = prev;
+        };
+        let (&frame_ns, e) = tactile.frames.range(lo, i128::from(edge) + 1).next_back()?;
+        Some((Reference { edge_ns: edge, frame_ns }, &e.value))
+    }
+
+    /// The window ending at `end_ns`: a pure function of the accepted samples
+    /// stamped in `[end_ns - span, end_ns)` plus, for the tactile reference,
+    /// the gripper and tactile samples in `[end_ns - history_ns, end_ns)`.
+    pub fn window(&self, end_ns: i64) -> Window {
+        let spec = &self.spec;
+        let t_count = spec.timesteps as usize;
+        let ts = i128::from(spec.timestep_ns);
+        let start = i128::from(end_ns) - i128::from(self.span);
+        let step = |t: usize| start + t as i128 * ts;
+        let reference = self.reference_frame(end_ns);
+        let mut inputs = Vec::with_capacity(6);
+
+        for slot in &self.images {
+            let ImageInput { frames, width, height } = slot.input;
+            let f = frames as usize;
+            let plane = 3 * width as usize * height as usize;
+            let mut data = vec![0.0f32; t_count * f * plane];
+            let mut mask = vec![0u8; t_count];
+            let subtract = match (&reference, slot.stream) {
+                (Some((_, r)), Stream::Tactile) if spec.reference.subtract => Some(*r),
+                _ => None,
+            };
+            for (t, m) in mask.iter_mut().enumerate() {
+                let (lo, hi) = (step(t), step(t) + ts);
+                for j in 0..f {
+                    let Some(px) = slot.frames.nearest(lo, hi, target(lo, ts, j, f)) else { break };
+                    *m = 1;
+                    let dst = &mut data[(t * f + j) * plane..(t * f + j + 1) * plane];
+                    match subtract {
+                        Some(r) => {
+                            for ((d, p), q) in dst.iter_mut().zip(px).zip(r) {
+                                *d = p - q;
+                            }
+                        }
+                        None => dst.copy_from_slice(px),
+                    }
+                }
+            }
+            inputs.push(WindowInput {
+                name: slot.stream.name().to_string(),
+                shape: vec![spec.timesteps, 3 * frames, height, width],
+                data,
+                mask,
+            });
+        }
+
+        if let Some(ft) = spec.ft {
+            let f = ft.readings as usize;
+            let mut data = vec![0.0f32; t_count * f * FT_DIM];
+            let mut mask = vec![0u8; t_count];
+            let norm = spec.normalization.as_ref().map(|n| (&n.ft_mean, &n.ft_std));
+            for (t, m) in mask.iter_mut().enumerate() {
+                let (lo, hi) = (step(t), step(t) + ts);
+                for j in 0..f {
+                    let Some(v) = self.ft.nearest(lo, hi, target(lo, ts, j, f)) else { break };
+                    *m = 1;
+                    let dst = &mut data[(t * f + j) * FT_DIM..(t * f + j + 1) * FT_DIM];
+                    write_values(dst, v, norm);
+                }
+            }
+            inputs.push(WindowInput {
+                name: FT_INPUT.to_string(),
+                shape: vec![spec.timesteps, ft.readings, FT_DIM as u32],
+                data,
+                mask,
+            });
+        }
+
+        if spec.proprio {
+            let mut data = vec![0.0f32; t_count * PROPRIO_DIM];
+            let mut mask = vec![0u8; t_count];
+            for (t, m) in mask.iter_mut().enumerate() {
+                let (lo, hi) = (step(t), step(t) + ts);
+                let (Some(j), Some(g)) = (self.joints.latest(lo, hi), self.gripper.latest(lo, hi)) else { continue };
+                *m = 1;
+                let mut v = [0.0f32; PROPRIO_DIM];
+                v[..12].copy_from_slice(j);
+                v[12..].copy_from_slice(g);
+                let norm = spec.normalization.as_ref().map(|n| (&n.proprio_mean, &n.proprio_std));
+                write_values(&mut data[t * PROPRIO_DIM..(t + 1) * PROPRIO_DIM], &v, norm);
+            }
+            inputs.push(WindowInput {
+                name: PROPRIO_INPUT.to_string(),
+                shape: vec![spec.timesteps, PROPRIO_DIM as u32],
+                data,
+                mask,
+            });
+        }
+
+        let (lo, hi) = (start, i128::from(end_ns));
+        let mut dropped = self.images.iter().map(|i| i.frames.non_finite_in(lo, hi)).sum::<usize>()
+            + self.ft.non_finite_in(lo, hi)
+            + self.joints.non_finite_in(lo, hi);
+        if self.use_gripper {
+            dropped += self.gripper.non_finite_in(lo, hi);
+        }
+        Window {
+            end_ns,
+            spec_id: self.spec_id.clone(),
+            inputs,
+            reference_found: reference.is_some(),
+            dropped_non_finite: u32::try_from(dropped).unwrap_or(u32::MAX),
+        }
+    }
+}
+
+/// Target time of slot `j` of `f` in the timestep starting at `lo`:
+/// `lo + floor((2j+1) * ts / (2f))`, strictly inside `[lo, lo + ts)`.
+fn target(lo: i128, ts: i128, j: usize, f: usize) -> i128 {
+    lo + ((2 * j as i128 + 1) * ts).div_euclid(2 * f as i128)
+}
+
+/// Copies values, standardised as `(v - mean) / std` when `norm` is set.
+fn write_values<const N: usize>(dst: &mut [f32], v: &[f32; N], norm: Option<(&[f32; N], &[f32; N])>) {
+    match norm {
+        Some((mean, std)) => {
+            for (k, d) in dst.iter_mut().enumerate().take(N) {
+                *d = (v[k] - mean[k]) / std[k];
+            }
+        }
+        None => {
+            for (d, x) in dst.iter_mut().zip(v) {
+                *d = *x;
+            }
+        }
+    }
+}
+
+fn admit_values<const N: usize>(b: &mut Buffer<[f32; N]>, stamp: i64, seq: u64, v: [f32; N]) -> Push {
+    if b.below_floor(stamp) {
+        return Push::TooLate;
+    }
+    if b.is_duplicate(stamp, seq) {
+        return Push::Duplicate;
+    }
+    if v.iter().any(|x| !x.is_finite()) {
+        b.non_finite.insert((stamp, seq));
+        return Push::NonFinite;
+    }
+    b.insert(stamp, seq, v);
+    Push::Accepted
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn targets_are_slot_centres_inside_the_timestep() {
+        assert_eq!(target(0, 1000, 0, 1), 500);
+        assert_eq!(target(0, 1000, 0, 4), 125);
+        assert_eq!(target(0, 1000, 3, 4), 875);
+        assert_eq!(target(-1000, 3, 2, 3), -1000 + 2); // floor(5*3/6) = 2
+        for f in 1..50 {
+            for j in 0..f {
+                let t = target(7, 10, j, f);
+                assert!((7..17).contains(&t));
+            }
+        }
+    }
+
+    #[test]
+    fn bounds_handle_the_i64_edges() {
+        assert_eq!(bounds(5, 5), None);
+        assert_eq!(bounds(6, 5), None);
+        assert_eq!(bounds(i128::from(i64::MIN) - 10, i128::from(i64::MIN)), None);
+        assert_eq!(bounds(0, i128::from(i64::MAX) + 10), Some((Bound::Included(0), Bound::Included(i64::MAX))));
+        assert_eq!(bounds(-3, 4), Some((Bound::Included(-3), Bound::Excluded(4))));
+    }
+
+    #[test]
+    fn nearest_prefers_the_earlier_stamp_on_ties() {
+        let mut b: Buffer<u8> = Buffer::default();
+        b.insert(10, 0, 1);
+        b.insert(20, 1, 2);
+        assert_eq!(b.nearest(0, 100, 15), Some(&1));
+        assert_eq!(b.nearest(0, 100, 16), Some(&2));
+        assert_eq!(b.nearest(0, 100, 14), Some(&1));
+        assert_eq!(b.nearest(11, 100, 14), Some(&2));
+        assert_eq!(b.nearest(11, 20, 14), None);
+        assert_eq!(b.nearest(0, 100, 20), Some(&2));
+        assert_eq!(b.latest(0, 20), Some(&1));
+    }
+}
