@@ -3,6 +3,7 @@
 
 mod archive_cmd;
 mod bench;
+mod dataset_cmd;
 mod router_cmd;
 mod sim_cmd;
 
@@ -33,6 +34,11 @@ enum Command {
     Record(temu_recorder::cli::RecordArgs),
     /// Publish an archive back onto Zenoh with its recorded timing.
     Replay(temu_replay::cli::ReplayArgs),
+    /// Sensor streams from Zenoh into model windows (the windowing service).
+    Window(temu_windower::cli::WindowArgs),
+    /// Training datasets from archives.
+    #[command(subcommand)]
+    Dataset(dataset_cmd::DatasetCommand),
     /// A Zenoh router in-process, for networks without zenohd.
     Router(router_cmd::RouterArgs),
 }
@@ -68,6 +74,8 @@ fn main() -> ExitCode {
         Command::Ingest(args) => temu_ingest::cli::main(args),
         Command::Record(args) => temu_recorder::cli::main(args),
         Command::Replay(args) => temu_replay::cli::main(args),
+        Command::Window(args) => temu_windower::cli::main(args),
+        Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Router(args) => router_cmd::run(args),
     };
     match result {

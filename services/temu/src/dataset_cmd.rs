@@ -1,0 +1,78 @@
+//! `temu dataset …`
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+use clap::Subcommand;
+use indicatif::{ProgressBar, ProgressStyle};
+use temu_dataset::{build, load_spec, BuildOptions};
+use temu_schemas::window::WindowSpec;
+
+#[derive(Subcommand, Debug)]
+pub enum DatasetCommand {
+    /// Build a training dataset: per episode the window ending where the
+    /// stability phase starts, labelled with the stability outcome.
+    Build {
+        /// Source archive.
+        #[arg(long)]
+        archive: PathBuf,
+        /// Window spec (JSON); default: the seeds' spec. Without normalisation
+        /// statistics, they are computed on the training split.
+        #[arg(long)]
+        spec: Option<PathBuf>,
+        /// Output folder (must not exist or be empty).
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the split assignments.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Also sliding windows on the hop grid over whole episodes.
+        #[arg(long)]
+        sliding: bool,
+    },
+    /// Print the default (seeds') window spec as JSON.
+    DefaultSpec,
+}
+
+pub fn run(cmd: DatasetCommand) -> Result<()> {
+    match cmd {
+        DatasetCommand::DefaultSpec => {
+            println!("{}", WindowSpec::seeds_default().to_json());
+            Ok(())
+        }
+        DatasetCommand::Build { archive, spec, out, seed, sliding } => {
+            let spec = match spec {
+                Some(p) => load_spec(&p)?,
+                None => WindowSpec::seeds_default(),
+            };
+            let bar = ProgressBar::new(0).with_style(
+                ProgressStyle::with_template("{spinner} windows [{bar:40}] {pos}/{len} episodes ({per_sec}, eta {eta})")
+                    .expect("static template")
+                    .progress_chars("=> "),
+            );
+            let t = Instant::now();
+            let opts = BuildOptions { archive, spec, out: out.clone(), seed, sliding };
+            let s = build(&opts, |done, total| {
+                bar.set_length(total);
+                bar.set_position(done);
+            })?;
+            bar.finish_and_clear();
+            let secs = t.elapsed().as_secs_f64();
+            println!(
+                "wrote {}: {} windows ({} decision, {} sliding) from {} labelled episodes ({} unstable), {} excluded (no stability label); spec {}; {:.1} s, {:.0} windows/s",
+                out.display(),
+                s.windows,
+                s.decision_windows,
+                s.sliding_windows,
+                s.episodes_labelled,
+                s.unstable,
+                s.episodes_excluded,
+                s.spec_id,
+                secs,
+                s.windows as f64 / secs.max(1e-9)
+            );
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,53 @@
+//! `temu window` / `temu-windower`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use temu_runtime::cli::{run_service, ConfigArg, ZenohArgs};
+use temu_runtime::config::load_or_default;
+use temu_schemas::keys::RobotId;
+
+use crate::WindowerConfig;
+
+#[derive(Debug, clap::Args)]
+pub struct WindowArgs {
+    #[command(flatten)]
+    pub config: ConfigArg,
+    /// Window spec (JSON); default: the seeds' spec.
+    #[arg(long)]
+    pub spec: Option<PathBuf>,
+    /// Robot to window (repeatable; default: every robot seen).
+    #[arg(long = "robot", value_name = "ID")]
+    pub robots: Vec<RobotId>,
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+}
+
+impl WindowArgs {
+    pub fn to_config(&self) -> Result<WindowerConfig> {
+        let mut cfg: WindowerConfig = load_or_default(self.config.config.as_deref())?;
+        cfg.zenoh.apply(&self.zenoh.overrides());
+        if let Some(s) = &self.spec {
+            cfg.spec = Some(s.clone());
+        }
+        if !self.robots.is_empty() {
+            cfg.robots = self.robots.clone();
+        }
+        cfg.validate()?;
+        cfg.load_spec()?;
+        Ok(cfg)
+    }
+}
+
+pub fn main(args: WindowArgs) -> Result<()> {
+    let cfg = args.to_config()?;
+    let summary = run_service(crate::SERVICE, &cfg.zenoh.clone(), args.zenoh.instance.as_deref(), |ctx| async move {
+        let r = crate::run(cfg, &ctx).await;
+        (ctx, r)
+    })?;
+    println!(
+        "windowed {} samples of {} robots into {} windows; {} inputs dropped",
+        summary.samples, summary.robots, summary.windows, summary.dropped
+    );
+    Ok(())
+}

@@ -1,0 +1,238 @@
+//! # temu-windower: the windowing service
+//!
+//! Subscribes to the sensor keys of one robot, several, or all
+//! (`temu/v1/<robot|*>/sensor/*`), keeps one [`temu_window::Streamer`] per
+//! robot — the same core and emit policy the offline dataset builder uses —
+//! and publishes every final window on `temu/v1/<robot>/window`
+//! ([`temu_schemas::window::encode_window`]) on the spec's hop grid.
+//! A queryable on `temu/v1/<robot>/window/spec` answers with the spec's JSON,
+//! so consumers (inference) can check that they agree with it before using a
+//! window (every window also carries the spec id).
+//!
+//! Bounded: each robot's buffers are evicted as windows are emitted (the spec's
+//! span plus the reference history); at most `max_robots` robots are tracked
+//! (samples of further robots are counted and dropped); the subscriber queue
+//! is bounded (Zenoh backpressure beyond it). Undecodable payloads, samples of
+//! unused streams, duplicates, late and non-finite samples are counted and
+//! logged (rate-limited), never fatal.
+
+pub mod cli;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use temu_runtime::telemetry::DropCounter;
+use temu_runtime::{zerr, ServiceContext, ZenohConfig};
+use temu_schemas::keys::{self, RobotId, Topic};
+use temu_schemas::window::{encode_window, Window, WindowSpec};
+use temu_schemas::wire;
+use temu_window::{Push, Streamer};
+use zenoh::qos::{CongestionControl, Priority};
+
+/// The service name (liveliness token `temu/v1/@service/window/<instance>`).
+pub const SERVICE: &str = "window";
+
+/// `temu window` settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WindowerConfig {
+    pub zenoh: ZenohConfig,
+    /// A window spec file (JSON); default: the seeds' spec (`WindowSpec::seeds_default`).
+    pub spec: Option<PathBuf>,
+    /// Robots to window; empty = every robot seen.
+    pub robots: Vec<RobotId>,
+    /// Most robots tracked at once.
+    pub max_robots: usize,
+    /// Subscriber queue length (samples).
+    pub queue: usize,
+}
+
+impl Default for WindowerConfig {
+    fn default() -> Self {
+        WindowerConfig { zenoh: ZenohConfig::default(), spec: None, robots: Vec::new(), max_robots: 256, queue: 16 * 1024 }
+    }
+}
+
+impl WindowerConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.max_robots == 0 || self.queue == 0 {
+            bail!("invalid window config: `max_robots` and `queue` must be positive");
+        }
+        Ok(())
+    }
+
+    /// The spec: the file's, or the seeds' default.
+    pub fn load_spec(&self) -> Result<WindowSpec> {
+        let spec = match &self.spec {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).with_context(|| format!("reading window spec {}", p.display()))?;
+                WindowSpec::from_json(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+            }
+            None => WindowSpec::seeds_default(),
+        };
+        spec.validate().map_err(|e| anyhow::anyhow!("window spec: {e}"))?;
+        Ok(spec)
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct WindowerSummary {
+    pub samples: u64,
+    pub windows: u64,
+    pub robots: u64,
+    pub dropped: u64,
+}
+
+/// Publisher settings of windows: never dropped (consumers bound their own
+/// queues), above the image streams so a frame burst does not delay them.
+pub fn window_publisher_qos() -> (Priority, CongestionControl) {
+    (Priority::DataHigh, CongestionControl::Block)
+}
+
+struct RobotState {
+    streamer: Streamer,
+    publisher: zenoh::pubsub::Publisher<'static>,
+}
+
+/// Runs until `ctx.shutdown`.
+pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSummary> {
+    cfg.validate()?;
+    let spec = cfg.load_spec()?;
+    let spec_json = spec.to_json();
+    let spec_id = spec.id();
+    let dropped = DropCounter::new("window input dropped");
+    let selectors: Vec<String> = if cfg.robots.is_empty() {
+        keys::all_streams(None)
+    } else {
+        cfg.robots.iter().flat_map(|r| keys::all_streams(Some(r))).collect()
+    };
+    // The spec queryable: one per served robot, or one for all.
+    let spec_keys: Vec<String> = if cfg.robots.is_empty() {
+        vec![keys::topic_selector(None, Topic::WindowSpec)]
+    } else {
+        cfg.robots.iter().map(|r| keys::key(r, Topic::WindowSpec)).collect()
+    };
+    let mut queryables = Vec::new();
+    for k in &spec_keys {
+        let q = ctx
+            .session
+            .declare_queryable(k.clone())
+            .await
+            .map_err(zerr)
+            .with_context(|| format!("declaring the spec queryable {k}"))?;
+        let json = spec_json.clone();
+        queryables.push(tokio::spawn(async move {
+            while let Ok(query) = q.recv_async().await {
+                // Reply on the concrete key asked for.
+                let key = query.key_expr().clone();
+                if let Err(e) = query.reply(key, json.clone()).await {
+                    tracing::warn!("window spec reply failed: {e}");
+                }
+            }
+        }));
+    }
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<(String, Vec<u8>)>(cfg.queue);
+    let mut subs = Vec::new();
+    for sel in &selectors {
+        let sub = ctx
+            .session
+            .declare_subscriber(sel.clone())
+            .with(zenoh::handlers::FifoChannel::new(cfg.queue))
+            .await
+            .map_err(zerr)
+            .with_context(|| format!("subscribing to {sel}"))?;
+        let tx = tx.clone();
+        subs.push(tokio::spawn(async move {
+            while let Ok(s) = sub.recv_async().await {
+                if tx.send((s.key_expr().as_str().to_string(), s.payload().to_bytes().into_owned())).await.is_err() {
+                    break;
+                }
+            }
+        }));
+    }
+    drop(tx);
+    tracing::info!(spec = %spec_id, selectors = ?selectors, "windowing");
+    let (priority, congestion) = window_publisher_qos();
+    let mut robots: BTreeMap<RobotId, RobotState> = BTreeMap::new();
+    let mut summary = WindowerSummary::default();
+    let mut out: Vec<Window> = Vec::new();
+    let mut shutdown = ctx.shutdown.clone();
+    loop {
+        let (key, payload) = tokio::select! {
+            biased;
+            _ = shutdown.wait() => break,
+            m = rx.recv() => match m { Some(m) => m, None => break },
+        };
+        summary.samples += 1;
+        let Ok((robot, Topic::Stream(stream))) = keys::parse(&key) else {
+            dropped.record(&format_args!("{key}: not a sensor key"));
+            continue;
+        };
+        let msg = match wire::decode(&payload) {
+            Ok(m) if m.stream() == stream => m,
+            Ok(m) => {
+                dropped.record(&format_args!("{key}: carries a {} message", m.stream()));
+                continue;
+            }
+            Err(e) => {
+                dropped.record(&format_args!("{key}: {e}"));
+                continue;
+            }
+        };
+        if !robots.contains_key(&robot) {
+            if robots.len() >= cfg.max_robots {
+                dropped.record(&format_args!("{robot}: more than max_robots = {} robots", cfg.max_robots));
+                continue;
+            }
+            let publisher = ctx
+                .session
+                .declare_publisher(keys::key(&robot, Topic::Window))
+                .priority(priority)
+                .congestion_control(congestion)
+                .await
+                .map_err(zerr)?;
+            let streamer = Streamer::new(spec.clone()).map_err(|e| anyhow::anyhow!("window spec: {e}"))?;
+            tracing::info!(%robot, "new robot");
+            robots.insert(robot.clone(), RobotState { streamer, publisher });
+        }
+        let st = robots.get_mut(&robot).expect("inserted above");
+        match st.streamer.push(&msg, &mut out) {
+            // Events (subscribed with the sensor keys) and streams the spec does not use.
+            Push::Accepted | Push::Unused => {}
+            other => dropped.record(&format_args!("{key} seq {}: {other:?}", msg.header().seq)),
+        }
+        for w in out.drain(..) {
+            st.publisher.put(encode_window(&w)).await.map_err(zerr)?;
+            summary.windows += 1;
+        }
+    }
+    for s in &subs {
+        s.abort();
+    }
+    for q in &queryables {
+        q.abort();
+    }
+    summary.robots = robots.len() as u64;
+    summary.dropped = dropped.total();
+    tracing::info!(windows = summary.windows, robots = summary.robots, dropped = summary.dropped, "windowing stopped");
+    Ok(summary)
+}
+
+/// Asks the windowing service for its spec of `robot` (waits up to `timeout`).
+pub async fn query_spec(session: &zenoh::Session, robot: &RobotId, timeout: std::time::Duration) -> Result<WindowSpec> {
+    let replies = session
+        .get(keys::key(robot, Topic::WindowSpec))
+        .timeout(timeout)
+        .await
+        .map_err(zerr)?;
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            let text = String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned();
+            return WindowSpec::from_json(&text).map_err(|e| anyhow::anyhow!("window spec from the service: {e}"));
+        }
+    }
+    bail!("no windowing service answered for robot {robot} within {timeout:?}")
+}

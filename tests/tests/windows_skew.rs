@@ -1,0 +1,160 @@
+//! Training/serving skew cannot happen: one archive through the offline
+//! dataset builder and through `temu replay` → `temu window` (real processes,
+//! real Zenoh over loopback TCP) gives bit-identical windows.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use arrow::array::AsArray;
+use arrow::datatypes::{Float32Type, Int64Type, UInt8Type};
+use temu_runtime::{free_port, Mode, ZenohConfig};
+use temu_schemas::keys::{self, RobotId, Topic};
+use temu_schemas::window::{decode_window, Window, WindowSpec};
+
+fn temu_bin() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    exe.parent().and_then(Path::parent).unwrap().join("temu")
+}
+
+fn temu(args: &[&str]) {
+    let o = Command::new(temu_bin()).args(args).env("RUST_LOG", "warn").output().unwrap();
+    assert!(o.status.success(), "temu {args:?}: {}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// A short but complete setup: 1 s phases, a 2 s window of 8 × 250 ms steps.
+fn write_configs(dir: &Path) -> (PathBuf, PathBuf) {
+    let sim = dir.join("sim.toml");
+    std::fs::write(
+        &sim,
+        "oracle_rollouts = 2\n[phases]\ngrasping_s = 1.5\npose_s = 1.0\nstability_s = 1.0\nretract_s = 0.5\nrelease_s = 0.5\njitter_s = 0.1\n",
+    )
+    .unwrap();
+    let mut spec = WindowSpec::seeds_default();
+    spec.timestep_ns = 250_000_000;
+    spec.timesteps = 8;
+    spec.hop_ns = 250_000_000;
+    spec.lateness_ns = 200_000_000;
+    spec.history_ns = 4_000_000_000;
+    spec.images.get_mut("tactile").unwrap().frames = 2;
+    spec.images.get_mut("rgb").unwrap().frames = 1;
+    spec.ft.as_mut().unwrap().readings = 5;
+    let path = dir.join("spec.json");
+    std::fs::write(&path, spec.to_json()).unwrap();
+    (sim, path)
+}
+
+/// (robot, end) → (input name → (data bits, mask)), plus reference_found.
+type Table = BTreeMap<(String, i64), (BTreeMap<String, (Vec<u32>, Vec<u8>)>, bool)>;
+
+fn builder_windows(dataset: &Path, names: &[&str]) -> Table {
+    let file = std::fs::File::open(dataset.join("windows/part-000000.parquet")).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap();
+    let mut out = Table::new();
+    for batch in reader {
+        let b = batch.unwrap();
+        let robot = b.column_by_name("robot").unwrap().as_string::<i32>().clone();
+        let end = b.column_by_name("end_ns").unwrap().as_primitive::<Int64Type>().clone();
+        let kind = b.column_by_name("kind").unwrap().as_string::<i32>().clone();
+        let reference = b.column_by_name("reference_found").unwrap().as_boolean().clone();
+        for row in 0..b.num_rows() {
+            if kind.value(row) != "sliding" {
+                continue;
+            }
+            let mut inputs = BTreeMap::new();
+            for n in names {
+                let data = b.column_by_name(n).unwrap().as_fixed_size_list().value(row);
+                let data: Vec<u32> = data.as_primitive::<Float32Type>().values().iter().map(|v| v.to_bits()).collect();
+                let mask = b.column_by_name(&format!("{n}_mask")).unwrap().as_fixed_size_list().value(row);
+                let mask: Vec<u8> = mask.as_primitive::<UInt8Type>().values().to_vec();
+                inputs.insert(n.to_string(), (data, mask));
+            }
+            out.insert((robot.value(row).to_string(), end.value(row)), (inputs, reference.value(row)));
+        }
+    }
+    out
+}
+
+fn bits(w: &Window) -> (BTreeMap<String, (Vec<u32>, Vec<u8>)>, bool) {
+    let inputs = w.inputs.iter().map(|i| (i.name.clone(), (i.data.iter().map(|v| v.to_bits()).collect(), i.mask.clone()))).collect();
+    (inputs, w.reference_found)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn offline_builder_and_live_windowing_agree_bit_for_bit() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (sim_cfg, spec0) = write_configs(tmp.path());
+    let archive = tmp.path().join("archive");
+    let dataset = tmp.path().join("dataset");
+    temu(&["sim", "--episodes", "3", "--robots", "2", "--seed", "11", "--config", sim_cfg.to_str().unwrap(), "--out", archive.to_str().unwrap()]);
+    temu(&["dataset", "build", "--archive", archive.to_str().unwrap(), "--spec", spec0.to_str().unwrap(), "--out", dataset.to_str().unwrap(), "--sliding"]);
+    // The builder's spec (with the normalisation it computed) is what the service runs.
+    let spec_path = dataset.join("spec.json");
+    let spec = WindowSpec::from_json(&std::fs::read_to_string(&spec_path).unwrap()).unwrap();
+    let names = spec.input_names();
+    let offline = builder_windows(&dataset, &names);
+    assert!(offline.len() > 20, "{} sliding windows", offline.len());
+
+    // A router hub in this process; the services connect to it as clients.
+    let port = free_port().unwrap();
+    let hub = ZenohConfig { mode: Mode::Router, ..ZenohConfig::loopback(Some(port), &[]) }.open().await.unwrap();
+    let sub = hub.declare_subscriber(keys::topic_selector(None, Topic::Window)).with(zenoh::handlers::FifoChannel::new(1 << 14)).await.unwrap();
+    let connect = format!("tcp/127.0.0.1:{port}");
+    let client = ["--mode", "client", "--connect", connect.as_str(), "--no-multicast"];
+    let mut windower = Command::new(temu_bin())
+        .args(["window", "--spec", spec_path.to_str().unwrap()])
+        .args(client)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    // The service answers with its spec.
+    let r0 = RobotId::new("r0").unwrap();
+    let mut served = None;
+    for _ in 0..100 {
+        if let Ok(s) = temu_windower::query_spec(&hub, &r0, Duration::from_millis(200)).await {
+            served = Some(s);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(served.expect("windowing service answers its spec").id(), spec.id());
+
+    let replay = Command::new(temu_bin())
+        .args(["replay", archive.to_str().unwrap(), "--rate", "2", "--await-subscribers", "20"])
+        .args(client)
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(replay.success());
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    Command::new("kill").args(["-TERM", &windower.id().to_string()]).status().unwrap();
+    windower.wait().unwrap();
+
+    let mut live = BTreeMap::new();
+    while let Ok(Some(s)) = sub.try_recv() {
+        let (robot, topic) = keys::parse(s.key_expr().as_str()).unwrap();
+        assert_eq!(topic, Topic::Window);
+        let w = decode_window(&s.payload().to_bytes()).unwrap();
+        assert_eq!(w.spec_id, spec.id());
+        live.insert((robot.to_string(), w.end_ns), bits(&w));
+    }
+    // Every offline window the live service could finalise (all but the
+    // very last ones, whose lateness bound the data never passed) is there,
+    // bit for bit.
+    let mut compared = 0;
+    let mut missing = Vec::new();
+    for (key, want) in &offline {
+        match live.get(key) {
+            Some(got) => {
+                assert!(got == want, "window {key:?} differs between builder and live service");
+                compared += 1;
+            }
+            None => missing.push(key.clone()),
+        }
+    }
+    assert!(compared * 10 >= offline.len() * 9, "compared {compared} of {} offline windows; missing {missing:?}", offline.len());
+    hub.close().await.unwrap();
+}
