@@ -41,6 +41,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     for ep in &mut episodes {
         seq.assign(ep);
     }
+    let records: Vec<_> = episodes.iter().map(|e| e.record.clone()).collect();
     let messages: Vec<Message> = episodes.into_iter().flat_map(|e| e.messages).collect();
     let messages_total = messages.len() as u64;
     let payload: u64 = messages.iter().map(|m| wire::encoded_len(m) as u64).sum();
@@ -71,6 +72,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
     for m in messages {
         w.write(&robot, m)?;
     }
+    for r in records {
+        w.add_episode(&robot, r);
+    }
     w.finish()?;
     let write_s = t.elapsed().as_secs_f64();
     let disk: u64 = walk_size(&root);
@@ -86,6 +90,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let read_s = t.elapsed().as_secs_f64();
     std::hint::black_box(read);
 
+    let (windows_per_s, emit_p50_us, emit_p99_us) = window_costs(&root, &dir.path().join("dataset"))?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let rec_mbs = rt.block_on(recorder_throughput(&encoded_all, payload, &dir.path().join("recorded")))?;
     let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds))?;
@@ -104,6 +109,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
     println!("| recorder over Zenoh loopback TCP (publish → segment) | {rec_mbs:.0} | MB/s payload |");
     println!("| replay --fast over Zenoh loopback TCP (archive → subscriber) | {replay_x:.0} | × real time |");
     println!("| replay --fast | {replay_mbs:.0} | MB/s payload |");
+    println!("| dataset build (seeds' spec, decision + sliding windows) | {windows_per_s:.0} | windows/s |");
+    println!("| window assembly at emit (Streamer, seeds' spec), p50 | {emit_p50_us:.0} | µs per window |");
+    println!("| window assembly at emit (Streamer, seeds' spec), p99 | {emit_p99_us:.0} | µs per window |");
     println!("| payload | {:.1} | MB per episode |", payload as f64 / 1e6 / n as f64);
     println!("\n{n} episodes ({sim_seconds:.0} s of simulated time), {} CPU threads", threads);
     Ok(())
@@ -214,4 +222,33 @@ async fn replay_speed(archive: &std::path::Path, total: u64, payload: u64, sim_s
     drop(subs);
     sub_session.close().await.map_err(temu_runtime::zerr)?;
     Ok((sim_seconds / secs, payload as f64 / 1e6 / secs))
+}
+
+/// Dataset-build windows/s over the bench archive, and the time a streaming
+/// push takes when it completes a window (assembly of the window), p50/p99.
+fn window_costs(archive: &std::path::Path, out: &std::path::Path) -> Result<(f64, f64, f64)> {
+    use temu_schemas::window::WindowSpec;
+    let spec = WindowSpec::seeds_default();
+    let opts = temu_dataset::BuildOptions { archive: archive.to_path_buf(), spec: spec.clone(), out: out.to_path_buf(), seed: 0, sliding: true };
+    let t = Instant::now();
+    let summary = temu_dataset::build(&opts, |_, _| {})?;
+    let windows_per_s = summary.windows as f64 / t.elapsed().as_secs_f64();
+
+    let a = Archive::open(archive)?;
+    let robot = crate::sim_cmd::robot_id(0);
+    let mut streamer = temu_window::Streamer::new(spec).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut out_windows = Vec::new();
+    let mut emit_us = Vec::new();
+    for msg in temu_archive::MergedReader::new(&a, &robot, &Stream::ALL)? {
+        let msg = msg?;
+        let t = Instant::now();
+        streamer.push(&msg, &mut out_windows);
+        if !out_windows.is_empty() {
+            emit_us.push(t.elapsed().as_secs_f64() * 1e6 / out_windows.len() as f64);
+            out_windows.clear();
+        }
+    }
+    emit_us.sort_by(f64::total_cmp);
+    let q = |p: f64| emit_us.get(((emit_us.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(f64::NAN);
+    Ok((windows_per_s, q(0.5), q(0.99)))
 }
