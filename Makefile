@@ -17,9 +17,13 @@ build:
 
 venv: $(VENV)/.installed
 
-$(VENV)/.installed: tests/python/requirements.txt
+# The project venv: pinned test and training packages (torch, onnxruntime — whose
+# wheel also carries the libonnxruntime the Rust inference service loads) and
+# the training package itself, editable.
+$(VENV)/.installed: tests/python/requirements.txt models/requirements.txt models/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt -r models/requirements.txt
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e models
 	touch $@
 
 # The main job: simulate into a new archive and summarise it.
@@ -31,7 +35,7 @@ demo: build
 # Every test: Rust unit, property and integration tests, then the Python ones.
 test: build venv
 	cargo test --release --locked --workspace
-	TEMU_BIN=$(TEMU) $(PY) -m pytest -q tests/python
+	TEMU_BIN=$(TEMU) $(PY) -m pytest -q tests/python models/tests
 
 bench: build
 	$(TEMU) bench

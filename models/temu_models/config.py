@@ -1,0 +1,160 @@
+"""Typed configs of a model and of a training run. Plain dataclasses: a run's
+config is saved with its checkpoint and embedded in the exported ONNX model."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+from . import INPUT_ORDER
+
+MODEL_KINDS = ("pool_mlp", "rnn_fusion", "transformer", "bottleneck")
+ENCODERS = ("cnn", "resnet50", "clip_vitl14", "t3")
+
+
+class ConfigError(ValueError):
+    """A config that cannot be trained; the message names the field."""
+
+
+@dataclass
+class ModelConfig:
+    # pool_mlp: R2 §2.1 unimodal baselines (encoder → masked mean pool → MLP).
+    # rnn_fusion: R2 §2.2–2.3 concatenation through an LSTM/GRU (R3 balanced projections optional).
+    # transformer: R2 §4.2.1 vanilla multimodal transformer. bottleneck: R2 §4.2.2 (Nagrani et al.).
+    kind: str = "bottleneck"
+    modalities: list[str] = field(default_factory=lambda: ["tactile", "rgb", "ft"])
+    # Image encoder: the proposal's lightweight CNN trained from scratch, or a frozen
+    # pretrained backbone loaded from a local weight file (never downloaded).
+    encoder: str = "cnn"
+    encoder_weights: str | None = None
+    embed_dim: int = 128
+    mlp_hidden: int = 128
+    dropout: float = 0.3
+    # rnn_fusion
+    rnn: str = "lstm"
+    bidirectional: bool = True
+    rnn_layers: int = 2
+    rnn_hidden: int = 500
+    rnn_dropout: float = 0.1
+    # Balanced projections (R3 modification 1): modality → projected width before fusion.
+    projections: dict[str, int] | None = None
+    # transformers
+    d_model: int = 64
+    heads: int = 4
+    layers: int = 2
+    ff_dim: int = 128
+    bottleneck_tokens: int = 4
+    bottleneck_layers: int = 2
+    aux_weight: float = 0.1
+
+    def validate(self, available: list[str] | None = None) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise ConfigError(f"model.kind: unknown kind {self.kind!r} (one of {', '.join(MODEL_KINDS)})")
+        if not self.modalities:
+            raise ConfigError("model.modalities: at least one modality is needed")
+        for m in self.modalities:
+            if m not in INPUT_ORDER:
+                raise ConfigError(f"model.modalities: unknown modality {m!r} (one of {', '.join(INPUT_ORDER)})")
+            if available is not None and m not in available:
+                raise ConfigError(f"model.modalities: {m!r} is not in the dataset (it has {', '.join(available)})")
+        if len(set(self.modalities)) != len(self.modalities):
+            raise ConfigError("model.modalities: listed twice")
+        if self.encoder not in ENCODERS:
+            raise ConfigError(f"model.encoder: unknown encoder {self.encoder!r} (one of {', '.join(ENCODERS)})")
+        if self.encoder != "cnn":
+            if not self.encoder_weights:
+                raise ConfigError(f"model.encoder_weights: encoder {self.encoder!r} needs a local weight file")
+            if not Path(self.encoder_weights).is_file():
+                raise ConfigError(f"model.encoder_weights: {self.encoder_weights}: no such file")
+        if self.rnn not in ("lstm", "gru"):
+            raise ConfigError(f"model.rnn: {self.rnn!r} is not lstm or gru")
+        if self.projections is not None:
+            for m in self.projections:
+                if m not in self.modalities:
+                    raise ConfigError(f"model.projections: {m!r} is not one of the model's modalities")
+        if self.d_model % self.heads != 0:
+            raise ConfigError("model.d_model must be a multiple of model.heads")
+        for name in ("embed_dim", "mlp_hidden", "rnn_layers", "rnn_hidden", "d_model", "heads", "layers", "ff_dim",
+                     "bottleneck_tokens", "bottleneck_layers"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"model.{name} must be at least 1")
+        if self.kind == "pool_mlp" and len(self.modalities) != 1:
+            raise ConfigError("model.modalities: pool_mlp is a unimodal baseline: give exactly one modality")
+
+
+@dataclass
+class TrainConfig:
+    """The seeds' recipe (R2 Table 1) and R3's modifications."""
+
+    split: str = "random"  # random | objects | poses
+    seed: int = 0
+    iterations: int = 600
+    batch_size: int = 200
+    lr: float = 0.01
+    momentum: float = 0.9
+    weight_decay: float = 0.01
+    step_at: int = 300
+    gamma: float = 0.1
+    # Deferred re-sampling: class-balanced sampling from `drs_start` with strength sigma.
+    drs: bool = True
+    drs_start: int = 400
+    drs_sigma: float = 0.5
+    # R3 §3.1.1 two-stage: pretrain without DRS, then fine-tune the head with DRS.
+    two_stage: bool = False
+    # On-the-fly gradient modulation (R3): per-modality probes, k = 1 - tanh(alpha * rho) when rho > 1.
+    ogm: bool = False
+    ogm_alpha: float = 0.5
+    # tau-normalisation of a two-logit head's class weights.
+    tau_norm: bool = False
+    tau: float = 1.0
+    device: str = "cpu"
+    log_every: int = 50
+
+    def validate(self) -> None:
+        if self.split not in ("random", "objects", "poses"):
+            raise ConfigError(f"train.split: {self.split!r} is not random, objects or poses")
+        for name in ("iterations", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.{name} must be at least 1")
+        if not self.lr > 0:
+            raise ConfigError("train.lr must be positive")
+        if not 0.0 <= self.drs_sigma <= 1.0:
+            raise ConfigError("train.drs_sigma must be in [0, 1]")
+
+
+@dataclass
+class RunConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @staticmethod
+    def from_dict(d: dict) -> "RunConfig":
+        unknown = set(d) - {"model", "train"}
+        if unknown:
+            raise ConfigError(f"unknown config section(s): {', '.join(sorted(unknown))}")
+        return RunConfig(model=_build(ModelConfig, d.get("model", {}), "model"),
+                         train=_build(TrainConfig, d.get("train", {}), "train"))
+
+    @staticmethod
+    def load(path: str | Path) -> "RunConfig":
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as e:
+            raise ConfigError(f"{p}: {e.strerror}") from None
+        try:
+            return RunConfig.from_dict(json.loads(text))
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{p}: not JSON: {e}") from None
+
+
+def _build(cls, d: dict, section: str):
+    names = {f.name for f in fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ConfigError(f"{section}: unknown key(s) {', '.join(sorted(unknown))}")
+    return cls(**d)

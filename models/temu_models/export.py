@@ -1,0 +1,163 @@
+"""ONNX export for the Rust inference service, with everything it needs in the
+model's metadata, and a PyTorch ↔ ONNX Runtime parity check.
+
+Interface of an exported model (opset 20, dynamic batch):
+
+- inputs, in modality order (`temu_models.INPUT_ORDER`): `<name>` float32
+  `[B, *shape]` and `<name>_mask` float32 `[B, T]` for each modality;
+- outputs: `slip_logit` float32 `[B]`, `probe_logits` float32 `[B, M]`
+  (probe m predicts slip from modality m alone).
+
+Metadata (`metadata_props`, all strings; JSON where structured):
+
+| key | value |
+|---|---|
+| `temu.window_spec` | the window spec JSON the model was trained on (with its normalisation) |
+| `temu.spec_id` | that spec's id (what windows carry) |
+| `temu.modalities` | JSON list, the input order |
+| `temu.input_shapes` | JSON {name: [T, …]} (without the batch axis) |
+| `temu.dataset_means` | JSON {name: {"shape": [...], "values": [...]}}: per-modality dataset mean of one timestep, for degraded-mode imputation |
+| `temu.outputs` | JSON ["slip_logit", "probe_logits"] |
+| `temu.model_name`, `temu.model_version` | identity |
+| `temu.test_metrics` | JSON metrics on the test split (and the split's oracle accuracy) |
+| `temu.run_config` | JSON run config (model + train) |
+| `temu.dataset_hash` | sha256 of the training dataset |
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .data import Dataset
+
+OUTPUTS = ("slip_logit", "probe_logits")
+
+
+class Positional(nn.Module):
+    """The model with positional (x_1, mask_1, x_2, mask_2, …) inputs, as ONNX needs."""
+
+    def __init__(self, model: nn.Module):
+        super().__init__()
+        self.model = model
+        self.names = list(model.modalities)
+
+    def forward(self, *args: torch.Tensor):
+        inputs = {n: args[2 * i] for i, n in enumerate(self.names)}
+        masks = {n: args[2 * i + 1] for i, n in enumerate(self.names)}
+        return self.model(inputs, masks)
+
+
+def batch_tensors(ds: Dataset, names: list[str], idx: np.ndarray) -> list[torch.Tensor]:
+    out = []
+    for n in names:
+        out.append(torch.from_numpy(np.ascontiguousarray(ds.inputs[n][idx])))
+        out.append(torch.from_numpy(np.ascontiguousarray(ds.masks[n][idx])))
+    return out
+
+
+def _export_onnx(model: nn.Module, example: list[torch.Tensor], path: Path) -> None:
+    names = list(model.modalities)
+    wrapper = Positional(model).eval()
+    batch = torch.export.Dim("batch", min=1, max=65536)
+    dynamic_shapes = tuple({0: batch} for _ in example)
+    input_names = [x for n in names for x in (n, f"{n}_mask")]
+    torch.backends.mha.set_fastpath_enabled(False)
+    with torch.no_grad():
+        torch.onnx.export(
+            wrapper,
+            tuple(example),
+            str(path),
+            dynamo=True,
+            opset_version=20,
+            input_names=input_names,
+            output_names=list(OUTPUTS),
+            dynamic_shapes=dynamic_shapes,
+            external_data=False,
+        )
+
+
+def parity(model: nn.Module, path: Path, ds: Dataset, batch_sizes=(1, 7), tol: float = 1e-4) -> float:
+    """Max |PyTorch − ONNX Runtime| over both outputs at the given batch sizes;
+    raises if it exceeds `tol`."""
+    import onnxruntime as ort
+
+    names = list(model.modalities)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    rng = np.random.default_rng(0)
+    for b in batch_sizes:
+        idx = rng.choice(len(ds), size=b, replace=len(ds) < b)
+        tensors = batch_tensors(ds, names, idx)
+        with torch.no_grad():
+            want = [t.numpy() for t in Positional(model).eval()(*tensors)]
+        feeds = {i.name: t.numpy() for i, t in zip(sess.get_inputs(), tensors)}
+        got = sess.run(list(OUTPUTS), feeds)
+        for w, g in zip(want, got):
+            if w.shape != g.shape:
+                raise RuntimeError(f"ONNX output shape {g.shape} != PyTorch {w.shape} at batch {b}")
+            worst = max(worst, float(np.max(np.abs(w - g))) if w.size else 0.0)
+    if worst > tol:
+        raise RuntimeError(f"ONNX Runtime and PyTorch disagree by {worst:.3g} (> {tol})")
+    return worst
+
+
+def export(
+    model: nn.Module,
+    ds: Dataset,
+    path: str | Path,
+    *,
+    name: str,
+    version: str,
+    metrics: dict | None = None,
+    run_config: dict | None = None,
+) -> dict:
+    """Exports `model` (trained on `ds`'s spec) to `path` with metadata and
+    checks parity. Returns {"parity_max_abs": …, "path": …}."""
+    import onnx
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model = model.eval()
+    names = list(model.modalities)
+    missing = [n for n in names if n not in ds.inputs]
+    if missing:
+        raise ValueError(f"dataset {ds.root} lacks the model's modalities {missing}")
+    example = batch_tensors(ds, names, np.arange(min(3, len(ds))) if len(ds) >= 2 else np.array([0, 0]))
+    tmp = path.with_suffix(".onnx.inprogress")
+    _export_onnx(model, example, tmp)
+    proto = onnx.load(str(tmp))
+    means = ds.means()
+    meta = {
+        "temu.window_spec": json.dumps(ds.spec, sort_keys=True),
+        "temu.spec_id": ds.info.get("spec_id", ""),
+        "temu.modalities": json.dumps(names),
+        "temu.input_shapes": json.dumps({n: list(ds.inputs[n].shape[1:]) for n in names}),
+        "temu.dataset_means": json.dumps(
+            {n: {"shape": list(means[n].shape), "values": [float(v) for v in means[n].ravel()]} for n in names}
+        ),
+        "temu.outputs": json.dumps(list(OUTPUTS)),
+        "temu.model_name": name,
+        "temu.model_version": version,
+        "temu.test_metrics": json.dumps(metrics or {}, sort_keys=True),
+        "temu.run_config": json.dumps(run_config or {}, sort_keys=True),
+        "temu.dataset_hash": ds.hash,
+    }
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        p = proto.metadata_props.add()
+        p.key, p.value = k, v
+    onnx.save(proto, str(tmp))
+    worst = parity(model, tmp, ds)
+    tmp.replace(path)
+    return {"parity_max_abs": worst, "path": str(path)}
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    import onnx
+
+    return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
