@@ -24,10 +24,10 @@ from .metrics import evaluate
 
 
 def default_run_config(iterations: int = 600) -> RunConfig:
-    """The shipped model: the bottleneck transformer (R2 §4.2.2) on tactile,
-    main camera, F/T and proprioception, leave-objects-out split, the seeds'
-    recipe scaled to the dataset."""
-    model = ModelConfig(kind="bottleneck", modalities=["tactile", "rgb", "ft", "proprio"], embed_dim=64, d_model=64,
+    """The shipped model: the bottleneck transformer (R2 §4.2.2) on the seeds'
+    three modalities — tactile, main camera, F/T — leave-objects-out split,
+    the seeds' recipe scaled to the dataset."""
+    model = ModelConfig(kind="bottleneck", modalities=["tactile", "rgb", "ft"], embed_dim=64, d_model=64,
                         heads=4, layers=2, ff_dim=128, bottleneck_tokens=4, bottleneck_layers=2, aux_weight=0.1)
     train = TrainConfig(split="objects", seed=0, iterations=iterations, batch_size=200, lr=0.01,
                         step_at=iterations // 2, drs=True, drs_start=(2 * iterations) // 3, drs_sigma=0.5)
@@ -83,7 +83,7 @@ def model_card(out: Path, *, cfg: RunConfig, ds, metrics: dict, val: dict, expor
     lines += [
         "",
         f"ONNX Runtime vs PyTorch parity (batch 1 and 7): max |Δ| = {export_info['parity_max_abs']:.2e}.",
-        f"Latency: {latency_ms:.2f} ms per window on one CPU thread (PyTorch, inference mode, batch 1, this machine).",
+        f"Latency: {latency_ms:.2f} ms per window on one CPU thread (ONNX Runtime 1.31, batch 1, this machine).",
         f"Training took {seconds:.0f} s on CPU.",
         "",
         "## Reproduce",
@@ -97,17 +97,25 @@ def model_card(out: Path, *, cfg: RunConfig, ds, metrics: dict, val: dict, expor
     return text
 
 
-def _latency_ms(model, ds, runs: int = 200) -> float:
-    torch.set_num_threads(1)
-    names = list(model.modalities)
-    inputs = {n: torch.from_numpy(ds.inputs[n][:1].copy()) for n in names}
-    masks = {n: torch.from_numpy(ds.masks[n][:1].copy()) for n in names}
-    with torch.inference_mode():
-        for _ in range(20):
-            model(inputs, masks)
-        t = time.perf_counter()
-        for _ in range(runs):
-            model(inputs, masks)
+def _latency_ms(onnx_path: Path, ds, names: list[str], runs: int = 300) -> float:
+    """Mean ONNX Runtime latency of one window (batch 1) on one CPU thread —
+    what the Rust inference service runs."""
+    import numpy as np
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    so.inter_op_num_threads = 1
+    sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+    feeds = {}
+    for n in names:
+        feeds[n] = np.ascontiguousarray(ds.inputs[n][:1])
+        feeds[f"{n}_mask"] = np.ascontiguousarray(ds.masks[n][:1])
+    for _ in range(30):
+        sess.run(None, feeds)
+    t = time.perf_counter()
+    for _ in range(runs):
+        sess.run(None, feeds)
     return (time.perf_counter() - t) / runs * 1e3
 
 
@@ -181,7 +189,7 @@ def _run(a) -> int:
         m_test, m_val = evaluate(model, test), evaluate(model, val)
         info = export(model, test, out / "temu-default.onnx", name="temu-default-bottleneck", version="1.0.0",
                       metrics={"test": m_test, "val": m_val}, run_config=asdict(cfg))
-        latency = _latency_ms(model, test)
+        latency = _latency_ms(out / "temu-default.onnx", test, list(model.modalities))
         command = (
             "temu sim --episodes 1840 --seed 0 --out ARCHIVE\n"
             "temu dataset build --archive ARCHIVE --out DATASET --seed 0\n"

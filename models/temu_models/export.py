@@ -64,7 +64,8 @@ def _export_onnx(model: nn.Module, example: list[torch.Tensor], path: Path) -> N
     names = list(model.modalities)
     wrapper = Positional(model).eval()
     batch = torch.export.Dim("batch", min=1, max=65536)
-    dynamic_shapes = tuple({0: batch} for _ in example)
+    # `forward(*args)`: one positional group holding every tensor.
+    dynamic_shapes = (tuple({0: batch} for _ in example),)
     input_names = [x for n in names for x in (n, f"{n}_mask")]
     torch.backends.mha.set_fastpath_enabled(False)
     with torch.no_grad():

@@ -1,0 +1,317 @@
+"""The seeds' slip models behind one contract (`build_model` → `SlipModel`).
+
+    model = build_model(cfg, dataset.info["inputs"])
+    slip_logit, probe_logits = model(inputs, masks)   # [B], [B, M]
+
+`inputs[name]` is float32 `[B, *shape]` (README "Tensor layout": image `[B, T, 3·F1, H, W]`, ft `[B, T, F2, 6]`,
+proprio `[B, T, 15]`), `masks[name]` float32 `[B, T]` (1 = the timestep has data). `model.modalities` lists the
+model's inputs in `INPUT_ORDER` order. Probe `m` (column m of `probe_logits`) is a linear head on modality m's own
+summary embedding: the per-modality [CLS] aux heads of the bottleneck transformer (R2 §4.4), and for the other
+kinds a linear probe on the masked-mean-pooled features that modality feeds into fusion (R3 §2.1, modality
+confidence / OGM). Probes are not detached: the loss decides whether they train (`aux_weight`).
+
+Kinds (`ModelConfig.kind`):
+- `pool_mlp` (R2 §2.1): encoder per timestep → masked mean over timesteps → MLP (→ mlp_hidden, ReLU, Dropout → 1).
+- `rnn_fusion` (R2 §2.2–2.3, R3 modification 1): per-modality encoders → optional balanced projection
+  (`cfg.projections[m]` wide) → per timestep, each modality's features are zeroed where it is masked and its mask
+  is appended as one extra feature → concatenated → LSTM/GRU → first and last outputs concatenated → MLP.
+- `transformer` (R2 §4.2.1): one token per modality per timestep (encoder → Linear to d_model) + learned temporal
+  and modality embeddings, a [CLS] token appended last, `layers` encoder blocks, a linear head on [CLS].
+- `bottleneck` (R2 §4.2.2): one transformer per modality (`layers`) with its own [CLS]; `bottleneck_tokens`
+  learned tokens cross-attend (queries) to all modalities' tokens ([CLS] included; keys/values), repeated
+  `bottleneck_layers` times (cross-attention + feed-forward, each residual + LayerNorm); mean of the bottleneck
+  tokens → linear head; per-modality [CLS] → linear aux heads (= the probes).
+
+Masked timesteps never attend or get attended to (key-padding masks); [CLS] and bottleneck tokens are never
+masked, so a fully masked modality (dead sensor) still gives finite outputs.
+
+Encoders (`encoders.py`): images → `ImageCNN` (`cfg.encoder == "cnn"`) or a frozen `FrameEncoder(FrozenBackbone)`;
+`ft` → `SeriesCNN` (transformers) or `FtFeaturizer` (rnn_fusion, pool_mlp: the seeds' LSTM baselines flatten the
+readings); `proprio` → `ProprioMLP` (transformers) or `FtFeaturizer` (rnn_fusion, pool_mlp: R2 §2.1.4 "exact same
+model"). Transformer blocks and heads use `cfg.dropout`.
+
+Parts the recipes use (`recipes.py`): `model.head` (the slip head: a `Linear(D, 1)`, or a `Sequential` ending in
+one; forward returns `head(z).squeeze(-1)`), `model.probes` (ModuleDict name → `Linear(D, 1)`),
+`branch_parameters(name)` (what OGM scales), `aux_weight(ogm=False)`, `enable_feature_cache()`.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from . import IMAGE_INPUTS, INPUT_ORDER
+from .config import ConfigError, ModelConfig
+from .encoders import FT_FEATURES, FeatureCache, FrameEncoder, FrozenBackbone, FtFeaturizer, ImageCNN, ProprioMLP, SeriesCNN
+
+
+def _check_shapes(modalities: list[str], shapes: dict[str, list[int]]) -> dict[str, tuple[int, ...]]:
+    out = {}
+    for m in modalities:
+        s = tuple(int(v) for v in shapes[m])
+        rank = 4 if m in IMAGE_INPUTS else 3 if m == "ft" else 2
+        if len(s) != rank or any(v < 1 for v in s):
+            raise ConfigError(f"model.modalities: input {m!r} has shape {list(s)}, expected {rank} positive dims "
+                              f"([T, 3*F1, H, W] / [T, F2, 6] / [T, 15])")
+        if m in IMAGE_INPUTS and s[1] % 3 != 0:
+            raise ConfigError(f"model.modalities: image input {m!r} has {s[1]} channels, not 3*F1")
+        out[m] = s
+    ts = {s[0] for s in out.values()}
+    if len(ts) != 1:
+        raise ConfigError(f"model.modalities: inputs disagree on the timestep count ({sorted(ts)})")
+    return out
+
+
+def make_encoder(cfg: ModelConfig, name: str, shape: tuple[int, ...], flat_series: bool) -> nn.Module:
+    """The per-timestep encoder of input `name` (`shape` = `[T, ...]`); `flat_series` picks the LSTM baselines'
+    `FtFeaturizer` for ft/proprio."""
+    step = shape[1:]
+    if name in IMAGE_INPUTS:
+        if cfg.encoder == "cnn":
+            return ImageCNN(step[0], cfg.embed_dim)
+        return FrameEncoder(FrozenBackbone(cfg.encoder, cfg.encoder_weights), step[0] // 3)
+    if flat_series:
+        n = 1
+        for v in step:
+            n *= v
+        return FtFeaturizer(n, FT_FEATURES)
+    if name == "ft":
+        return SeriesCNN(step[1], cfg.embed_dim)
+    return ProprioMLP(step[0], cfg.embed_dim)
+
+
+def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
+    """`x [B, T, D]`, `mask [B, T]` → `[B, D]`: mean over unmasked timesteps (zeros when all are masked)."""
+    return (x * mask.unsqueeze(-1)).sum(dim=1) / mask.sum(dim=1, keepdim=True).clamp(min=1.0)
+
+
+class SlipModel(nn.Module):
+    """Base of every model: per-modality encoders applied per timestep, and the shared helpers."""
+
+    kind = ""
+
+    def __init__(self, cfg: ModelConfig, shapes: dict[str, tuple[int, ...]], flat_series: bool = False):
+        super().__init__()
+        self.cfg = cfg
+        self.modalities: list[str] = [m for m in INPUT_ORDER if m in cfg.modalities]
+        self.shapes = {m: shapes[m] for m in self.modalities}
+        self.timesteps = self.shapes[self.modalities[0]][0]
+        self.encoders = nn.ModuleDict({m: make_encoder(cfg, m, self.shapes[m], flat_series) for m in self.modalities})
+
+    def encode(self, m: str, x: Tensor) -> Tensor:
+        """`[B, T, *step]` → `[B, T, D]` (T folded into the batch for the encoder)."""
+        step = self.shapes[m][1:]
+        y = self.encoders[m](x.reshape(-1, *step))
+        return y.reshape(-1, self.timesteps, y.shape[-1])
+
+    def forward(self, inputs: dict[str, Tensor], masks: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+    def aux_weight(self, ogm: bool = False) -> float:
+        """λ of the probe losses in the total loss: the bottleneck's aux losses always; the other kinds' probes only
+        when the trainer runs OGM (R3 modification 4), with the same `cfg.aux_weight`."""
+        return float(self.cfg.aux_weight) if ogm else 0.0
+
+    def branch_parameters(self, m: str) -> list[nn.Parameter]:
+        """Trainable parameters of modality m's own branch (encoder, projection, per-modality transformer, probe) —
+        what OGM rescales."""
+        mods = [self.encoders[m]]
+        for attr in ("proj", "modal", "probes", "cls"):
+            d = getattr(self, attr, None)
+            if isinstance(d, (nn.ModuleDict, nn.ParameterDict)) and m in d:
+                mods.append(d[m])
+        ps: list[nn.Parameter] = []
+        for x in mods:
+            ps += list(x.parameters()) if isinstance(x, nn.Module) else [x]
+        return [p for p in ps if p.requires_grad]
+
+    def enable_feature_cache(self, max_items: int = 200_000) -> dict[str, FeatureCache]:
+        """Caches frozen-backbone features per frame (training only; export is unaffected)."""
+        return {m: e.enable_cache(max_items) for m, e in self.encoders.items() if isinstance(e, FrameEncoder)}
+
+
+class PoolMLP(SlipModel):
+    kind = "pool_mlp"
+
+    def __init__(self, cfg, shapes):
+        super().__init__(cfg, shapes, flat_series=True)
+        m = self.modalities[0]
+        d = self.encoders[m].out_dim
+        self.head = nn.Sequential(nn.Linear(d, cfg.mlp_hidden), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout), nn.Linear(cfg.mlp_hidden, 1))
+        self.probes = nn.ModuleDict({m: nn.Linear(d, 1)})
+
+    def forward(self, inputs, masks):
+        m = self.modalities[0]
+        z = masked_mean(self.encode(m, inputs[m]), masks[m])
+        return self.head(z).squeeze(-1), self.probes[m](z)
+
+
+class RNNFusion(SlipModel):
+    kind = "rnn_fusion"
+
+    def __init__(self, cfg, shapes):
+        super().__init__(cfg, shapes, flat_series=True)
+        proj = cfg.projections or {}
+        for m, w in proj.items():
+            if int(w) < 1:
+                raise ConfigError(f"model.projections: {m!r} width must be at least 1")
+        self.proj = nn.ModuleDict({m: nn.Linear(self.encoders[m].out_dim, int(proj[m])) for m in self.modalities if m in proj})
+        widths = {m: int(proj[m]) if m in proj else self.encoders[m].out_dim for m in self.modalities}
+        rnn = nn.LSTM if cfg.rnn == "lstm" else nn.GRU
+        self.rnn = rnn(sum(widths.values()) + len(self.modalities), cfg.rnn_hidden, num_layers=cfg.rnn_layers,
+                       batch_first=True, bidirectional=cfg.bidirectional, dropout=cfg.rnn_dropout if cfg.rnn_layers > 1 else 0.0)
+        out = 2 * cfg.rnn_hidden * (2 if cfg.bidirectional else 1)
+        self.head = nn.Sequential(nn.Linear(out, cfg.mlp_hidden), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout), nn.Linear(cfg.mlp_hidden, 1))
+        self.probes = nn.ModuleDict({m: nn.Linear(widths[m], 1) for m in self.modalities})
+
+    def forward(self, inputs, masks):
+        feats, probes = [], []
+        for m in self.modalities:
+            f = self.encode(m, inputs[m])
+            if m in self.proj:
+                f = self.proj[m](f)
+            k = masks[m].unsqueeze(-1)
+            probes.append(self.probes[m](masked_mean(f, masks[m])))
+            feats += [f * k, k]
+        out, _ = self.rnn(torch.cat(feats, dim=-1))
+        z = torch.cat([out[:, 0], out[:, -1]], dim=-1)
+        return self.head(z).squeeze(-1), torch.cat(probes, dim=-1)
+
+
+def _encoder_layer(cfg: ModelConfig) -> nn.TransformerEncoderLayer:
+    return nn.TransformerEncoderLayer(cfg.d_model, cfg.heads, cfg.ff_dim, dropout=cfg.dropout, batch_first=True)
+
+
+def _encoder(cfg: ModelConfig, layers: int) -> nn.TransformerEncoder:
+    return nn.TransformerEncoder(_encoder_layer(cfg), layers, enable_nested_tensor=False)
+
+
+def _padding(mask: Tensor) -> Tensor:
+    """`[B, T]` float mask (1 = data) → bool key-padding mask (True = ignore)."""
+    return mask < 0.5
+
+
+class _TokenModel(SlipModel):
+    """Encoders + a Linear to d_model per modality, learned temporal embeddings."""
+
+    def __init__(self, cfg, shapes):
+        super().__init__(cfg, shapes, flat_series=False)
+        self.tok = nn.ModuleDict({m: nn.Linear(self.encoders[m].out_dim, cfg.d_model) for m in self.modalities})
+        self.time = nn.Parameter(torch.randn(1, self.timesteps, cfg.d_model) * 0.02)
+
+    def branch_parameters(self, m):
+        return super().branch_parameters(m) + [p for p in self.tok[m].parameters() if p.requires_grad]
+
+    def tokens(self, m: str, x: Tensor) -> Tensor:
+        return self.tok[m](self.encode(m, x))
+
+
+class Transformer(_TokenModel):
+    kind = "transformer"
+
+    def __init__(self, cfg, shapes):
+        super().__init__(cfg, shapes)
+        M = len(self.modalities)
+        self.modality = nn.Parameter(torch.randn(1, M, 1, cfg.d_model) * 0.02)
+        self.cls_token = nn.Parameter(torch.randn(1, 1, cfg.d_model) * 0.02)
+        self.encoder = _encoder(cfg, cfg.layers)
+        self.head = nn.Linear(cfg.d_model, 1)
+        self.probes = nn.ModuleDict({m: nn.Linear(cfg.d_model, 1) for m in self.modalities})
+
+    def forward(self, inputs, masks):
+        toks, pads, probes = [], [], []
+        for i, m in enumerate(self.modalities):
+            t = self.tokens(m, inputs[m])  # [B, T, d]
+            probes.append(self.probes[m](masked_mean(t, masks[m])))
+            toks.append(t + self.time + self.modality[:, i])
+            pads.append(_padding(masks[m]))
+        # Timestep-major sequence (t0: m1..mM, t1: …), [CLS] last.
+        x = torch.stack(toks, dim=2).flatten(1, 2)
+        pad = torch.stack(pads, dim=2).flatten(1, 2)
+        cls = self.cls_token.expand(x.shape[0], -1, -1)
+        x = torch.cat([x, cls], dim=1)
+        pad = torch.cat([pad, torch.zeros_like(pad[:, :1])], dim=1)
+        y = self.encoder(x, src_key_padding_mask=pad)
+        return self.head(y[:, -1]).squeeze(-1), torch.cat(probes, dim=-1)
+
+
+class _CrossBlock(nn.Module):
+    """Queries cross-attend to keys/values, then a feed-forward; each residual + LayerNorm (post-norm)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.attn = nn.MultiheadAttention(cfg.d_model, cfg.heads, dropout=cfg.dropout, batch_first=True)
+        self.ff = nn.Sequential(nn.Linear(cfg.d_model, cfg.ff_dim), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout), nn.Linear(cfg.ff_dim, cfg.d_model))
+        self.norm1 = nn.LayerNorm(cfg.d_model)
+        self.norm2 = nn.LayerNorm(cfg.d_model)
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def forward(self, q: Tensor, kv: Tensor, pad: Tensor) -> Tensor:
+        a, _ = self.attn(q, kv, kv, key_padding_mask=pad, need_weights=False)
+        q = self.norm1(q + self.drop(a))
+        return self.norm2(q + self.drop(self.ff(q)))
+
+
+class Bottleneck(_TokenModel):
+    kind = "bottleneck"
+
+    def __init__(self, cfg, shapes):
+        super().__init__(cfg, shapes)
+        d = cfg.d_model
+        self.cls = nn.ParameterDict({m: nn.Parameter(torch.randn(1, 1, d) * 0.02) for m in self.modalities})
+        self.modal = nn.ModuleDict({m: _encoder(cfg, cfg.layers) for m in self.modalities})
+        self.modality = nn.Parameter(torch.randn(1, len(self.modalities), 1, d) * 0.02)
+        self.fsn = nn.Parameter(torch.randn(1, cfg.bottleneck_tokens, d) * 0.02)
+        self.cross = nn.ModuleList([_CrossBlock(cfg) for _ in range(cfg.bottleneck_layers)])
+        self.head = nn.Linear(d, 1)
+        self.probes = nn.ModuleDict({m: nn.Linear(d, 1) for m in self.modalities})
+
+    def aux_weight(self, ogm: bool = False) -> float:
+        return float(self.cfg.aux_weight)
+
+    def forward(self, inputs, masks):
+        kvs, pads, probes = [], [], []
+        for i, m in enumerate(self.modalities):
+            t = self.tokens(m, inputs[m]) + self.time
+            B = t.shape[0]
+            x = torch.cat([self.cls[m].expand(B, -1, -1), t], dim=1)  # [CLS] first, never masked
+            pad = torch.cat([torch.zeros_like(_padding(masks[m][:, :1])), _padding(masks[m])], dim=1)
+            y = self.modal[m](x, src_key_padding_mask=pad)
+            probes.append(self.probes[m](y[:, 0]))
+            kvs.append(y + self.modality[:, i])
+            pads.append(pad)
+        kv = torch.cat(kvs, dim=1)
+        pad = torch.cat(pads, dim=1)
+        b = self.fsn.expand(kv.shape[0], -1, -1)
+        for blk in self.cross:
+            b = blk(b, kv, pad)
+        return self.head(b.mean(dim=1)).squeeze(-1), torch.cat(probes, dim=-1)
+
+
+KINDS: dict[str, type[SlipModel]] = {"pool_mlp": PoolMLP, "rnn_fusion": RNNFusion, "transformer": Transformer, "bottleneck": Bottleneck}
+
+
+def build_model(cfg: ModelConfig, shapes: dict[str, list[int]]) -> SlipModel:
+    """The model `cfg` describes for a dataset whose inputs have `shapes` (`dataset.info["inputs"]`: name → [T, ...]).
+    Raises ConfigError (naming the field) for a config that cannot be built, before any training."""
+    cfg.validate(list(shapes))
+    ordered = [m for m in INPUT_ORDER if m in cfg.modalities]
+    return KINDS[cfg.kind](cfg, _check_shapes(ordered, shapes))
+
+
+class ExportWrapper(nn.Module):
+    """Positional form for ONNX export: `forward(x_1, mask_1, x_2, mask_2, …)` in `model.modalities` order →
+    `(slip_logit [B], probe_logits [B, M])`. `input_names()` gives `<name>`, `<name>_mask` (as `export.py`)."""
+
+    def __init__(self, model: SlipModel):
+        super().__init__()
+        self.model = model
+
+    def input_names(self) -> list[str]:
+        return [n for m in self.model.modalities for n in (m, f"{m}_mask")]
+
+    def forward(self, *args: Tensor) -> tuple[Tensor, Tensor]:
+        ms = self.model.modalities
+        inputs = {m: args[2 * i] for i, m in enumerate(ms)}
+        masks = {m: args[2 * i + 1] for i, m in enumerate(ms)}
+        return self.model(inputs, masks)

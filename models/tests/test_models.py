@@ -1,0 +1,319 @@
+"""Models: shapes, one SGD step, ONNX parity (batch 1 and 7), masking, config errors, frozen backbones, cache."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from temu_models.config import ConfigError, ModelConfig
+from temu_models.encoders import FeatureCache, FrameEncoder, FrozenBackbone, ResNet50
+from temu_models.models import ExportWrapper, SlipModel, build_model
+
+torch.set_num_threads(1)
+
+T = 4
+SHAPES = {"tactile": [T, 6, 16, 16], "rgb": [T, 3, 12, 16], "ft": [T, 5, 6], "proprio": [T, 15]}
+ALL = ["tactile", "rgb", "ft", "proprio"]
+TINY = dict(embed_dim=8, mlp_hidden=8, dropout=0.1, rnn_hidden=6, rnn_layers=2, rnn_dropout=0.1, d_model=8, heads=2,
+            layers=1, ff_dim=16, bottleneck_tokens=2, bottleneck_layers=2, aux_weight=0.25)
+
+VARIANTS = {
+    "pool_mlp_tactile": dict(kind="pool_mlp", modalities=["tactile"]),
+    "pool_mlp_ft": dict(kind="pool_mlp", modalities=["ft"]),
+    "rnn_lstm_bi": dict(kind="rnn_fusion", rnn="lstm", bidirectional=True),
+    "rnn_lstm_uni": dict(kind="rnn_fusion", rnn="lstm", bidirectional=False),
+    "rnn_gru_bi": dict(kind="rnn_fusion", rnn="gru", bidirectional=True),
+    "rnn_gru_uni": dict(kind="rnn_fusion", rnn="gru", bidirectional=False, rnn_layers=1),
+    "rnn_lstm_projections": dict(kind="rnn_fusion", projections={"tactile": 5, "rgb": 5, "ft": 3, "proprio": 2}),
+    "transformer": dict(kind="transformer"),
+    "bottleneck": dict(kind="bottleneck"),
+}
+
+
+def tiny_cfg(**kw) -> ModelConfig:
+    d = dict(TINY, modalities=list(ALL))
+    d.update(kw)
+    return ModelConfig(**d)
+
+
+def make_model(name: str) -> SlipModel:
+    torch.manual_seed(0)
+    return build_model(tiny_cfg(**VARIANTS[name]), SHAPES)
+
+
+def batch(model: SlipModel, B: int, seed: int = 1, partial_masks: bool = True):
+    g = torch.Generator().manual_seed(seed)
+    inputs = {m: torch.rand(B, *SHAPES[m], generator=g) for m in model.modalities}
+    masks = {}
+    for i, m in enumerate(model.modalities):
+        k = (torch.rand(B, T, generator=g) > 0.3).float() if partial_masks else torch.ones(B, T)
+        if partial_masks and B > 1:
+            k[(i + 1) % B] = 0.0  # one row with this modality fully masked
+        masks[m] = k
+    for m in model.modalities:
+        inputs[m] = inputs[m] * masks[m].view(B, T, *([1] * (inputs[m].dim() - 2)))  # masked timesteps are zeros
+    return inputs, masks
+
+
+def labels(B: int) -> torch.Tensor:
+    return (torch.arange(B) % 2).float()
+
+
+def total_loss(model: SlipModel, inputs, masks, y, probe_weight: float = 0.25) -> torch.Tensor:
+    logit, probes = model(inputs, masks)
+    bce = nn.functional.binary_cross_entropy_with_logits
+    return bce(logit, y) + probe_weight * bce(probes, y[:, None].expand_as(probes))
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_forward_shapes(name):
+    model = make_model(name)
+    assert model.modalities == [m for m in ALL if m in model.cfg.modalities]
+    for B in (1, 3):
+        for train in (True, False):
+            model.train(train)
+            logit, probes = model(*batch(model, B))
+            assert logit.shape == (B,) and logit.dtype == torch.float32
+            assert probes.shape == (B, len(model.modalities))
+            assert torch.isfinite(logit).all() and torch.isfinite(probes).all()
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_sgd_step_lowers_loss_and_reaches_every_parameter(name):
+    model = make_model(name)
+    inputs, masks = batch(model, 6)
+    y = labels(6)
+    model.train()
+    total_loss(model, inputs, masks, y).backward()
+    for n, p in model.named_parameters():
+        if p.requires_grad:
+            assert p.grad is not None, f"{n} gets no gradient"
+            assert torch.isfinite(p.grad).all(), n
+    model.zero_grad()
+    model.eval()  # deterministic: the same function before and after the step
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.05)
+    before = total_loss(model, inputs, masks, y)
+    before.backward()
+    opt.step()
+    with torch.no_grad():
+        after = total_loss(model, inputs, masks, y)
+    assert after.item() < before.item(), (before.item(), after.item())
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_fully_masked_modality_is_finite(name):
+    model = make_model(name)
+    for dead in model.modalities:
+        inputs, masks = batch(model, 3, partial_masks=False)
+        masks[dead] = torch.zeros(3, T)
+        inputs[dead] = torch.zeros_like(inputs[dead])
+        model.train()
+        loss = total_loss(model, inputs, masks, labels(3))
+        assert torch.isfinite(loss)
+        loss.backward()
+        assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+        model.zero_grad()
+        model.eval()
+        with torch.no_grad():
+            logit, probes = model(inputs, masks)
+        assert torch.isfinite(logit).all() and torch.isfinite(probes).all()
+    # Every modality dead at once: still finite.
+    inputs, masks = batch(model, 2, partial_masks=False)
+    masks = {m: torch.zeros(2, T) for m in masks}
+    with torch.no_grad():
+        logit, probes = model.eval()({m: torch.zeros_like(x) for m, x in inputs.items()}, masks)
+    assert torch.isfinite(logit).all() and torch.isfinite(probes).all()
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_masked_timesteps_are_ignored(name):
+    model = make_model(name).eval()
+    inputs, masks = batch(model, 4)
+    noisy = {m: torch.where(masks[m].view(4, T, *([1] * (x.dim() - 2))) > 0, x, torch.randn_like(x) * 5) for m, x in inputs.items()}
+    with torch.no_grad():
+        a, pa = model(inputs, masks)
+        b, pb = model(noisy, masks)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-5)
+
+
+def export_onnx(model: SlipModel, path) -> list[str]:
+    """Exports `model` (eval) with a dynamic batch axis the way serving does; returns the input names."""
+    torch.backends.mha.set_fastpath_enabled(False)
+    wrapper = ExportWrapper(model.eval())
+    inputs, masks = batch(model, 3)
+    args = tuple(t for m in model.modalities for t in (inputs[m], masks[m]))
+    b = torch.export.Dim("batch", min=1, max=4096)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(wrapper, args, str(path), dynamo=True, opset_version=20,
+                          dynamic_shapes=(tuple({0: b} for _ in args),), input_names=wrapper.input_names(),
+                          output_names=["slip_logit", "probe_logits"], verbose=False)
+    return wrapper.input_names()
+
+
+def assert_onnx_parity(model: SlipModel, path, batches=(1, 7), tol=1e-4):
+    import onnxruntime as ort
+
+    names = export_onnx(model, path)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == names
+    for B in batches:
+        inputs, masks = batch(model, B, seed=10 + B)
+        with torch.no_grad():
+            ref = [t.numpy() for t in model(inputs, masks)]
+        feed = {}
+        for m in model.modalities:
+            feed[m], feed[f"{m}_mask"] = inputs[m].numpy(), masks[m].numpy()
+        out = sess.run(["slip_logit", "probe_logits"], feed)
+        for r, o in zip(ref, out):
+            assert o.shape == r.shape
+            np.testing.assert_allclose(o, r, rtol=tol, atol=tol)
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_onnx_parity(name, tmp_path):
+    assert_onnx_parity(make_model(name), tmp_path / f"{name}.onnx")
+
+
+def test_modalities_follow_input_order():
+    model = build_model(tiny_cfg(kind="transformer", modalities=["proprio", "ft", "tactile"]), SHAPES)
+    assert model.modalities == ["tactile", "ft", "proprio"]
+
+
+def test_aux_weight():
+    assert make_model("bottleneck").aux_weight() == 0.25
+    for name in ("pool_mlp_tactile", "rnn_lstm_bi", "transformer"):
+        m = make_model(name)
+        assert m.aux_weight() == 0.0
+        assert m.aux_weight(ogm=True) == 0.25
+
+
+@pytest.mark.parametrize("name", ["rnn_lstm_projections", "transformer", "bottleneck"])
+def test_branch_parameters_are_disjoint(name):
+    model = make_model(name)
+    seen: set[int] = set()
+    for m in model.modalities:
+        ids = {id(p) for p in model.branch_parameters(m)}
+        assert ids and not ids & seen, m
+        seen |= ids
+
+
+def test_build_model_rejects_unknown_or_absent_modality():
+    with pytest.raises(ConfigError, match="sonar"):
+        build_model(tiny_cfg(kind="transformer", modalities=["tactile", "sonar"]), SHAPES)
+    shapes = {k: v for k, v in SHAPES.items() if k != "rgb"}
+    with pytest.raises(ConfigError, match="'rgb'"):
+        build_model(tiny_cfg(kind="bottleneck", modalities=["tactile", "rgb"]), shapes)
+    with pytest.raises(ConfigError, match="ft"):
+        build_model(tiny_cfg(kind="bottleneck", modalities=["ft"]), {"ft": [T, 30]})
+    with pytest.raises(ConfigError, match="timestep"):
+        build_model(tiny_cfg(kind="bottleneck", modalities=["ft", "proprio"]), {"ft": [T, 5, 6], "proprio": [T + 1, 15]})
+    with pytest.raises(ConfigError, match="pool_mlp"):
+        build_model(tiny_cfg(kind="pool_mlp", modalities=["ft", "proprio"]), SHAPES)
+
+
+def test_pretrained_encoder_needs_its_weight_file(tmp_path):
+    missing = tmp_path / "nope.pt"
+    for kind in ("pool_mlp", "bottleneck"):
+        with pytest.raises(ConfigError, match="nope.pt"):
+            build_model(tiny_cfg(kind=kind, modalities=["tactile"], encoder="resnet50", encoder_weights=str(missing)), SHAPES)
+    with pytest.raises(ConfigError, match="encoder_weights"):
+        build_model(tiny_cfg(kind="pool_mlp", modalities=["rgb"], encoder="resnet50"), SHAPES)
+    with pytest.raises(ConfigError, match="nope.pt"):
+        FrozenBackbone("resnet50", missing)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="garbage.pt"):
+        FrozenBackbone("resnet50", garbage)
+    wrong = tmp_path / "wrong.pt"
+    torch.save({"conv.weight": torch.zeros(2, 2)}, wrong)
+    with pytest.raises(ConfigError, match="ResNet-50"):
+        FrozenBackbone("resnet50", wrong)
+    for name in ("clip_vitl14", "t3"):
+        with pytest.raises(ConfigError, match="state dict"):
+            build_model(tiny_cfg(kind="pool_mlp", modalities=["rgb"], encoder=name, encoder_weights=str(wrong)), SHAPES)
+
+
+def test_resnet50_loads_a_torchvision_state_dict_and_stays_frozen(tmp_path):
+    torch.manual_seed(0)
+    ref = ResNet50()
+    sd = dict(ref.state_dict())
+    sd["fc.weight"], sd["fc.bias"] = torch.zeros(1000, 2048), torch.zeros(1000)  # torchvision's classifier: ignored
+    path = tmp_path / "resnet50.pth"
+    torch.save(sd, path)
+    model = build_model(tiny_cfg(kind="pool_mlp", modalities=["tactile"], encoder="resnet50", encoder_weights=str(path)),
+                        {"tactile": [T, 6, 32, 32]})
+    enc = model.encoders["tactile"]
+    assert isinstance(enc, FrameEncoder) and enc.out_dim == 2048 and enc.frames == 2
+    assert not any(p.requires_grad for p in enc.parameters())
+    model.train()
+    assert not enc.backbone.net.training  # BatchNorm keeps the pretrained statistics
+    x = torch.rand(2, T, 6, 32, 32)
+    frame = x[0, 0, :3][None]
+    with torch.no_grad():
+        mean, std = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1), torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+        torch.testing.assert_close(enc.backbone(frame), ref.eval()((frame - mean) / std))
+        logit, probes = model({"tactile": x}, {"tactile": torch.ones(2, T)})
+    assert logit.shape == (2,) and probes.shape == (2, 1)
+    assert sum(p.numel() for p in model.parameters() if p.requires_grad) == 2048 * 8 + 8 + 8 + 1 + 2048 + 1
+
+
+class _FakeBackbone(nn.Module):
+    out_dim = 4
+
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(3, 4)
+        self.calls = 0
+        self.frames = 0
+
+    def forward(self, x):
+        self.calls += 1
+        self.frames += x.shape[0]
+        return self.lin(x.mean(dim=(2, 3)))
+
+
+def test_feature_cache_runs_the_backbone_once_per_frame():
+    torch.manual_seed(0)
+    fake = _FakeBackbone()
+    cache = FeatureCache(fake)
+    frames = torch.rand(5, 3, 4, 4)
+    frames[3] = frames[1]  # a repeated frame within the batch
+    with torch.no_grad():
+        direct = fake(frames)
+    fake.frames = 0
+    out = cache(frames)
+    torch.testing.assert_close(out, direct)
+    assert fake.frames == 4 and len(cache) == 4 and cache.misses == 4 and cache.hits == 1
+    again = cache(torch.cat([frames[[4, 0]], torch.rand(1, 3, 4, 4)]))
+    assert fake.frames == 5 and cache.hits == 3
+    torch.testing.assert_close(again[:2], direct[[4, 0]])
+    small = FeatureCache(fake, max_items=2)
+    small(frames)
+    assert len(small) == 2
+
+
+def test_frame_encoder_cache_matches_and_is_bypassed_by_export():
+    torch.manual_seed(0)
+    enc = FrameEncoder(_FakeBackbone(), frames=2)
+    x = torch.rand(6, 6, 4, 4)
+    x[3] = x[0]
+    with torch.no_grad():
+        plain = enc(x)
+    cache = enc.enable_cache()
+    with torch.no_grad():
+        cached = enc(x)
+        cached2 = enc(x)
+    torch.testing.assert_close(cached, plain)
+    torch.testing.assert_close(cached2, plain)
+    assert len(cache) == 10 and cache.hits == 2 + 12
+    # A traced export computes the backbone and leaves the cache alone.
+    n = len(cache)
+    ep = torch.export.export(enc, (torch.rand(3, 6, 4, 4),), dynamic_shapes=({0: torch.export.Dim("batch", min=1, max=64)},))
+    torch.testing.assert_close(ep.module()(x), plain)
+    assert len(cache) == n
