@@ -34,22 +34,9 @@ import torch
 from torch import nn
 
 from .data import Dataset
+from .models import ExportWrapper
 
 OUTPUTS = ("slip_logit", "probe_logits")
-
-
-class Positional(nn.Module):
-    """The model with positional (x_1, mask_1, x_2, mask_2, …) inputs, as ONNX needs."""
-
-    def __init__(self, model: nn.Module):
-        super().__init__()
-        self.model = model
-        self.names = list(model.modalities)
-
-    def forward(self, *args: torch.Tensor):
-        inputs = {n: args[2 * i] for i, n in enumerate(self.names)}
-        masks = {n: args[2 * i + 1] for i, n in enumerate(self.names)}
-        return self.model(inputs, masks)
 
 
 def batch_tensors(ds: Dataset, names: list[str], idx: np.ndarray) -> list[torch.Tensor]:
@@ -61,12 +48,11 @@ def batch_tensors(ds: Dataset, names: list[str], idx: np.ndarray) -> list[torch.
 
 
 def _export_onnx(model: nn.Module, example: list[torch.Tensor], path: Path) -> None:
-    names = list(model.modalities)
-    wrapper = Positional(model).eval()
+    wrapper = ExportWrapper(model).eval()
     batch = torch.export.Dim("batch", min=1, max=65536)
     # `forward(*args)`: one positional group holding every tensor.
     dynamic_shapes = (tuple({0: batch} for _ in example),)
-    input_names = [x for n in names for x in (n, f"{n}_mask")]
+    input_names = wrapper.input_names()
     torch.backends.mha.set_fastpath_enabled(False)
     with torch.no_grad():
         torch.onnx.export(
@@ -95,7 +81,7 @@ def parity(model: nn.Module, path: Path, ds: Dataset, batch_sizes=(1, 7), tol: f
         idx = rng.choice(len(ds), size=b, replace=len(ds) < b)
         tensors = batch_tensors(ds, names, idx)
         with torch.no_grad():
-            want = [t.numpy() for t in Positional(model).eval()(*tensors)]
+            want = [t.numpy() for t in ExportWrapper(model).eval()(*tensors)]
         feeds = {i.name: t.numpy() for i, t in zip(sess.get_inputs(), tensors)}
         got = sess.run(list(OUTPUTS), feeds)
         for w, g in zip(want, got):

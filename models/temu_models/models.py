@@ -301,7 +301,7 @@ def build_model(cfg: ModelConfig, shapes: dict[str, list[int]]) -> SlipModel:
 
 class ExportWrapper(nn.Module):
     """Positional form for ONNX export: `forward(x_1, mask_1, x_2, mask_2, …)` in `model.modalities` order →
-    `(slip_logit [B], probe_logits [B, M])`. `input_names()` gives `<name>`, `<name>_mask` (as `export.py`)."""
+    `(slip_logit [B], probe_logits [B, M])`. `input_names()` gives `<name>`, `<name>_mask`: the exported model's input names (`export.py`)."""
 
     def __init__(self, model: SlipModel):
         super().__init__()
