@@ -207,28 +207,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
         summary.recovered_at_start = rep.messages_salvaged;
     }
 
-    let (tx, mut rx) = tokio::sync::mpsc::channel::<(String, Vec<u8>)>(cfg.queue);
-    let mut subscribers = Vec::new();
-    for sel in &cfg.selectors {
-        let tx = tx.clone();
-        let sub = ctx
-            .session
-            .declare_subscriber(sel.clone())
-            .with(zenoh::handlers::FifoChannel::new(cfg.queue))
-            .await
-            .map_err(zerr)
-            .with_context(|| format!("subscribing to {sel}"))?;
-        // One forwarding task per subscriber keeps arrival order per key.
-        subscribers.push(tokio::spawn(async move {
-            while let Ok(sample) = sub.recv_async().await {
-                let key = sample.key_expr().as_str().to_string();
-                if tx.send((key, sample.payload().to_bytes().into_owned())).await.is_err() {
-                    break;
-                }
-            }
-        }));
-    }
-    drop(tx);
+    let (mut rx, subscriptions) = temu_runtime::subscribe_all(&ctx.session, &cfg.selectors, cfg.queue).await?;
     tracing::info!(out = %root.display(), selectors = ?cfg.selectors, "recording");
 
     let mut rec = Recording {
@@ -271,9 +250,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
             _ => break,
         }
     }
-    for s in &subscribers {
-        s.abort();
-    }
+    subscriptions.stop();
     for log in rec.logs.take_older_than(Duration::ZERO) {
         rec.close(log);
     }

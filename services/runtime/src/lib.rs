@@ -71,3 +71,52 @@ pub fn default_instance() -> String {
 pub fn free_port() -> std::io::Result<u16> {
     Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
+
+/// Running subscriptions made by [`subscribe_all`]; dropping them (or
+/// [`Subscriptions::stop`]) undeclares the subscribers.
+pub struct Subscriptions(Vec<tokio::task::JoinHandle<()>>);
+
+impl Subscriptions {
+    pub fn stop(&self) {
+        for h in &self.0 {
+            h.abort();
+        }
+    }
+}
+
+impl Drop for Subscriptions {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// Subscribes to every selector (each with a bounded FIFO of `queue`
+/// samples) and forwards `(key, payload)` into one bounded channel. One task
+/// per subscriber keeps each key's arrival order; when the channel is full,
+/// the FIFO fills and Zenoh applies backpressure — nothing is dropped here.
+pub async fn subscribe_all(
+    session: &Session,
+    selectors: &[String],
+    queue: usize,
+) -> Result<(tokio::sync::mpsc::Receiver<(String, Vec<u8>)>, Subscriptions)> {
+    let (tx, rx) = tokio::sync::mpsc::channel(queue.max(1));
+    let mut tasks = Vec::with_capacity(selectors.len());
+    for sel in selectors {
+        let sub = session
+            .declare_subscriber(sel.clone())
+            .with(zenoh::handlers::FifoChannel::new(queue.max(1)))
+            .await
+            .map_err(zerr)
+            .with_context(|| format!("subscribing to {sel}"))?;
+        let tx = tx.clone();
+        tasks.push(tokio::spawn(async move {
+            while let Ok(sample) = sub.recv_async().await {
+                let key = sample.key_expr().as_str().to_string();
+                if tx.send((key, sample.payload().to_bytes().into_owned())).await.is_err() {
+                    break;
+                }
+            }
+        }));
+    }
+    Ok((rx, Subscriptions(tasks)))
+}

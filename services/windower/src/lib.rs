@@ -134,26 +134,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
             }
         }));
     }
-    let (tx, mut rx) = tokio::sync::mpsc::channel::<(String, Vec<u8>)>(cfg.queue);
-    let mut subs = Vec::new();
-    for sel in &selectors {
-        let sub = ctx
-            .session
-            .declare_subscriber(sel.clone())
-            .with(zenoh::handlers::FifoChannel::new(cfg.queue))
-            .await
-            .map_err(zerr)
-            .with_context(|| format!("subscribing to {sel}"))?;
-        let tx = tx.clone();
-        subs.push(tokio::spawn(async move {
-            while let Ok(s) = sub.recv_async().await {
-                if tx.send((s.key_expr().as_str().to_string(), s.payload().to_bytes().into_owned())).await.is_err() {
-                    break;
-                }
-            }
-        }));
-    }
-    drop(tx);
+    let (mut rx, subscriptions) = temu_runtime::subscribe_all(&ctx.session, &selectors, cfg.queue).await?;
     tracing::info!(spec = %spec_id, selectors = ?selectors, "windowing");
     let (priority, congestion) = window_publisher_qos();
     let mut robots: BTreeMap<RobotId, RobotState> = BTreeMap::new();
@@ -209,9 +190,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
             summary.windows += 1;
         }
     }
-    for s in &subs {
-        s.abort();
-    }
+    subscriptions.stop();
     for q in &queryables {
         q.abort();
     }
