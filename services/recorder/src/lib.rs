@@ -31,7 +31,7 @@ use temu_archive::wal::{convert_wal, WalWriter};
 use parquet::file::properties::WriterProperties;
 use temu_archive::{next_free_index, repair, writer_properties};
 use temu_runtime::telemetry::DropCounter;
-use temu_runtime::{zerr, ServiceContext, ZenohConfig};
+use temu_runtime::{ServiceContext, ZenohConfig};
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::{archive, wire, Stream};
 use tokio::task::JoinHandle;
