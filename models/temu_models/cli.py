@@ -3,6 +3,7 @@ reproduce the shipped default model.
 
     temu-models train    --dataset D --config run.json --out RUN
     temu-models evaluate --dataset D --checkpoint RUN/checkpoint.pt [--split objects] [--part test]
+        (the seeds' metrics, s^u/ρ^u, hide-one / hide-all-but-one ablations, PFS of image encoders)
     temu-models export   --dataset D --checkpoint RUN/checkpoint.pt --out model.onnx --name N --version V
     temu-models default  --dataset D --out models/default [--iterations N]
 """
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--config", required=True)
     t.add_argument("--out", required=True)
     t.add_argument("--resume", action="store_true")
-    e = sub.add_parser("evaluate", help="the seeds' metrics of a checkpoint on a split")
+    e = sub.add_parser("evaluate", help="the seeds' metrics and intrinsic metrics of a checkpoint on a split")
     e.add_argument("--dataset", required=True)
     e.add_argument("--checkpoint", required=True)
     e.add_argument("--split", default=None)
@@ -160,9 +161,20 @@ def _run(a) -> int:
         print(f"trained: best val loss {res.best_val:.4f}; checkpoint {res.checkpoint}")
         return 0
     if a.cmd == "evaluate":
+        from .analysis import ablations, confidence_and_rho, pixel_fidelity
+        from . import IMAGE_INPUTS
+
         model, cfg, _ = _load_checkpoint(Path(a.checkpoint), ds)
+        train_part = ds.split(cfg.train.split, "train")
         part = ds.split(a.split or cfg.train.split, a.part)
-        print(json.dumps(evaluate(model, part), indent=2))
+        out = {
+            "metrics": evaluate(model, part),
+            "modality_confidence": confidence_and_rho(model, part),
+            # Dataset means of the training split: what a deployed model imputes.
+            "ablations": ablations(model, part, train_part.means()),
+            "pfs": [pixel_fidelity(model, part, m) for m in model.modalities if m in IMAGE_INPUTS],
+        }
+        print(json.dumps(out, indent=2))
         return 0
     if a.cmd == "export":
         from .export import export
