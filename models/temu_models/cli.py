@@ -5,6 +5,7 @@ reproduce the shipped default model.
     temu-models evaluate --dataset D --checkpoint RUN/checkpoint.pt [--split objects] [--part test]
         (the seeds' metrics, s^u/ρ^u, hide-one / hide-all-but-one ablations, PFS of image encoders)
     temu-models export   --dataset D --checkpoint RUN/checkpoint.pt --out model.onnx --name N --version V
+    temu-models report   --dataset D --out models/reports/default [--iterations N]
     temu-models default  --dataset D --out models/default [--iterations N]
 """
 
@@ -139,6 +140,12 @@ def main(argv: list[str] | None = None) -> int:
     x.add_argument("--out", required=True)
     x.add_argument("--name", default="temu-model")
     x.add_argument("--version", default="0.1.0")
+    r = sub.add_parser("report", help="the seeds' experiments: Markdown tables, PNG plots, rerun commands")
+    r.add_argument("--dataset", required=True)
+    r.add_argument("--out", required=True)
+    r.add_argument("--iterations", type=int, default=600)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--only", action="append", help="run only the experiment of this name (repeatable)")
     d = sub.add_parser("default", help="train, evaluate, export the shipped default model and write its card")
     d.add_argument("--dataset", required=True)
     d.add_argument("--out", default="models/default")
@@ -184,6 +191,12 @@ def _run(a) -> int:
         info = export(model, test, a.out, name=a.name, version=a.version, metrics=evaluate(model, test),
                       run_config=asdict(cfg))
         print(json.dumps(info))
+        return 0
+    if a.cmd == "report":
+        from .report import run_report
+
+        cmd = f"temu-models report --dataset {a.dataset} --out {a.out} --iterations {a.iterations} --seed {a.seed}"
+        print(run_report(ds, Path(a.out), iterations=a.iterations, seed=a.seed, only=a.only, command=cmd))
         return 0
     if a.cmd == "default":
         from .export import export

@@ -1,0 +1,201 @@
+"""`temu-models report`: the seeds' experiments on one dataset, as Markdown
+tables in the seeds' layout, PNG plots, and the exact commands to rerun.
+
+Experiments (each trained on the random and the leave-objects-out split):
+R2 Table 1's rows (unimodal baselines, concatenation fusion through LSTM,
+GRU, unidirectional and 6-layer variants), R3 Table 5's modifications
+(balanced projections; DRS off; OGM) and the proposal's vanilla and
+bottleneck transformers. Plots: ρ per modality during training without and
+with OGM, training loss with and without DRS, the PFS insertion curves and a
+GradCAM example.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .analysis import ablations, confidence_and_rho, gradcam, pixel_fidelity
+from .config import ModelConfig, RunConfig, TrainConfig
+from .data import Dataset
+from .metrics import evaluate
+
+TRI = ["tactile", "rgb", "ft"]
+PROJ = {"tactile": 128, "rgb": 128, "ft": 32}
+
+
+def experiments() -> list[tuple[str, ModelConfig, dict]]:
+    """(row name, model config, train overrides)."""
+    rnn = lambda mods, **kw: ModelConfig(kind="rnn_fusion", modalities=mods, **kw)  # noqa: E731
+    return [
+        ("Tactile Only (CNN + MLP)", ModelConfig(kind="pool_mlp", modalities=["tactile"]), {}),
+        ("RGB Only (CNN + MLP)", ModelConfig(kind="pool_mlp", modalities=["rgb"]), {}),
+        ("F/T Only (LSTM)", rnn(["ft"]), {}),
+        ("Joint State Only (LSTM)", rnn(["proprio"]), {}),
+        ("Tactile + RGB (LSTM)", rnn(["tactile", "rgb"]), {}),
+        ("Tactile + F/T (LSTM)", rnn(["tactile", "ft"]), {}),
+        ("Tactile + RGB + F/T (LSTM)", rnn(TRI), {}),
+        ("Tactile + RGB + F/T + GF (LSTM)", rnn(TRI + ["proprio"]), {}),
+        ("Tactile + RGB + F/T (GRU)", rnn(TRI, rnn="gru"), {}),
+        ("Tactile + RGB + F/T (Unidirectional LSTM)", rnn(TRI, bidirectional=False), {}),
+        ("Tactile + RGB + F/T (6 layer LSTM)", rnn(TRI, rnn_layers=6), {}),
+        ("+ balanced projections (R3 mod. 1)", rnn(TRI, projections=PROJ), {}),
+        ("+ balanced projections, DRS off", rnn(TRI, projections=PROJ), {"drs": False}),
+        ("+ balanced projections + OGM", rnn(TRI, projections=PROJ), {"ogm": True}),
+        ("Vanilla multimodal transformer", ModelConfig(kind="transformer", modalities=TRI, embed_dim=64), {}),
+        ("Multimodal bottleneck transformer", ModelConfig(kind="bottleneck", modalities=TRI, embed_dim=64), {}),
+    ]
+
+
+def _train_cfg(iterations: int, split: str, seed: int, **over) -> TrainConfig:
+    base = TrainConfig(split=split, seed=seed, iterations=iterations, step_at=max(1, iterations // 2),
+                       drs_start=max(1, (2 * iterations) // 3))
+    return replace(base, **over)
+
+
+def _row(name: str, r: dict, rho: dict | None) -> str:
+    rho_s = " ".join(f"{m}:{v['rho']:.2f}" for m, v in (rho or {}).items())
+    oa = "—" if r.get("oracle_accuracy") is None else f"{100 * r['oracle_accuracy']:.1f}"
+    return (f"| {name} | {r['loss']:.4f} | {100 * r['accuracy']:.2f} | {r['precision']:.3f} | {r['recall']:.3f} | "
+            f"{r['f1']:.3f} | {r['pred_1']} | {r['pred_0']} | {r['tp']} | {r['fp']} | {r['tn']} | {r['fn']} | {oa} | {rho_s} |")
+
+
+HEADER = ("| Methods | Loss↓ | Accuracy (%)↑ | Precision↑ | Recall↑ | F1↑ | Pred 1 | Pred 0 | TP | FP | TN | FN | "
+          "oracle acc. (%) | ρ per modality |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+
+
+def _plots(out: Path, histories: dict[str, list], pfs_rows: list[dict], cam: tuple | None) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+
+    def series(h, key):
+        xs = [e["iter"] for e in h if key in e]
+        return xs, [e[key] for e in h if key in e]
+
+    for title, a, b, key, fname in (
+        ("ρ per modality: without / with OGM", "+ balanced projections (R3 mod. 1)", "+ balanced projections + OGM", "rho", "rho_ogm.png"),
+        ("training loss: with / without DRS", "+ balanced projections (R3 mod. 1)", "+ balanced projections, DRS off", "loss", "loss_drs.png"),
+    ):
+        if a not in histories or b not in histories:
+            continue
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for name, style in ((a, "-"), (b, "--")):
+            h = histories[name]
+            if key == "rho":
+                xs = [e["iter"] for e in h if "rho" in e]
+                rhos = [e["rho"] for e in h if "rho" in e]
+                if rhos:
+                    for m in rhos[0]:
+                        ax.plot(xs, [r[m] for r in rhos], style, label=f"{m} ({'OGM' if 'OGM' in name else 'no OGM'})")
+            else:
+                xs, ys = series(h, "loss")
+                ax.plot(xs, ys, style, label=name)
+        ax.set_title(title)
+        ax.set_xlabel("iteration")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
+        files.append(fname)
+    if pfs_rows:
+        fig, ax = plt.subplots(figsize=(5, 3.5))
+        for p in pfs_rows:
+            ax.plot(p["curve_k"], p["curve_mean"], label=f"{p['model']} / {p['modality']} (PFS {p['pfs']:.3f})")
+        ax.set_xlabel("fraction of pixels restored (GradCAM order)")
+        ax.set_ylabel("confidence")
+        ax.set_title("insertion curves")
+        ax.legend(fontsize=6)
+        fig.tight_layout()
+        fig.savefig(out / "pfs_insertion.png", dpi=110)
+        plt.close(fig)
+        files.append("pfs_insertion.png")
+    if cam is not None:
+        image, sal, label = cam
+        fig, axes = plt.subplots(1, 2, figsize=(6, 3))
+        axes[0].imshow(np.clip(image, 0, 1))
+        axes[0].set_title(f"tactile, last timestep (label {label})")
+        axes[1].imshow(sal, cmap="inferno")
+        axes[1].set_title("GradCAM")
+        for a in axes:
+            a.axis("off")
+        fig.tight_layout()
+        fig.savefig(out / "gradcam_example.png", dpi=110)
+        plt.close(fig)
+        files.append("gradcam_example.png")
+    return files
+
+
+def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, splits=("random", "objects"),
+               only: list[str] | None = None, command: str = "",
+               exps: list[tuple[str, ModelConfig, dict]] | None = None) -> Path:
+    """Trains every experiment on every split and writes `out/REPORT.md` + PNGs + `results.json`."""
+    from .train import train
+
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict = {"dataset": str(ds.root), "dataset_hash": ds.hash, "seed": seed, "iterations": iterations, "runs": []}
+    histories: dict[str, list] = {}
+    pfs_rows: list[dict] = []
+    cam = None
+    tables = {s: [] for s in splits}
+    exps = [e for e in (exps if exps is not None else experiments()) if only is None or e[0] in only]
+    for split in splits:
+        train_part, test = ds.split(split, "train"), ds.split(split, "test")
+        for name, mcfg, over in exps:
+            if any(m not in ds.inputs for m in mcfg.modalities):
+                continue
+            cfg = RunConfig(model=mcfg, train=_train_cfg(iterations, split, seed, **over))
+            t0 = time.time()
+            res = train(ds, cfg, out / "runs" / split / name.replace(" ", "_").replace("/", "-"), progress=False)
+            model = res.model.eval()
+            metrics = evaluate(model, test)
+            rho = confidence_and_rho(model, test) if len(mcfg.modalities) > 1 else None
+            tables[split].append(_row(name, metrics, rho))
+            run = {"split": split, "name": name, "config": asdict(cfg), "test": metrics, "rho": rho,
+                   "seconds": time.time() - t0}
+            if split == "random":
+                histories[name] = res.history
+            if name == "Multimodal bottleneck transformer":
+                run["ablations"] = ablations(model, test, train_part.means())
+                for m in ("tactile", "rgb"):
+                    if m in model.modalities:
+                        p = pixel_fidelity(model, test, m, n=16)
+                        p["model"] = f"bottleneck ({split})"
+                        pfs_rows.append(p)
+                        run.setdefault("pfs", []).append(p)
+                if cam is None and "tactile" in model.modalities:
+                    i = int(np.flatnonzero(test.labels == 1)[0]) if (test.labels == 1).any() else 0
+                    w = {m: torch.from_numpy(test.inputs[m][i : i + 1].copy()) for m in model.modalities}
+                    mk = {m: torch.from_numpy(test.masks[m][i : i + 1].copy()) for m in model.modalities}
+                    sal = gradcam(model, w, mk, "tactile")
+                    img = test.inputs["tactile"][i, -1, -3:].transpose(1, 2, 0) + 0.5
+                    cam = (img, sal[-1], int(test.labels[i]))
+            results["runs"].append(run)
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    plots = _plots(out, histories, pfs_rows, cam)
+    lines = ["# TEMU report: the seeds' experiments on a simulator dataset", "",
+             f"Dataset `{ds.root}` (sha256 `{ds.hash}`), seed {seed}, {iterations} iterations per run "
+             "(the seeds' recipe otherwise: SGD 0.9 / wd 0.01 / lr 0.01, step ×0.1 at half, DRS σ 0.5 from 2/3).", ""]
+    for split in splits:
+        lines += [f"## Split: {split} (test part)", "", HEADER, *tables[split], ""]
+    for run in results["runs"]:
+        if "ablations" in run:
+            lines += [f"## Hide-one / hide-all-but-one ({run['split']}, bottleneck)", "",
+                      "| setting | accuracy (%) | F1 |", "|---|---:|---:|"]
+            lines += [f"| {r['setting']} | {100 * r['accuracy']:.2f} | {r['f1']:.3f} |" for r in run["ablations"]]
+            lines.append("")
+        for p in run.get("pfs", []):
+            lines.append(f"PFS ({run['split']}, {p['modality']}): {p['pfs']:.3f} (random ordering {p['pfs_random']:.3f}).")
+    lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
+    lines += ["", "## Rerun", "", "```sh", command or "temu-models report --dataset D --out OUT", "```", ""]
+    path = out / "REPORT.md"
+    path.write_text("\n".join(lines))
+    return path

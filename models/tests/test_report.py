@@ -1,0 +1,30 @@
+"""`report` runs its experiments end to end and writes the tables, plots and rerun command."""
+
+import json
+
+import numpy as np
+
+from temu_models.report import experiments, run_report
+from test_analysis import image_dataset
+
+
+def test_report_writes_tables_plots_and_the_rerun_command(tmp_path):
+    ds = image_dataset(n=40)
+    ds.splits = {r: np.array(["train"] * 24 + ["val"] * 8 + ["test"] * 8) for r in ("random", "objects")}
+    ds.info["inputs"]["ft"] = [3, 4, 6]
+    names = ["+ balanced projections (R3 mod. 1)", "+ balanced projections, DRS off", "+ balanced projections + OGM"]
+    # The tiny dataset has tactile + ft only: shrink the three R3 rows to it.
+    exps = []
+    for n, m, over in experiments():
+        if n in names:
+            m.modalities = ["tactile", "ft"]
+            m.projections = {"tactile": 8, "ft": 4}
+            m.rnn_hidden = 8
+            m.embed_dim = 8
+            exps.append((n, m, over))
+    path = run_report(ds, tmp_path, iterations=4, splits=("random",), command="temu-models report X", exps=exps)
+    text = path.read_text()
+    assert "| Methods | Loss↓ | Accuracy (%)↑" in text and "temu-models report X" in text
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert len(results["runs"]) == 3 and all(r["test"]["n"] == 8 for r in results["runs"])
+    assert (tmp_path / "loss_drs.png").is_file() and (tmp_path / "rho_ogm.png").is_file()
