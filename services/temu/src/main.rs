@@ -41,6 +41,9 @@ enum Command {
     Dataset(dataset_cmd::DatasetCommand),
     /// A Zenoh router in-process, for networks without zenohd.
     Router(router_cmd::RouterArgs),
+    /// Import external datasets into an archive.
+    #[command(subcommand)]
+    Import(temu_poseit::cli::ImportCommand),
 }
 
 #[derive(Subcommand)]
@@ -77,6 +80,7 @@ fn main() -> ExitCode {
         Command::Window(args) => temu_windower::cli::main(args),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Router(args) => router_cmd::run(args),
+        Command::Import(cmd) => temu_poseit::cli::main(cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
