@@ -14,7 +14,8 @@ use crate::{IngestConfig, SourceKind};
 pub struct IngestArgs {
     #[command(flatten)]
     pub config: ConfigArg,
-    /// Source: sim (the embedded simulator) or replay (an archive).
+    /// Source: sim (the embedded simulator), replay (an archive), or poseit (an
+    /// archive made by `temu import poseit`, streamed with its recorded timing).
     #[arg(long, value_parser = parse_source)]
     pub source: Option<SourceKind>,
     /// Simulated robots r0, r1, …
@@ -51,8 +52,9 @@ pub struct IngestArgs {
 fn parse_source(s: &str) -> Result<SourceKind, String> {
     match s {
         "sim" => Ok(SourceKind::Sim),
-        "replay" => Ok(SourceKind::Replay),
-        _ => Err(format!("unknown source `{s}` (sim or replay)")),
+        // An imported PoseIt archive is an archive: streaming it is a replay.
+        "replay" | "poseit" => Ok(SourceKind::Replay),
+        _ => Err(format!("unknown source `{s}` (sim, replay or poseit)")),
     }
 }
 
