@@ -737,40 +737,16 @@ pub fn encode_window(w: &Window) -> Vec<u8> {
     out
 }
 
-/// Bounds-checked cursor over untrusted input (as in [`crate::wire`]).
-struct Reader<'a> {
-    rest: &'a [u8],
+/// The bounds-checked cursor of [`crate::wire`], raising [`WindowDecodeError`].
+type Reader<'a> = crate::wire::Reader<'a, WindowDecodeError>;
+
+impl From<crate::wire::Truncated> for WindowDecodeError {
+    fn from(t: crate::wire::Truncated) -> Self {
+        WindowDecodeError::Truncated { needed: t.needed, available: t.available, field: t.field }
+    }
 }
 
-impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize, field: &'static str) -> Result<&'a [u8], WindowDecodeError> {
-        let (head, tail) = self.rest.split_at_checked(n).ok_or(WindowDecodeError::Truncated {
-            needed: n,
-            available: self.rest.len(),
-            field,
-        })?;
-        self.rest = tail;
-        Ok(head)
-    }
-
-    fn array<const N: usize>(&mut self, field: &'static str) -> Result<[u8; N], WindowDecodeError> {
-        let (head, tail) = self.rest.split_first_chunk::<N>().ok_or(WindowDecodeError::Truncated {
-            needed: N,
-            available: self.rest.len(),
-            field,
-        })?;
-        self.rest = tail;
-        Ok(*head)
-    }
-
-    fn u8(&mut self, field: &'static str) -> Result<u8, WindowDecodeError> {
-        Ok(self.array::<1>(field)?[0])
-    }
-
-    fn u32(&mut self, field: &'static str) -> Result<u32, WindowDecodeError> {
-        self.array(field).map(u32::from_le_bytes)
-    }
-
+impl Reader<'_> {
     fn string(
         &mut self,
         max: usize,
@@ -788,7 +764,7 @@ impl<'a> Reader<'a> {
 
 /// Decodes one complete window encoding.
 pub fn decode_window(bytes: &[u8]) -> Result<Window, WindowDecodeError> {
-    let mut r = Reader { rest: bytes };
+    let mut r = Reader::new(bytes);
     let magic = r.array::<2>("magic")?;
     if magic != WINDOW_MAGIC {
         return Err(WindowDecodeError::BadMagic { found: magic });

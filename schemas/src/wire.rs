@@ -298,67 +298,78 @@ fn check_name_len(len: usize) -> Result<(), DecodeError> {
 
 /// Bounds-checked cursor over untrusted input. Every read checks the
 /// remaining length first and names the field it was reading.
-struct Reader<'a> {
-    rest: &'a [u8],
+pub(crate) struct Reader<'a, E = DecodeError> {
+    pub(crate) rest: &'a [u8],
+    error: std::marker::PhantomData<E>,
 }
 
-impl<'a> Reader<'a> {
-    fn new(bytes: &'a [u8]) -> Self {
-        Reader { rest: bytes }
+/// The one error the bounds-checked [`Reader`] raises; each decoder's error
+/// type converts it into its own `Truncated` variant.
+pub(crate) struct Truncated {
+    pub(crate) needed: usize,
+    pub(crate) available: usize,
+    pub(crate) field: &'static str,
+}
+
+impl From<Truncated> for DecodeError {
+    fn from(t: Truncated) -> Self {
+        DecodeError::Truncated { needed: t.needed, available: t.available, field: t.field }
+    }
+}
+
+impl<'a, E: From<Truncated>> Reader<'a, E> {
+    pub(crate) fn new(bytes: &'a [u8]) -> Self {
+        Reader { rest: bytes, error: std::marker::PhantomData }
     }
 
-    fn take(&mut self, n: usize, field: &'static str) -> Result<&'a [u8], DecodeError> {
-        let (head, tail) = self.rest.split_at_checked(n).ok_or(DecodeError::Truncated {
-            needed: n,
-            available: self.rest.len(),
-            field,
-        })?;
+    pub(crate) fn take(&mut self, n: usize, field: &'static str) -> Result<&'a [u8], E> {
+        let (head, tail) =
+            self.rest.split_at_checked(n).ok_or(Truncated { needed: n, available: self.rest.len(), field })?;
         self.rest = tail;
         Ok(head)
     }
 
-    fn array<const N: usize>(&mut self, field: &'static str) -> Result<[u8; N], DecodeError> {
-        let (head, tail) = self.rest.split_first_chunk::<N>().ok_or(DecodeError::Truncated {
-            needed: N,
-            available: self.rest.len(),
-            field,
-        })?;
+    pub(crate) fn array<const N: usize>(&mut self, field: &'static str) -> Result<[u8; N], E> {
+        let (head, tail) =
+            self.rest.split_first_chunk::<N>().ok_or(Truncated { needed: N, available: self.rest.len(), field })?;
         self.rest = tail;
         Ok(*head)
     }
 
-    fn u8(&mut self, field: &'static str) -> Result<u8, DecodeError> {
+    pub(crate) fn u8(&mut self, field: &'static str) -> Result<u8, E> {
         Ok(self.array::<1>(field)?[0])
     }
 
-    fn u16(&mut self, field: &'static str) -> Result<u16, DecodeError> {
+    pub(crate) fn u16(&mut self, field: &'static str) -> Result<u16, E> {
         self.array(field).map(u16::from_le_bytes)
     }
 
-    fn u32(&mut self, field: &'static str) -> Result<u32, DecodeError> {
+    pub(crate) fn u32(&mut self, field: &'static str) -> Result<u32, E> {
         self.array(field).map(u32::from_le_bytes)
     }
 
-    fn u64(&mut self, field: &'static str) -> Result<u64, DecodeError> {
+    pub(crate) fn u64(&mut self, field: &'static str) -> Result<u64, E> {
         self.array(field).map(u64::from_le_bytes)
     }
 
-    fn i64(&mut self, field: &'static str) -> Result<i64, DecodeError> {
+    pub(crate) fn i64(&mut self, field: &'static str) -> Result<i64, E> {
         self.array(field).map(i64::from_le_bytes)
     }
 
-    fn f32(&mut self, field: &'static str) -> Result<f32, DecodeError> {
+    pub(crate) fn f32(&mut self, field: &'static str) -> Result<f32, E> {
         self.array(field).map(|b| f32::from_bits(u32::from_le_bytes(b)))
     }
 
-    fn f32s<const N: usize>(&mut self, field: &'static str) -> Result<[f32; N], DecodeError> {
+    pub(crate) fn f32s<const N: usize>(&mut self, field: &'static str) -> Result<[f32; N], E> {
         let mut v = [0.0; N];
         for x in &mut v {
             *x = self.f32(field)?;
         }
         Ok(v)
     }
+}
 
+impl Reader<'_, DecodeError> {
     fn tag<T>(&mut self, field: &'static str, from: impl FnOnce(u8) -> Option<T>) -> Result<T, DecodeError> {
         let value = self.u8(field)?;
         from(value).ok_or(DecodeError::InvalidEnum { field, value })
