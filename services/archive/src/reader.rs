@@ -122,28 +122,39 @@ impl Archive {
 
     /// Reads one (robot, stream) whole.
     pub fn read_stream(&self, robot: &RobotId, stream: Stream) -> Result<Vec<Message>> {
-        let mut out = Vec::new();
-        for batch in self.stream_reader(robot, stream)? {
-            out.extend(batch?);
-        }
-        Ok(out)
+        read_stream_dir(&archive::stream_dir(&self.root, robot, stream), stream)
     }
 
     /// The robot's episodes table, in episode order.
     pub fn read_episodes(&self, robot: &RobotId) -> Result<Vec<EpisodeRecord>> {
-        let mut out = Vec::new();
-        for path in list_segments(&archive::episodes_dir(&self.root, robot))? {
-            for batch in open_parquet(&path, 4096)? {
-                let batch = batch.map_err(|cause| ArchiveError::Arrow { path: path.clone(), cause })?;
-                out.extend(
-                    episodes::episodes_from_batch(&batch)
-                        .map_err(|cause| ArchiveError::Episodes { path: path.clone(), cause })?,
-                );
-            }
-        }
-        out.sort_by_key(|r| r.episode);
-        Ok(out)
+        read_episodes_dir(&archive::episodes_dir(&self.root, robot))
     }
+}
+
+/// Every message of the final segments in a stream folder, in order (no
+/// manifest needed: recovery reads archives that have none yet).
+pub(crate) fn read_stream_dir(dir: &Path, stream: Stream) -> Result<Vec<Message>> {
+    let mut out = Vec::new();
+    let reader = SegmentReader { stream, segments: list_segments(dir)?.into(), current: None, batch_rows: 1024 };
+    for batch in reader {
+        out.extend(batch?);
+    }
+    Ok(out)
+}
+
+/// Every row of the final segments of an episodes folder, in episode order.
+pub(crate) fn read_episodes_dir(dir: &Path) -> Result<Vec<EpisodeRecord>> {
+    let mut out = Vec::new();
+    for path in list_segments(dir)? {
+        for batch in open_parquet(&path, 4096)? {
+            let batch = batch.map_err(|cause| ArchiveError::Arrow { path: path.clone(), cause })?;
+            out.extend(
+                episodes::episodes_from_batch(&batch).map_err(|cause| ArchiveError::Episodes { path: path.clone(), cause })?,
+            );
+        }
+    }
+    out.sort_by_key(|r| r.episode);
+    Ok(out)
 }
 
 /// Iterates the messages of one (robot, stream) a batch at a time, across

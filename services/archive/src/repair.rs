@@ -18,7 +18,7 @@ use temu_schemas::episodes::{self, EpisodeRecord};
 use temu_schemas::keys::RobotId;
 use temu_schemas::{batches, EpisodeEvent, Message, Stream};
 
-use crate::reader::list_segments;
+use crate::reader::{list_segments, read_episodes_dir, read_stream_dir};
 use crate::wal::{convert_wal, read_wal};
 use crate::writer::{next_free_index, publish, write_manifest};
 use crate::{io_err, ArchiveError, Result};
@@ -191,43 +191,16 @@ fn read_segment_fully(path: &Path, stream: Option<Stream>) -> std::result::Resul
 /// Events of a robot's archive grouped into episode records.
 fn episodes_from_events(root: &Path, robot: &RobotId) -> Result<Vec<EpisodeRecord>> {
     let mut by_episode: BTreeMap<u64, Vec<EpisodeEvent>> = BTreeMap::new();
-    for path in list_segments(&archive::stream_dir(root, robot, Stream::Events))? {
-        let file = File::open(&path).map_err(io_err(&path))?;
-        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-            .and_then(|b| b.build())
-            .map_err(|cause| ArchiveError::Parquet { path: path.clone(), cause })?;
-        for batch in reader {
-            let batch = batch.map_err(|cause| ArchiveError::Arrow { path: path.clone(), cause })?;
-            for m in batches::from_record_batch(Stream::Events, &batch)
-                .map_err(|cause| ArchiveError::Batch { path: path.clone(), cause })?
-            {
-                if let Message::Event(e) = m {
-                    by_episode.entry(e.episode).or_default().push(e);
-                }
-            }
+    for m in read_stream_dir(&archive::stream_dir(root, robot, Stream::Events), Stream::Events)? {
+        if let Message::Event(e) = m {
+            by_episode.entry(e.episode).or_default().push(e);
         }
     }
-    Ok(by_episode
-        .values()
-        .filter_map(|evs| EpisodeRecord::from_events(evs).ok())
-        .collect())
+    Ok(by_episode.values().filter_map(|evs| EpisodeRecord::from_events(evs).ok()).collect())
 }
 
 fn existing_episode_ids(root: &Path, robot: &RobotId) -> Result<BTreeSet<u64>> {
-    let mut ids = BTreeSet::new();
-    for path in list_segments(&archive::episodes_dir(root, robot))? {
-        let file = File::open(&path).map_err(io_err(&path))?;
-        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-            .and_then(|b| b.build())
-            .map_err(|cause| ArchiveError::Parquet { path: path.clone(), cause })?;
-        for batch in reader {
-            let batch = batch.map_err(|cause| ArchiveError::Arrow { path: path.clone(), cause })?;
-            for r in episodes::episodes_from_batch(&batch).map_err(|cause| ArchiveError::Episodes { path: path.clone(), cause })? {
-                ids.insert(r.episode);
-            }
-        }
-    }
-    Ok(ids)
+    Ok(read_episodes_dir(&archive::episodes_dir(root, robot))?.into_iter().map(|r| r.episode).collect())
 }
 
 /// Adds to the robot's episodes table every episode its events stream has and
