@@ -24,16 +24,9 @@ fn baseline(spec: &WindowSpec) -> Vec<Window> {
     ends().into_iter().map(|e| a.window(e)).collect()
 }
 
-fn used_streams() -> [Stream; 7] {
-    [
-        Stream::Tactile,
-        Stream::Rgb,
-        Stream::SideCam,
-        Stream::TopCam,
-        Stream::ForceTorque,
-        Stream::Gripper,
-        Stream::Joints,
-    ]
+/// Every sensor stream (the events stream feeds no input).
+fn used_streams() -> Vec<Stream> {
+    Stream::ALL.into_iter().filter(|s| *s != Stream::Events).collect()
 }
 
 /// The sample data of the fixture must exercise what the tests claim.
@@ -111,7 +104,7 @@ proptest! {
     /// empty (zeros) and leaves timesteps outside the range untouched.
     #[test]
     fn gaps_are_masked_not_invented(
-        stream in prop::sample::select(used_streams().to_vec()),
+        stream in prop::sample::select(used_streams()),
         gap_start in 1_500i64..5_000,
         gap_len in 0i64..2_000,
     ) {
