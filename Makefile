@@ -7,13 +7,26 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 TEMU := $(CARGO_TARGET_DIR)/release/temu
-DEMO_EPISODES ?= 100
-DEMO_ROBOTS ?= 2
 
-.PHONY: demo test build venv bench bench-quick
+DEMO_DURATION ?= 60
+DEMO_ROBOTS ?= 8
+
+.PHONY: demo test build venv ort bench bench-quick
 
 build:
 	cargo build --release --locked --workspace --bins
+
+# ONNX Runtime for the inference service: the pinned onnxruntime wheel (from
+# models/requirements.txt) in the project venv; its libonnxruntime.so.1.31.1
+# is copied beside the binaries, where `temu infer` looks first.
+ort: $(VENV)/.ort
+	@mkdir -p $(CARGO_TARGET_DIR)/release
+	@cp -f $$(ls $(VENV)/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.* | head -1) $(CARGO_TARGET_DIR)/release/
+
+$(VENV)/.ort: models/requirements.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check $$(grep -E '^(onnxruntime|numpy)==' models/requirements.txt)
+	touch $@
 
 venv: $(VENV)/.installed
 
@@ -21,19 +34,19 @@ venv: $(VENV)/.installed
 # wheel also carries the libonnxruntime the Rust inference service loads) and
 # the training package itself, editable.
 $(VENV)/.installed: tests/python/requirements.txt models/requirements.txt models/pyproject.toml
-	$(PYTHON) -m venv $(VENV)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt -r models/requirements.txt
 	$(VENV)/bin/pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e models
 	touch $@
 
-# The main job: simulate into a new archive and summarise it.
-demo: build
-	@out=out/demo-$$(date +%Y%m%d-%H%M%S); \
-	$(TEMU) sim --episodes $(DEMO_EPISODES) --robots $(DEMO_ROBOTS) --seed 0 --out $$out && \
-	$(TEMU) archive info $$out
+# The main job: the whole pipeline on simulated robots as separate processes
+# over Zenoh (router, ingest, window, infer, metrics, record), alerts live,
+# then the metrics table; about a minute.
+demo: build ort
+	$(TEMU) demo --robots $(DEMO_ROBOTS) --duration $(DEMO_DURATION)
 
 # Every test: Rust unit, property and integration tests, then the Python ones.
-test: build venv
+test: build venv ort
 	cargo test --release --locked --workspace
 	TEMU_BIN=$(TEMU) $(PY) -m pytest -q tests/python models/tests
 

@@ -53,6 +53,9 @@ pub const VERSION: &str = "v1";
 /// The chunk under which services declare liveliness tokens.
 pub const SERVICE_CHUNK: &str = "@service";
 
+/// The chunk after the version of a service's control queryables.
+pub const CONTROL_CHUNK: &str = "@control";
+
 /// Why a key, key chunk or name is not what the layout allows.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[non_exhaustive]
@@ -333,6 +336,24 @@ pub fn liveliness_key(service: &str, instance: &str) -> Result<String, KeyError>
     check_name("service name", service, service_char)?;
     check_name("instance name", instance, service_char)?;
     Ok(format!("{ROOT}/{VERSION}/{SERVICE_CHUNK}/{service}/{instance}"))
+}
+
+/// A control queryable of one running service instance:
+/// `temu/v1/@control/<service>/<instance>/<command>` (e.g. the inference
+/// service's `reload`). Names as in [`liveliness_key`]; the command too.
+pub fn control_key(service: &str, instance: &str, command: &str) -> Result<String, KeyError> {
+    check_name("service name", service, service_char)?;
+    check_name("instance name", instance, service_char)?;
+    check_name("command name", command, service_char)?;
+    Ok(format!("{ROOT}/{VERSION}/{CONTROL_CHUNK}/{service}/{instance}/{command}"))
+}
+
+/// Selector of one command of every instance of a service
+/// (`temu/v1/@control/<service>/*/<command>`).
+pub fn control_selector(service: &str, command: &str) -> Result<String, KeyError> {
+    check_name("service name", service, service_char)?;
+    check_name("command name", command, service_char)?;
+    Ok(format!("{ROOT}/{VERSION}/{CONTROL_CHUNK}/{service}/*/{command}"))
 }
 
 /// Inverse of [`liveliness_key`]: `(service, instance)`.

@@ -11,11 +11,14 @@
 //! - [`episodes`]: the episodes table of an archive;
 //! - [`archive`]: the on-disk archive layout and its manifest;
 //! - [`window`]: the feature-window spec (versioned JSON) and the window
-//!   message with its binary encoding.
+//!   message with its binary encoding;
+//! - [`inference`]: predictions and slip alerts (JSON, with JSON Schemas in
+//!   `schemas/json/`) and the timing attachment windows travel with.
 
 pub mod archive;
 pub mod batches;
 pub mod episodes;
+pub mod inference;
 pub mod keys;
 pub mod messages;
 pub mod window;

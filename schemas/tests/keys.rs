@@ -345,3 +345,14 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn control_keys() {
+    use temu_schemas::keys::{control_key, control_selector};
+    assert_eq!(control_key("infer", "host-1", "reload").unwrap(), "temu/v1/@control/infer/host-1/reload");
+    assert_eq!(control_selector("infer", "reload").unwrap(), "temu/v1/@control/infer/*/reload");
+    assert!(control_key("infer", "a/b", "reload").is_err());
+    assert!(control_key("infer", "x", "").is_err());
+    // Control keys never collide with a robot's keys or the liveliness tokens.
+    assert!(temu_schemas::keys::parse("temu/v1/@control/infer/x/reload").is_err());
+}

@@ -4,6 +4,7 @@
 mod archive_cmd;
 mod bench;
 mod dataset_cmd;
+mod demo;
 mod router_cmd;
 mod sim_cmd;
 
@@ -21,6 +22,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole pipeline on simulated robots (router, ingest, window, infer, metrics, record), alerts live, then the metrics table.
+    Demo(demo::DemoArgs),
     /// Simulate PoseIt-style grasps offline into a new archive (no network, no services).
     Sim(sim_cmd::SimArgs),
     /// Inspect archives.
@@ -36,6 +39,15 @@ enum Command {
     Replay(temu_replay::cli::ReplayArgs),
     /// Sensor streams from Zenoh into model windows (the windowing service).
     Window(temu_windower::cli::WindowArgs),
+    /// Windows from Zenoh → ONNX Runtime → slip predictions and alerts (the inference service).
+    Infer(temu_infer::cli::InferArgs),
+    /// Predictions, alerts and ground truth → online scores, Rerun, Prometheus (the metrics service).
+    Metrics(temu_metrics::cli::MetricsArgs),
+    /// Print slip alerts live.
+    Alerts(temu_infer::cli::AlertsArgs),
+    /// Inspect models, print their window spec, reload running services.
+    #[command(subcommand)]
+    Model(temu_infer::cli::ModelCommand),
     /// Training datasets from archives.
     #[command(subcommand)]
     Dataset(dataset_cmd::DatasetCommand),
@@ -69,6 +81,7 @@ fn main() -> ExitCode {
     temu_runtime::telemetry::init_tracing();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo(args) => demo::run(args),
         Command::Sim(args) => sim_cmd::run(args),
         Command::Archive(ArchiveCommand::Info { dir }) => archive_cmd::info(&dir),
         Command::Archive(ArchiveCommand::Check { dir }) => archive_cmd::check(&dir),
@@ -78,6 +91,10 @@ fn main() -> ExitCode {
         Command::Record(args) => temu_recorder::cli::main(args),
         Command::Replay(args) => temu_replay::cli::main(args),
         Command::Window(args) => temu_windower::cli::main(args),
+        Command::Infer(args) => temu_infer::cli::main(args),
+        Command::Metrics(args) => temu_metrics::cli::main(args),
+        Command::Alerts(args) => temu_infer::cli::alerts_main(args),
+        Command::Model(cmd) => temu_infer::cli::model_main(cmd),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Router(args) => router_cmd::run(args),
         Command::Import(cmd) => temu_poseit::cli::main(cmd),

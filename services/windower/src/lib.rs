@@ -4,7 +4,9 @@
 //! (`temu/v1/<robot|*>/sensor/*`), keeps one [`temu_window::Streamer`] per
 //! robot — the same core and emit policy the offline dataset builder uses —
 //! and publishes every final window on `temu/v1/<robot>/window`
-//! ([`temu_schemas::window::encode_window`]) on the spec's hop grid.
+//! ([`temu_schemas::window::encode_window`]) on the spec's hop grid, with a
+//! [`temu_schemas::inference::WindowTiming`] attachment (when the sample that
+//! completed it arrived, when it was put) for downstream latency figures.
 //! A queryable on `temu/v1/<robot>/window/spec` answers with the spec's JSON,
 //! so consumers (inference) can check that they agree with it before using a
 //! window (every window also carries the spec id).
@@ -25,6 +27,7 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use temu_runtime::telemetry::DropCounter;
 use temu_runtime::{zerr, ServiceContext, ZenohConfig};
+use temu_schemas::inference::{encode_window_timing, unix_now_ns, WindowTiming};
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::window::{encode_window, Window, WindowSpec};
 use temu_schemas::wire;
@@ -148,6 +151,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
             m = rx.recv() => match m { Some(m) => m, None => break },
         };
         summary.samples += 1;
+        let rx_unix_ns = unix_now_ns();
         let Ok((robot, Topic::Stream(stream))) = keys::parse(&key) else {
             dropped.record(&format_args!("{key}: not a sensor key"));
             continue;
@@ -186,7 +190,8 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
             other => dropped.record(&format_args!("{key} seq {}: {other:?}", msg.header().seq)),
         }
         for w in out.drain(..) {
-            st.publisher.put(encode_window(&w)).await.map_err(zerr)?;
+            let timing = WindowTiming { sample_rx_unix_ns: rx_unix_ns, window_tx_unix_ns: unix_now_ns(), sample_stamp_ns: msg.header().stamp_ns };
+            st.publisher.put(encode_window(&w)).attachment(encode_window_timing(&timing).to_vec()).await.map_err(zerr)?;
             summary.windows += 1;
         }
     }

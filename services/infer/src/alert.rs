@@ -1,0 +1,256 @@
+//! The slip-alert policy: threshold, k consecutive windows, hysteresis,
+//! cooldown, arming — per robot.
+//!
+//! A robot's policy sees its predictions in window order and fires when
+//!
+//! 1. the window is **armed**: with episode events known for the robot, the
+//!    phase at the window's end is one of `arm_phases` (default: pose and
+//!    stability — the grasp is held and the arm moves or shakes it; before
+//!    the grasp or after retract there is nothing to re-grip); without
+//!    events (`arm_without_events`), whenever the window found the
+//!    pre-contact reference (a grasp is established);
+//! 2. `p_slip ≥ threshold` for `consecutive` armed windows in a row;
+//! 3. the policy is not latched: after firing it stays latched until
+//!    `p_slip < threshold − hysteresis` (one alert per excursion, not one
+//!    per window);
+//! 4. at least `cooldown_ms` of sensor time passed since the robot's last
+//!    alert.
+//!
+//! A new episode resets the robot's state (streak, latch, cooldown).
+//! Windows older than the newest one seen are ignored (counted by the
+//! service).
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+use temu_schemas::messages::Phase;
+
+/// Settings of one robot's policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicySettings {
+    pub threshold: f32,
+    pub consecutive: u32,
+    pub hysteresis: f32,
+    pub cooldown_ms: u64,
+    pub arm_phases: Vec<Phase>,
+    pub arm_without_events: bool,
+}
+
+impl Default for PolicySettings {
+    /// Chosen on held-out simulated episodes (60 episodes, seed 7, the
+    /// shipped model, sliding windows): threshold 0.7 and 3 windows alert on
+    /// 20 of 22 unstable episodes and 2 of 31 stable ones.
+    fn default() -> Self {
+        PolicySettings {
+            threshold: 0.7,
+            consecutive: 3,
+            hysteresis: 0.1,
+            cooldown_ms: 5_000,
+            arm_phases: vec![Phase::Pose, Phase::Stability],
+            arm_without_events: true,
+        }
+    }
+}
+
+impl PolicySettings {
+    pub fn validate(&self, what: &str) -> Result<()> {
+        if !(self.threshold > 0.0 && self.threshold < 1.0) {
+            bail!("{what}: `threshold` must be in (0, 1), got {}", self.threshold);
+        }
+        if self.consecutive == 0 {
+            bail!("{what}: `consecutive` must be at least 1");
+        }
+        if !(0.0..self.threshold).contains(&self.hysteresis) {
+            bail!("{what}: `hysteresis` must be in [0, threshold), got {}", self.hysteresis);
+        }
+        Ok(())
+    }
+}
+
+/// The policy of the fleet: defaults plus per-robot overrides (whole
+/// settings blocks: `[alert.robots.r3]` in the TOML config).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlertPolicy {
+    #[serde(flatten)]
+    pub default: PolicySettings,
+    pub robots: BTreeMap<String, PolicySettings>,
+}
+
+impl AlertPolicy {
+    pub fn validate(&self) -> Result<()> {
+        self.default.validate("alert")?;
+        for (r, s) in &self.robots {
+            s.validate(&format!("alert.robots.{r}"))?;
+        }
+        Ok(())
+    }
+
+    pub fn for_robot(&self, robot: &str) -> &PolicySettings {
+        self.robots.get(robot).unwrap_or(&self.default)
+    }
+}
+
+/// What the policy needs of one prediction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    pub episode: Option<u64>,
+    pub phase: Option<Phase>,
+    /// Whether the robot publishes episode events at all.
+    pub events_known: bool,
+    pub reference_found: bool,
+    pub window_end_ns: i64,
+    pub p_slip: f32,
+}
+
+/// What happened to an observation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Decision {
+    /// Fire an alert; the streak length.
+    Fire { consecutive: u32 },
+    /// No alert.
+    Quiet,
+    /// Older than the newest window seen: ignored.
+    OutOfOrder,
+}
+
+/// One robot's policy state.
+#[derive(Debug, Clone, Default)]
+pub struct AlertState {
+    episode: Option<u64>,
+    streak: u32,
+    latched: bool,
+    last_alert_ns: Option<i64>,
+    newest_ns: Option<i64>,
+}
+
+impl AlertState {
+    pub fn update(&mut self, s: &PolicySettings, o: &Observation) -> Decision {
+        if self.newest_ns.is_some_and(|n| o.window_end_ns <= n) {
+            return Decision::OutOfOrder;
+        }
+        self.newest_ns = Some(o.window_end_ns);
+        if o.episode != self.episode {
+            *self = AlertState { episode: o.episode, newest_ns: self.newest_ns, ..AlertState::default() };
+        }
+        let armed = if o.events_known {
+            o.phase.is_some_and(|p| s.arm_phases.contains(&p))
+        } else {
+            s.arm_without_events && o.reference_found
+        };
+        if self.latched && o.p_slip < s.threshold - s.hysteresis {
+            self.latched = false;
+        }
+        if !armed {
+            self.streak = 0;
+            return Decision::Quiet;
+        }
+        if o.p_slip >= s.threshold {
+            self.streak += 1;
+        } else {
+            self.streak = 0;
+        }
+        let cooled = self.last_alert_ns.is_none_or(|t| o.window_end_ns - t >= (s.cooldown_ms as i64) * 1_000_000);
+        if !self.latched && self.streak >= s.consecutive && cooled {
+            self.latched = true;
+            self.last_alert_ns = Some(o.window_end_ns);
+            return Decision::Fire { consecutive: self.streak };
+        }
+        Decision::Quiet
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const HOP: i64 = 250_000_000;
+
+    fn obs(i: i64, p: f32) -> Observation {
+        Observation {
+            episode: Some(1),
+            phase: Some(Phase::Stability),
+            events_known: true,
+            reference_found: true,
+            window_end_ns: i * HOP,
+            p_slip: p,
+        }
+    }
+
+    fn run(s: &PolicySettings, ps: &[f32]) -> Vec<usize> {
+        let mut st = AlertState::default();
+        ps.iter()
+            .enumerate()
+            .filter(|(i, &p)| matches!(st.update(s, &obs(*i as i64 + 1, p)), Decision::Fire { .. }))
+            .map(|(i, _)| i)
+            .collect()
+    }
+
+    #[test]
+    fn fires_after_k_consecutive_windows_once_per_excursion() {
+        let s = PolicySettings { cooldown_ms: 0, ..PolicySettings::default() };
+        assert_eq!(run(&s, &[0.8, 0.8, 0.1, 0.8, 0.8, 0.8, 0.9, 0.9]), vec![5], "streak broken at 2, fires at the 3rd of 3");
+        // Hysteresis: 0.65 is below the threshold but not below 0.6: still latched.
+        assert_eq!(run(&s, &[0.8, 0.8, 0.8, 0.65, 0.8, 0.8, 0.8]), vec![2]);
+        // Dropping below threshold − hysteresis re-arms.
+        assert_eq!(run(&s, &[0.8, 0.8, 0.8, 0.5, 0.8, 0.8, 0.8]), vec![2, 6]);
+    }
+
+    #[test]
+    fn cooldown_is_sensor_time_between_alerts() {
+        let s = PolicySettings { cooldown_ms: 2_000, consecutive: 1, ..PolicySettings::default() };
+        // Windows every 250 ms: re-armed at 3, but 2 s have not passed until window 8.
+        assert_eq!(run(&s, &[0.9, 0.1, 0.9, 0.1, 0.9, 0.1, 0.9, 0.1, 0.9, 0.9]), vec![0, 8]);
+    }
+
+    #[test]
+    fn arming_by_phase_or_by_reference() {
+        let s = PolicySettings { consecutive: 1, ..PolicySettings::default() };
+        let mut st = AlertState::default();
+        let mut o = obs(1, 0.99);
+        o.phase = Some(Phase::Grasping);
+        assert_eq!(st.update(&s, &o), Decision::Quiet, "grasping is not armed");
+        o.window_end_ns += HOP;
+        o.phase = Some(Phase::Pose);
+        assert_eq!(st.update(&s, &o), Decision::Fire { consecutive: 1 });
+        // A robot without events: armed by the reference.
+        let mut st = AlertState::default();
+        let mut o = obs(1, 0.99);
+        o.events_known = false;
+        o.phase = None;
+        o.reference_found = false;
+        assert_eq!(st.update(&s, &o), Decision::Quiet);
+        o.window_end_ns += HOP;
+        o.reference_found = true;
+        assert_eq!(st.update(&s, &o), Decision::Fire { consecutive: 1 });
+        let off = PolicySettings { arm_without_events: false, ..s.clone() };
+        let mut st = AlertState::default();
+        assert_eq!(st.update(&off, &o), Decision::Quiet);
+    }
+
+    #[test]
+    fn a_new_episode_resets_and_old_windows_are_ignored() {
+        let s = PolicySettings::default();
+        let mut st = AlertState::default();
+        for i in 1..=3 {
+            st.update(&s, &obs(i, 0.9));
+        }
+        let mut o = obs(4, 0.9);
+        o.episode = Some(2);
+        assert_eq!(st.update(&s, &o), Decision::Quiet, "the streak restarts with the episode");
+        assert_eq!(st.update(&s, &obs(2, 0.9)), Decision::OutOfOrder);
+    }
+
+    #[test]
+    fn settings_are_validated() {
+        assert!(PolicySettings { threshold: 1.0, ..Default::default() }.validate("alert").is_err());
+        assert!(PolicySettings { consecutive: 0, ..Default::default() }.validate("alert").is_err());
+        assert!(PolicySettings { hysteresis: 0.8, ..Default::default() }.validate("alert").is_err());
+        let mut p = AlertPolicy::default();
+        p.robots.insert("r1".into(), PolicySettings { threshold: -1.0, ..Default::default() });
+        let e = p.validate().unwrap_err().to_string();
+        assert!(e.contains("alert.robots.r1"), "{e}");
+    }
+}

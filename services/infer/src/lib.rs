@@ -1,0 +1,659 @@
+//! # temu-infer: the inference service
+//!
+//! Windows (`temu/v1/<robot>/window`) → ONNX Runtime → a [`Prediction`] per
+//! window on `temu/v1/<robot>/prediction`, and a [`SlipAlert`] on
+//! `temu/v1/<robot>/alert/slip` whenever the robot's [`alert`] policy fires.
+//!
+//! # Flow
+//!
+//! - At start: loads ONNX Runtime ([`ortlib`]) and the model ([`model`];
+//!   validated, dry-run), then asks the windowing service for its spec
+//!   (`temu/v1/<robot|*>/window/spec`) and refuses to start, with both ids
+//!   and the fix in the message, when it differs from the model's. With
+//!   `require_spec = false` it starts without an answer (windows are still
+//!   checked one by one).
+//! - Windows land in one bounded **drop-oldest** queue (`queue` windows):
+//!   when inference stalls, the oldest windows are dropped and counted, so
+//!   memory never grows and the newest window is always served.
+//! - One inference thread owns the ONNX session: it takes every window
+//!   queued (up to `max_batch`, optionally waiting `batch_wait_us` for more)
+//!   and runs them as **one batch across robots**; decode and preparation
+//!   ([`prepare`]: spec check, degraded-mode imputation) happen there too.
+//! - Episode events (`temu/v1/<robot>/episode/events`) tell the episode and
+//!   phase each window ends in ([`episodes`]), for predictions, alerts and
+//!   the alert policy's arming.
+//! - Predictions are published `Block` at `DataHigh`; alerts `Block` at
+//!   `InteractiveHigh`, never dropped silently.
+//!
+//! # Hot reload
+//!
+//! The model file is polled (`watch_model`, every `watch_interval_ms`; a
+//! change of size or mtime triggers a reload once the file is stable), and a
+//! query on `temu/v1/@control/infer/<instance>/reload` (payload: an optional
+//! model path; empty = the configured one) reloads on demand and answers
+//! JSON `{"ok", "model", "error"}`. A new model is loaded and validated
+//! (ONNX, metadata, dry run) and must have the spec id of the one serving;
+//! only then is it swapped in, between two batches. A corrupt or mismatched
+//! model is rejected (logged, counted) and the old one keeps serving.
+
+pub mod alert;
+pub mod cli;
+pub mod episodes;
+pub mod model;
+pub mod ortlib;
+pub mod prepare;
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::PathBuf;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, SystemTime};
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use temu_runtime::telemetry::DropCounter;
+use temu_runtime::{zerr, ServiceContext, ZenohConfig};
+use temu_schemas::inference::{
+    decode_window_timing, unix_now_ns, Prediction, SlipAlert, Timing, INFERENCE_MESSAGE_VERSION, PREDICTION_FORMAT,
+    SLIP_ALERT_FORMAT,
+};
+use temu_schemas::keys::{self, RobotId, Topic};
+use temu_schemas::window::{decode_window, WindowSpec};
+use temu_schemas::{wire, Message};
+use zenoh::qos::{CongestionControl, Priority};
+
+use crate::alert::{AlertPolicy, AlertState, Decision, Observation};
+use crate::episodes::EpisodeTracker;
+use crate::model::Model;
+
+/// The service name (liveliness `temu/v1/@service/infer/<instance>`).
+pub const SERVICE: &str = "infer";
+
+/// The shipped default model, relative to the repository root.
+pub const DEFAULT_MODEL: &str = "models/default/temu-default.onnx";
+
+/// `temu infer` settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct InferConfig {
+    pub zenoh: ZenohConfig,
+    /// The ONNX model (a `temu-models export`).
+    pub model: PathBuf,
+    /// libonnxruntime.so.1.31.x; default: found as [`ortlib::locate`] says.
+    pub ort_library: Option<PathBuf>,
+    /// Robots to serve; empty = every robot.
+    pub robots: Vec<RobotId>,
+    /// ONNX Runtime intra-op threads.
+    pub threads: usize,
+    /// Most windows per batch.
+    pub max_batch: usize,
+    /// How long to wait for more windows once one is queued, µs (0 = run what is queued).
+    pub batch_wait_us: u64,
+    /// Window queue length; beyond it the oldest window is dropped (counted).
+    pub queue: usize,
+    /// Ask the windowing service for its spec at start and refuse to start without an answer.
+    pub require_spec: bool,
+    /// How long to wait for the windowing service's spec, ms.
+    pub spec_timeout_ms: u64,
+    /// Reload the model when its file changes.
+    pub watch_model: bool,
+    pub watch_interval_ms: u64,
+    pub alert: AlertPolicy,
+}
+
+impl Default for InferConfig {
+    fn default() -> Self {
+        InferConfig {
+            zenoh: ZenohConfig::default(),
+            model: PathBuf::from(DEFAULT_MODEL),
+            ort_library: None,
+            robots: Vec::new(),
+            threads: 1,
+            max_batch: 32,
+            batch_wait_us: 0,
+            queue: 256,
+            require_spec: true,
+            spec_timeout_ms: 10_000,
+            watch_model: true,
+            watch_interval_ms: 1_000,
+            alert: AlertPolicy::default(),
+        }
+    }
+}
+
+impl InferConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.threads == 0 || self.max_batch == 0 || self.queue == 0 {
+            bail!("invalid infer config: `threads`, `max_batch` and `queue` must be positive");
+        }
+        if self.watch_interval_ms == 0 {
+            bail!("invalid infer config: `watch_interval_ms` must be positive");
+        }
+        self.alert.validate()
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct InferSummary {
+    pub windows: u64,
+    pub predictions: u64,
+    pub alerts: u64,
+    pub batches: u64,
+    /// Windows dropped by the full queue (oldest first).
+    pub queue_dropped: u64,
+    /// Windows refused: undecodable, spec mismatch, wrong shapes, bad key.
+    pub refused: u64,
+    /// Windows ignored by the alert policy as older than one already seen.
+    pub out_of_order: u64,
+    pub degraded_predictions: u64,
+    pub reloads: u64,
+    pub reloads_rejected: u64,
+    pub model: String,
+}
+
+struct Queued {
+    robot: RobotId,
+    payload: Vec<u8>,
+    attachment: Option<Vec<u8>>,
+    rx_unix_ns: i64,
+}
+
+/// The bounded drop-oldest window queue.
+struct WindowQueue {
+    inner: Mutex<(VecDeque<Queued>, bool)>,
+    ready: Condvar,
+    cap: usize,
+}
+
+impl WindowQueue {
+    fn push(&self, q: Queued) -> Option<Queued> {
+        let mut g = self.inner.lock().expect("queue lock");
+        let dropped = if g.0.len() >= self.cap { g.0.pop_front() } else { None };
+        g.0.push_back(q);
+        self.ready.notify_one();
+        dropped
+    }
+
+    fn close(&self) {
+        self.inner.lock().expect("queue lock").1 = true;
+        self.ready.notify_all();
+    }
+
+    /// Waits (up to `tick`) for windows; takes up to `max` of them, waiting
+    /// `wait` more for stragglers. `None` once closed.
+    fn take(&self, max: usize, wait: Duration, tick: Duration) -> Option<Vec<Queued>> {
+        let mut g = self.inner.lock().expect("queue lock");
+        if g.0.is_empty() && !g.1 {
+            g = self.ready.wait_timeout(g, tick).expect("queue lock").0;
+        }
+        if g.1 {
+            return None;
+        }
+        if !g.0.is_empty() && g.0.len() < max && !wait.is_zero() {
+            let deadline = std::time::Instant::now() + wait;
+            while g.0.len() < max && !g.1 {
+                let left = deadline.saturating_duration_since(std::time::Instant::now());
+                if left.is_zero() {
+                    break;
+                }
+                g = self.ready.wait_timeout(g, left).expect("queue lock").0;
+            }
+        }
+        let n = g.0.len().min(max);
+        Some(g.0.drain(..n).collect())
+    }
+}
+
+/// A reload request: the model path, and where to answer.
+struct Reload {
+    path: PathBuf,
+    reply: Option<tokio::sync::oneshot::Sender<ReloadReply>>,
+}
+
+/// The answer to a reload query.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReloadReply {
+    pub ok: bool,
+    /// The model serving after the request.
+    pub model: String,
+    pub error: Option<String>,
+}
+
+enum Out {
+    Prediction(Prediction),
+    Alert(SlipAlert),
+}
+
+/// Asks the windowing service(s) for their spec and checks it against the model's.
+async fn check_served_spec(session: &zenoh::Session, cfg: &InferConfig, model_spec_id: &str) -> Result<()> {
+    let selectors: Vec<String> = if cfg.robots.is_empty() {
+        vec![keys::topic_selector(None, Topic::WindowSpec)]
+    } else {
+        cfg.robots.iter().map(|r| keys::key(r, Topic::WindowSpec)).collect()
+    };
+    let deadline = tokio::time::Instant::now() + Duration::from_millis(cfg.spec_timeout_ms);
+    for sel in selectors {
+        let mut answered = false;
+        while !answered && tokio::time::Instant::now() < deadline {
+            let left = deadline.saturating_duration_since(tokio::time::Instant::now()).min(Duration::from_secs(1));
+            let replies = session.get(sel.clone()).timeout(left).await.map_err(zerr)?;
+            while let Ok(reply) = replies.recv_async().await {
+                let Ok(sample) = reply.result() else { continue };
+                let text = String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned();
+                let spec = WindowSpec::from_json(&text)
+                    .map_err(|e| anyhow!("the windowing service on {} answered an invalid spec: {e}", sample.key_expr()))?;
+                if spec.id() != model_spec_id {
+                    bail!(
+                        "the windowing service on {} uses window spec {}, the model was trained on {model_spec_id}; \
+                         start it with the model's spec (`temu model spec MODEL > spec.json && temu window --spec spec.json`)",
+                        sample.key_expr(),
+                        spec.id()
+                    );
+                }
+                tracing::info!(key = %sample.key_expr(), spec = %model_spec_id, "the windowing service's spec matches the model");
+                answered = true;
+            }
+            if !answered {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+        if !answered {
+            if cfg.require_spec {
+                bail!(
+                    "no windowing service answered on {sel} within {} ms (start `temu window`, or set require_spec = false)",
+                    cfg.spec_timeout_ms
+                );
+            }
+            tracing::warn!(selector = %sel, "no windowing service answered; windows are checked one by one");
+        }
+    }
+    Ok(())
+}
+
+fn file_stamp(path: &std::path::Path) -> Option<(u64, SystemTime)> {
+    let m = std::fs::metadata(path).ok()?;
+    Some((m.len(), m.modified().ok()?))
+}
+
+struct Counters {
+    summary: Mutex<InferSummary>,
+}
+
+impl Counters {
+    fn add(&self, f: impl FnOnce(&mut InferSummary)) {
+        f(&mut self.summary.lock().expect("counters lock"));
+    }
+}
+
+/// Runs until `ctx.shutdown`.
+pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary> {
+    cfg.validate()?;
+    if let Some(p) = &cfg.ort_library {
+        ortlib::init(Some(p))?;
+    }
+    let (model, threads) = (cfg.model.clone(), cfg.threads);
+    let model = tokio::task::spawn_blocking(move || Model::load(&model, threads)).await??;
+    tracing::info!(model = %model.info.id, spec = %model.info.spec_id, modalities = ?model.info.modalities, ort = ?ortlib::loaded_path(), "model loaded");
+    check_served_spec(&ctx.session, &cfg, &model.info.spec_id).await?;
+
+    let counters = Arc::new(Counters { summary: Mutex::new(InferSummary { model: model.info.id.clone(), ..Default::default() }) });
+    let queue = Arc::new(WindowQueue { inner: Mutex::new((VecDeque::new(), false)), ready: Condvar::new(), cap: cfg.queue });
+    let tracker = Arc::new(Mutex::new(EpisodeTracker::default()));
+    let queue_drops = Arc::new(DropCounter::new("window dropped (inference queue full, oldest first)"));
+
+    // Windows → queue.
+    let window_sel: Vec<String> = if cfg.robots.is_empty() {
+        vec![keys::topic_selector(None, Topic::Window)]
+    } else {
+        cfg.robots.iter().map(|r| keys::key(r, Topic::Window)).collect()
+    };
+    let refused = Arc::new(DropCounter::new("window refused"));
+    let mut subscribers = Vec::new();
+    for sel in &window_sel {
+        let (q, c, d, r) = (queue.clone(), counters.clone(), queue_drops.clone(), refused.clone());
+        let sub = ctx
+            .session
+            .declare_subscriber(sel.clone())
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                let robot = match keys::parse(key) {
+                    Ok((robot, Topic::Window)) => robot,
+                    _ => {
+                        r.record(&format_args!("{key}: not a window key"));
+                        c.add(|s| s.refused += 1);
+                        return;
+                    }
+                };
+                c.add(|s| s.windows += 1);
+                let item = Queued {
+                    robot,
+                    payload: sample.payload().to_bytes().into_owned(),
+                    attachment: sample.attachment().map(|a| a.to_bytes().into_owned()),
+                    rx_unix_ns: unix_now_ns(),
+                };
+                if let Some(old) = q.push(item) {
+                    d.record(&format_args!("{} window dropped", old.robot));
+                    c.add(|s| s.queue_dropped += 1);
+                }
+            })
+            .await
+            .map_err(zerr)
+            .with_context(|| format!("subscribing to {sel}"))?;
+        subscribers.push(sub);
+    }
+    // Episode events → tracker.
+    let event_sel: Vec<String> = if cfg.robots.is_empty() {
+        vec![keys::topic_selector(None, Topic::Stream(temu_schemas::Stream::Events))]
+    } else {
+        cfg.robots.iter().map(|r| keys::key(r, Topic::Stream(temu_schemas::Stream::Events))).collect()
+    };
+    let bad_events = Arc::new(DropCounter::new("episode event dropped"));
+    for sel in &event_sel {
+        let (t, bad) = (tracker.clone(), bad_events.clone());
+        let sub = ctx
+            .session
+            .declare_subscriber(sel.clone())
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                let robot = match keys::parse(key) {
+                    Ok((robot, _)) => robot,
+                    Err(e) => return bad.record(&format_args!("{key}: {e}")),
+                };
+                match wire::decode(&sample.payload().to_bytes()) {
+                    Ok(Message::Event(ev)) => t.lock().expect("tracker lock").push(robot.as_str(), &ev),
+                    Ok(m) => bad.record(&format_args!("{key}: carries a {} message", m.stream())),
+                    Err(e) => bad.record(&format_args!("{key}: {e}")),
+                }
+            })
+            .await
+            .map_err(zerr)?;
+        subscribers.push(sub);
+    }
+
+    // Reload requests: the file watcher and the control queryable.
+    let (reload_tx, reload_rx) = std::sync::mpsc::channel::<Reload>();
+    let mut tasks = Vec::new();
+    if cfg.watch_model {
+        let (path, tx, every) = (cfg.model.clone(), reload_tx.clone(), Duration::from_millis(cfg.watch_interval_ms));
+        let mut shutdown = ctx.shutdown.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut last = file_stamp(&path);
+            loop {
+                tokio::select! {
+                    _ = shutdown.wait() => break,
+                    _ = tokio::time::sleep(every) => {}
+                }
+                let now = file_stamp(&path);
+                if now != last {
+                    // Wait for the writer to finish: the stamp must hold for one more tick.
+                    tokio::time::sleep(every.min(Duration::from_millis(200))).await;
+                    let settled = file_stamp(&path);
+                    if settled != now {
+                        continue;
+                    }
+                    last = settled;
+                    tracing::info!(path = %path.display(), "model file changed; reloading");
+                    if tx.send(Reload { path: path.clone(), reply: None }).is_err() {
+                        break;
+                    }
+                }
+            }
+        }));
+    }
+    let control_key = keys::control_key(SERVICE, &ctx.instance, "reload").context("reload key")?;
+    let queryable = ctx.session.declare_queryable(control_key.clone()).await.map_err(zerr)?;
+    {
+        let (tx, default_path) = (reload_tx.clone(), cfg.model.clone());
+        tasks.push(tokio::spawn(async move {
+            while let Ok(query) = queryable.recv_async().await {
+                let asked = query.payload().map(|p| String::from_utf8_lossy(&p.to_bytes()).trim().to_owned()).unwrap_or_default();
+                let path = if asked.is_empty() { default_path.clone() } else { PathBuf::from(asked) };
+                let (otx, orx) = tokio::sync::oneshot::channel();
+                let reply = if tx.send(Reload { path, reply: Some(otx) }).is_ok() {
+                    orx.await.unwrap_or(ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) })
+                } else {
+                    ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) }
+                };
+                let key = query.key_expr().clone();
+                if let Err(e) = query.reply(key, serde_json::to_string(&reply).expect("json")).await {
+                    tracing::warn!("reload reply failed: {e}");
+                }
+            }
+        }));
+    }
+    tracing::info!(windows = ?window_sel, reload = %control_key, "serving");
+
+    // The inference thread.
+    let (out_tx, mut out_rx) = tokio::sync::mpsc::channel::<Out>(1024);
+    let worker = {
+        let (queue, counters, tracker, refused) = (queue.clone(), counters.clone(), tracker.clone(), refused.clone());
+        let cfg = cfg.clone();
+        std::thread::Builder::new()
+            .name("temu-infer".into())
+            .spawn(move || inference_loop(model, cfg, queue, reload_rx, out_tx, counters, tracker, refused))
+            .context("starting the inference thread")?
+    };
+
+    // Publishing.
+    let mut pubs: BTreeMap<(String, bool), zenoh::pubsub::Publisher<'static>> = BTreeMap::new();
+    let mut shutdown = ctx.shutdown.clone();
+    let mut stopping = false;
+    loop {
+        let out = tokio::select! {
+            biased;
+            o = out_rx.recv() => match o { Some(o) => o, None => break },
+            _ = shutdown.wait(), if !stopping => {
+                stopping = true;
+                queue.close();
+                continue;
+            }
+        };
+        let (robot, is_alert) = match &out {
+            Out::Prediction(p) => (p.robot.clone(), false),
+            Out::Alert(a) => (a.robot.clone(), true),
+        };
+        if !pubs.contains_key(&(robot.clone(), is_alert)) {
+            let rid = RobotId::new(robot.clone()).map_err(|e| anyhow!("{e}"))?;
+            let (key, pri) =
+                if is_alert { (keys::key(&rid, Topic::SlipAlert), Priority::InteractiveHigh) } else { (keys::key(&rid, Topic::Prediction), Priority::DataHigh) };
+            let p = ctx.session.declare_publisher(key).priority(pri).congestion_control(CongestionControl::Block).await.map_err(zerr)?;
+            pubs.insert((robot.clone(), is_alert), p);
+        }
+        let publisher = &pubs[&(robot, is_alert)];
+        let json = match out {
+            Out::Prediction(mut p) => {
+                p.published_unix_ns = unix_now_ns();
+                p.to_json()
+            }
+            Out::Alert(mut a) => {
+                a.published_unix_ns = unix_now_ns();
+                a.latency_ms = a.timing.sample_rx_unix_ns.map(|t| (a.published_unix_ns - t) as f64 / 1e6);
+                tracing::info!(robot = %a.robot, episode = ?a.episode, p_slip = a.p_slip, degraded = ?a.degraded, "slip alert");
+                a.to_json()
+            }
+        };
+        publisher.put(json).await.map_err(zerr)?;
+    }
+    queue.close();
+    drop(subscribers);
+    for t in &tasks {
+        t.abort();
+    }
+    let result = worker.join().map_err(|_| anyhow!("the inference thread panicked"))?;
+    result?;
+    let summary = counters.summary.lock().expect("counters lock").clone();
+    tracing::info!(?summary, "inference stopped");
+    Ok(summary)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn inference_loop(
+    mut model: Model,
+    cfg: InferConfig,
+    queue: Arc<WindowQueue>,
+    reloads: std::sync::mpsc::Receiver<Reload>,
+    out: tokio::sync::mpsc::Sender<Out>,
+    counters: Arc<Counters>,
+    tracker: Arc<Mutex<EpisodeTracker>>,
+    refused: Arc<DropCounter>,
+) -> Result<()> {
+    let mut states: BTreeMap<String, AlertState> = BTreeMap::new();
+    let wait = Duration::from_micros(cfg.batch_wait_us);
+    let tick = Duration::from_millis(100);
+    loop {
+        while let Ok(r) = reloads.try_recv() {
+            let reply = reload(&mut model, &r.path, cfg.threads);
+            counters.add(|s| {
+                if reply.ok {
+                    s.reloads += 1;
+                    s.model = reply.model.clone();
+                } else {
+                    s.reloads_rejected += 1;
+                }
+            });
+            if let Some(tx) = r.reply {
+                let _ = tx.send(reply);
+            }
+        }
+        let Some(batch) = queue.take(cfg.max_batch, wait, tick) else { break };
+        if batch.is_empty() {
+            continue;
+        }
+        // Decode and prepare.
+        let mut items = Vec::with_capacity(batch.len());
+        for q in batch {
+            let w = match decode_window(&q.payload) {
+                Ok(w) => w,
+                Err(e) => {
+                    refused.record(&format_args!("{}: undecodable window: {e}", q.robot));
+                    counters.add(|s| s.refused += 1);
+                    continue;
+                }
+            };
+            match prepare::prepare(&model.info, &w) {
+                Ok((p, degraded)) => items.push((q, w, p, degraded)),
+                Err(e) => {
+                    refused.record(&format_args!("{}: {e}", q.robot));
+                    counters.add(|s| s.refused += 1);
+                }
+            }
+        }
+        if items.is_empty() {
+            continue;
+        }
+        let start = unix_now_ns();
+        let refs: Vec<&model::Prepared> = items.iter().map(|i| &i.2).collect();
+        let outputs = match model.run(&refs) {
+            Ok(o) => o,
+            Err(e) => {
+                // Should not happen with a validated model; never fatal.
+                refused.record(&format_args!("batch of {}: {e:#}", items.len()));
+                counters.add(|s| s.refused += items.len() as u64);
+                continue;
+            }
+        };
+        let end = unix_now_ns();
+        let n = items.len() as u32;
+        counters.add(|s| s.batches += 1);
+        for ((q, w, _, degraded), o) in items.into_iter().zip(outputs) {
+            let robot = q.robot.as_str().to_owned();
+            let (episode, phase, events_known) = {
+                let t = tracker.lock().expect("tracker lock");
+                let (e, p) = t.at(&robot, w.end_ns);
+                (e, p, t.knows(&robot))
+            };
+            let wt = q.attachment.as_deref().and_then(decode_window_timing);
+            let timing = Timing {
+                sample_rx_unix_ns: wt.map(|t| t.sample_rx_unix_ns),
+                window_tx_unix_ns: wt.map(|t| t.window_tx_unix_ns),
+                window_rx_unix_ns: q.rx_unix_ns,
+                infer_start_unix_ns: start,
+                infer_end_unix_ns: end,
+                batch_size: n,
+            };
+            let probes: BTreeMap<String, f32> = model.info.modalities.iter().cloned().zip(o.probes.iter().copied()).collect();
+            let settings = cfg.alert.for_robot(&robot);
+            let decision = states.entry(robot.clone()).or_default().update(
+                settings,
+                &Observation { episode, phase, events_known, reference_found: w.reference_found, window_end_ns: w.end_ns, p_slip: o.p_slip },
+            );
+            let pred = Prediction {
+                format: PREDICTION_FORMAT.into(),
+                version: INFERENCE_MESSAGE_VERSION,
+                robot: robot.clone(),
+                episode,
+                phase,
+                window_end_ns: w.end_ns,
+                spec_id: w.spec_id.clone(),
+                model: model.info.id.clone(),
+                p_slip: o.p_slip,
+                probes,
+                degraded: degraded.clone(),
+                reference_found: w.reference_found,
+                timing: timing.clone(),
+                published_unix_ns: 0,
+            };
+            counters.add(|s| {
+                s.predictions += 1;
+                if !degraded.is_empty() {
+                    s.degraded_predictions += 1;
+                }
+            });
+            if out.blocking_send(Out::Prediction(pred)).is_err() {
+                return Ok(());
+            }
+            match decision {
+                Decision::Fire { consecutive } => {
+                    counters.add(|s| s.alerts += 1);
+                    let alert = SlipAlert {
+                        format: SLIP_ALERT_FORMAT.into(),
+                        version: INFERENCE_MESSAGE_VERSION,
+                        robot,
+                        episode,
+                        window_end_ns: w.end_ns,
+                        p_slip: o.p_slip,
+                        threshold: settings.threshold,
+                        consecutive,
+                        model: model.info.id.clone(),
+                        degraded,
+                        latency_ms: None,
+                        timing,
+                        published_unix_ns: 0,
+                    };
+                    if out.blocking_send(Out::Alert(alert)).is_err() {
+                        return Ok(());
+                    }
+                }
+                Decision::OutOfOrder => counters.add(|s| s.out_of_order += 1),
+                Decision::Quiet => {}
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Loads, validates and swaps; the old model keeps serving on any failure.
+fn reload(model: &mut Model, path: &std::path::Path, threads: usize) -> ReloadReply {
+    match Model::load(path, threads) {
+        Ok(new) if new.info.spec_id != model.info.spec_id => {
+            let error = format!(
+                "rejected {}: its window spec {} differs from the serving model's {} (restart the windowing service with the new spec first)",
+                path.display(),
+                new.info.spec_id,
+                model.info.spec_id
+            );
+            tracing::error!("{error}; still serving {}", model.info.id);
+            ReloadReply { ok: false, model: model.info.id.clone(), error: Some(error) }
+        }
+        Ok(new) => {
+            tracing::info!(old = %model.info.id, new = %new.info.id, "model swapped");
+            *model = new;
+            ReloadReply { ok: true, model: model.info.id.clone(), error: None }
+        }
+        Err(e) => {
+            let error = format!("rejected: {e:#}");
+            tracing::error!("{error}; still serving {}", model.info.id);
+            ReloadReply { ok: false, model: model.info.id.clone(), error: Some(error) }
+        }
+    }
+}

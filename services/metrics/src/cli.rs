@@ -1,0 +1,80 @@
+//! `temu metrics` / `temu-metrics`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use temu_runtime::cli::{run_service, ConfigArg, ZenohArgs};
+use temu_runtime::config::load_or_default;
+use temu_schemas::keys::RobotId;
+
+use crate::MetricsConfig;
+
+#[derive(Debug, clap::Args)]
+pub struct MetricsArgs {
+    #[command(flatten)]
+    pub config: ConfigArg,
+    /// Robot to score (repeatable; default: every robot).
+    #[arg(long = "robot", value_name = "ID")]
+    pub robots: Vec<RobotId>,
+    /// Rerun recording file (default temu-metrics.rrd).
+    #[arg(long)]
+    pub rrd: Option<PathBuf>,
+    /// No Rerun output at all.
+    #[arg(long, conflicts_with_all = ["rrd", "rerun_connect"])]
+    pub no_rerun: bool,
+    /// Stream to a live Rerun viewer instead of a file (default URL rerun+http://127.0.0.1:9876/proxy).
+    #[arg(long, num_args = 0..=1, default_missing_value = "rerun+http://127.0.0.1:9876/proxy", value_name = "URL")]
+    pub rerun_connect: Option<String>,
+    /// Prometheus endpoint, host:port (default 127.0.0.1:9464; port 0 = any free port).
+    #[arg(long, value_name = "ADDR")]
+    pub prometheus: Option<String>,
+    /// No Prometheus endpoint.
+    #[arg(long, conflicts_with = "prometheus")]
+    pub no_prometheus: bool,
+    /// Write the summary JSON here at shutdown.
+    #[arg(long)]
+    pub summary: Option<PathBuf>,
+    #[command(flatten)]
+    pub zenoh: ZenohArgs,
+}
+
+impl MetricsArgs {
+    pub fn to_config(&self) -> Result<MetricsConfig> {
+        let mut cfg: MetricsConfig = load_or_default(self.config.config.as_deref())?;
+        cfg.zenoh.apply(&self.zenoh.overrides());
+        if !self.robots.is_empty() {
+            cfg.robots = self.robots.clone();
+        }
+        if let Some(r) = &self.rrd {
+            cfg.rrd = Some(r.clone());
+        }
+        if self.no_rerun {
+            cfg.rrd = None;
+            cfg.rerun_connect = None;
+        }
+        if self.rerun_connect.is_some() {
+            cfg.rerun_connect = self.rerun_connect.clone();
+        }
+        if let Some(p) = &self.prometheus {
+            cfg.prometheus = Some(p.clone());
+        }
+        if self.no_prometheus {
+            cfg.prometheus = None;
+        }
+        if self.summary.is_some() {
+            cfg.summary = self.summary.clone();
+        }
+        cfg.validate()?;
+        Ok(cfg)
+    }
+}
+
+pub fn main(args: MetricsArgs) -> Result<()> {
+    let cfg = args.to_config()?;
+    let summary = run_service(crate::SERVICE, &cfg.zenoh.clone(), args.zenoh.instance.as_deref(), |ctx| async move {
+        let r = crate::run(cfg, &ctx).await;
+        (ctx, r)
+    })?;
+    println!("{}", crate::format_summary(&summary));
+    Ok(())
+}

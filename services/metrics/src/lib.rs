@@ -1,0 +1,269 @@
+//! # temu-metrics: the metrics service
+//!
+//! Subscribes to predictions (`temu/v1/<robot>/prediction`), slip alerts
+//! (`…/alert/slip`), episode events with their ground truth
+//! (`…/episode/events`) and, for pictures, the tactile stream
+//! (`…/sensor/tactile`), of one robot, several or all, and
+//!
+//! - scores online ([`core`]): accuracy / precision / recall / F1 and the
+//!   confusion matrix at the seeds' decision point and over sliding
+//!   windows, alert-level confusion per episode, detection lead time, ρ per
+//!   modality from the probe heads, latency per stage (windower → window
+//!   put → inference received → batch start → batch end → published →
+//!   here);
+//! - logs to Rerun ([`viz`]): p_slip and probe probabilities per robot on
+//!   the sensor-time timeline, alerts, degraded-mode changes, finalised
+//!   episodes, tactile frames (rate-limited) — into an `.rrd` file by
+//!   default, or live to a viewer (`--rerun-connect`);
+//! - serves Prometheus text format on `GET /metrics` ([`prometheus`]);
+//! - at shutdown finalises pending episodes, writes the summary JSON and
+//!   prints a table ([`format_summary`]).
+//!
+//! Malformed messages are counted and logged (rate-limited), never fatal.
+
+pub mod cli;
+pub mod core;
+pub mod prometheus;
+pub mod viz;
+
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result};
+use serde::{Deserialize, Serialize};
+use temu_runtime::telemetry::DropCounter;
+use temu_runtime::{ServiceContext, ZenohConfig};
+use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
+use temu_schemas::keys::{self, RobotId, Topic};
+use temu_schemas::{wire, Message, Stream};
+
+use crate::core::{Scorer, Summary};
+
+/// The service name (liveliness `temu/v1/@service/metrics/<instance>`).
+pub const SERVICE: &str = "metrics";
+
+/// `temu metrics` settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MetricsConfig {
+    pub zenoh: ZenohConfig,
+    /// Robots to score; empty = every robot.
+    pub robots: Vec<RobotId>,
+    /// Threshold on p_slip for the decision-point and sliding scores.
+    pub decision_threshold: f32,
+    /// Rerun recording file; `None` = no file.
+    pub rrd: Option<PathBuf>,
+    /// Stream to a live Rerun viewer at this URL instead of the file
+    /// (e.g. `rerun+http://127.0.0.1:9876/proxy`).
+    pub rerun_connect: Option<String>,
+    /// Log a tactile frame per robot at most this often, sensor ms (0 = never).
+    pub image_every_ms: u64,
+    /// Prometheus endpoint address (`host:port`; port 0 = any); `None` = off.
+    pub prometheus: Option<String>,
+    /// Summary JSON written at shutdown.
+    pub summary: Option<PathBuf>,
+    pub queue: usize,
+}
+
+impl Default for MetricsConfig {
+    fn default() -> Self {
+        MetricsConfig {
+            zenoh: ZenohConfig::default(),
+            robots: Vec::new(),
+            decision_threshold: 0.5,
+            rrd: Some(PathBuf::from("temu-metrics.rrd")),
+            rerun_connect: None,
+            image_every_ms: 500,
+            prometheus: Some("127.0.0.1:9464".into()),
+            summary: None,
+            queue: 4096,
+        }
+    }
+}
+
+impl MetricsConfig {
+    pub fn validate(&self) -> Result<()> {
+        if !(self.decision_threshold > 0.0 && self.decision_threshold < 1.0) {
+            anyhow::bail!("invalid metrics config: `decision_threshold` must be in (0, 1)");
+        }
+        if self.queue == 0 {
+            anyhow::bail!("invalid metrics config: `queue` must be positive");
+        }
+        Ok(())
+    }
+}
+
+fn selectors(robots: &[RobotId], topic: Topic) -> Vec<String> {
+    if robots.is_empty() {
+        vec![keys::topic_selector(None, topic)]
+    } else {
+        robots.iter().map(|r| keys::key(r, topic)).collect()
+    }
+}
+
+/// Runs until `ctx.shutdown`; returns the final summary (also written to
+/// `cfg.summary`).
+pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
+    cfg.validate()?;
+    let mut viz = viz::Viz::open(&cfg)?;
+    let snapshot = Arc::new(Mutex::new(Summary::default()));
+    let prom = match &cfg.prometheus {
+        Some(addr) => {
+            let (bound, task) = prometheus::serve(addr, snapshot.clone()).await?;
+            tracing::info!(%bound, "Prometheus metrics on http://{bound}/metrics");
+            println!("metrics: Prometheus on http://{bound}/metrics");
+            Some(task)
+        }
+        None => None,
+    };
+    let mut sel = Vec::new();
+    for t in [Topic::Prediction, Topic::SlipAlert, Topic::Stream(Stream::Events)] {
+        sel.extend(selectors(&cfg.robots, t));
+    }
+    if cfg.image_every_ms > 0 && viz.enabled() {
+        sel.extend(selectors(&cfg.robots, Topic::Stream(Stream::Tactile)));
+    }
+    let (mut rx, subs) = temu_runtime::subscribe_all(&ctx.session, &sel, cfg.queue).await?;
+    tracing::info!(selectors = ?sel, "scoring");
+    let malformed = DropCounter::new("metrics input dropped");
+    let mut scorer = Scorer::new(cfg.decision_threshold);
+    let mut shutdown = ctx.shutdown.clone();
+    let mut last_snapshot = std::time::Instant::now();
+    loop {
+        let (key, payload) = tokio::select! {
+            biased;
+            _ = shutdown.wait() => break,
+            m = rx.recv() => match m { Some(m) => m, None => break },
+        };
+        let rx_ns = unix_now_ns();
+        let Ok((robot, topic)) = keys::parse(&key) else {
+            malformed.record(&format_args!("{key}: not a TEMU key"));
+            scorer.malformed();
+            continue;
+        };
+        match topic {
+            Topic::Prediction => match Prediction::from_json(&payload) {
+                Ok(p) if p.robot == robot.as_str() => {
+                    viz.prediction(&p);
+                    for fin in scorer.prediction(&p, rx_ns) {
+                        viz.episode(&fin);
+                    }
+                }
+                Ok(p) => {
+                    malformed.record(&format_args!("{key}: prediction names robot {}", p.robot));
+                    scorer.malformed();
+                }
+                Err(e) => {
+                    malformed.record(&format_args!("{key}: {e}"));
+                    scorer.malformed();
+                }
+            },
+            Topic::SlipAlert => match SlipAlert::from_json(&payload) {
+                Ok(a) => {
+                    viz.alert(&a);
+                    scorer.alert(&a, rx_ns);
+                }
+                Err(e) => {
+                    malformed.record(&format_args!("{key}: {e}"));
+                    scorer.malformed();
+                }
+            },
+            Topic::Stream(Stream::Events) => match wire::decode(&payload) {
+                Ok(Message::Event(ev)) => scorer.event(robot.as_str(), &ev),
+                Ok(_) | Err(_) => {
+                    malformed.record(&format_args!("{key}: not an episode event"));
+                    scorer.malformed();
+                }
+            },
+            Topic::Stream(Stream::Tactile) => match wire::decode(&payload) {
+                Ok(Message::Tactile(f)) => viz.tactile(robot.as_str(), &f, cfg.image_every_ms),
+                _ => {
+                    malformed.record(&format_args!("{key}: not a tactile frame"));
+                    scorer.malformed();
+                }
+            },
+            _ => {}
+        }
+        if last_snapshot.elapsed() >= std::time::Duration::from_millis(500) {
+            *snapshot.lock().expect("snapshot lock") = scorer.summary();
+            last_snapshot = std::time::Instant::now();
+        }
+    }
+    subs.stop();
+    for fin in scorer.finish() {
+        viz.episode(&fin);
+    }
+    let summary = scorer.summary();
+    *snapshot.lock().expect("snapshot lock") = summary.clone();
+    viz.summary(&summary);
+    viz.close();
+    if let Some(task) = prom {
+        task.abort();
+    }
+    if let Some(path) = &cfg.summary {
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(summary)
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map_or("  -  ".into(), |v| format!("{:5.1}", 100.0 * v))
+}
+
+fn num(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.2}"))
+}
+
+/// The table printed at shutdown (and by the demo).
+pub fn format_summary(s: &Summary) -> String {
+    let mut o = String::new();
+    use std::fmt::Write;
+    let _ = writeln!(
+        o,
+        "episodes: {} seen, {} labelled ({} unstable), {} without a decision window; {} robots",
+        s.episodes_seen, s.episodes_labelled, s.episodes_unstable, s.episodes_without_decision, s.robots
+    );
+    let _ = writeln!(
+        o,
+        "predictions: {} ({} degraded, {} without episode); alerts: {}; malformed messages: {}",
+        s.predictions, s.degraded_predictions, s.predictions_unscored, s.alerts, s.malformed
+    );
+    let _ = writeln!(o, "\n| scope | n | acc % | P % | R % | F1 % | TP | FP | TN | FN |\n|---|---|---|---|---|---|---|---|---|---|");
+    for (name, sc) in [
+        (format!("decision point (p ≥ {})", s.decision_threshold), &s.decision),
+        ("sliding windows (pose, stability)".to_string(), &s.sliding),
+        ("alerted episodes".to_string(), &s.alert_episodes),
+    ] {
+        let _ = writeln!(
+            o,
+            "| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            sc.n,
+            pct(sc.accuracy),
+            pct(sc.precision),
+            pct(sc.recall),
+            pct(sc.f1),
+            sc.tp,
+            sc.fp,
+            sc.tn,
+            sc.fn_
+        );
+    }
+    if let Some(o2) = s.oracle_accuracy {
+        let _ = writeln!(o, "\noracle accuracy on the same episodes: {:.1} %", 100.0 * o2);
+    }
+    let l = &s.lead_time_s;
+    let _ = writeln!(o, "lead time (slip onset − first alert, s): n {}  mean {}  p50 {}  min {}  max {}", l.n, num(l.mean), num(l.p50), num(l.min), num(l.max));
+    if !s.rho.is_empty() {
+        let parts: Vec<String> = s.rho.iter().map(|(m, r)| format!("{m} {r:.2} (s {:.2})", s.confidence[m])).collect();
+        let _ = writeln!(o, "ρ per modality at the decision point: {}", parts.join(", "));
+    }
+    let _ = writeln!(o, "\n| latency, ms | n | p50 | p99 | max |\n|---|---|---|---|---|");
+    for stage in core::STAGES {
+        if let Some(st) = s.latency_ms.get(stage) {
+            let _ = writeln!(o, "| {stage} | {} | {} | {} | {} |", st.n, num(st.p50), num(st.p99), num(st.max));
+        }
+    }
+    o
+}

@@ -1,0 +1,284 @@
+//! `temu demo`: the whole pipeline on the simulator, as independent processes
+//! over Zenoh on this machine.
+//!
+//! router → `temu window` (the model's spec), `temu infer` (the model),
+//! `temu metrics` (Rerun file, Prometheus, summary), `temu record` (archive)
+//! → once every service is up (liveliness), `temu ingest` (simulated
+//! robots, real time). Alerts print live; after `--duration` seconds the
+//! demo stops ingest, lets the pipeline drain, stops the services with
+//! SIGINT (each shuts down cleanly) and prints the metrics table. Logs of
+//! every process go to `<out>/logs/`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use temu_runtime::{free_port, zerr, Mode, ZenohConfig};
+use temu_schemas::inference::SlipAlert;
+use temu_schemas::keys::{self, Topic};
+
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    /// Simulated robots.
+    #[arg(long, default_value_t = 8)]
+    pub robots: u64,
+    /// Seconds of (real-time) simulation before stopping.
+    #[arg(long, default_value_t = 60.0)]
+    pub duration: f64,
+    /// Simulation seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Speed-up of the simulated clock (1 = real time).
+    #[arg(long, default_value_t = 1.0)]
+    pub rate: f64,
+    /// Model (default: the shipped one).
+    #[arg(long, default_value = temu_infer::DEFAULT_MODEL)]
+    pub model: PathBuf,
+    /// Output folder (default out/demo-<unix time>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Stream to a live Rerun viewer (URL; default rerun+http://127.0.0.1:9876/proxy) instead of the .rrd file.
+    #[arg(long, num_args = 0..=1, default_missing_value = "rerun+http://127.0.0.1:9876/proxy", value_name = "URL")]
+    pub rerun_connect: Option<String>,
+    /// Do not record the sensor streams.
+    #[arg(long)]
+    pub no_record: bool,
+}
+
+struct Proc {
+    name: &'static str,
+    child: Child,
+}
+
+impl Proc {
+    fn spawn(name: &'static str, logs: &Path, args: &[String]) -> Result<Proc> {
+        let exe = std::env::current_exe().context("finding the temu binary")?;
+        let log = std::fs::File::create(logs.join(format!("{name}.log")))?;
+        let child = Command::new(exe)
+            .args(args)
+            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()))
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .spawn()
+            .with_context(|| format!("starting {name}"))?;
+        Ok(Proc { name, child })
+    }
+
+    fn interrupt(&self) {
+        // SIGINT: every service shuts down cleanly on it.
+        let _ = Command::new("kill").args(["-INT", &self.child.id().to_string()]).status();
+    }
+
+    fn wait(mut self, timeout: Duration, logs: &Path) -> Result<()> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(status) = self.child.try_wait()? {
+                if status.success() {
+                    return Ok(());
+                }
+                bail!("{} exited with {status}; see {}", self.name, logs.join(format!("{}.log", self.name)).display());
+            }
+            if Instant::now() > deadline {
+                let _ = self.child.kill();
+                bail!("{} did not stop within {timeout:?}; killed", self.name);
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    fn check_alive(&mut self, logs: &Path) -> Result<()> {
+        if let Some(status) = self.child.try_wait()? {
+            let log = std::fs::read_to_string(logs.join(format!("{}.log", self.name))).unwrap_or_default();
+            let tail: Vec<&str> = log.lines().rev().take(5).collect();
+            bail!("{} exited early with {status}:\n{}", self.name, tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
+        }
+        Ok(())
+    }
+}
+
+pub fn run(args: DemoArgs) -> Result<()> {
+    if !args.model.is_file() {
+        bail!("model {} not found (run from the repository root, or pass --model)", args.model.display());
+    }
+    if !(args.duration > 0.0) || !(args.rate > 0.0) || args.robots == 0 {
+        bail!("--duration, --rate and --robots must be positive");
+    }
+    let out = args.out.clone().unwrap_or_else(|| {
+        let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+        PathBuf::from(format!("out/demo-{t}"))
+    });
+    let logs = out.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    // The window spec the model was trained on.
+    temu_infer::ortlib::init(None)?;
+    let model = temu_infer::model::Model::load(&args.model, 1)?;
+    let spec_path = out.join("spec.json");
+    std::fs::write(&spec_path, model.info.spec.to_json())?;
+    println!("model {} (spec {}), output in {}", model.info.id, model.info.spec_id, out.display());
+    drop(model);
+
+    let port = free_port()?;
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let client = |mut v: Vec<String>| {
+        v.extend(["--mode".into(), "client".into(), "--connect".into(), endpoint.clone(), "--no-multicast".into()]);
+        v
+    };
+    let s = |x: &str| x.to_string();
+    let p = |x: &Path| x.display().to_string();
+    let mut procs: Vec<Proc> = Vec::new();
+    let result = (|| -> Result<()> {
+        procs.push(Proc::spawn("router", &logs, &[s("router"), s("--listen"), endpoint.clone(), s("--no-multicast")])?);
+        wait_port(port, Duration::from_secs(10))?;
+        procs.push(Proc::spawn("window", &logs, &client(vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")]))?);
+        let mut metrics = vec![s("metrics"), s("--summary"), p(&out.join("summary.json")), s("--prometheus"), s("127.0.0.1:0"), s("--instance"), s("demo")];
+        match &args.rerun_connect {
+            Some(url) => metrics.extend([s("--rerun-connect"), url.clone()]),
+            None => metrics.extend([s("--rrd"), p(&out.join("metrics.rrd"))]),
+        }
+        procs.push(Proc::spawn("metrics", &logs, &client(metrics))?);
+        if !args.no_record {
+            procs.push(Proc::spawn("record", &logs, &client(vec![s("record"), s("--out"), p(&out.join("archive")), s("--instance"), s("demo")]))?);
+        }
+        procs.push(Proc::spawn("infer", &logs, &client(vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")]))?);
+        let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+        rt.block_on(async {
+            let mut cfg = ZenohConfig::loopback(None, &[port]);
+            cfg.mode = Mode::Client;
+            let session = cfg.open().await?;
+            let mut wanted = vec!["window", "infer", "metrics"];
+            if !args.no_record {
+                wanted.push("recorder");
+            }
+            wait_services(&session, &wanted, &mut procs, &logs, Duration::from_secs(60)).await?;
+            let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
+            println!("services up; simulating {} robots for {} s (rate ×{}) — slip alerts:", args.robots, args.duration, args.rate);
+            procs.push(Proc::spawn(
+                "ingest",
+                &logs,
+                &client(vec![
+                    s("ingest"),
+                    s("--robots"),
+                    args.robots.to_string(),
+                    s("--seed"),
+                    args.seed.to_string(),
+                    s("--episodes"),
+                    s("100000"),
+                    s("--rate"),
+                    args.rate.to_string(),
+                    s("--instance"),
+                    s("demo"),
+                ]),
+            )?);
+            let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(args.duration);
+            let mut n = 0u64;
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep_until(deadline) => break,
+                    _ = tokio::signal::ctrl_c() => { println!("interrupted"); break }
+                    s = alerts.recv_async() => {
+                        let Ok(sample) = s else { break };
+                        n += 1;
+                        match SlipAlert::from_json(&sample.payload().to_bytes()) {
+                            Ok(a) => println!("{}", temu_infer::cli::format_alert(&a)),
+                            Err(e) => println!("unreadable alert on {}: {e}", sample.key_expr()),
+                        }
+                        let _ = std::io::stdout().flush();
+                    }
+                    _ = tokio::time::sleep(Duration::from_millis(500)) => {
+                        for pr in procs.iter_mut() {
+                            pr.check_alive(&logs)?;
+                        }
+                    }
+                }
+            }
+            // Stop the source, let the last windows (lateness) and predictions through.
+            let ingest = procs.pop().expect("ingest is last");
+            ingest.interrupt();
+            ingest.wait(Duration::from_secs(20), &logs)?;
+            let drain = tokio::time::Instant::now() + Duration::from_secs(2);
+            while let Ok(Ok(sample)) = tokio::time::timeout_at(drain, alerts.recv_async()).await {
+                n += 1;
+                if let Ok(a) = SlipAlert::from_json(&sample.payload().to_bytes()) {
+                    println!("{}", temu_infer::cli::format_alert(&a));
+                }
+            }
+            println!("{n} alerts");
+            drop(alerts);
+            session.close().await.map_err(zerr)?;
+            anyhow::Ok(())
+        })
+    })();
+    // Stop the services in pipeline order (router last), whatever happened.
+    let mut stop_err = None;
+    while let Some(pr) = procs.pop() {
+        if pr.name == "router" {
+            procs.insert(0, pr);
+            if procs.len() == 1 {
+                break;
+            }
+            continue;
+        }
+        pr.interrupt();
+        if let Err(e) = pr.wait(Duration::from_secs(30), &logs) {
+            stop_err.get_or_insert(e);
+        }
+    }
+    if let Some(router) = procs.pop() {
+        router.interrupt();
+        let _ = router.wait(Duration::from_secs(10), &logs);
+    }
+    result?;
+    if let Some(e) = stop_err {
+        return Err(e);
+    }
+    let summary_path = out.join("summary.json");
+    let text = std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
+    let summary: temu_metrics::core::Summary = serde_json::from_str(&text)?;
+    println!("\n{}", temu_metrics::format_summary(&summary));
+    println!("Rerun recording: {}", if args.rerun_connect.is_some() { "streamed live".to_string() } else { out.join("metrics.rrd").display().to_string() });
+    if !args.no_record {
+        println!("archive: {} (temu archive info {0})", out.join("archive").display());
+    }
+    println!("logs: {}", logs.display());
+    Ok(())
+}
+
+fn wait_port(port: u16, timeout: Duration) -> Result<()> {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Err(anyhow!("the router did not listen on port {port} within {timeout:?}"))
+}
+
+async fn wait_services(session: &zenoh::Session, wanted: &[&str], procs: &mut [Proc], logs: &Path, timeout: Duration) -> Result<()> {
+    let deadline = Instant::now() + timeout;
+    let sel = keys::liveliness_selector(None).map_err(|e| anyhow!("{e}"))?;
+    loop {
+        let replies = session.liveliness().get(sel.clone()).timeout(Duration::from_secs(1)).await.map_err(zerr)?;
+        let mut up = Vec::new();
+        while let Ok(r) = replies.recv_async().await {
+            if let Ok(sample) = r.result() {
+                if let Ok((svc, _)) = keys::parse_liveliness(sample.key_expr().as_str()) {
+                    up.push(svc);
+                }
+            }
+        }
+        if wanted.iter().all(|w| up.iter().any(|u| u == w)) {
+            return Ok(());
+        }
+        for pr in procs.iter_mut() {
+            pr.check_alive(logs)?;
+        }
+        if Instant::now() > deadline {
+            bail!("services not up within {timeout:?}: up {up:?}, wanted {wanted:?}; see {}", logs.display());
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
