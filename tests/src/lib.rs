@@ -1,8 +1,9 @@
 //! Test kit shared by the service crates' tests and the cross-service tests in
 //! `tests/tests/`: short simulated archives, loopback Zenoh session pairs
 //! (the subscriber side listens, the service side connects; no multicast), and
-//! collecting what arrives.
+//! collecting what arrives; [`procs`]: real `temu` processes.
 
+pub mod procs;
 
 use std::collections::BTreeMap;
 use std::path::Path;

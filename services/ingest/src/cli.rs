@@ -45,6 +45,10 @@ pub struct IngestArgs {
     /// Wait up to SECONDS for subscribers before the first message.
     #[arg(long, value_name = "SECONDS")]
     pub await_subscribers: Option<f64>,
+    /// Fault injection (sim source): leave a stream out over a span of sensor
+    /// seconds, STREAM@FROM[-TO] (repeatable), e.g. tactile@20-40.
+    #[arg(long, value_name = "STREAM@FROM[-TO]", value_parser = crate::MuteRule::parse)]
+    pub mute: Vec<crate::MuteRule>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -111,6 +115,9 @@ impl IngestArgs {
             cfg.sim.await_subscribers_s = w;
             cfg.replay.await_subscribers_s = w;
         }
+        if !self.mute.is_empty() {
+            cfg.sim.mute = self.mute.clone();
+        }
         cfg.validate()?;
         Ok(cfg)
     }
@@ -124,12 +131,13 @@ pub fn main(args: IngestArgs) -> Result<()> {
         (ctx, r)
     })?;
     println!(
-        "published {} messages ({:.1} MB payload, {} episodes) in {:.2} s; {} publish errors",
+        "published {} messages ({:.1} MB payload, {} episodes) in {:.2} s; {} publish errors; {} muted",
         summary.messages,
         summary.payload_bytes as f64 / 1e6,
         summary.episodes,
         summary.wall_s,
-        summary.publish_errors
+        summary.publish_errors,
+        summary.muted
     );
     Ok(())
 }

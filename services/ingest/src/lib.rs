@@ -101,11 +101,73 @@ pub struct SimSourceConfig {
     pub await_subscribers_s: f64,
     /// The simulator's own configuration.
     pub sim: SimConfig,
+    /// Fault injection: streams not published during a span of sensor time
+    /// (a dead or unplugged sensor), to exercise degraded mode.
+    pub mute: Vec<MuteRule>,
+}
+
+/// A stream left out between `from_s` and `to_s` (sensor seconds of each
+/// robot's clock; `to_s` absent = until the end), for `robots` (empty =
+/// every robot).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MuteRule {
+    pub stream: Stream,
+    pub from_s: f64,
+    #[serde(default)]
+    pub to_s: Option<f64>,
+    #[serde(default)]
+    pub robots: Vec<RobotId>,
+}
+
+impl MuteRule {
+    /// Parses `STREAM@FROM[-TO]` (seconds), e.g. `tactile@20-40`.
+    pub fn parse(s: &str) -> Result<MuteRule, String> {
+        let (stream, span) = s.split_once('@').ok_or_else(|| format!("`{s}`: expected STREAM@FROM[-TO], e.g. tactile@20-40"))?;
+        let stream = Stream::from_name(stream).ok_or_else(|| format!("`{s}`: unknown stream `{stream}`"))?;
+        let (from, to) = match span.split_once('-') {
+            Some((a, b)) => (a, Some(b)),
+            None => (span, None),
+        };
+        let num = |x: &str| x.trim().parse::<f64>().map_err(|_| format!("`{s}`: `{x}` is not a number of seconds"));
+        let rule = MuteRule { stream, from_s: num(from)?, to_s: to.map(num).transpose()?, robots: Vec::new() };
+        rule.check().map_err(|e| format!("`{s}`: {e}"))?;
+        Ok(rule)
+    }
+
+    fn check(&self) -> Result<(), String> {
+        if !(self.from_s.is_finite() && self.from_s >= 0.0) {
+            return Err(format!("from_s must be a finite number >= 0, got {}", self.from_s));
+        }
+        if let Some(t) = self.to_s {
+            if !(t.is_finite() && t > self.from_s) {
+                return Err(format!("to_s must be after from_s, got {t}"));
+            }
+        }
+        Ok(())
+    }
+
+    fn mutes(&self, robot: &RobotId, msg: &temu_schemas::Message) -> bool {
+        let t = msg.header().stamp_ns as f64 / 1e9;
+        msg.stream() == self.stream
+            && (self.robots.is_empty() || self.robots.contains(robot))
+            && t >= self.from_s
+            && self.to_s.is_none_or(|to| t < to)
+    }
 }
 
 impl Default for SimSourceConfig {
     fn default() -> Self {
-        SimSourceConfig { robots: 1, seed: 0, episodes: None, rate: 1.0, fast: false, await_subscribers_s: 0.0, sim: SimConfig::default() }
+        SimSourceConfig {
+            robots: 1,
+            seed: 0,
+            episodes: None,
+            rate: 1.0,
+            fast: false,
+            await_subscribers_s: 0.0,
+            sim: SimConfig::default(),
+            mute: Vec::new(),
+        }
     }
 }
 
@@ -133,6 +195,11 @@ impl SimSourceConfig {
         if !(self.rate.is_finite() && self.rate > 0.0) {
             return bad("sim.rate", format!("must be a finite number > 0 (1.0 = real time), got {}", self.rate));
         }
+        for (i, m) in self.mute.iter().enumerate() {
+            if let Err(problem) = m.check() {
+                return Err(InvalidConfig { field: "sim.mute", problem: format!("rule {i}: {problem}") }.into());
+            }
+        }
         self.sim.validate().map_err(|e| anyhow!(e)).context("invalid ingest config: `sim.sim`")
     }
 }
@@ -158,6 +225,8 @@ pub struct IngestSummary {
     pub payload_bytes: u64,
     /// Puts that failed and were skipped.
     pub publish_errors: u64,
+    /// Messages left out by `sim.mute` rules.
+    pub muted: u64,
     /// Wall time of [`run`], seconds.
     pub wall_s: f64,
     /// The replay's own summary, for the replay source.
@@ -182,6 +251,7 @@ pub async fn run(cfg: IngestConfig, ctx: &ServiceContext) -> Result<IngestSummar
                 episodes: 0,
                 payload_bytes: r.payload_bytes,
                 publish_errors: r.publish_errors,
+                muted: 0,
                 wall_s: r.wall_s,
                 replay: Some(r),
             })
@@ -195,6 +265,7 @@ struct RobotStats {
     messages: u64,
     episodes: u64,
     payload_bytes: u64,
+    muted: u64,
 }
 
 async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, ctx: &ServiceContext) -> Result<IngestSummary> {
@@ -224,6 +295,7 @@ async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, ctx: &ServiceContext) -
             publishers,
             episodes: cfg.episodes,
             pacer: Pacer::new(cfg.rate, cfg.fast),
+            mute: cfg.mute.clone(),
             session: ctx.session.clone(),
             shutdown: ctx.shutdown.clone(),
             drops: Arc::clone(&drops),
@@ -238,6 +310,7 @@ async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, ctx: &ServiceContext) -
         summary.messages += stats.messages;
         summary.episodes += stats.episodes;
         summary.payload_bytes += stats.payload_bytes;
+        summary.muted += stats.muted;
     }
     summary.publish_errors = drops.total();
     summary.wall_s = started.elapsed().as_secs_f64();
@@ -258,6 +331,7 @@ struct RobotTask {
     publishers: Vec<Publisher<'static>>,
     episodes: Option<u64>,
     pacer: Pacer,
+    mute: Vec<MuteRule>,
     session: Session,
     shutdown: Shutdown,
     drops: Arc<DropCounter>,
@@ -306,6 +380,10 @@ impl RobotTask {
                         _ = self.shutdown.wait() => break 'episodes,
                         _ = tokio::time::sleep_until(due) => {}
                     }
+                }
+                if self.mute.iter().any(|m| m.mutes(&self.robot, msg)) {
+                    stats.muted += 1;
+                    continue;
                 }
                 let publisher = &self.publishers[usize::from(msg.stream().tag()) - 1];
                 if let Some(n) = put_message(&self.session, publisher, msg, &mut buf, &self.drops).await? {

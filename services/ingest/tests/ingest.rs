@@ -167,3 +167,18 @@ fn toml_config() {
     let e = toml::from_str::<IngestConfig>("source = \"camera\"\n").unwrap_err().to_string();
     assert!(e.contains("camera"), "{e}");
 }
+
+#[test]
+fn mute_rules_parse_and_validate() {
+    use temu_ingest::MuteRule;
+    let r = MuteRule::parse("tactile@20-40").unwrap();
+    assert_eq!((r.stream, r.from_s, r.to_s), (temu_schemas::Stream::Tactile, 20.0, Some(40.0)));
+    assert_eq!(MuteRule::parse("ft@5").unwrap().to_s, None);
+    for bad in ["tactile", "nose@1-2", "rgb@x", "rgb@5-1", "rgb@-1"] {
+        assert!(MuteRule::parse(bad).is_err(), "{bad}");
+    }
+    let mut cfg = SimSourceConfig::default();
+    cfg.mute.push(MuteRule { to_s: Some(1.0), ..MuteRule::parse("rgb@3").unwrap() });
+    let e = format!("{:#}", cfg.validate().unwrap_err());
+    assert!(e.contains("sim.mute"), "{e}");
+}
