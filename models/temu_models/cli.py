@@ -28,7 +28,11 @@ from .metrics import evaluate
 def default_run_config(iterations: int = 600) -> RunConfig:
     """The shipped model: the bottleneck transformer (R2 §4.2.2) on the seeds'
     three modalities — tactile, main camera, F/T — leave-objects-out split,
-    the seeds' recipe scaled to the dataset."""
+    the seeds' recipe scaled to the dataset. (Modality dropout — train
+    `modality_dropout` — was tried at 0.3 and left off: test accuracy 88.7 %
+    vs 89.5 %, and hiding tactile still gives the all-stable 68 %: at the
+    decision point the simulator's RGB and F/T carry no outcome signal for
+    the fused head to fall back on.)"""
     model = ModelConfig(kind="bottleneck", modalities=["tactile", "rgb", "ft"], embed_dim=64, d_model=64,
                         heads=4, layers=2, ff_dim=128, bottleneck_tokens=4, bottleneck_layers=2, aux_weight=0.1)
     train = TrainConfig(split="objects", seed=0, iterations=iterations, batch_size=200, lr=0.01,

@@ -105,6 +105,11 @@ class TrainConfig:
     # On-the-fly gradient modulation (R3): per-modality probes, k = 1 - tanh(alpha * rho) when rho > 1.
     ogm: bool = False
     ogm_alpha: float = 0.5
+    # Modality dropout: with this probability per training window, one modality (chosen uniformly)
+    # is replaced by its dataset mean with every timestep marked present — the seeds' hide-modality
+    # protocol (R3 §2.1), which is also what the inference service's degraded mode feeds the model
+    # when a sensor dies. 0 = off.
+    modality_dropout: float = 0.0
     # tau-normalisation of a two-logit head's class weights.
     tau_norm: bool = False
     tau: float = 1.0
@@ -121,6 +126,8 @@ class TrainConfig:
             raise ConfigError("train.lr must be positive")
         if not 0.0 <= self.drs_sigma <= 1.0:
             raise ConfigError("train.drs_sigma must be in [0, 1]")
+        if not 0.0 <= self.modality_dropout <= 1.0:
+            raise ConfigError("train.modality_dropout must be in [0, 1]")
 
 
 @dataclass

@@ -205,6 +205,27 @@ def _tensors(ds: Dataset, names: list[str]):
     return x, m, y
 
 
+def hide_modalities(xb: dict, mb: dict, means: dict, p: float, gen: torch.Generator) -> torch.Tensor:
+    """Modality dropout, in place: each window, with probability `p`, gets one modality (uniform)
+    replaced by its dataset mean (`means[n]`: one timestep, broadcast over time) and marked present.
+    Returns which modality each window lost (-1 = none), in `xb`'s order."""
+    names = list(xb)
+    b = next(iter(xb.values())).shape[0]
+    lost = torch.full((b,), -1, dtype=torch.long)
+    if p <= 0 or len(names) < 2:
+        return lost
+    hit = torch.rand(b, generator=gen) < p
+    which = torch.randint(len(names), (b,), generator=gen)
+    lost[hit] = which[hit]
+    for j, n in enumerate(names):
+        rows = (lost == j).nonzero(as_tuple=True)[0]
+        if len(rows):
+            rows = rows.to(xb[n].device)
+            xb[n][rows] = means[n].to(xb[n].device)
+            mb[n][rows] = 1.0
+    return lost
+
+
 def _losses(slip, probes, y, pw, aux):
     slip_loss = F.binary_cross_entropy_with_logits(slip, y, pos_weight=pw)
     if probes is None or probes.numel() == 0:
@@ -324,6 +345,8 @@ def train(
 
     # ---- training state
     x_tr, m_tr, y_tr = _tensors(train_ds, names)
+    # The same means the export records for degraded-mode imputation.
+    hide_means = {n: torch.from_numpy(v) for n, v in dataset.means().items() if n in names}
     x_va, m_va, y_va = _tensors(val_ds, names)
     pw_value = pos_weight(train_ds.labels)
     pw = torch.tensor(pw_value, dtype=torch.float32, device=device)
@@ -417,6 +440,9 @@ def train(
             xb = {n: x_tr[n][idx].to(device) for n in names}
             mb = {n: m_tr[n][idx].to(device) for n in names}
             yb = y_tr[idx].to(device)
+            if t.modality_dropout > 0:
+                gen = torch.Generator().manual_seed(t.seed * 1_000_003 + it)
+                hide_modalities(xb, mb, hide_means, t.modality_dropout, gen)
             slip, probes = model(xb, mb)
             loss, slip_loss, aux_loss = _losses(slip, probes, yb, pw, aux)
             if not torch.isfinite(loss):

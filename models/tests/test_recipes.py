@@ -477,3 +477,37 @@ def test_with_the_real_models_if_present(tmp_path):
         fresh = models.build_model(cfg.model, ds.info["inputs"])
         fresh.load_state_dict(ck_of(res.checkpoint)["model"])  # what cli.py / export.py load
         assert len(res.history) == 6 and set(res.history[0]["rho"]) == {"ft", "proprio"}
+
+
+# ----------------------------------------------------------------------------- modality dropout
+
+
+def test_hide_modalities_replaces_one_modality_by_its_mean():
+    b, t = 64, 3
+    xb = {"ft": torch.randn(b, t, 2, 6), "proprio": torch.randn(b, t, 15)}
+    mb = {"ft": torch.zeros(b, t), "proprio": torch.zeros(b, t)}
+    orig = {n: v.clone() for n, v in xb.items()}
+    means = {"ft": torch.full((2, 6), 7.0), "proprio": torch.full((15,), -3.0)}
+    lost = train_mod.hide_modalities(xb, mb, means, 1.0, torch.Generator().manual_seed(0))
+    assert ((lost == 0) | (lost == 1)).all() and (lost == 0).any() and (lost == 1).any()
+    for j, n in enumerate(["ft", "proprio"]):
+        hit = lost == j
+        assert torch.equal(xb[n][hit], means[n].expand_as(xb[n][hit])), "the hidden modality is its mean"
+        assert (mb[n][hit] == 1).all(), "hidden = imputed and marked present, as in degraded mode"
+        assert torch.equal(xb[n][~hit], orig[n][~hit]) and (mb[n][~hit] == 0).all(), "the others untouched"
+    # p = 0: nothing changes; p = 0.5: about half the windows lose one.
+    xb0 = {n: v.clone() for n, v in orig.items()}
+    assert (train_mod.hide_modalities(xb0, mb, means, 0.0, torch.Generator()) == -1).all()
+    lost = train_mod.hide_modalities({n: v.clone() for n, v in orig.items()}, {n: torch.zeros(b, t) for n in orig},
+                                     means, 0.5, torch.Generator().manual_seed(1))
+    assert 16 <= int((lost >= 0).sum()) <= 48
+    with pytest.raises(ConfigError, match="modality_dropout"):
+        TrainConfig(modality_dropout=1.5).validate()
+
+
+def test_training_with_modality_dropout_runs_and_is_reproducible(tmp_path):
+    a = train(synthetic(), small_cfg(iterations=10, drs=False, modality_dropout=0.5), tmp_path / "a", progress=False,
+              build_model=Builds())
+    b = train(synthetic(), small_cfg(iterations=10, drs=False, modality_dropout=0.5), tmp_path / "b", progress=False,
+              build_model=Builds())
+    assert same_state(a.model.state_dict(), b.model.state_dict())

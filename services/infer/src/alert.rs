@@ -70,11 +70,9 @@ impl PolicySettings {
 }
 
 /// The policy of the fleet: defaults plus per-robot overrides (whole
-/// settings blocks: `[alert.robots.r3]` in the TOML config).
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+/// settings blocks: `[alert]` and `[alert_robots.r3]` in the TOML config).
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct AlertPolicy {
-    #[serde(flatten)]
     pub default: PolicySettings,
     pub robots: BTreeMap<String, PolicySettings>,
 }
@@ -83,7 +81,7 @@ impl AlertPolicy {
     pub fn validate(&self) -> Result<()> {
         self.default.validate("alert")?;
         for (r, s) in &self.robots {
-            s.validate(&format!("alert.robots.{r}"))?;
+            s.validate(&format!("alert_robots.{r}"))?;
         }
         Ok(())
     }
@@ -251,6 +249,6 @@ mod tests {
         let mut p = AlertPolicy::default();
         p.robots.insert("r1".into(), PolicySettings { threshold: -1.0, ..Default::default() });
         let e = p.validate().unwrap_err().to_string();
-        assert!(e.contains("alert.robots.r1"), "{e}");
+        assert!(e.contains("alert_robots.r1"), "{e}");
     }
 }

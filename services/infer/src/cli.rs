@@ -55,10 +55,10 @@ impl InferArgs {
             cfg.robots = self.robots.clone();
         }
         if let Some(t) = self.threshold {
-            cfg.alert.default.threshold = t;
+            cfg.alert.threshold = t;
         }
         if let Some(k) = self.consecutive {
-            cfg.alert.default.consecutive = k;
+            cfg.alert.consecutive = k;
         }
         if self.no_require_spec {
             cfg.require_spec = false;

@@ -61,7 +61,7 @@ use temu_schemas::window::{decode_window, WindowSpec};
 use temu_schemas::{wire, Message};
 use zenoh::qos::{CongestionControl, Priority};
 
-use crate::alert::{AlertPolicy, AlertState, Decision, Observation};
+use crate::alert::{AlertPolicy, AlertState, Decision, Observation, PolicySettings};
 use crate::episodes::EpisodeTracker;
 use crate::model::Model;
 
@@ -97,7 +97,10 @@ pub struct InferConfig {
     /// Reload the model when its file changes.
     pub watch_model: bool,
     pub watch_interval_ms: u64,
-    pub alert: AlertPolicy,
+    /// The alert policy of every robot …
+    pub alert: PolicySettings,
+    /// … and whole-block overrides per robot id.
+    pub alert_robots: BTreeMap<String, PolicySettings>,
 }
 
 impl Default for InferConfig {
@@ -115,7 +118,8 @@ impl Default for InferConfig {
             spec_timeout_ms: 10_000,
             watch_model: true,
             watch_interval_ms: 1_000,
-            alert: AlertPolicy::default(),
+            alert: PolicySettings::default(),
+            alert_robots: BTreeMap::new(),
         }
     }
 }
@@ -128,7 +132,11 @@ impl InferConfig {
         if self.watch_interval_ms == 0 {
             bail!("invalid infer config: `watch_interval_ms` must be positive");
         }
-        self.alert.validate()
+        self.policy().validate()
+    }
+
+    pub fn policy(&self) -> AlertPolicy {
+        AlertPolicy { default: self.alert.clone(), robots: self.alert_robots.clone() }
     }
 }
 
@@ -497,6 +505,7 @@ fn inference_loop(
     tracker: Arc<Mutex<EpisodeTracker>>,
     refused: Arc<DropCounter>,
 ) -> Result<()> {
+    let policy = cfg.policy();
     let mut states: BTreeMap<String, AlertState> = BTreeMap::new();
     let wait = Duration::from_micros(cfg.batch_wait_us);
     let tick = Duration::from_millis(100);
@@ -572,7 +581,7 @@ fn inference_loop(
                 batch_size: n,
             };
             let probes: BTreeMap<String, f32> = model.info.modalities.iter().cloned().zip(o.probes.iter().copied()).collect();
-            let settings = cfg.alert.for_robot(&robot);
+            let settings = policy.for_robot(&robot);
             let decision = states.entry(robot.clone()).or_default().update(
                 settings,
                 &Observation { episode, phase, events_known, reference_found: w.reference_found, window_end_ns: w.end_ns, p_slip: o.p_slip },

@@ -361,3 +361,102 @@ pub struct FinalisedEpisode {
     pub alerted: bool,
     pub lead_time_s: Option<f64>,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use temu_schemas::inference::{Timing, PREDICTION_FORMAT, SLIP_ALERT_FORMAT};
+    use temu_schemas::messages::{Header, Outcome};
+
+    const S: i64 = 1_000_000_000;
+
+    fn ev(t: i64, episode: u64, kind: EventKind) -> EpisodeEvent {
+        EpisodeEvent { header: Header { stamp_ns: t, seq: 0 }, episode, object: "mug".into(), force_level_n: 5.0, pose: 1, kind }
+    }
+
+    /// Events of one episode: phases at start + 0, 5, 10, 19, 21 s, done at 22 s.
+    fn episode(sc: &mut Scorer, robot: &str, ep: u64, start: i64, unstable: Option<bool>, onset: Option<i64>) {
+        for (i, ph) in [Phase::Grasping, Phase::Pose, Phase::Stability, Phase::Retract, Phase::Release].into_iter().enumerate() {
+            sc.event(robot, &ev(start + [0, 5, 10, 19, 21][i] * S, ep, EventKind::PhaseStart { phase: ph }));
+        }
+        if let Some(u) = unstable {
+            let outcome = if u { Outcome::Slip } else { Outcome::Pass };
+            sc.event(robot, &ev(start + 19 * S, ep, EventKind::PhaseOutcome { phase: Phase::Stability, outcome }));
+        }
+        sc.event(robot, &ev(start + 22 * S, ep, EventKind::GroundTruth { unstable, slip_onset_ns: onset, oracle_p_unstable: Some(0.9) }));
+    }
+
+    fn pred(robot: &str, ep: u64, end: i64, p: f32, phase: Phase) -> Prediction {
+        Prediction {
+            format: PREDICTION_FORMAT.into(),
+            version: 1,
+            robot: robot.into(),
+            episode: Some(ep),
+            phase: Some(phase),
+            window_end_ns: end,
+            spec_id: "x".into(),
+            model: "m".into(),
+            p_slip: p,
+            probes: BTreeMap::from([("a".to_string(), p), ("b".to_string(), 0.5)]),
+            degraded: vec![],
+            reference_found: true,
+            timing: Timing { sample_rx_unix_ns: Some(0), window_tx_unix_ns: Some(1_000_000), window_rx_unix_ns: 2_000_000, infer_start_unix_ns: 2_000_000, infer_end_unix_ns: 3_000_000, batch_size: 1 },
+            published_unix_ns: 3_000_000,
+        }
+    }
+
+    #[test]
+    fn decision_point_sliding_alerts_lead_time_and_rho() {
+        let mut sc = Scorer::new(0.5);
+        episode(&mut sc, "r0", 0, 0, Some(true), Some(12 * S));
+        episode(&mut sc, "r0", 1, 22 * S, Some(false), None);
+        episode(&mut sc, "r0", 2, 44 * S, None, None); // unlabelled
+        // Episode 0: high before stability; the decision window is the last ending ≤ 10 s (9.75 s).
+        for (end, p, ph) in [(6 * S, 0.2, Phase::Pose), (9_750_000_000, 0.9, Phase::Pose), (10_250_000_000, 0.1, Phase::Stability)] {
+            assert!(sc.prediction(&pred("r0", 0, end, p, ph), 4_000_000).is_empty());
+        }
+        let alert = SlipAlert {
+            format: SLIP_ALERT_FORMAT.into(), version: 1, robot: "r0".into(), episode: Some(0), window_end_ns: 9_750_000_000,
+            p_slip: 0.9, threshold: 0.7, consecutive: 3, model: "m".into(), degraded: vec![], latency_ms: Some(4.0),
+            timing: pred("r0", 0, 0, 0.0, Phase::Pose).timing, published_unix_ns: 3_500_000,
+        };
+        sc.alert(&alert, 5_000_000);
+        // Episode 1 (stable): its first prediction finalises episode 0.
+        let fin = sc.prediction(&pred("r0", 1, 31_750_000_000, 0.3, Phase::Pose), 4_000_000);
+        assert_eq!(fin.len(), 1);
+        assert_eq!((fin[0].episode, fin[0].decision_p, fin[0].alerted), (0, Some(0.9), true));
+        assert!((fin[0].lead_time_s.unwrap() - 2.25).abs() < 1e-9, "onset 12 s − alert at 9.75 s");
+        sc.prediction(&pred("r0", 1, 40 * S, 0.8, Phase::Retract), 4_000_000); // not scored: retract
+        let rest = sc.finish();
+        assert_eq!(rest.len(), 2, "episode 1 and the unlabelled episode 2");
+        let s = sc.summary();
+        assert_eq!((s.episodes_seen, s.episodes_finalised, s.episodes_labelled, s.episodes_unstable), (3, 3, 2, 1));
+        assert_eq!((s.decision.tp, s.decision.tn, s.decision.fp, s.decision.fn_), (1, 1, 0, 0));
+        assert_eq!(s.decision.accuracy, Some(1.0));
+        // Sliding: ep 0 → 0.2 (FN), 0.9 (TP), 0.1 (FN); ep 1 → 0.3 (TN); retract not scored.
+        assert_eq!((s.sliding.n, s.sliding.tp, s.sliding.fn_, s.sliding.tn), (4, 1, 2, 1));
+        assert_eq!((s.alert_episodes.tp, s.alert_episodes.tn), (1, 1));
+        assert_eq!(s.oracle_accuracy, Some(0.5), "oracle 0.9 on both: right on the unstable one only");
+        // ρ: s_a = mean(0.9, 1 − 0.3) = 0.8, s_b = 0.5 → ρ_a = 1.6, ρ_b = 0.625.
+        assert!((s.confidence["a"] - 0.8).abs() < 1e-6 && (s.rho["a"] - 1.6).abs() < 1e-5 && (s.rho["b"] - 0.625).abs() < 1e-5, "{:?}", s.rho);
+        assert_eq!(s.latency_ms["window"].p50, Some(1.0));
+        assert_eq!(s.latency_ms["prediction_e2e"].max, Some(4.0));
+        assert_eq!(s.latency_ms["alert_e2e"].n, 1);
+        let d = s.decision;
+        assert_eq!(d.tp + d.fp + d.tn + d.fn_, d.n);
+    }
+
+    #[test]
+    fn stats_and_scores_by_hand() {
+        let st = Stats::of(&[3.0, 1.0, 2.0, 10.0]);
+        assert_eq!((st.n, st.min, st.max, st.mean), (4, Some(1.0), Some(10.0), Some(4.0)));
+        assert_eq!(Stats::of(&[]).n, 0);
+        let mut sc = Scores::default();
+        for (p, a) in [(true, true), (true, false), (false, false), (false, true), (true, true)] {
+            sc.add(p, a);
+        }
+        assert_eq!((sc.tp, sc.fp, sc.tn, sc.fn_), (2, 1, 1, 1));
+        assert_eq!(sc.precision, Some(2.0 / 3.0));
+        assert_eq!(sc.recall, Some(2.0 / 3.0));
+    }
+}
