@@ -17,9 +17,15 @@ pub struct BenchArgs {
     /// Episodes to simulate for the measurements.
     #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     pub episodes: u64,
-    /// A short run (8 episodes) for a quick look.
+    /// A short run (8 episodes, 2 capacity steps of 8 s) for a quick look: under a minute.
     #[arg(long)]
     pub quick: bool,
+    /// Write the results as BENCH.md and bench.json into this folder.
+    #[arg(long)]
+    pub out: Option<std::path::PathBuf>,
+    /// Skip the serving pipeline (floors, latency, capacity).
+    #[arg(long)]
+    pub no_pipeline: bool,
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
@@ -96,25 +102,71 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds))?;
     drop(encoded_all);
 
-    println!("| benchmark | value | unit |");
-    println!("|---|---:|---|");
-    println!("| simulator, 1 thread | {single_eps:.1} | episodes/s |");
-    println!("| simulator, {threads} threads | {par_eps:.1} | episodes/s |");
-    println!("| simulator speed, {threads} threads | {:.0} | × real time |", par_eps * sim_seconds / n as f64);
-    println!("| wire encode | {enc_mbs:.0} | MB/s payload |");
-    println!("| wire decode | {dec_mbs:.0} | MB/s payload |");
-    println!("| archive write (Parquet zstd-1, 1 thread) | {:.0} | MB/s payload |", payload as f64 / 1e6 / write_s);
-    println!("| archive read | {:.0} | MB/s payload |", payload as f64 / 1e6 / read_s);
-    println!("| archive size | {:.2} | bytes on disk per payload byte |", disk as f64 / payload as f64);
-    println!("| recorder over Zenoh loopback TCP (publish → segment) | {rec_mbs:.0} | MB/s payload |");
-    println!("| replay --fast over Zenoh loopback TCP (archive → subscriber) | {replay_x:.0} | × real time |");
-    println!("| replay --fast | {replay_mbs:.0} | MB/s payload |");
-    println!("| dataset build (seeds' spec, decision + sliding windows) | {windows_per_s:.0} | windows/s |");
-    println!("| window assembly at emit (Streamer, seeds' spec), p50 | {emit_p50_us:.0} | µs per window |");
-    println!("| window assembly at emit (Streamer, seeds' spec), p99 | {emit_p99_us:.0} | µs per window |");
-    println!("| payload | {:.1} | MB per episode |", payload as f64 / 1e6 / n as f64);
-    println!("\n{n} episodes ({sim_seconds:.0} s of simulated time), {} CPU threads", threads);
+    let rows: Vec<(String, f64, &str)> = vec![
+        ("simulator, 1 thread".into(), single_eps, "episodes/s"),
+        (format!("simulator, {threads} threads"), par_eps, "episodes/s"),
+        (format!("simulator speed, {threads} threads"), par_eps * sim_seconds / n as f64, "× real time"),
+        ("wire encode".into(), enc_mbs, "MB/s payload"),
+        ("wire decode".into(), dec_mbs, "MB/s payload"),
+        ("archive write (Parquet zstd-1, 1 thread)".into(), payload as f64 / 1e6 / write_s, "MB/s payload"),
+        ("archive read".into(), payload as f64 / 1e6 / read_s, "MB/s payload"),
+        ("archive size".into(), disk as f64 / payload as f64, "bytes on disk per payload byte"),
+        ("recorder over Zenoh loopback TCP (publish → segment)".into(), rec_mbs, "MB/s payload"),
+        ("replay --fast over Zenoh loopback TCP (archive → subscriber)".into(), replay_x, "× real time"),
+        ("replay --fast".into(), replay_mbs, "MB/s payload"),
+        ("dataset build (seeds' spec, decision + sliding windows)".into(), windows_per_s, "windows/s"),
+        ("window assembly at emit (Streamer, seeds' spec), p50".into(), emit_p50_us, "µs per window"),
+        ("window assembly at emit (Streamer, seeds' spec), p99".into(), emit_p99_us, "µs per window"),
+        ("payload".into(), payload as f64 / 1e6 / n as f64, "MB per episode"),
+    ];
+    let mut md = String::new();
+    md.push_str("| benchmark | value | unit |\n|---|---:|---|\n");
+    for (name, v, unit) in &rows {
+        let digits = if *v < 10.0 { 2 } else if *v < 100.0 { 1 } else { 0 };
+        md.push_str(&format!("| {name} | {v:.digits$} | {unit} |\n"));
+    }
+    md.push_str(&format!("\n{n} episodes ({sim_seconds:.0} s of simulated time), {threads} CPU threads\n"));
+    print!("{md}");
+    let pipeline = if args.no_pipeline {
+        None
+    } else {
+        let b = rt.block_on(crate::bench_pipeline::run(&dir.path().join("pipeline"), args.quick))?;
+        let text = crate::bench_pipeline::markdown(&b);
+        println!("\n{text}");
+        md.push('\n');
+        md.push_str(&text);
+        Some(b)
+    };
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out)?;
+        let machine = machine();
+        std::fs::write(out.join("BENCH.md"), format!("{machine}\n\n{md}"))?;
+        let json = serde_json::json!({
+            "machine": machine,
+            "quick": args.quick,
+            "episodes": n,
+            "rows": rows.iter().map(|(k, v, u)| serde_json::json!({"benchmark": k, "value": v, "unit": u})).collect::<Vec<_>>(),
+            "pipeline": pipeline,
+        });
+        std::fs::write(out.join("bench.json"), serde_json::to_string_pretty(&json)?)?;
+        println!("\nwrote {} and {}", out.join("BENCH.md").display(), out.join("bench.json").display());
+    }
     Ok(())
+}
+
+/// One line describing this machine: CPU model, cores, memory, date.
+fn machine() -> String {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|c| c.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_string()))
+        .unwrap_or_else(|| "unknown CPU".into());
+    let mem_gb = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|m| m.lines().find(|l| l.starts_with("MemTotal:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|k| k.parse::<f64>().ok()))
+        .map_or(f64::NAN, |kb| kb / 1024.0 / 1024.0);
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
+    let date = std::process::Command::new("date").arg("-u").arg("+%Y-%m-%d %H:%M UTC").output().ok().map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string()).unwrap_or_default();
+    format!("Machine: {cpu}, {cores} cores available, {mem_gb:.0} GB RAM; measured {date}.")
 }
 
 fn walk_size(dir: &std::path::Path) -> u64 {

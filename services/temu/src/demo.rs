@@ -47,13 +47,13 @@ pub struct DemoArgs {
     pub no_record: bool,
 }
 
-struct Proc {
+pub(crate) struct Proc {
     name: &'static str,
-    child: Child,
+    pub(crate) child: Child,
 }
 
 impl Proc {
-    fn spawn(name: &'static str, logs: &Path, args: &[String]) -> Result<Proc> {
+    pub(crate) fn spawn(name: &'static str, logs: &Path, args: &[String]) -> Result<Proc> {
         let exe = std::env::current_exe().context("finding the temu binary")?;
         let log = std::fs::File::create(logs.join(format!("{name}.log")))?;
         let child = Command::new(exe)
@@ -67,12 +67,12 @@ impl Proc {
         Ok(Proc { name, child })
     }
 
-    fn interrupt(&self) {
+    pub(crate) fn interrupt(&self) {
         // SIGINT: every service shuts down cleanly on it.
         let _ = Command::new("kill").args(["-INT", &self.child.id().to_string()]).status();
     }
 
-    fn wait(mut self, timeout: Duration, logs: &Path) -> Result<()> {
+    pub(crate) fn wait(mut self, timeout: Duration, logs: &Path) -> Result<()> {
         let deadline = Instant::now() + timeout;
         loop {
             if let Some(status) = self.child.try_wait()? {
@@ -257,7 +257,7 @@ fn wait_port(port: u16, timeout: Duration) -> Result<()> {
     Err(anyhow!("the router did not listen on port {port} within {timeout:?}"))
 }
 
-async fn wait_services(session: &zenoh::Session, wanted: &[&str], procs: &mut [Proc], logs: &Path, timeout: Duration) -> Result<()> {
+pub(crate) async fn wait_services(session: &zenoh::Session, wanted: &[&str], procs: &mut [Proc], logs: &Path, timeout: Duration) -> Result<()> {
     let deadline = Instant::now() + timeout;
     let sel = keys::liveliness_selector(None).map_err(|e| anyhow!("{e}"))?;
     loop {

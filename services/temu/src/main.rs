@@ -3,6 +3,7 @@
 
 mod archive_cmd;
 mod bench;
+mod bench_pipeline;
 mod dataset_cmd;
 mod demo;
 mod router_cmd;

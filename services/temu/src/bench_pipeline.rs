@@ -1,0 +1,457 @@
+//! The serving-pipeline part of `temu bench`: floors (raw Zenoh half round
+//! trips at the pipeline's payload sizes, bare ONNX Runtime on one window),
+//! the pipeline's latency per stage and end to end, and its capacity in
+//! simulated robots — all measured in one run on this machine, so the
+//! ratios compare like with like.
+//!
+//! Topology, as deployed: one `temu router`; every service and the
+//! measuring session are its clients over loopback TCP. The floors use the
+//! same topology (client → router → client).
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::Serialize;
+use temu_runtime::{free_port, zerr, Mode, ZenohConfig};
+use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
+use temu_schemas::keys::{self, Topic};
+
+use crate::demo::Proc;
+
+/// p50 / p99 / max of a sample.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Dist {
+    pub n: usize,
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+impl Dist {
+    pub fn of(mut v: Vec<f64>) -> Dist {
+        if v.is_empty() {
+            return Dist { n: 0, p50: f64::NAN, p99: f64::NAN, max: f64::NAN };
+        }
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+        Dist { n: v.len(), p50: q(0.5), p99: q(0.99), max: v[v.len() - 1] }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Floor {
+    pub what: String,
+    pub bytes: usize,
+    /// Half round trip, µs.
+    pub half_rtt_us: Dist,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ServiceLoad {
+    pub service: String,
+    /// Mean CPU over the step, % of one core.
+    pub cpu_pct: f64,
+    /// Peak resident set, MB.
+    pub rss_mb: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Step {
+    pub robots: u64,
+    pub seconds: f64,
+    pub windows: u64,
+    pub predictions: u64,
+    /// Windows put by the windower that never came back as a prediction.
+    pub windows_lost: u64,
+    /// Windows the inference queue dropped (oldest first).
+    pub queue_dropped: u64,
+    /// Sensor samples the windower dropped (late, duplicate, …).
+    pub window_input_dropped: u64,
+    /// Last sample at the windower → prediction here, ms.
+    pub e2e_ms: Dist,
+    pub mean_batch: f64,
+    pub load: Vec<ServiceLoad>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PipelineBench {
+    pub floors: Vec<Floor>,
+    /// Bare ONNX Runtime, default model, one window, batch 1, one thread, µs.
+    pub ort_us: Dist,
+    pub window_bytes: usize,
+    /// Per-stage latency of the latency run, ms: window (assembly + encode +
+    /// put), transport, queue (batching), inference, publish, prediction e2e, alert e2e.
+    pub stages_ms: Vec<(String, Dist)>,
+    /// Window decode and prediction JSON encode, µs (in-process).
+    pub decode_window_us: Dist,
+    pub encode_prediction_us: Dist,
+    pub alerts: usize,
+    pub steps: Vec<Step>,
+}
+
+fn client(port: u16) -> ZenohConfig {
+    let mut c = ZenohConfig::loopback(None, &[port]);
+    c.mode = Mode::Client;
+    c
+}
+
+/// Raw Zenoh half round trips through the router at each payload size.
+async fn zenoh_floors(port: u16, sizes: &[(&str, usize)], rounds: usize) -> Result<Vec<Floor>> {
+    let ping = client(port).open().await?;
+    let pong = client(port).open().await?;
+    let echo_pub = pong.declare_publisher("temu/bench/pong").express(true).await.map_err(zerr)?;
+    let echo = pong.declare_subscriber("temu/bench/ping").await.map_err(zerr)?;
+    let echo_task = tokio::spawn(async move {
+        while let Ok(s) = echo.recv_async().await {
+            let _ = echo_pub.put(s.payload().clone()).await;
+        }
+    });
+    let back = ping.declare_subscriber("temu/bench/pong").await.map_err(zerr)?;
+    let out_pub = ping.declare_publisher("temu/bench/ping").express(true).await.map_err(zerr)?;
+    // Wait for the route.
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        out_pub.put(vec![0u8; 8]).await.map_err(zerr)?;
+        if tokio::time::timeout(Duration::from_millis(100), back.recv_async()).await.is_ok() {
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!("the ping-pong route never came up");
+        }
+    }
+    while tokio::time::timeout(Duration::from_millis(50), back.recv_async()).await.is_ok() {}
+    let mut floors = Vec::new();
+    for (what, bytes) in sizes {
+        let payload = vec![0x5au8; *bytes];
+        let mut half = Vec::with_capacity(rounds);
+        for i in 0..rounds + 5 {
+            let t = Instant::now();
+            out_pub.put(payload.clone()).await.map_err(zerr)?;
+            tokio::time::timeout(Duration::from_secs(5), back.recv_async()).await.context("pong lost")?.map_err(|e| anyhow!("{e}"))?;
+            if i >= 5 {
+                half.push(t.elapsed().as_secs_f64() * 1e6 / 2.0);
+            }
+        }
+        floors.push(Floor { what: what.to_string(), bytes: *bytes, half_rtt_us: Dist::of(half) });
+    }
+    echo_task.abort();
+    ping.close().await.map_err(zerr)?;
+    pong.close().await.map_err(zerr)?;
+    Ok(floors)
+}
+
+fn proc_stat(pid: u32) -> Option<(f64, f64)> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let after = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let rss_kb = status.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse::<f64>().ok()?;
+    Some((ticks / 100.0, rss_kb / 1024.0))
+}
+
+fn parse_after(log: &str, prefix: &str, marker: &str) -> Option<u64> {
+    let line = log.lines().rev().find(|l| l.starts_with(prefix))?;
+    let i = line.find(marker)?;
+    line[..i].split_whitespace().last()?.parse().ok()
+}
+
+struct Pipeline {
+    port: u16,
+    logs: PathBuf,
+    router: Proc,
+    window: Proc,
+    infer: Proc,
+}
+
+async fn start_pipeline(dir: &Path, spec: &Path, model: &Path) -> Result<Pipeline> {
+    let logs = dir.join("logs");
+    std::fs::create_dir_all(&logs)?;
+    let port = free_port()?;
+    let ep = format!("tcp/127.0.0.1:{port}");
+    let c = |v: &[&str]| {
+        let mut v: Vec<String> = v.iter().map(|s| s.to_string()).collect();
+        v.extend(["--mode", "client", "--connect", &ep, "--no-multicast"].iter().map(|s| s.to_string()));
+        v
+    };
+    let router = Proc::spawn("router", &logs, &["router".into(), "--listen".into(), ep.clone(), "--no-multicast".into()])?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        anyhow::ensure!(Instant::now() < deadline, "router never listened");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let window = Proc::spawn("window", &logs, &c(&["window", "--spec", &spec.display().to_string()]))?;
+    let infer = Proc::spawn("infer", &logs, &c(&["infer", "--model", &model.display().to_string()]))?;
+    Ok(Pipeline { port, logs, router, window, infer })
+}
+
+/// One capacity step: `robots` simulated robots in real time for `seconds`.
+async fn step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds: f64) -> Result<(Step, Vec<Prediction>, Vec<(SlipAlert, i64)>, Vec<i64>)> {
+    let p = start_pipeline(dir, spec, model).await?;
+    let session = client(p.port).open().await?;
+    let preds = session.declare_subscriber(keys::topic_selector(None, Topic::Prediction)).await.map_err(zerr)?;
+    let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
+    crate::demo::wait_services(&session, &["window", "infer"], &mut [], &p.logs, Duration::from_secs(60)).await?;
+    let ep = format!("tcp/127.0.0.1:{}", p.port);
+    let ingest_args: Vec<String> = ["ingest", "--robots", &robots.to_string(), "--seed", "1", "--mode", "client", "--connect", &ep, "--no-multicast"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let ingest = Proc::spawn("ingest", &p.logs, &ingest_args)?;
+    let pids = [("ingest", ingest.child.id()), ("window", p.window.child.id()), ("infer", p.infer.child.id()), ("router", p.router.child.id())];
+    let start_stats: Vec<Option<(f64, f64)>> = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
+    let mut peak_rss = vec![0f64; pids.len()];
+    let t0 = Instant::now();
+    let mut got_preds = Vec::new();
+    let mut rx_ns = Vec::new();
+    let mut got_alerts = Vec::new();
+    let mut next_sample = Instant::now();
+    let end = t0 + Duration::from_secs_f64(seconds);
+    let mut cpu_end: Vec<Option<(f64, f64)>> = vec![None; pids.len()];
+    loop {
+        let now = Instant::now();
+        if now >= next_sample {
+            for (i, (_, pid)) in pids.iter().enumerate() {
+                if let Some((_, rss)) = proc_stat(*pid) {
+                    peak_rss[i] = peak_rss[i].max(rss);
+                }
+            }
+            next_sample = now + Duration::from_millis(500);
+        }
+        if now >= end {
+            cpu_end = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
+            break;
+        }
+        tokio::select! {
+            s = preds.recv_async() => {
+                let s = s.map_err(|e| anyhow!("{e}"))?;
+                rx_ns.push(unix_now_ns());
+                got_preds.push(Prediction::from_json(&s.payload().to_bytes())?);
+            }
+            s = alerts.recv_async() => {
+                let s = s.map_err(|e| anyhow!("{e}"))?;
+                got_alerts.push((SlipAlert::from_json(&s.payload().to_bytes())?, unix_now_ns()));
+            }
+            _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+        }
+    }
+    let elapsed = t0.elapsed().as_secs_f64();
+    ingest.interrupt();
+    ingest.wait(Duration::from_secs(30), &p.logs)?;
+    // Drain what is in flight (the windower's lateness, inference).
+    let drain = tokio::time::Instant::now() + Duration::from_secs(2);
+    while let Ok(Ok(s)) = tokio::time::timeout_at(drain, preds.recv_async()).await {
+        rx_ns.push(unix_now_ns());
+        got_preds.push(Prediction::from_json(&s.payload().to_bytes())?);
+    }
+    drop(preds);
+    drop(alerts);
+    session.close().await.map_err(zerr)?;
+    p.infer.interrupt();
+    p.infer.wait(Duration::from_secs(30), &p.logs)?;
+    p.window.interrupt();
+    p.window.wait(Duration::from_secs(30), &p.logs)?;
+    p.router.interrupt();
+    let _ = p.router.wait(Duration::from_secs(10), &p.logs);
+    let wlog = std::fs::read_to_string(p.logs.join("window.log")).unwrap_or_default();
+    let ilog = std::fs::read_to_string(p.logs.join("infer.log")).unwrap_or_default();
+    let windows = parse_after(&wlog, "windowed", " windows;").unwrap_or(0);
+    let window_input_dropped = parse_after(&wlog, "windowed", " inputs dropped").unwrap_or(0);
+    let queue_dropped = parse_after(&ilog, "inferred", " dropped by the full queue").unwrap_or(0);
+    let load = pids
+        .iter()
+        .enumerate()
+        .map(|(i, (name, _))| {
+            let cpu = match (start_stats[i], cpu_end[i]) {
+                (Some(a), Some(b)) => 100.0 * (b.0 - a.0) / elapsed,
+                _ => f64::NAN,
+            };
+            ServiceLoad { service: name.to_string(), cpu_pct: cpu, rss_mb: peak_rss[i] }
+        })
+        .collect();
+    let e2e: Vec<f64> = got_preds
+        .iter()
+        .zip(&rx_ns)
+        .filter_map(|(p, rx)| p.timing.sample_rx_unix_ns.map(|s| (rx - s) as f64 / 1e6))
+        .collect();
+    let mean_batch = if got_preds.is_empty() { 0.0 } else { got_preds.iter().map(|p| p.timing.batch_size as f64).sum::<f64>() / got_preds.len() as f64 };
+    let st = Step {
+        robots,
+        seconds: elapsed,
+        windows,
+        predictions: got_preds.len() as u64,
+        windows_lost: windows.saturating_sub(got_preds.len() as u64),
+        queue_dropped,
+        window_input_dropped,
+        e2e_ms: Dist::of(e2e),
+        mean_batch,
+        load,
+    };
+    Ok((st, got_preds, got_alerts, rx_ns))
+}
+
+/// Runs the whole pipeline part.
+pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
+    let model_path = PathBuf::from(temu_infer::DEFAULT_MODEL);
+    anyhow::ensure!(model_path.is_file(), "{} not found: run `temu bench` from the repository root", model_path.display());
+    temu_infer::ortlib::init(None)?;
+    let mut model = temu_infer::model::Model::load(&model_path, 1)?;
+    let spec = dir.join("spec.json");
+    std::fs::write(&spec, model.info.spec.to_json())?;
+
+    // A real window of the model's spec, for the payload size and the decode cost.
+    let window = {
+        let sim = temu_sim::Simulator::new(temu_sim::SimConfig::default(), 0, 0)?;
+        let plan = sim.plans().next().expect("plans");
+        let ep = sim.generate(&plan);
+        let mut st = temu_window::Streamer::new(model.info.spec.clone()).map_err(|e| anyhow!("{e}"))?;
+        let mut out = Vec::new();
+        for m in &ep.messages {
+            st.push(m, &mut out);
+        }
+        out.into_iter().nth(40).context("the episode made windows")?
+    };
+    let wbytes = temu_schemas::window::encode_window(&window);
+    let mut dec = Vec::new();
+    for _ in 0..if quick { 50 } else { 300 } {
+        let t = Instant::now();
+        std::hint::black_box(temu_schemas::window::decode_window(&wbytes)?);
+        dec.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    let (prepared, _) = temu_infer::prepare::prepare(&model.info, &window).map_err(|e| anyhow!("{e}"))?;
+    let mut ort = Vec::new();
+    for i in 0..if quick { 100 } else { 500 } {
+        let t = Instant::now();
+        std::hint::black_box(model.run(&[&prepared])?);
+        if i >= 10 {
+            ort.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    drop(model);
+
+    // Floors through a router in this process.
+    let port = free_port()?;
+    let router = ZenohConfig { mode: Mode::Router, listen: vec![format!("tcp/127.0.0.1:{port}")], connect: vec![], multicast_scouting: false, config_file: None }
+        .open()
+        .await?;
+    let ft_batch = 10 * temu_schemas::wire::encoded_len(&temu_schemas::Message::ForceTorque(Default::default()));
+    let tactile = 6 + 16 + 4 + 4 + 1 + 4 + 32 * 32 * 3;
+    let sizes = [("small message", 64), ("F/T batch (10 readings)", ft_batch), ("tactile frame 32×32", tactile), ("window (default model)", wbytes.len()), ("prediction (JSON)", 700)];
+    let floors = zenoh_floors(port, &sizes, if quick { 50 } else { 300 }).await?;
+    router.close().await.map_err(zerr)?;
+
+    // Latency run (4 robots) — also the first capacity step — then the capacity steps.
+    let counts: Vec<u64> = if quick { vec![4, 16] } else { vec![4, 8, 16, 32, 48, 64] };
+    let secs = if quick { 8.0 } else { 30.0 };
+    let mut steps = Vec::new();
+    let mut stages_ms = Vec::new();
+    let mut enc = Vec::new();
+    let mut n_alerts = 0;
+    for (i, &robots) in counts.iter().enumerate() {
+        let (st, preds, alerts, rx) = step(&dir.join(format!("step-{robots}")), &spec, &model_path, robots, secs).await?;
+        eprintln!(
+            "capacity: {robots} robots: {} windows, {} predictions, {} lost, e2e p99 {:.1} ms",
+            st.windows, st.predictions, st.windows_lost, st.e2e_ms.p99
+        );
+        if i == 0 {
+            let ms = |a: Option<i64>, b: Option<i64>| Some((b? - a?) as f64 / 1e6);
+            let col = |f: &dyn Fn(&Prediction, i64) -> Option<f64>| Dist::of(preds.iter().zip(&rx).filter_map(|(p, r)| f(p, *r)).collect());
+            stages_ms.push(("window: assembly + encode + put".to_string(), col(&|p, _| ms(p.timing.sample_rx_unix_ns, p.timing.window_tx_unix_ns))));
+            stages_ms.push(("transport: windower → infer".to_string(), col(&|p, _| ms(p.timing.window_tx_unix_ns, Some(p.timing.window_rx_unix_ns)))));
+            stages_ms.push(("queue + batching".to_string(), col(&|p, _| ms(Some(p.timing.window_rx_unix_ns), Some(p.timing.infer_start_unix_ns)))));
+            stages_ms.push(("inference (decode, prepare, ORT batch)".to_string(), col(&|p, _| ms(Some(p.timing.infer_start_unix_ns), Some(p.timing.infer_end_unix_ns)))));
+            stages_ms.push(("publish (encode + put)".to_string(), col(&|p, _| ms(Some(p.timing.infer_end_unix_ns), Some(p.published_unix_ns)))));
+            stages_ms.push(("transport: infer → subscriber".to_string(), col(&|p, r| ms(Some(p.published_unix_ns), Some(r)))));
+            stages_ms.push(("prediction end to end".to_string(), col(&|p, r| ms(p.timing.sample_rx_unix_ns, Some(r)))));
+            stages_ms.push((
+                "alert end to end".to_string(),
+                Dist::of(alerts.iter().filter_map(|(a, r)| a.timing.sample_rx_unix_ns.map(|s| (r - s) as f64 / 1e6)).collect()),
+            ));
+            n_alerts = alerts.len();
+            for p in preds.iter().take(500) {
+                let t = Instant::now();
+                std::hint::black_box(p.to_json());
+                enc.push(t.elapsed().as_secs_f64() * 1e6);
+            }
+        }
+        let lost = st.windows_lost + st.queue_dropped;
+        steps.push(st);
+        if lost > 0 && !quick && robots >= 32 {
+            break; // past the knee
+        }
+    }
+    Ok(PipelineBench {
+        floors,
+        ort_us: Dist::of(ort),
+        window_bytes: wbytes.len(),
+        stages_ms,
+        decode_window_us: Dist::of(dec),
+        encode_prediction_us: Dist::of(enc),
+        alerts: n_alerts,
+        steps,
+    })
+}
+
+/// Markdown for the pipeline part.
+pub fn markdown(b: &PipelineBench) -> String {
+    use std::fmt::Write;
+    let mut o = String::new();
+    let _ = writeln!(o, "### Floors (measured in this run)\n\n| floor | bytes | p50 | p99 | max |\n|---|---:|---:|---:|---:|");
+    for f in &b.floors {
+        let d = f.half_rtt_us;
+        let _ = writeln!(o, "| raw Zenoh half round trip via the router: {} | {} | {:.0} µs | {:.0} µs | {:.0} µs |", f.what, f.bytes, d.p50, d.p99, d.max);
+    }
+    let d = b.ort_us;
+    let _ = writeln!(o, "| bare ONNX Runtime, default model, 1 window, 1 thread | {} | {:.0} µs | {:.0} µs | {:.0} µs |", b.window_bytes, d.p50, d.p99, d.max);
+    let _ = writeln!(o, "\n### Pipeline latency per stage (4 robots, real time)\n\n| stage | n | p50 ms | p99 ms | max ms |\n|---|---:|---:|---:|---:|");
+    for (name, d) in &b.stages_ms {
+        let _ = writeln!(o, "| {name} | {} | {:.2} | {:.2} | {:.2} |", d.n, d.p50, d.p99, d.max);
+    }
+    let _ = writeln!(o, "| window decode (in-process) | {} | {:.3} | {:.3} | {:.3} |", b.decode_window_us.n, b.decode_window_us.p50 / 1e3, b.decode_window_us.p99 / 1e3, b.decode_window_us.max / 1e3);
+    let _ = writeln!(o, "| prediction JSON encode (in-process) | {} | {:.4} | {:.4} | {:.4} |", b.encode_prediction_us.n, b.encode_prediction_us.p50 / 1e3, b.encode_prediction_us.p99 / 1e3, b.encode_prediction_us.max / 1e3);
+    // Ratio: pipeline end to end vs the floors it cannot beat: the window hop, the prediction hop, ORT.
+    let floor = |what: &str| b.floors.iter().find(|f| f.what.starts_with(what)).map(|f| f.half_rtt_us);
+    if let (Some(w), Some(p)) = (floor("window"), floor("prediction")) {
+        let e2e = b.stages_ms.iter().find(|(n, _)| n == "prediction end to end").map(|(_, d)| *d).unwrap_or_default();
+        let f50 = (w.p50 + p.p50 + b.ort_us.p50) / 1e3;
+        let f99 = (w.p99 + p.p99 + b.ort_us.p99) / 1e3;
+        let _ = writeln!(
+            o,
+            "\nEnd to end (last sample at the windower → prediction at a subscriber): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms; \
+             floor (window hop + prediction hop + bare ORT): p50 {f50:.2} ms, p99 {f99:.2} ms → the pipeline adds {:.0} % at p50, {:.0} % at p99. \
+             Alerts take the prediction's path ({} alerts in the run).",
+            e2e.p50,
+            e2e.p99,
+            e2e.max,
+            100.0 * (e2e.p50 / f50 - 1.0),
+            100.0 * (e2e.p99 / f99 - 1.0),
+            b.alerts
+        );
+    }
+    let _ = writeln!(
+        o,
+        "\n### Capacity (simulated robots at PoseIt rates, real time)\n\n| robots | s | windows | predictions | lost | queue dropped | windower input drops | e2e p50 ms | e2e p99 ms | mean batch | CPU % (ingest / window / infer / router) | RSS MB (ingest / window / infer / router) |\n|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"
+    );
+    for s in &b.steps {
+        let cpu: Vec<String> = s.load.iter().map(|l| format!("{:.0}", l.cpu_pct)).collect();
+        let rss: Vec<String> = s.load.iter().map(|l| format!("{:.0}", l.rss_mb)).collect();
+        let _ = writeln!(
+            o,
+            "| {} | {:.0} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.2} | {} | {} |",
+            s.robots,
+            s.seconds,
+            s.windows,
+            s.predictions,
+            s.windows_lost,
+            s.queue_dropped,
+            s.window_input_dropped,
+            s.e2e_ms.p50,
+            s.e2e_ms.p99,
+            s.mean_batch,
+            cpu.join(" / "),
+            rss.join(" / ")
+        );
+    }
+    o
+}
