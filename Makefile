@@ -50,8 +50,8 @@ test: build venv ort
 	cargo test --release --locked --workspace
 	TEMU_BIN=$(TEMU) $(PY) -m pytest -q tests/python models/tests
 
-bench: build
-	$(TEMU) bench
+bench: build ort
+	$(TEMU) bench --out out/bench
 
-bench-quick: build
+bench-quick: build ort
 	$(TEMU) bench --quick

@@ -297,6 +297,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     anyhow::ensure!(model_path.is_file(), "{} not found: run `temu bench` from the repository root", model_path.display());
     temu_infer::ortlib::init(None)?;
     let mut model = temu_infer::model::Model::load(&model_path, 1)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let spec = dir.join("spec.json");
     std::fs::write(&spec, model.info.spec.to_json())?;
 
