@@ -666,3 +666,29 @@ fn reload(model: &mut Model, path: &std::path::Path, threads: usize) -> ReloadRe
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn q(i: u8) -> Queued {
+        Queued { robot: RobotId::new("r0").unwrap(), payload: vec![i], attachment: None, rx_unix_ns: 0 }
+    }
+
+    #[test]
+    fn the_queue_drops_the_oldest_and_batches_what_is_there() {
+        let queue = WindowQueue { inner: Mutex::new((VecDeque::new(), false)), ready: Condvar::new(), cap: 3 };
+        for i in 0..3 {
+            assert!(queue.push(q(i)).is_none());
+        }
+        let dropped = queue.push(q(3)).expect("full: the oldest goes");
+        assert_eq!(dropped.payload, vec![0]);
+        let batch = queue.take(2, Duration::ZERO, Duration::from_millis(1)).unwrap();
+        assert_eq!(batch.iter().map(|b| b.payload[0]).collect::<Vec<_>>(), vec![1, 2], "at most max_batch, oldest first");
+        let batch = queue.take(8, Duration::ZERO, Duration::from_millis(1)).unwrap();
+        assert_eq!(batch.len(), 1);
+        assert!(queue.take(8, Duration::ZERO, Duration::from_millis(1)).unwrap().is_empty(), "empty after the tick");
+        queue.close();
+        assert!(queue.take(8, Duration::ZERO, Duration::from_millis(1)).is_none());
+    }
+}
