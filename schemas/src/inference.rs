@@ -54,6 +54,10 @@ pub const SLIP_ALERT_JSON_SCHEMA: &str = include_str!("../json/slip_alert.schema
 #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Timing {
+    /// Sensor time of the sample that completed the window (its arrival moved
+    /// the watermark past the window's end plus the lateness bound), ns;
+    /// minus `window_end_ns` it is the window's wait in sensor time.
+    pub sample_stamp_ns: Option<i64>,
     /// The sample that completed the window reached the windower.
     pub sample_rx_unix_ns: Option<i64>,
     /// The windower put the window.

@@ -11,6 +11,7 @@ use temu_schemas::messages::Phase;
 
 fn timing() -> Timing {
     Timing {
+        sample_stamp_ns: Some(9_950_000_000),
         sample_rx_unix_ns: Some(1_700_000_000_000_000_000),
         window_tx_unix_ns: None,
         window_rx_unix_ns: 1_700_000_000_000_100_000,

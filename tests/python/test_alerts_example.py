@@ -27,7 +27,7 @@ def alert(robot: str) -> dict:
     return {"format": "temu-slip-alert", "version": 1, "robot": robot, "episode": 3, "window_end_ns": 5_500_000_000,
             "p_slip": 0.91, "threshold": 0.7, "consecutive": 3, "model": "temu-default-bottleneck@1.1.0#0123456789abcdef",
             "degraded": ["tactile"], "latency_ms": 7.5,
-            "timing": {"sample_rx_unix_ns": 1, "window_tx_unix_ns": 2, "window_rx_unix_ns": 3,
+            "timing": {"sample_stamp_ns": 0, "sample_rx_unix_ns": 1, "window_tx_unix_ns": 2, "window_rx_unix_ns": 3,
                        "infer_start_unix_ns": 4, "infer_end_unix_ns": 5, "batch_size": 1},
             "published_unix_ns": 6}
 

@@ -573,6 +573,7 @@ fn inference_loop(
             };
             let wt = q.attachment.as_deref().and_then(decode_window_timing);
             let timing = Timing {
+                sample_stamp_ns: wt.map(|t| t.sample_stamp_ns),
                 sample_rx_unix_ns: wt.map(|t| t.sample_rx_unix_ns),
                 window_tx_unix_ns: wt.map(|t| t.window_tx_unix_ns),
                 window_rx_unix_ns: q.rx_unix_ns,

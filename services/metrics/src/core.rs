@@ -106,7 +106,10 @@ impl Stats {
 }
 
 /// Latency stages, ms, computed from a prediction's timing.
-pub const STAGES: [&str; 7] = ["window", "transport", "queue", "inference", "publish", "prediction_e2e", "alert_e2e"];
+/// `sensor_wait` is in sensor time: the completing sample's stamp − the
+/// window's end (the lateness bound the windower waits for, plus hop
+/// granularity); the others are wall clock.
+pub const STAGES: [&str; 8] = ["sensor_wait", "window", "transport", "queue", "inference", "publish", "prediction_e2e", "alert_e2e"];
 
 /// What the metrics service reports.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -213,6 +216,7 @@ impl Scorer {
             self.summary.degraded_predictions += 1;
         }
         let t = &p.timing;
+        self.latency("sensor_wait", t.sample_stamp_ns.map(|s| (s - p.window_end_ns) as f64 / 1e6));
         self.latency("window", ms(t.sample_rx_unix_ns, t.window_tx_unix_ns));
         self.latency("transport", ms(t.window_tx_unix_ns, Some(t.window_rx_unix_ns)));
         self.latency("queue", ms(Some(t.window_rx_unix_ns), Some(t.infer_start_unix_ns)));
@@ -400,7 +404,7 @@ mod tests {
             probes: BTreeMap::from([("a".to_string(), p), ("b".to_string(), 0.5)]),
             degraded: vec![],
             reference_found: true,
-            timing: Timing { sample_rx_unix_ns: Some(0), window_tx_unix_ns: Some(1_000_000), window_rx_unix_ns: 2_000_000, infer_start_unix_ns: 2_000_000, infer_end_unix_ns: 3_000_000, batch_size: 1 },
+            timing: Timing { sample_stamp_ns: Some(end + 200_000_000), sample_rx_unix_ns: Some(0), window_tx_unix_ns: Some(1_000_000), window_rx_unix_ns: 2_000_000, infer_start_unix_ns: 2_000_000, infer_end_unix_ns: 3_000_000, batch_size: 1 },
             published_unix_ns: 3_000_000,
         }
     }
@@ -440,6 +444,7 @@ mod tests {
         // ρ: s_a = mean(0.9, 1 − 0.3) = 0.8, s_b = 0.5 → ρ_a = 1.6, ρ_b = 0.625.
         assert!((s.confidence["a"] - 0.8).abs() < 1e-6 && (s.rho["a"] - 1.6).abs() < 1e-5 && (s.rho["b"] - 0.625).abs() < 1e-5, "{:?}", s.rho);
         assert_eq!(s.latency_ms["window"].p50, Some(1.0));
+        assert_eq!(s.latency_ms["sensor_wait"].max, Some(200.0));
         assert_eq!(s.latency_ms["prediction_e2e"].max, Some(4.0));
         assert_eq!(s.latency_ms["alert_e2e"].n, 1);
         let d = s.decision;

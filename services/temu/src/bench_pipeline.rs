@@ -358,6 +358,10 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         if i == 0 {
             let ms = |a: Option<i64>, b: Option<i64>| Some((b? - a?) as f64 / 1e6);
             let col = |f: &dyn Fn(&Prediction, i64) -> Option<f64>| Dist::of(preds.iter().zip(&rx).filter_map(|(p, r)| f(p, *r)).collect());
+            stages_ms.push((
+                "sensor wait (sensor time: completing sample − window end)".to_string(),
+                col(&|p, _| p.timing.sample_stamp_ns.map(|st| (st - p.window_end_ns) as f64 / 1e6)),
+            ));
             stages_ms.push(("window: assembly + encode + put".to_string(), col(&|p, _| ms(p.timing.sample_rx_unix_ns, p.timing.window_tx_unix_ns))));
             stages_ms.push(("transport: windower → infer".to_string(), col(&|p, _| ms(p.timing.window_tx_unix_ns, Some(p.timing.window_rx_unix_ns)))));
             stages_ms.push(("queue + batching".to_string(), col(&|p, _| ms(Some(p.timing.window_rx_unix_ns), Some(p.timing.infer_start_unix_ns)))));
