@@ -402,6 +402,16 @@ pub fn topic_selector(robot: Option<&RobotId>, topic: Topic) -> String {
     format!("{ROOT}/{VERSION}/{}/{}", prefix_chunk(robot), topic.suffix())
 }
 
+/// Selectors of one topic for these robots: one key per robot, or the
+/// every-robot selector when `robots` is empty (a service's `robots = []`).
+pub fn topic_selectors(robots: &[RobotId], topic: Topic) -> Vec<String> {
+    if robots.is_empty() {
+        vec![topic_selector(None, topic)]
+    } else {
+        robots.iter().map(|r| key(r, topic)).collect()
+    }
+}
+
 /// Selector of every key of one robot (`temu/v1/<robot>/**`).
 pub fn robot_selector(robot: &RobotId) -> String {
     format!("{ROOT}/{VERSION}/{robot}/**")

@@ -356,3 +356,12 @@ fn control_keys() {
     // Control keys never collide with a robot's keys or the liveliness tokens.
     assert!(temu_schemas::keys::parse("temu/v1/@control/infer/x/reload").is_err());
 }
+
+#[test]
+fn topic_selectors_per_robot_or_all() {
+    assert_eq!(keys::topic_selectors(&[], Topic::SlipAlert), vec!["temu/v1/*/alert/slip".to_string()]);
+    assert_eq!(
+        keys::topic_selectors(&[robot("r1"), robot("r2")], Topic::Window),
+        vec!["temu/v1/r1/window".to_string(), "temu/v1/r2/window".to_string()]
+    );
+}

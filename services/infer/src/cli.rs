@@ -107,11 +107,7 @@ pub struct AlertsArgs {
 pub fn alerts_main(args: AlertsArgs) -> Result<()> {
     let mut zenoh = temu_runtime::ZenohConfig::default();
     zenoh.apply(&args.zenoh.overrides());
-    let selectors: Vec<String> = if args.robots.is_empty() {
-        vec![keys::topic_selector(None, Topic::SlipAlert)]
-    } else {
-        args.robots.iter().map(|r| keys::key(r, Topic::SlipAlert)).collect()
-    };
+    let selectors = keys::topic_selectors(&args.robots, Topic::SlipAlert);
     run_service("alerts", &zenoh, args.zenoh.instance.as_deref(), |ctx| async move {
         let r = print_alerts(&ctx, &selectors, args.json, args.count).await;
         (ctx, r)

@@ -234,11 +234,7 @@ enum Out {
 
 /// Asks the windowing service(s) for their spec and checks it against the model's.
 async fn check_served_spec(session: &zenoh::Session, cfg: &InferConfig, model_spec_id: &str) -> Result<()> {
-    let selectors: Vec<String> = if cfg.robots.is_empty() {
-        vec![keys::topic_selector(None, Topic::WindowSpec)]
-    } else {
-        cfg.robots.iter().map(|r| keys::key(r, Topic::WindowSpec)).collect()
-    };
+    let selectors = keys::topic_selectors(&cfg.robots, Topic::WindowSpec);
     let deadline = tokio::time::Instant::now() + Duration::from_millis(cfg.spec_timeout_ms);
     for sel in selectors {
         let mut answered = false;
@@ -310,11 +306,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     let queue_drops = Arc::new(DropCounter::new("window dropped (inference queue full, oldest first)"));
 
     // Windows → queue.
-    let window_sel: Vec<String> = if cfg.robots.is_empty() {
-        vec![keys::topic_selector(None, Topic::Window)]
-    } else {
-        cfg.robots.iter().map(|r| keys::key(r, Topic::Window)).collect()
-    };
+    let window_sel = keys::topic_selectors(&cfg.robots, Topic::Window);
     let refused = Arc::new(DropCounter::new("window refused"));
     let mut subscribers = Vec::new();
     for sel in &window_sel {
@@ -350,11 +342,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
         subscribers.push(sub);
     }
     // Episode events → tracker.
-    let event_sel: Vec<String> = if cfg.robots.is_empty() {
-        vec![keys::topic_selector(None, Topic::Stream(temu_schemas::Stream::Events))]
-    } else {
-        cfg.robots.iter().map(|r| keys::key(r, Topic::Stream(temu_schemas::Stream::Events))).collect()
-    };
+    let event_sel = keys::topic_selectors(&cfg.robots, Topic::Stream(temu_schemas::Stream::Events));
     let bad_events = Arc::new(DropCounter::new("episode event dropped"));
     for sel in &event_sel {
         let (t, bad) = (tracker.clone(), bad_events.clone());

@@ -93,14 +93,6 @@ impl MetricsConfig {
     }
 }
 
-fn selectors(robots: &[RobotId], topic: Topic) -> Vec<String> {
-    if robots.is_empty() {
-        vec![keys::topic_selector(None, topic)]
-    } else {
-        robots.iter().map(|r| keys::key(r, topic)).collect()
-    }
-}
-
 /// Runs until `ctx.shutdown`; returns the final summary (also written to
 /// `cfg.summary`).
 pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
@@ -118,10 +110,10 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
     };
     let mut sel = Vec::new();
     for t in [Topic::Prediction, Topic::SlipAlert, Topic::Stream(Stream::Events)] {
-        sel.extend(selectors(&cfg.robots, t));
+        sel.extend(keys::topic_selectors(&cfg.robots, t));
     }
     if cfg.image_every_ms > 0 && viz.enabled() {
-        sel.extend(selectors(&cfg.robots, Topic::Stream(Stream::Tactile)));
+        sel.extend(keys::topic_selectors(&cfg.robots, Topic::Stream(Stream::Tactile)));
     }
     let (mut rx, subs) = temu_runtime::subscribe_all(&ctx.session, &sel, cfg.queue).await?;
     tracing::info!(selectors = ?sel, "scoring");
