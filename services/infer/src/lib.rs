@@ -452,7 +452,15 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
             let rid = RobotId::new(robot.clone()).map_err(|e| anyhow!("{e}"))?;
             let (key, pri) =
                 if is_alert { (keys::key(&rid, Topic::SlipAlert), Priority::InteractiveHigh) } else { (keys::key(&rid, Topic::Prediction), Priority::DataHigh) };
-            let p = ctx.session.declare_publisher(key).priority(pri).congestion_control(CongestionControl::Block).await.map_err(zerr)?;
+            // express: a prediction or alert goes out at once, never waiting in a batch.
+            let p = ctx
+                .session
+                .declare_publisher(key)
+                .priority(pri)
+                .congestion_control(CongestionControl::Block)
+                .express(true)
+                .await
+                .map_err(zerr)?;
             pubs.insert((robot.clone(), is_alert), p);
         }
         let publisher = &pubs[&(robot, is_alert)];

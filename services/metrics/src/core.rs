@@ -148,8 +148,11 @@ struct EpisodeState {
     /// (window_end_ns, p_slip, probes, phase)
     preds: Vec<(i64, f32, BTreeMap<String, f32>, Option<Phase>)>,
     alerts: Vec<i64>,
-    finalised: bool,
 }
+
+/// Finalised episodes remembered (to ignore their late messages) per scorer;
+/// older ones are forgotten, so memory stays bounded on long runs.
+const FINALISED_MEMORY: usize = 16_384;
 
 /// Upper bound on samples kept per latency stage (the oldest are replaced
 /// round-robin beyond it, so memory stays bounded on long runs).
@@ -167,6 +170,9 @@ pub struct Scorer {
     conf_n: u64,
     latency: BTreeMap<&'static str, (Vec<f64>, usize)>,
     robots: std::collections::BTreeSet<String>,
+    /// Recently finalised (robot, episode), oldest first, and as a set.
+    finalised_order: std::collections::VecDeque<(String, u64)>,
+    finalised: std::collections::HashSet<(String, u64)>,
 }
 
 fn ms(a: Option<i64>, b: Option<i64>) -> Option<f64> {
@@ -197,10 +203,11 @@ impl Scorer {
     /// not finalise alone).
     pub fn event(&mut self, robot: &str, ev: &EpisodeEvent) {
         self.robots.insert(robot.to_owned());
-        let st = self.episodes.entry((robot.to_owned(), ev.episode)).or_default();
-        if st.finalised {
+        let key = (robot.to_owned(), ev.episode);
+        if self.finalised.contains(&key) {
             return;
         }
+        let st = self.episodes.entry(key).or_default();
         if matches!(ev.kind, EventKind::GroundTruth { .. } | EventKind::PhaseStart { phase: Phase::Done }) {
             st.ended = true;
         }
@@ -225,8 +232,9 @@ impl Scorer {
         self.latency("prediction_e2e", ms(t.sample_rx_unix_ns, Some(rx_unix_ns)));
         match p.episode {
             Some(ep) => {
-                let st = self.episodes.entry((p.robot.clone(), ep)).or_default();
-                if !st.finalised {
+                let key = (p.robot.clone(), ep);
+                if !self.finalised.contains(&key) {
+                    let st = self.episodes.entry(key).or_default();
                     st.preds.push((p.window_end_ns, p.p_slip, p.probes.clone(), p.phase));
                 }
                 let newest = self.newest_pred.entry(p.robot.clone()).or_insert((ep, p.window_end_ns));
@@ -244,9 +252,9 @@ impl Scorer {
         self.summary.alerts += 1;
         self.latency("alert_e2e", ms(a.timing.sample_rx_unix_ns, Some(rx_unix_ns)));
         if let Some(ep) = a.episode {
-            let st = self.episodes.entry((a.robot.clone(), ep)).or_default();
-            if !st.finalised {
-                st.alerts.push(a.window_end_ns);
+            let key = (a.robot.clone(), ep);
+            if !self.finalised.contains(&key) {
+                self.episodes.entry(key).or_default().alerts.push(a.window_end_ns);
             }
         }
     }
@@ -257,7 +265,7 @@ impl Scorer {
             .episodes
             .iter()
             .filter(|((r, ep), st)| {
-                r == robot && !st.finalised && st.ended && {
+                r == robot && st.ended && {
                     let end = st.events.iter().map(|e| e.header.stamp_ns).max().unwrap_or(i64::MIN);
                     *ep < newest_ep || newest_end >= end
                 }
@@ -269,18 +277,22 @@ impl Scorer {
 
     /// Finalises every pending episode (shutdown).
     pub fn finish(&mut self) -> Vec<FinalisedEpisode> {
-        let keys: Vec<(String, u64)> = self.episodes.iter().filter(|(_, s)| !s.finalised && !s.events.is_empty()).map(|(k, _)| k.clone()).collect();
+        let keys: Vec<(String, u64)> = self.episodes.iter().filter(|(_, s)| !s.events.is_empty()).map(|(k, _)| k.clone()).collect();
         keys.into_iter().filter_map(|k| self.finalise(&k)).collect()
     }
 
     fn finalise(&mut self, key: &(String, u64)) -> Option<FinalisedEpisode> {
-        let st = self.episodes.get_mut(key)?;
-        st.finalised = true;
-        let rec = EpisodeRecord::from_events(&st.events).ok()?;
-        let preds = std::mem::take(&mut st.preds);
-        let alerts = std::mem::take(&mut st.alerts);
-        st.events = Vec::new();
+        let st = self.episodes.remove(key)?;
+        self.finalised.insert(key.clone());
+        self.finalised_order.push_back(key.clone());
+        if self.finalised_order.len() > FINALISED_MEMORY {
+            if let Some(old) = self.finalised_order.pop_front() {
+                self.finalised.remove(&old);
+            }
+        }
         self.summary.episodes_finalised += 1;
+        let rec = EpisodeRecord::from_events(&st.events).ok()?;
+        let (preds, alerts) = (st.preds, st.alerts);
         let mut out = FinalisedEpisode {
             robot: key.0.clone(),
             episode: key.1,
@@ -329,7 +341,7 @@ impl Scorer {
     pub fn summary(&self) -> Summary {
         let mut s = self.summary.clone();
         s.robots = self.robots.len() as u64;
-        s.episodes_seen = self.episodes.values().filter(|e| e.finalised || !e.events.is_empty()).count() as u64;
+        s.episodes_seen = self.summary.episodes_finalised + self.episodes.values().filter(|e| !e.events.is_empty()).count() as u64;
         s.decision_threshold = self.decision_threshold;
         s.oracle_accuracy = self.oracle.accuracy;
         s.lead_time_s = Stats::of(&self.lead);
@@ -449,6 +461,12 @@ mod tests {
         assert_eq!(s.latency_ms["alert_e2e"].n, 1);
         let d = s.decision;
         assert_eq!(d.tp + d.fp + d.tn + d.fn_, d.n);
+        // Late messages of a finalised episode change nothing.
+        sc.prediction(&pred("r0", 0, 9_500_000_000, 0.1, Phase::Pose), 4_000_000);
+        sc.event("r0", &ev(3 * S, 0, EventKind::PhaseStart { phase: Phase::Pose }));
+        assert!(sc.finish().is_empty());
+        let s2 = sc.summary();
+        assert_eq!((s2.episodes_seen, s2.decision, s2.sliding), (3, s.decision, s.sliding));
     }
 
     #[test]

@@ -90,7 +90,8 @@ pub struct WindowerSummary {
 }
 
 /// Publisher settings of windows: never dropped (consumers bound their own
-/// queues), above the image streams so a frame burst does not delay them.
+/// queues), above the image streams so a frame burst does not delay them,
+/// and `express` (sent at once, not batched).
 pub fn window_publisher_qos() -> (Priority, CongestionControl) {
     (Priority::DataHigh, CongestionControl::Block)
 }
@@ -177,6 +178,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
                 .declare_publisher(keys::key(&robot, Topic::Window))
                 .priority(priority)
                 .congestion_control(congestion)
+                .express(true)
                 .await
                 .map_err(zerr)?;
             let streamer = Streamer::new(spec.clone()).map_err(|e| anyhow::anyhow!("window spec: {e}"))?;
