@@ -4,9 +4,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-/// tracing to stderr, filtered by `RUST_LOG` (default `info`). Safe to call twice.
+/// tracing to stderr, filtered by `RUST_LOG` (default `info,zenoh=warn`:
+/// TEMU's own events, and only Zenoh's warnings). Safe to call twice.
 pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into());
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 

@@ -58,7 +58,7 @@ impl Proc {
         let log = std::fs::File::create(logs.join(format!("{name}.log")))?;
         let child = Command::new(exe)
             .args(args)
-            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()))
+            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()))
             .stdin(Stdio::null())
             .stdout(log.try_clone()?)
             .stderr(log)
