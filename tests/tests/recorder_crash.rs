@@ -12,10 +12,7 @@ use temu_runtime::{free_port, ZenohConfig};
 use temu_schemas::keys::RobotId;
 use temu_schemas::{wire, Message, Stream};
 
-fn temu_bin() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().and_then(Path::parent).unwrap().join("temu")
-}
+use temu_tests::procs::temu_bin;
 
 fn messages(n_episodes: usize) -> Vec<Message> {
     temu_tests::simulate(&temu_tests::short_sim(), 8, 0, n_episodes)

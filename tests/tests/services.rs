@@ -3,7 +3,7 @@
 //! same seed, message for message; an archive replayed and recorded comes
 //! back the same.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
@@ -11,10 +11,7 @@ use temu_archive::{repair, Archive};
 use temu_runtime::free_port;
 use temu_schemas::Stream;
 
-fn temu_bin() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().and_then(Path::parent).unwrap().join("temu")
-}
+use temu_tests::procs::temu_bin;
 
 fn temu(args: &[&str]) -> Output {
     Command::new(temu_bin()).args(args).env("RUST_LOG", "warn").output().unwrap()

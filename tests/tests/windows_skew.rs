@@ -13,10 +13,7 @@ use temu_runtime::{free_port, Mode, ZenohConfig};
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::window::{decode_window, Window, WindowSpec};
 
-fn temu_bin() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().and_then(Path::parent).unwrap().join("temu")
-}
+use temu_tests::procs::temu_bin;
 
 fn temu(args: &[&str]) {
     let o = Command::new(temu_bin()).args(args).env("RUST_LOG", "warn").output().unwrap();

@@ -41,11 +41,10 @@ impl EpisodeTracker {
     }
 
     /// Episode and phase in force at sensor time `t_ns` (the last phase start
-    /// at or before it). `Done` counts as no episode.
+    /// before it; `Done` once the episode has ended).
     pub fn at(&self, robot: &str, t_ns: i64) -> (Option<u64>, Option<Phase>) {
         let Some(track) = self.robots.get(robot) else { return (None, None) };
         match track.starts.iter().rev().find(|s| s.0 < t_ns) {
-            Some(&(_, ep, Phase::Done)) => (Some(ep), Some(Phase::Done)),
             Some(&(_, ep, phase)) => (Some(ep), Some(phase)),
             None => (None, None),
         }

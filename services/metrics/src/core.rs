@@ -199,8 +199,8 @@ impl Scorer {
         self.summary.malformed += 1;
     }
 
-    /// Returns episodes finalised by this event's arrival (none: events do
-    /// not finalise alone).
+    /// An episode event. Events never finalise an episode alone: that waits
+    /// for a prediction past the episode's end ([`Scorer::prediction`]).
     pub fn event(&mut self, robot: &str, ev: &EpisodeEvent) {
         self.robots.insert(robot.to_owned());
         let key = (robot.to_owned(), ev.episode);

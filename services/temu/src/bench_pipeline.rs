@@ -176,11 +176,7 @@ async fn start_pipeline(dir: &Path, spec: &Path, model: &Path) -> Result<Pipelin
         v
     };
     let router = Proc::spawn("router", &logs, &["router".into(), "--listen".into(), ep.clone(), "--no-multicast".into()])?;
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
-        anyhow::ensure!(Instant::now() < deadline, "router never listened");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    crate::demo::wait_port(port, Duration::from_secs(10))?;
     let window = Proc::spawn("window", &logs, &c(&["window", "--spec", &spec.display().to_string()]))?;
     let infer = Proc::spawn("infer", &logs, &c(&["infer", "--model", &model.display().to_string()]))?;
     Ok(Pipeline { port, logs, router, window, infer })
@@ -329,6 +325,34 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
             ort.push(t.elapsed().as_secs_f64() * 1e6);
         }
     }
+    // A prediction as the service publishes it, for the prediction hop's payload size.
+    let out = model.run(&[&prepared])?.remove(0);
+    let prediction = Prediction {
+        format: temu_schemas::inference::PREDICTION_FORMAT.into(),
+        version: temu_schemas::inference::INFERENCE_MESSAGE_VERSION,
+        robot: "r0".into(),
+        episode: Some(0),
+        phase: Some(temu_schemas::messages::Phase::Pose),
+        window_end_ns: window.end_ns,
+        spec_id: window.spec_id.clone(),
+        model: model.info.id.clone(),
+        p_slip: out.p_slip,
+        probes: model.info.modalities.iter().cloned().zip(out.probes).collect(),
+        degraded: Vec::new(),
+        reference_found: window.reference_found,
+        timing: temu_schemas::inference::Timing {
+            sample_stamp_ns: Some(window.end_ns),
+            sample_rx_unix_ns: Some(unix_now_ns()),
+            window_tx_unix_ns: Some(unix_now_ns()),
+            window_rx_unix_ns: unix_now_ns(),
+            infer_start_unix_ns: unix_now_ns(),
+            infer_end_unix_ns: unix_now_ns(),
+            batch_size: 1,
+        },
+        published_unix_ns: unix_now_ns(),
+    }
+    .to_json()
+    .len();
     drop(model);
 
     // Floors through a router in this process.
@@ -336,9 +360,12 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     let router = ZenohConfig { mode: Mode::Router, listen: vec![format!("tcp/127.0.0.1:{port}")], connect: vec![], multicast_scouting: false, config_file: None }
         .open()
         .await?;
-    let ft_batch = 10 * temu_schemas::wire::encoded_len(&temu_schemas::Message::ForceTorque(Default::default()));
-    let tactile = 6 + 16 + 4 + 4 + 1 + 4 + 32 * 32 * 3;
-    let sizes = [("small message", 64), ("F/T batch (10 readings)", ft_batch), ("tactile frame 32×32", tactile), ("window (default model)", wbytes.len()), ("prediction (JSON)", 700)];
+    // Payload sizes as the pipeline's own encoders produce them.
+    use temu_schemas::{wire::encoded_len, ImageEncoding, ImageFrame, Message};
+    let ft_batch = 10 * encoded_len(&Message::ForceTorque(Default::default()));
+    let frame = ImageFrame { header: Default::default(), width: 32, height: 32, encoding: ImageEncoding::Rgb8, data: vec![0; 32 * 32 * 3] };
+    let tactile = encoded_len(&Message::Tactile(frame));
+    let sizes = [("small message", 64), ("F/T batch (10 readings)", ft_batch), ("tactile frame 32×32", tactile), ("window (default model)", wbytes.len()), ("prediction (JSON)", prediction)];
     let floors = zenoh_floors(port, &sizes, if quick { 50 } else { 300 }).await?;
     router.close().await.map_err(zerr)?;
 

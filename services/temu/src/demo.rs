@@ -246,7 +246,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     Ok(())
 }
 
-fn wait_port(port: u16, timeout: Duration) -> Result<()> {
+pub(crate) fn wait_port(port: u16, timeout: Duration) -> Result<()> {
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
         if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
