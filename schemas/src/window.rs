@@ -164,10 +164,48 @@ pub enum Sampling {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReferenceRule {
-    /// Gripper force at which contact starts, newtons.
+    /// Gripper force at which contact starts, newtons (the `force` rule).
     pub contact_force_n: f32,
     /// Subtract the reference frame from every tactile frame.
     pub subtract: bool,
+    /// How the moment of contact is found. Absent means [`ContactRule::Force`]
+    /// and is left out of the canonical JSON, so specs that predate the rule
+    /// (the shipped model's) keep their id.
+    #[serde(default, skip_serializing_if = "ContactRule::is_force")]
+    pub contact: ContactRule,
+}
+
+/// How the windowing core finds the grasp's moment of contact, for the
+/// pre-contact reference. Robots without a measured gripper force (PoseIt's
+/// files, many ROS grippers) use `width` or `tactile`.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "rule", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ContactRule {
+    /// The gripper force rises through `contact_force_n`.
+    #[default]
+    Force,
+    /// The gripper closes: its width falls `closing_m` below the widest it
+    /// was since it last opened (reopening by half that re-arms the rule).
+    Width { closing_m: f32 },
+    /// The tactile image changes: a frame's mean absolute difference from the
+    /// first frame since the last release (values `pixel/255`) reaches
+    /// `change`; falling back below half of it is a release.
+    Tactile { change: f32 },
+}
+
+impl ContactRule {
+    pub fn is_force(&self) -> bool {
+        matches!(self, ContactRule::Force)
+    }
+
+    /// The rule's name in the spec (`force`, `width`, `tactile`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            ContactRule::Force => "force",
+            ContactRule::Width { .. } => "width",
+            ContactRule::Tactile { .. } => "tactile",
+        }
+    }
 }
 
 /// Standardisation constants, computed on a training split by the dataset
@@ -238,7 +276,7 @@ impl WindowSpec {
             ft: Some(FtInput { readings: 10 }),
             proprio: true,
             sampling: Sampling::Nearest,
-            reference: ReferenceRule { contact_force_n: 1.0, subtract: true },
+            reference: ReferenceRule { contact_force_n: 1.0, subtract: true, contact: ContactRule::Force },
             clock_offsets_ns: BTreeMap::new(),
             normalization: None,
         }
@@ -361,6 +399,19 @@ impl WindowSpec {
                 "reference.contact_force_n",
                 format!("must be a finite force > 0 N, got {}", r.contact_force_n),
             ));
+        }
+        match r.contact {
+            ContactRule::Force => {}
+            ContactRule::Width { closing_m } => {
+                if !(closing_m.is_finite() && closing_m > 0.0) {
+                    return Err(invalid("reference.contact.closing_m", format!("must be a finite width > 0 m, got {closing_m}")));
+                }
+            }
+            ContactRule::Tactile { change } => {
+                if !(change.is_finite() && change > 0.0 && change <= 1.0) {
+                    return Err(invalid("reference.contact.change", format!("must be in (0, 1] (pixel/255), got {change}")));
+                }
+            }
         }
         for name in self.clock_offsets_ns.keys() {
             match Stream::from_name(name) {
@@ -531,7 +582,17 @@ pub const WINDOW_SPEC_JSON_SCHEMA: &str = r##"{
       "required": ["contact_force_n", "subtract"],
       "properties": {
         "contact_force_n": { "type": "number", "exclusiveMinimum": 0 },
-        "subtract": { "type": "boolean" }
+        "subtract": { "type": "boolean" },
+        "contact": {
+          "description": "how contact is found; absent = force (gripper force through contact_force_n)",
+          "oneOf": [
+            { "type": "object", "additionalProperties": false, "required": ["rule"], "properties": { "rule": { "const": "force" } } },
+            { "type": "object", "additionalProperties": false, "required": ["rule", "closing_m"],
+              "properties": { "rule": { "const": "width" }, "closing_m": { "type": "number", "exclusiveMinimum": 0 } } },
+            { "type": "object", "additionalProperties": false, "required": ["rule", "change"],
+              "properties": { "rule": { "const": "tactile" }, "change": { "type": "number", "exclusiveMinimum": 0, "maximum": 1 } } }
+          ]
+        }
       }
     },
     "normalization": {

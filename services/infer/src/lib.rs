@@ -51,19 +51,58 @@ use std::time::{Duration, SystemTime};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use temu_runtime::telemetry::DropCounter;
-use temu_runtime::{zerr, ServiceContext, ZenohConfig};
+use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{
     decode_window_timing, unix_now_ns, Prediction, SlipAlert, Timing, INFERENCE_MESSAGE_VERSION, PREDICTION_FORMAT,
     SLIP_ALERT_FORMAT,
 };
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::window::{decode_window, WindowSpec};
-use temu_schemas::{wire, Message};
+use temu_schemas::Message;
 use zenoh::qos::{CongestionControl, Priority};
 
 use crate::alert::{AlertPolicy, AlertState, Decision, Observation, PolicySettings};
 use crate::episodes::EpisodeTracker;
 use crate::model::Model;
+
+/// Slip alerts republished as ROS 2 `std_msgs/msg/String` samples (see
+/// [`temu_ros2::alerts`]): one publisher per robot's key, and in the
+/// rmw_zenoh layout the attachment its subscribers require (per-publisher
+/// sequence number from 1, source time, a 16-byte publisher GID: this
+/// session's Zenoh id).
+struct Ros2Alerts {
+    cfg: temu_ros2::alerts::Ros2AlertsConfig,
+    gid: [u8; 16],
+    pubs: BTreeMap<String, (zenoh::pubsub::Publisher<'static>, i64)>,
+}
+
+impl Ros2Alerts {
+    fn new(cfg: temu_ros2::alerts::Ros2AlertsConfig, session: &zenoh::Session) -> Ros2Alerts {
+        Ros2Alerts { cfg, gid: session.zid().to_le_bytes(), pubs: BTreeMap::new() }
+    }
+
+    async fn publish(&mut self, session: &zenoh::Session, robot: &str, json: &str) -> Result<()> {
+        if !self.pubs.contains_key(robot) {
+            let p = session
+                .declare_publisher(self.cfg.key(robot))
+                .priority(Priority::InteractiveHigh)
+                .congestion_control(CongestionControl::Block)
+                .express(true)
+                .await
+                .map_err(zerr)?;
+            tracing::info!(key = %p.key_expr(), "slip alerts also published to ROS 2");
+            self.pubs.insert(robot.to_string(), (p, 0));
+        }
+        let (p, seq) = self.pubs.get_mut(robot).expect("inserted above");
+        *seq += 1;
+        let put = p.put(temu_ros2::alerts::encode_alert(json));
+        if self.cfg.needs_attachment() {
+            put.attachment(temu_ros2::zkeys::rmw_attachment(self.cfg.rmw_attachment, *seq, unix_now_ns(), &self.gid)).await.map_err(zerr)
+        } else {
+            put.await.map_err(zerr)
+        }
+    }
+}
 
 /// The service name (liveliness `temu/v1/@service/infer/<instance>`).
 pub const SERVICE: &str = "infer";
@@ -101,6 +140,8 @@ pub struct InferConfig {
     pub alert: PolicySettings,
     /// … and whole-block overrides per robot id.
     pub alert_robots: BTreeMap<String, PolicySettings>,
+    /// Also publish each slip alert as a ROS 2 `std_msgs/msg/String` (the alert JSON).
+    pub ros2_alerts: temu_ros2::alerts::Ros2AlertsConfig,
 }
 
 impl Default for InferConfig {
@@ -120,6 +161,7 @@ impl Default for InferConfig {
             watch_interval_ms: 1_000,
             alert: PolicySettings::default(),
             alert_robots: BTreeMap::new(),
+            ros2_alerts: temu_ros2::alerts::Ros2AlertsConfig::default(),
         }
     }
 }
@@ -131,6 +173,9 @@ impl InferConfig {
         }
         if self.watch_interval_ms == 0 {
             bail!("invalid infer config: `watch_interval_ms` must be positive");
+        }
+        if self.ros2_alerts.enabled {
+            self.ros2_alerts.validate().map_err(|e| anyhow!("invalid infer config: {e}"))?;
         }
         self.policy().validate()
     }
@@ -307,7 +352,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
 
     // Windows → queue.
     let window_sel = keys::topic_selectors(&cfg.robots, Topic::Window);
-    let refused = Arc::new(DropCounter::new("window refused"));
+    let refused = Arc::new(Intake::new("window refused"));
     let mut subscribers = Vec::new();
     for sel in &window_sel {
         let (q, c, d, r) = (queue.clone(), counters.clone(), queue_drops.clone(), refused.clone());
@@ -315,14 +360,9 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
             .session
             .declare_subscriber(sel.clone())
             .callback(move |sample| {
-                let key = sample.key_expr().as_str();
-                let robot = match keys::parse(key) {
-                    Ok((robot, Topic::Window)) => robot,
-                    _ => {
-                        r.record(&format_args!("{key}: not a window key"));
-                        c.add(|s| s.refused += 1);
-                        return;
-                    }
+                let Some(robot) = r.topic(sample.key_expr().as_str(), Topic::Window) else {
+                    c.add(|s| s.refused += 1);
+                    return;
                 };
                 c.add(|s| s.windows += 1);
                 let item = Queued {
@@ -343,22 +383,15 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     }
     // Episode events → tracker.
     let event_sel = keys::topic_selectors(&cfg.robots, Topic::Stream(temu_schemas::Stream::Events));
-    let bad_events = Arc::new(DropCounter::new("episode event dropped"));
+    let bad_events = Arc::new(Intake::new("episode event dropped"));
     for sel in &event_sel {
         let (t, bad) = (tracker.clone(), bad_events.clone());
         let sub = ctx
             .session
             .declare_subscriber(sel.clone())
             .callback(move |sample| {
-                let key = sample.key_expr().as_str();
-                let robot = match keys::parse(key) {
-                    Ok((robot, _)) => robot,
-                    Err(e) => return bad.record(&format_args!("{key}: {e}")),
-                };
-                match wire::decode(&sample.payload().to_bytes()) {
-                    Ok(Message::Event(ev)) => t.lock().expect("tracker lock").push(robot.as_str(), &ev),
-                    Ok(m) => bad.record(&format_args!("{key}: carries a {} message", m.stream())),
-                    Err(e) => bad.record(&format_args!("{key}: {e}")),
+                if let Some((robot, Message::Event(ev))) = bad.sensor(sample.key_expr().as_str(), &sample.payload().to_bytes()) {
+                    t.lock().expect("tracker lock").push(robot.as_str(), &ev);
                 }
             })
             .await
@@ -432,6 +465,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
 
     // Publishing.
     let mut pubs: BTreeMap<(String, bool), zenoh::pubsub::Publisher<'static>> = BTreeMap::new();
+    let mut ros2 = cfg.ros2_alerts.enabled.then(|| Ros2Alerts::new(cfg.ros2_alerts.clone(), &ctx.session));
     let mut shutdown = ctx.shutdown.clone();
     let mut stopping = false;
     loop {
@@ -473,7 +507,11 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
                 a.published_unix_ns = unix_now_ns();
                 a.latency_ms = a.timing.sample_rx_unix_ns.map(|t| (a.published_unix_ns - t) as f64 / 1e6);
                 tracing::info!(robot = %a.robot, episode = ?a.episode, p_slip = a.p_slip, degraded = ?a.degraded, "slip alert");
-                a.to_json()
+                let json = a.to_json();
+                if let Some(r) = &mut ros2 {
+                    r.publish(&ctx.session, &a.robot, &json).await?;
+                }
+                json
             }
         };
         publisher.put(json).await.map_err(zerr)?;
@@ -499,7 +537,7 @@ fn inference_loop(
     out: tokio::sync::mpsc::Sender<Out>,
     counters: Arc<Counters>,
     tracker: Arc<Mutex<EpisodeTracker>>,
-    refused: Arc<DropCounter>,
+    refused: Arc<Intake>,
 ) -> Result<()> {
     let policy = cfg.policy();
     let mut states: BTreeMap<String, AlertState> = BTreeMap::new();
@@ -530,7 +568,7 @@ fn inference_loop(
             let w = match decode_window(&q.payload) {
                 Ok(w) => w,
                 Err(e) => {
-                    refused.record(&format_args!("{}: undecodable window: {e}", q.robot));
+                    refused.reject(&format_args!("{}: undecodable window: {e}", q.robot));
                     counters.add(|s| s.refused += 1);
                     continue;
                 }
@@ -538,7 +576,7 @@ fn inference_loop(
             match prepare::prepare(&model.info, &w) {
                 Ok((p, degraded)) => items.push((q, w, p, degraded)),
                 Err(e) => {
-                    refused.record(&format_args!("{}: {e}", q.robot));
+                    refused.reject(&format_args!("{}: {e}", q.robot));
                     counters.add(|s| s.refused += 1);
                 }
             }
@@ -552,7 +590,7 @@ fn inference_loop(
             Ok(o) => o,
             Err(e) => {
                 // Should not happen with a validated model; never fatal.
-                refused.record(&format_args!("batch of {}: {e:#}", items.len()));
+                refused.reject(&format_args!("batch of {}: {e:#}", items.len()));
                 counters.add(|s| s.refused += items.len() as u64);
                 continue;
             }

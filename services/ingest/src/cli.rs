@@ -14,8 +14,9 @@ use crate::{IngestConfig, SourceKind};
 pub struct IngestArgs {
     #[command(flatten)]
     pub config: ConfigArg,
-    /// Source: sim (the embedded simulator), replay (an archive), or poseit (an
-    /// archive made by `temu import poseit`, streamed with its recorded timing).
+    /// Source: sim (the embedded simulator), replay (an archive), poseit (an
+    /// archive made by `temu import poseit`, streamed with its recorded timing),
+    /// or ros2 (ROS 2 topics on Zenoh, by the `[ros2]` topic map of --config).
     #[arg(long, value_parser = parse_source)]
     pub source: Option<SourceKind>,
     /// Simulated robots r0, r1, …
@@ -58,7 +59,8 @@ fn parse_source(s: &str) -> Result<SourceKind, String> {
         "sim" => Ok(SourceKind::Sim),
         // An imported PoseIt archive is an archive: streaming it is a replay.
         "replay" | "poseit" => Ok(SourceKind::Replay),
-        _ => Err(format!("unknown source `{s}` (sim, replay or poseit)")),
+        "ros2" => Ok(SourceKind::Ros2),
+        _ => Err(format!("unknown source `{s}` (sim, replay, poseit or ros2)")),
     }
 }
 
@@ -139,5 +141,8 @@ pub fn main(args: IngestArgs) -> Result<()> {
         summary.publish_errors,
         summary.muted
     );
+    if let Some(r) = &summary.ros2 {
+        print!("{}", crate::ros2::report_lines(r));
+    }
     Ok(())
 }

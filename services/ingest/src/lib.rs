@@ -33,6 +33,7 @@
 //!   session ends the run with an error.
 
 pub mod cli;
+pub mod ros2;
 
 use std::sync::Arc;
 
@@ -57,6 +58,9 @@ pub const SERVICE: &str = "ingest";
 /// Most robots one ingest instance simulates (as `temu sim --robots`).
 pub const MAX_ROBOTS: u64 = 1024;
 
+/// Samples the ros2 source buffers per subscription before Zenoh applies backpressure.
+pub const ROS2_QUEUE: usize = 4096;
+
 /// Where the messages come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -66,6 +70,8 @@ pub enum SourceKind {
     Sim,
     /// An archive, through `temu-replay`.
     Replay,
+    /// ROS 2 topics on Zenoh (zenoh-bridge-ros2dds or rmw_zenoh), by the `[ros2]` topic map.
+    Ros2,
 }
 
 /// The ingest configuration; unknown keys are errors.
@@ -79,8 +85,10 @@ pub struct IngestConfig {
     /// Settings of the `replay` source (its `zenoh` table is not used: the
     /// session is the service's).
     pub replay: ReplayConfig,
-    /// QoS profile of the sim source's publishers.
+    /// QoS profile of the sim and ros2 sources' publishers.
     pub qos: QosProfile,
+    /// The topic map of the `ros2` source.
+    pub ros2: temu_ros2::TopicMap,
 }
 
 /// The simulator source.
@@ -210,6 +218,7 @@ impl IngestConfig {
         match self.source {
             SourceKind::Sim => self.sim.validate(),
             SourceKind::Replay => self.replay.validate().context("invalid ingest config: `replay`"),
+            SourceKind::Ros2 => self.ros2.check().map(|_| ()).context("invalid ingest config: `ros2`"),
         }
     }
 }
@@ -231,6 +240,8 @@ pub struct IngestSummary {
     pub wall_s: f64,
     /// The replay's own summary, for the replay source.
     pub replay: Option<ReplaySummary>,
+    /// Per ROS topic: received, published, dropped by reason (the ros2 source).
+    pub ros2: Option<std::collections::BTreeMap<String, temu_ros2::TopicReport>>,
 }
 
 /// Robot `i` of the sim source (as `temu sim` names them).
@@ -254,8 +265,10 @@ pub async fn run(cfg: IngestConfig, ctx: &ServiceContext) -> Result<IngestSummar
                 muted: 0,
                 wall_s: r.wall_s,
                 replay: Some(r),
+                ros2: None,
             })
         }
+        SourceKind::Ros2 => ros2::run_ros2(&cfg.ros2, ROS2_QUEUE, cfg.qos, ctx).await,
     }
 }
 

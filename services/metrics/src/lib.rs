@@ -31,11 +31,10 @@ use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
-use temu_runtime::telemetry::DropCounter;
-use temu_runtime::{ServiceContext, ZenohConfig};
+use temu_runtime::{Inbound, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
 use temu_schemas::keys::{self, RobotId, Topic};
-use temu_schemas::{wire, Message, Stream};
+use temu_schemas::{Message, Stream};
 
 use crate::core::{Scorer, Summary};
 
@@ -117,7 +116,7 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
     }
     let (mut rx, subs) = temu_runtime::subscribe_all(&ctx.session, &sel, cfg.queue).await?;
     tracing::info!(selectors = ?sel, "scoring");
-    let malformed = DropCounter::new("metrics input dropped");
+    let intake = Intake::new("metrics input dropped");
     let mut scorer = Scorer::new(cfg.decision_threshold);
     let mut shutdown = ctx.shutdown.clone();
     let mut last_snapshot = std::time::Instant::now();
@@ -128,53 +127,49 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
             m = rx.recv() => match m { Some(m) => m, None => break },
         };
         let rx_ns = unix_now_ns();
-        let Ok((robot, topic)) = keys::parse(&key) else {
-            malformed.record(&format_args!("{key}: not a TEMU key"));
-            scorer.malformed();
-            continue;
-        };
-        match topic {
-            Topic::Prediction => match Prediction::from_json(&payload) {
+        let accepted = match intake.classify(&key, &payload) {
+            Some(Inbound::Other { robot, topic: Topic::Prediction }) => match Prediction::from_json(&payload) {
                 Ok(p) if p.robot == robot.as_str() => {
                     viz.prediction(&p);
                     for fin in scorer.prediction(&p, rx_ns) {
                         viz.episode(&fin);
                     }
+                    true
                 }
                 Ok(p) => {
-                    malformed.record(&format_args!("{key}: prediction names robot {}", p.robot));
-                    scorer.malformed();
+                    intake.reject(&format_args!("{key}: prediction names robot {}", p.robot));
+                    false
                 }
                 Err(e) => {
-                    malformed.record(&format_args!("{key}: {e}"));
-                    scorer.malformed();
+                    intake.reject(&format_args!("{key}: {e}"));
+                    false
                 }
             },
-            Topic::SlipAlert => match SlipAlert::from_json(&payload) {
+            Some(Inbound::Other { topic: Topic::SlipAlert, .. }) => match SlipAlert::from_json(&payload) {
                 Ok(a) => {
                     viz.alert(&a);
                     scorer.alert(&a, rx_ns);
+                    true
                 }
                 Err(e) => {
-                    malformed.record(&format_args!("{key}: {e}"));
-                    scorer.malformed();
+                    intake.reject(&format_args!("{key}: {e}"));
+                    false
                 }
             },
-            Topic::Stream(Stream::Events) => match wire::decode(&payload) {
-                Ok(Message::Event(ev)) => scorer.event(robot.as_str(), &ev),
-                Ok(_) | Err(_) => {
-                    malformed.record(&format_args!("{key}: not an episode event"));
-                    scorer.malformed();
-                }
-            },
-            Topic::Stream(Stream::Tactile) => match wire::decode(&payload) {
-                Ok(Message::Tactile(f)) => viz.tactile(robot.as_str(), &f, cfg.image_every_ms),
-                _ => {
-                    malformed.record(&format_args!("{key}: not a tactile frame"));
-                    scorer.malformed();
-                }
-            },
-            _ => {}
+            Some(Inbound::Sensor { robot, msg: Message::Event(ev) }) => {
+                scorer.event(robot.as_str(), &ev);
+                true
+            }
+            Some(Inbound::Sensor { robot, msg: Message::Tactile(f) }) => {
+                viz.tactile(robot.as_str(), &f, cfg.image_every_ms);
+                true
+            }
+            // Topics this service does not subscribe to.
+            Some(_) => true,
+            None => false,
+        };
+        if !accepted {
+            scorer.malformed();
         }
         if last_snapshot.elapsed() >= std::time::Duration::from_millis(500) {
             *snapshot.lock().expect("snapshot lock") = scorer.summary();

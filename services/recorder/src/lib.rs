@@ -30,10 +30,9 @@ use serde::{Deserialize, Serialize};
 use temu_archive::wal::{convert_wal, WalWriter};
 use parquet::file::properties::WriterProperties;
 use temu_archive::{next_free_index, repair, writer_properties};
-use temu_runtime::telemetry::DropCounter;
-use temu_runtime::{ServiceContext, ZenohConfig};
-use temu_schemas::keys::{self, RobotId, Topic};
-use temu_schemas::{archive, wire, Stream};
+use temu_runtime::{Intake, ServiceContext, ZenohConfig};
+use temu_schemas::keys::{self, RobotId};
+use temu_schemas::{archive, Stream};
 use tokio::task::JoinHandle;
 
 pub mod cli;
@@ -153,14 +152,15 @@ struct Recording {
     converting: Vec<JoinHandle<Result<()>>>,
     props: Arc<WriterProperties>,
     summary: RecordSummary,
-    malformed: DropCounter,
+    intake: Intake,
     progress: Arc<AtomicU64>,
 }
 
 impl Recording {
     /// Validates and appends one sample; rotates its log when full.
     fn accept(&mut self, key: &str, payload: &[u8]) -> Result<()> {
-        let Some((robot, stream)) = classify(key, payload, &self.malformed) else { return Ok(()) };
+        let Some((robot, msg)) = self.intake.sensor(key, payload) else { return Ok(()) };
+        let stream = msg.stream();
         self.summary.messages += 1;
         self.summary.payload_bytes += payload.len() as u64;
         self.progress.fetch_add(1, Ordering::Relaxed);
@@ -215,7 +215,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
         converting: Vec::new(),
         props: props.clone(),
         summary,
-        malformed: DropCounter::new("malformed payload"),
+        intake: Intake::new("malformed payload"),
         progress,
     };
     let mut flush = tokio::time::interval(Duration::from_millis(cfg.flush_ms));
@@ -270,34 +270,8 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
     .await??;
     let mut summary = rec.summary;
     summary.episodes_added = added;
-    summary.malformed = rec.malformed.total();
+    summary.malformed = rec.intake.dropped();
     tracing::info!(messages = summary.messages, segments = summary.segments, malformed = summary.malformed, "recording closed");
     Ok(summary)
 }
 
-/// The (robot, stream) of a sample, or `None` (counted) when the key is not a
-/// stream key or the payload is not a valid message of that stream.
-fn classify(key: &str, payload: &[u8], malformed: &DropCounter) -> Option<(RobotId, Stream)> {
-    let (robot, topic) = match keys::parse(key) {
-        Ok(x) => x,
-        Err(e) => {
-            malformed.record(&format_args!("{key}: not a TEMU stream key: {e}"));
-            return None;
-        }
-    };
-    let Topic::Stream(stream) = topic else {
-        malformed.record(&format_args!("{key}: not a recordable stream"));
-        return None;
-    };
-    match wire::decode(payload) {
-        Ok(m) if m.stream() == stream => Some((robot, stream)),
-        Ok(m) => {
-            malformed.record(&format_args!("{key}: carries a {} message", m.stream()));
-            None
-        }
-        Err(e) => {
-            malformed.record(&format_args!("{key}: {e}"));
-            None
-        }
-    }
-}

@@ -10,6 +10,7 @@
 
 pub mod cli;
 pub mod config;
+pub mod intake;
 pub mod qos;
 pub mod shutdown;
 pub mod telemetry;
@@ -20,6 +21,7 @@ use zenoh::liveliness::LivelinessToken;
 use zenoh::Session;
 
 pub use config::{load_toml, ConfigError, Mode, ZenohConfig};
+pub use intake::{Inbound, Intake};
 pub use shutdown::{Shutdown, ShutdownTrigger};
 
 /// Converts a Zenoh error (boxed, not `std::error::Error + Sync` in all
@@ -99,20 +101,38 @@ pub async fn subscribe_all(
     selectors: &[String],
     queue: usize,
 ) -> Result<(tokio::sync::mpsc::Receiver<(String, Vec<u8>)>, Subscriptions)> {
+    subscribe_with(session, selectors, queue, |_, sample| {
+        (sample.key_expr().as_str().to_string(), sample.payload().to_bytes().into_owned())
+    })
+    .await
+}
+
+/// [`subscribe_all`], forwarding what `item(selector index, sample)` makes
+/// of each sample (e.g. the sample tagged with its subscription, or stamped
+/// with its receive time as it arrives).
+pub async fn subscribe_with<T, F>(
+    session: &Session,
+    selectors: &[String],
+    queue: usize,
+    item: F,
+) -> Result<(tokio::sync::mpsc::Receiver<T>, Subscriptions)>
+where
+    T: Send + 'static,
+    F: Fn(usize, &zenoh::sample::Sample) -> T + Clone + Send + 'static,
+{
     let (tx, rx) = tokio::sync::mpsc::channel(queue.max(1));
     let mut tasks = Vec::with_capacity(selectors.len());
-    for sel in selectors {
+    for (i, sel) in selectors.iter().enumerate() {
         let sub = session
             .declare_subscriber(sel.clone())
             .with(zenoh::handlers::FifoChannel::new(queue.max(1)))
             .await
             .map_err(zerr)
             .with_context(|| format!("subscribing to {sel}"))?;
-        let tx = tx.clone();
+        let (tx, item) = (tx.clone(), item.clone());
         tasks.push(tokio::spawn(async move {
             while let Ok(sample) = sub.recv_async().await {
-                let key = sample.key_expr().as_str().to_string();
-                if tx.send((key, sample.payload().to_bytes().into_owned())).await.is_err() {
+                if tx.send(item(i, &sample)).await.is_err() {
                     break;
                 }
             }

@@ -96,6 +96,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let read_s = t.elapsed().as_secs_f64();
     std::hint::black_box(read);
 
+    let (cdr_image_mbs, cdr_wrench_mbs, cdr_wrench_per_s) = ros2_decode_rates(if args.quick { 200 } else { 2_000 })?;
     let (windows_per_s, emit_p50_us, emit_p99_us) = window_costs(&root, &dir.path().join("dataset"))?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let rec_mbs = rt.block_on(recorder_throughput(&encoded_all, payload, &dir.path().join("recorded")))?;
@@ -117,6 +118,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("dataset build (seeds' spec, decision + sliding windows)".into(), windows_per_s, "windows/s"),
         ("window assembly at emit (Streamer, seeds' spec), p50".into(), emit_p50_us, "µs per window"),
         ("window assembly at emit (Streamer, seeds' spec), p99".into(), emit_p99_us, "µs per window"),
+        ("ROS 2 CDR decode → TEMU frame, sensor_msgs/Image 640×480 rgb8 (GelSight-size)".into(), cdr_image_mbs, "MB/s CDR payload"),
+        ("ROS 2 CDR decode → TEMU F/T, geometry_msgs/WrenchStamped".into(), cdr_wrench_mbs, "MB/s CDR payload"),
+        ("ROS 2 CDR decode → TEMU F/T, geometry_msgs/WrenchStamped".into(), cdr_wrench_per_s / 1e6, "M messages/s"),
         ("payload".into(), payload as f64 / 1e6 / n as f64, "MB per episode"),
     ];
     let mut md = String::new();
@@ -152,6 +156,55 @@ pub fn run(args: BenchArgs) -> Result<()> {
         println!("\nwrote {} and {}", out.join("BENCH.md").display(), out.join("bench.json").display());
     }
     Ok(())
+}
+
+/// What the ROS 2 source costs per sample: CDR decode and conversion to the
+/// canonical message through [`temu_ros2::Converter`] (the live source's and
+/// the bag importer's path), for a 640×480 rgb8 `Image` (`images` samples)
+/// and a `WrenchStamped` (50× as many). Returns (image MB/s, wrench MB/s,
+/// wrench messages/s), MB of CDR payload.
+fn ros2_decode_rates(images: usize) -> Result<(f64, f64, f64)> {
+    use temu_ros2::cdr::{self, Header, Image, Time, Vector3, Wrench, WrenchStamped};
+    use temu_ros2::map::{TopicEntry, TopicMap};
+    let entry = |topic: &str, ty: &str, stream: &str| TopicEntry {
+        topic: topic.into(),
+        ty: ty.into(),
+        stream: stream.into(),
+        stamp: Default::default(),
+        joints: vec![],
+        width_joint: None,
+        force_joint: None,
+        command_joint: None,
+        field: None,
+        completes: None,
+    };
+    let map = TopicMap {
+        robot: Some("bench".into()),
+        topics: vec![entry("/gelsight", "sensor_msgs/msg/Image", "tactile"), entry("/ft", "geometry_msgs/msg/WrenchStamped", "ft")],
+        ..Default::default()
+    }
+    .check()?;
+    let header = Header { stamp: Time { sec: 1_760_000_000, nanosec: 0 }, frame_id: "gelsight".into() };
+    let pixels: Vec<u8> = (0..640 * 480 * 3).map(|i| (i % 251) as u8).collect();
+    let image = cdr::encode(&Image { header: header.clone(), height: 480, width: 640, encoding: "rgb8".into(), is_bigendian: 0, step: 640 * 3, data: &pixels });
+    let f = Vector3 { x: 1.0, y: -2.0, z: 30.0 };
+    let wrench = cdr::encode(&WrenchStamped { header, wrench: Wrench { force: f, torque: f } });
+    let robot = temu_schemas::keys::RobotId::new("bench")?;
+    let mut conv = temu_ros2::Converter::new(map);
+    let mut out = Vec::new();
+    let mut rate = |topic: &str, ty: temu_ros2::RosType, route: usize, payload: &[u8], n: usize| -> Result<(f64, f64)> {
+        let t = Instant::now();
+        for _ in 0..n {
+            conv.accept(&robot, topic, ty, &[route], payload, 1, &mut out);
+            anyhow::ensure!(out.len() == 1, "the benchmark sample was refused: {:?}", conv.reports());
+            std::hint::black_box(out.pop());
+        }
+        let s = t.elapsed().as_secs_f64();
+        Ok(((payload.len() * n) as f64 / 1e6 / s, n as f64 / s))
+    };
+    let (img_mbs, _) = rate("/gelsight", temu_ros2::RosType::Image, 0, &image, images)?;
+    let (wr_mbs, wr_per_s) = rate("/ft", temu_ros2::RosType::WrenchStamped, 1, &wrench, images * 50)?;
+    Ok((img_mbs, wr_mbs, wr_per_s))
 }
 
 /// One line describing this machine: CPU model, cores, memory, date.

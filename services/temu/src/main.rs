@@ -56,7 +56,15 @@ enum Command {
     Router(router_cmd::RouterArgs),
     /// Import external datasets into an archive.
     #[command(subcommand)]
-    Import(temu_poseit::cli::ImportCommand),
+    Import(ImportCommand),
+}
+
+#[derive(Subcommand)]
+enum ImportCommand {
+    #[command(flatten)]
+    Poseit(temu_poseit::cli::ImportCommand),
+    /// Convert a rosbag2 bag (MCAP or sqlite3) into an archive, by a ROS 2 topic map.
+    Rosbag(temu_ros2::cli::RosbagArgs),
 }
 
 #[derive(Subcommand)]
@@ -98,7 +106,8 @@ fn main() -> ExitCode {
         Command::Model(cmd) => temu_infer::cli::model_main(cmd),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Router(args) => router_cmd::run(args),
-        Command::Import(cmd) => temu_poseit::cli::main(cmd),
+        Command::Import(ImportCommand::Poseit(cmd)) => temu_poseit::cli::main(cmd),
+        Command::Import(ImportCommand::Rosbag(args)) => temu_ros2::cli::main(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,7 +6,7 @@ use std::ops::Bound;
 
 use serde::Serialize;
 use temu_schemas::window::{
-    ImageInput, SpecError, Window, WindowInput, WindowSpec, FT_DIM, FT_INPUT, PROPRIO_DIM, PROPRIO_INPUT,
+    ContactRule, ImageInput, SpecError, Window, WindowInput, WindowSpec, FT_DIM, FT_INPUT, PROPRIO_DIM, PROPRIO_INPUT,
 };
 use temu_schemas::{Message, Stream};
 
@@ -104,6 +104,15 @@ impl Counters {
             Push::Undecodable(_) => c.undecodable += 1,
         }
     }
+}
+
+/// Mean absolute difference of two frames of one size (0 when empty).
+fn mean_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    if a.is_empty() || a.len() != b.len() {
+        return 0.0;
+    }
+    let sum: f32 = a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum();
+    sum / a.len() as f32
 }
 
 fn stream_index(s: Stream) -> usize {
@@ -455,15 +464,65 @@ impl Assembler {
         let tactile = self.images.iter().find(|i| i.stream == Stream::Tactile)?;
         let hi = i128::from(end_ns);
         let lo = hi - i128::from(self.spec.history_ns);
-        let c = self.spec.reference.contact_force_n;
-        let mut it = self.gripper.range(lo, hi).rev();
-        let mut cur = it.next()?;
-        let edge = loop {
-            let prev = it.next()?;
-            if cur.1.value[1] >= c && prev.1.value[1] < c {
-                break *cur.0;
+        let edge = match self.spec.reference.contact {
+            ContactRule::Force => {
+                let c = self.spec.reference.contact_force_n;
+                let mut it = self.gripper.range(lo, hi).rev();
+                let mut cur = it.next()?;
+                loop {
+                    let prev = it.next()?;
+                    if cur.1.value[1] >= c && prev.1.value[1] < c {
+                        break *cur.0;
+                    }
+                    cur = prev;
+                }
             }
-            cur = prev;
+            ContactRule::Width { closing_m } => {
+                // Forward over the history: the widest width since the gripper last opened; contact when
+                // the width falls `closing_m` below it; reopening to within half of that re-arms.
+                let (mut open, mut closed, mut edge) = (f32::NEG_INFINITY, false, None);
+                for (&stamp, e) in self.gripper.range(lo, hi) {
+                    let w = e.value[0];
+                    if closed {
+                        if w > open - closing_m / 2.0 {
+                            closed = false;
+                            open = w;
+                        }
+                    } else {
+                        open = open.max(w);
+                        if open - w >= closing_m {
+                            closed = true;
+                            edge = Some(stamp);
+                        }
+                    }
+                }
+                edge?
+            }
+            ContactRule::Tactile { change } => {
+                // Forward over the history's frames: contact at the first frame whose mean absolute
+                // difference from the baseline (the first frame since the last release) reaches `change`;
+                // the reference is the frame before it.
+                let mut baseline: Option<&[f32]> = None;
+                let (mut touching, mut prev, mut found) = (false, None, None);
+                for (&stamp, e) in tactile.frames.range(lo, hi) {
+                    let f = e.value.as_slice();
+                    let b = *baseline.get_or_insert(f);
+                    let d = mean_abs_diff(f, b);
+                    if touching {
+                        if d < change / 2.0 {
+                            touching = false;
+                            baseline = Some(f);
+                        }
+                    } else if d >= change {
+                        touching = true;
+                        found = prev.map(|p| (stamp, p));
+                    }
+                    prev = Some(stamp);
+                }
+                let (edge_ns, frame_ns) = found?;
+                let e = tactile.frames.samples.get(&frame_ns)?;
+                return Some((Reference { edge_ns, frame_ns }, &e.value));
+            }
         };
         let (&frame_ns, e) = tactile.frames.range(lo, i128::from(edge) + 1).next_back()?;
         Some((Reference { edge_ns: edge, frame_ns }, &e.value))

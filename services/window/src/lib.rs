@@ -43,14 +43,25 @@
 //!    per window, in [`Window::dropped_non_finite`] (distinct such samples
 //!    stamped in the window's range); it never reaches a tensor and does not
 //!    move the watermark.
-//! 6. **Pre-contact reference** (Li et al. 2018; [`Assembler::reference`]):
-//!    `t_edge` is the stamp of the latest gripper sample with `force_n >=
-//!    contact_force_n` whose previous gripper sample (by stamp, among accepted
-//!    ones) has `force_n < contact_force_n`, among gripper samples stamped in
-//!    `[end - history_ns, end)` (both samples of the edge must lie in that
-//!    range, so the answer is a function of it alone); the reference is the
-//!    latest tactile frame
-//!    stamped in `[end - history_ns, t_edge]`. With `reference.subtract` it is
+//! 6. **Pre-contact reference** (Li et al. 2018; [`Assembler::reference`]),
+//!    found by the spec's `reference.contact` rule over the samples stamped in
+//!    `[end - history_ns, end)` only (so the answer is a function of that
+//!    range alone):
+//!    - `force` (the default, and what a spec without the key means): `t_edge`
+//!      is the stamp of the latest gripper sample with `force_n >=
+//!      contact_force_n` whose previous gripper sample (by stamp, among
+//!      accepted ones) has `force_n < contact_force_n`;
+//!    - `width` (grippers without a force reading): scanning forward, the
+//!      widest width since the gripper last opened; `t_edge` is the latest
+//!      sample whose width is `closing_m` below it (reopening to within
+//!      `closing_m / 2` of it re-arms);
+//!    - `tactile`: scanning the tactile frames forward, `t_edge` is the latest
+//!      frame whose mean absolute difference from the baseline (the first
+//!      frame since the last release) reaches `change`; falling below
+//!      `change / 2` is a release and makes that frame the new baseline.
+//!
+//!    The reference is the latest tactile frame stamped in `[end -
+//!    history_ns, t_edge]` (for `tactile`, the frame just before `t_edge`). With `reference.subtract` it is
 //!    subtracted from every tactile frame of the window. None found →
 //!    `reference_found = false` and **no subtraction** (values stay in
 //!    `[0, 1]`). The gripper stream is used whenever the spec has a tactile

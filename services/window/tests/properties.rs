@@ -9,11 +9,16 @@ use std::collections::BTreeMap;
 use common::*;
 use proptest::prelude::*;
 use temu_schemas::window::{
-    decode_window, encode_window, FtInput, ImageInput, Normalization, ReferenceRule, Window, WindowSpec, FT_DIM,
+    decode_window, encode_window, ContactRule, FtInput, ImageInput, Normalization, ReferenceRule, Window, WindowSpec, FT_DIM,
     PROPRIO_DIM,
 };
 use temu_schemas::{ForceTorque, GripperState, Header, JointState, Message, Stream};
 use temu_window::{Assembler, Push, Reference, Streamer};
+
+/// One of each contact rule, with thresholds the fixture's grasp crosses.
+fn contact_rules() -> [ContactRule; 3] {
+    [ContactRule::Force, ContactRule::Width { closing_m: 0.005 }, ContactRule::Tactile { change: 0.02 }]
+}
 
 fn config() -> ProptestConfig {
     ProptestConfig { cases: 48, ..ProptestConfig::default() }
@@ -54,8 +59,9 @@ proptest! {
     /// Arrival permutations within the lateness bound change no window, live
     /// (streaming, evicting) or offline.
     #[test]
-    fn permutations_within_lateness_change_nothing(seed in any::<u64>(), with_offset in any::<bool>()) {
+    fn permutations_within_lateness_change_nothing(seed in any::<u64>(), with_offset in any::<bool>(), rule in 0usize..3) {
         let mut spec = test_spec();
+        spec.reference.contact = contact_rules()[rule];
         if with_offset {
             // A clock offset reorders streams relative to each other.
             spec.clock_offsets_ns.insert("ft".into(), 3 * MS + 7);
@@ -196,7 +202,7 @@ prop_compose! {
             proprio: proprio || (images.is_empty() && ft.is_none()),
             images,
             ft,
-            reference: ReferenceRule { contact_force_n, subtract },
+            reference: ReferenceRule { contact_force_n, subtract, contact: ContactRule::Force },
             normalization,
             ..WindowSpec::seeds_default()
         }
@@ -492,6 +498,71 @@ fn reference_is_the_pre_contact_frame() {
     for (k, (x, y)) in h.data.iter().zip(&rh.data).enumerate() {
         assert_eq!(x.to_bits(), (y - reference[k % plane]).to_bits());
     }
+}
+
+/// A gripper that reports its width only (PoseIt's files, many ROS grippers): the force rule finds no
+/// contact, the width and tactile rules find it — before the pads close, from a frame that is still
+/// pre-contact — and windows then carry a subtracted reference.
+#[test]
+fn contact_without_gripper_force() {
+    let no_force: Vec<Message> = messages()
+        .iter()
+        .map(|m| match m {
+            Message::Gripper(g) => Message::Gripper(GripperState { force_n: 0.0, ..*g }),
+            other => other.clone(),
+        })
+        .collect();
+    let timing = &episode().plan.timing;
+    // The pads touch when the gripper has fully closed: 60 % into grasping.
+    let closed = timing.start_ns + timing.durations_ns[0] * 6 / 10;
+    let held_end = timing.phase_start_ns(1) + 800 * MS;
+    let mut spec = test_spec();
+    let force = assembled(&spec, &no_force);
+    assert_eq!(force.reference(episode_end() + S), None, "no force, no force edge");
+    assert!(!force.window(held_end).reference_found);
+
+    spec.reference.contact = ContactRule::Width { closing_m: 0.005 };
+    let width = assembled(&spec, &no_force);
+    let r = width.reference(held_end).expect("the width closes");
+    assert!(r.frame_ns <= r.edge_ns && r.edge_ns < closed, "{r:?}, closed at {closed}");
+    let widths: Vec<(i64, f32)> = no_force
+        .iter()
+        .filter_map(|m| match m {
+            Message::Gripper(g) => Some((g.header.stamp_ns, g.width_m)),
+            _ => None,
+        })
+        .collect();
+    let open = widths.iter().filter(|w| w.0 < r.edge_ns).map(|w| w.1).fold(f32::NEG_INFINITY, f32::max);
+    let at_edge = widths.iter().find(|w| w.0 == r.edge_ns).expect("the edge is a gripper sample").1;
+    assert!(open - at_edge >= 0.005, "closed by {} m at the edge", open - at_edge);
+    assert!(widths.iter().filter(|w| w.0 < r.edge_ns).all(|w| open - w.1 < 0.005), "the first sample that closed 5 mm");
+    let w = width.window(held_end);
+    assert!(w.reference_found);
+
+    spec.reference.contact = ContactRule::Tactile { change: 0.02 };
+    let tactile = assembled(&spec, &no_force);
+    let r = tactile.reference(held_end).expect("the tactile image changes on contact");
+    assert!(r.frame_ns < r.edge_ns, "{r:?}");
+    assert!(r.edge_ns > timing.start_ns && r.edge_ns < timing.phase_start_ns(1), "contact during grasping: {r:?}");
+    assert!(tactile.window(held_end).reference_found);
+    // The reference frame is a tactile frame, the last one before the change.
+    let frames: Vec<i64> = no_force.iter().filter(|m| m.stream() == Stream::Tactile).map(|m| m.header().stamp_ns).collect();
+    let i = frames.iter().position(|&f| f == r.frame_ns).expect("a tactile frame");
+    assert_eq!(frames[i + 1], r.edge_ns);
+}
+
+#[test]
+fn a_spec_without_a_contact_rule_keeps_its_id() {
+    let spec = WindowSpec::seeds_default();
+    assert!(!spec.canonical_json().contains("contact\""), "the force rule is not written");
+    let mut width = spec.clone();
+    width.reference.contact = ContactRule::Width { closing_m: 0.004 };
+    assert_ne!(width.id(), spec.id());
+    let json = width.canonical_json();
+    assert!(json.contains(r#""contact":{"rule":"width","closing_m":0.004}"#), "{json}");
+    assert_eq!(WindowSpec::from_json(&json).unwrap(), width);
+    width.reference.contact = ContactRule::Width { closing_m: -1.0 };
+    assert!(WindowSpec::from_json(&width.canonical_json()).unwrap_err().to_string().contains("reference.contact.closing_m"));
 }
 
 // 8 ------------------------------------------------------------------------

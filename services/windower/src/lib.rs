@@ -25,12 +25,10 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use temu_runtime::telemetry::DropCounter;
-use temu_runtime::{zerr, ServiceContext, ZenohConfig};
+use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{encode_window_timing, unix_now_ns, WindowTiming};
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::window::{encode_window, Window, WindowSpec};
-use temu_schemas::wire;
 use temu_window::{Push, Streamer};
 use zenoh::qos::{CongestionControl, Priority};
 
@@ -107,7 +105,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     let spec = cfg.load_spec()?;
     let spec_json = spec.to_json();
     let spec_id = spec.id();
-    let dropped = DropCounter::new("window input dropped");
+    let intake = Intake::new("window input dropped");
     let selectors: Vec<String> = if cfg.robots.is_empty() {
         keys::all_streams(None)
     } else {
@@ -153,24 +151,10 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         };
         summary.samples += 1;
         let rx_unix_ns = unix_now_ns();
-        let Ok((robot, Topic::Stream(stream))) = keys::parse(&key) else {
-            dropped.record(&format_args!("{key}: not a sensor key"));
-            continue;
-        };
-        let msg = match wire::decode(&payload) {
-            Ok(m) if m.stream() == stream => m,
-            Ok(m) => {
-                dropped.record(&format_args!("{key}: carries a {} message", m.stream()));
-                continue;
-            }
-            Err(e) => {
-                dropped.record(&format_args!("{key}: {e}"));
-                continue;
-            }
-        };
+        let Some((robot, msg)) = intake.sensor(&key, &payload) else { continue };
         if !robots.contains_key(&robot) {
             if robots.len() >= cfg.max_robots {
-                dropped.record(&format_args!("{robot}: more than max_robots = {} robots", cfg.max_robots));
+                intake.reject(&format_args!("{robot}: more than max_robots = {} robots", cfg.max_robots));
                 continue;
             }
             let publisher = ctx
@@ -189,7 +173,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         match st.streamer.push(&msg, &mut out) {
             // Events (subscribed with the sensor keys) and streams the spec does not use.
             Push::Accepted | Push::Unused => {}
-            other => dropped.record(&format_args!("{key} seq {}: {other:?}", msg.header().seq)),
+            other => intake.reject(&format_args!("{key} seq {}: {other:?}", msg.header().seq)),
         }
         for w in out.drain(..) {
             let timing = WindowTiming { sample_rx_unix_ns: rx_unix_ns, window_tx_unix_ns: unix_now_ns(), sample_stamp_ns: msg.header().stamp_ns };
@@ -202,7 +186,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         q.abort();
     }
     summary.robots = robots.len() as u64;
-    summary.dropped = dropped.total();
+    summary.dropped = intake.dropped();
     tracing::info!(windows = summary.windows, robots = summary.robots, dropped = summary.dropped, "windowing stopped");
     Ok(summary)
 }

@@ -66,7 +66,7 @@ pub fn test_spec() -> WindowSpec {
         ft: Some(FtInput { readings: 5 }),
         proprio: true,
         sampling: Sampling::Nearest,
-        reference: ReferenceRule { contact_force_n: 1.0, subtract: true },
+        reference: ReferenceRule { contact_force_n: 1.0, subtract: true, contact: Default::default() },
         ..WindowSpec::seeds_default()
     }
 }

@@ -1,0 +1,386 @@
+//! ROS 2 samples → TEMU's canonical messages, by the topic map.
+//!
+//! [`Converter`] is pure (no I/O): the live source (`temu ingest --source
+//! ros2`) and the bag importer (`temu import rosbag`) feed it the same way —
+//! a sample's robot, ROS topic, payload and receive time — and publish or
+//! write what it returns. Everything it refuses is counted per topic and
+//! reason in its [`TopicReport`]s, and logged at a bounded rate.
+//!
+//! Per (robot, stream) it keeps:
+//! - the sequence number (from 0, +1 per message it emits);
+//! - the last emitted stamp: a sample stamped before it is refused
+//!   (`stamp_backwards`) so a stream's messages stay in sensor-time order;
+//! - for `gripper`, the latest width, force and command (0 until the first
+//!   arrives); the completing topic emits the message with its stamp.
+//!
+//! Reasons (the keys of [`TopicReport::dropped`]): `truncated`,
+//! `unsupported_encapsulation`, `invalid_cdr` (not valid CDR for the type),
+//! `unsupported_encoding` (an image encoding TEMU does not take),
+//! `invalid_image` (sizes that do not add up, an undecodable JPEG/PNG),
+//! `missing_joint` (a named joint absent), `invalid_joint_state` (arrays of
+//! the wrong length), `zero_stamp`, `stamp_backwards`, `non_finite`.
+//! `no_velocity` (a `JointState` with an empty `velocity`, published with
+//! zero velocities) is counted in [`TopicReport::notes`].
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use temu_schemas::keys::RobotId;
+use temu_schemas::{wire, ForceTorque, GripperState, Header, ImageEncoding, ImageFrame, JointState, Message, Stream};
+
+use crate::cdr::{self, CdrError};
+use crate::map::{CheckedMap, Extract, GripperField, RosType, StampSource};
+
+/// What happened to one ROS topic's samples.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TopicReport {
+    pub ty: String,
+    /// Samples received (live) or read (bag).
+    pub received: u64,
+    /// Messages emitted (published or written) from this topic.
+    pub emitted: u64,
+    /// Samples that only updated a held field of a multi-topic stream.
+    pub held: u64,
+    /// Refused samples by reason.
+    pub dropped: BTreeMap<String, u64>,
+    /// Accepted with a caveat, by kind (`no_velocity`).
+    pub notes: BTreeMap<String, u64>,
+}
+
+impl TopicReport {
+    pub fn dropped_total(&self) -> u64 {
+        self.dropped.values().sum()
+    }
+}
+
+#[derive(Debug, Default)]
+struct StreamState {
+    next_seq: u64,
+    last_stamp: Option<i64>,
+    width: f32,
+    force: f32,
+    command: f32,
+}
+
+/// A decoded sample of one of the map's types.
+enum Decoded<'a> {
+    Image(cdr::Image<'a>),
+    Compressed(cdr::CompressedImage<'a>),
+    Wrench(cdr::WrenchStamped),
+    Joints(cdr::JointState),
+    Float(cdr::Float64),
+}
+
+impl Decoded<'_> {
+    fn stamp(&self) -> Option<i64> {
+        match self {
+            Decoded::Image(m) => Some(m.header.stamp.to_ns()),
+            Decoded::Compressed(m) => Some(m.header.stamp.to_ns()),
+            Decoded::Wrench(m) => Some(m.header.stamp.to_ns()),
+            Decoded::Joints(m) => Some(m.header.stamp.to_ns()),
+            Decoded::Float(_) => None,
+        }
+    }
+}
+
+/// A refused sample: a reason for the counts and a detail for the log.
+#[derive(Debug)]
+struct Refusal {
+    reason: &'static str,
+    detail: String,
+}
+
+fn refuse(reason: &'static str, detail: impl Into<String>) -> Refusal {
+    Refusal { reason, detail: detail.into() }
+}
+
+impl From<CdrError> for Refusal {
+    fn from(e: CdrError) -> Refusal {
+        Refusal { reason: e.reason(), detail: e.to_string() }
+    }
+}
+
+/// Decodes and converts ROS 2 samples; see the module doc.
+pub struct Converter {
+    map: CheckedMap,
+    streams: BTreeMap<(RobotId, Stream), StreamState>,
+    reports: BTreeMap<String, TopicReport>,
+    log: LogLimiter,
+}
+
+impl Converter {
+    pub fn new(map: CheckedMap) -> Converter {
+        Converter { map, streams: BTreeMap::new(), reports: BTreeMap::new(), log: LogLimiter::default() }
+    }
+
+    pub fn map(&self) -> &CheckedMap {
+        &self.map
+    }
+
+    /// Reports per ROS topic (full name), so far.
+    pub fn reports(&self) -> &BTreeMap<String, TopicReport> {
+        &self.reports
+    }
+
+    /// Converts one sample of `topic` (full ROS name) of `robot`, received at
+    /// `receive_ns`, through the map's `routes`; appends what it emits to `out`.
+    pub fn accept(
+        &mut self,
+        robot: &RobotId,
+        topic: &str,
+        ty: RosType,
+        routes: &[usize],
+        payload: &[u8],
+        receive_ns: i64,
+        out: &mut Vec<Message>,
+    ) {
+        let rep = self.reports.entry(topic.to_string()).or_insert_with(|| TopicReport { ty: ty.name().into(), ..Default::default() });
+        rep.received += 1;
+        let decoded = match decode(ty, payload) {
+            Ok(d) => d,
+            Err(r) => return self.drop(topic, r),
+        };
+        for &i in routes {
+            let route = self.map.routes[i].clone();
+            match self.convert(robot, &route, &decoded, receive_ns) {
+                Ok(Some(msg)) => {
+                    out.push(msg);
+                    self.report(topic).emitted += 1;
+                }
+                Ok(None) => self.report(topic).held += 1,
+                Err(r) => self.drop(topic, r),
+            }
+        }
+    }
+
+    fn report(&mut self, topic: &str) -> &mut TopicReport {
+        self.reports.get_mut(topic).expect("report made on receipt")
+    }
+
+    fn drop(&mut self, topic: &str, r: Refusal) {
+        *self.report(topic).dropped.entry(r.reason.to_string()).or_default() += 1;
+        self.log.warn(topic, r.reason, &r.detail);
+    }
+
+    fn note(&mut self, topic: &str, what: &'static str) {
+        *self.report(topic).notes.entry(what.to_string()).or_default() += 1;
+    }
+
+    fn convert(&mut self, robot: &RobotId, route: &crate::map::Route, d: &Decoded, receive_ns: i64) -> Result<Option<Message>, Refusal> {
+        let stamp = match route.stamp {
+            StampSource::Receive => receive_ns,
+            StampSource::Header => match d.stamp() {
+                Some(0) => return Err(refuse("zero_stamp", "header.stamp is zero (set `stamp = \"receive\"` for this topic if its driver never stamps)")),
+                Some(s) => s,
+                None => receive_ns,
+            },
+        };
+        let topic = &route.topic;
+        let key = (robot.clone(), route.stream);
+        let st = self.streams.entry(key.clone()).or_default();
+        // Build the message (or update held fields) first; the stamp and seq are checked only for what is emitted.
+        let body: Option<Message> = match (&route.extract, d) {
+            (Extract::Image, Decoded::Image(img)) => Some(image_frame(route.stream, img)?),
+            (Extract::Image, Decoded::Compressed(img)) => Some(compressed_frame(route.stream, img)?),
+            (Extract::Wrench, Decoded::Wrench(w)) => {
+                let f = &w.wrench.force;
+                let t = &w.wrench.torque;
+                let v = [f.x, f.y, f.z, t.x, t.y, t.z];
+                if v.iter().any(|x| !x.is_finite()) {
+                    return Err(refuse("non_finite", "wrench has a non-finite value"));
+                }
+                Some(Message::ForceTorque(ForceTorque {
+                    header: Header::default(),
+                    force: [f.x as f32, f.y as f32, f.z as f32],
+                    torque: [t.x as f32, t.y as f32, t.z as f32],
+                }))
+            }
+            (Extract::Joints(names), Decoded::Joints(js)) => {
+                check_joint_state(js)?;
+                let mut position = [0f32; 6];
+                let mut velocity = [0f32; 6];
+                for (k, name) in names.iter().enumerate() {
+                    let j = js.name.iter().position(|n| n == name).ok_or_else(|| refuse("missing_joint", format!("no joint `{name}` in {:?}", js.name)))?;
+                    position[k] = js.position[j] as f32;
+                    if !js.velocity.is_empty() {
+                        velocity[k] = js.velocity[j] as f32;
+                    }
+                }
+                if position.iter().chain(&velocity).any(|x| !x.is_finite()) {
+                    return Err(refuse("non_finite", "joint state has a non-finite value"));
+                }
+                if js.velocity.is_empty() {
+                    self.note(topic, "no_velocity");
+                }
+                Some(Message::Joints(JointState { header: Header::default(), position, velocity }))
+            }
+            (Extract::GripperJoints { width, force, command }, Decoded::Joints(js)) => {
+                check_joint_state(js)?;
+                let find = |name: &String, values: &Vec<f64>, what: &str| -> Result<f32, Refusal> {
+                    let j = js.name.iter().position(|n| n == name).ok_or_else(|| refuse("missing_joint", format!("no joint `{name}` in {:?}", js.name)))?;
+                    let v = *values.get(j).ok_or_else(|| refuse("missing_joint", format!("joint `{name}` has no {what}")))?;
+                    if !v.is_finite() {
+                        return Err(refuse("non_finite", format!("joint `{name}` {what} is not finite")));
+                    }
+                    Ok(v as f32)
+                };
+                let w = width.as_ref().map(|n| find(n, &js.position, "position")).transpose()?;
+                let f = force.as_ref().map(|n| find(n, &js.effort, "effort")).transpose()?;
+                let c = command.as_ref().map(|n| find(n, &js.effort, "effort")).transpose()?;
+                let st = self.streams.get_mut(&key).expect("made above");
+                if let Some(w) = w {
+                    st.width = w;
+                }
+                if let Some(f) = f {
+                    st.force = f;
+                }
+                if let Some(c) = c {
+                    st.command = c;
+                }
+                route.completes.then(|| gripper(st))
+            }
+            (Extract::GripperScalar(field), Decoded::Float(x)) => {
+                if !x.data.is_finite() {
+                    return Err(refuse("non_finite", "Float64 is not finite"));
+                }
+                let v = x.data as f32;
+                match field {
+                    GripperField::Width => st.width = v,
+                    GripperField::Force => st.force = v,
+                    GripperField::Command => st.command = v,
+                }
+                route.completes.then(|| gripper(st))
+            }
+            _ => unreachable!("the map checks that each route's type matches its extraction"),
+        };
+        let Some(mut msg) = body else { return Ok(None) };
+        let st = self.streams.get_mut(&key).expect("made above");
+        if let Some(last) = st.last_stamp {
+            if stamp < last {
+                return Err(refuse("stamp_backwards", format!("stamp {stamp} ns is before the stream's last {last} ns")));
+            }
+        }
+        wire::validate(&msg).map_err(|e| refuse("invalid_image", e.to_string()))?;
+        *msg.header_mut() = Header { stamp_ns: stamp, seq: st.next_seq };
+        st.next_seq += 1;
+        st.last_stamp = Some(stamp);
+        Ok(Some(msg))
+    }
+}
+
+fn gripper(st: &StreamState) -> Message {
+    Message::Gripper(GripperState { header: Header::default(), width_m: st.width, force_n: st.force, command_force_n: st.command })
+}
+
+fn check_joint_state(js: &cdr::JointState) -> Result<(), Refusal> {
+    let n = js.name.len();
+    let ok = js.position.len() == n && (js.velocity.is_empty() || js.velocity.len() == n) && (js.effort.is_empty() || js.effort.len() == n);
+    if !ok {
+        return Err(refuse(
+            "invalid_joint_state",
+            format!("{n} names but {} positions, {} velocities, {} efforts", js.position.len(), js.velocity.len(), js.effort.len()),
+        ));
+    }
+    Ok(())
+}
+
+fn decode(ty: RosType, payload: &[u8]) -> Result<Decoded<'_>, Refusal> {
+    Ok(match ty {
+        RosType::Image => Decoded::Image(cdr::decode(payload, ty.name())?),
+        RosType::CompressedImage => Decoded::Compressed(cdr::decode(payload, ty.name())?),
+        RosType::WrenchStamped => Decoded::Wrench(cdr::decode(payload, ty.name())?),
+        RosType::JointState => Decoded::Joints(cdr::decode(payload, ty.name())?),
+        RosType::Float64 => Decoded::Float(cdr::decode(payload, ty.name())?),
+    })
+}
+
+/// A raw `sensor_msgs/Image` as an rgb8 or mono8 frame (rows repacked when
+/// `step` pads them; BGR swapped; alpha dropped).
+fn image_frame(stream: Stream, img: &cdr::Image) -> Result<Message, Refusal> {
+    let (channels, order): (usize, [usize; 3]) = match img.encoding.as_str() {
+        "rgb8" => (3, [0, 1, 2]),
+        "bgr8" => (3, [2, 1, 0]),
+        "rgba8" => (4, [0, 1, 2]),
+        "bgra8" => (4, [2, 1, 0]),
+        "mono8" | "8UC1" => (1, [0, 0, 0]),
+        other => return Err(refuse("unsupported_encoding", format!("image encoding `{other}` (rgb8, bgr8, rgba8, bgra8, mono8)"))),
+    };
+    let (w, h) = (img.width as usize, img.height as usize);
+    if img.width > wire::MAX_IMAGE_DIM || img.height > wire::MAX_IMAGE_DIM || w == 0 || h == 0 {
+        return Err(refuse("invalid_image", format!("{}x{} image", img.width, img.height)));
+    }
+    let row = w * channels;
+    let step = img.step as usize;
+    if step < row || img.data.len() < step * (h - 1) + row {
+        return Err(refuse("invalid_image", format!("{}x{} {} needs step >= {row} and {} bytes; step {step}, {} bytes", w, h, img.encoding, step * (h - 1) + row, img.data.len())));
+    }
+    let (encoding, data) = if channels == 1 {
+        let mut data = Vec::with_capacity(w * h);
+        for y in 0..h {
+            data.extend_from_slice(&img.data[y * step..y * step + w]);
+        }
+        (ImageEncoding::Mono8, data)
+    } else if channels == 3 && order == [0, 1, 2] && step == row {
+        (ImageEncoding::Rgb8, img.data[..w * h * 3].to_vec())
+    } else {
+        let mut data = Vec::with_capacity(w * h * 3);
+        for y in 0..h {
+            let r = &img.data[y * step..y * step + row];
+            for px in r.chunks_exact(channels) {
+                data.extend_from_slice(&[px[order[0]], px[order[1]], px[order[2]]]);
+            }
+        }
+        (ImageEncoding::Rgb8, data)
+    };
+    let frame = ImageFrame { header: Header::default(), width: img.width, height: img.height, encoding, data };
+    Ok(Message::image(stream, frame).expect("image routes feed image streams"))
+}
+
+/// A `sensor_msgs/CompressedImage` (JPEG or PNG, told by its bytes), decoded
+/// to rgb8: the windowing core takes raw frames only until encoded frames
+/// are a first-class payload.
+fn compressed_frame(stream: Stream, img: &cdr::CompressedImage) -> Result<Message, Refusal> {
+    let format = match image::guess_format(img.data) {
+        Ok(f @ (image::ImageFormat::Jpeg | image::ImageFormat::Png)) => f,
+        _ => {
+            let f = img.format.to_ascii_lowercase();
+            let reason = if f.contains("jpeg") || f.contains("jpg") || f.contains("png") { "invalid_image" } else { "unsupported_encoding" };
+            return Err(refuse(reason, format!("compressed image format `{}` is not a JPEG or PNG stream", img.format)));
+        }
+    };
+    let mut reader = image::ImageReader::with_format(std::io::Cursor::new(img.data), format);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(wire::MAX_IMAGE_DIM);
+    limits.max_image_height = Some(wire::MAX_IMAGE_DIM);
+    limits.max_alloc = Some(wire::MAX_IMAGE_BYTES as u64 * 2);
+    reader.limits(limits);
+    let decoded = reader.decode().map_err(|e| refuse("invalid_image", format!("{format:?}: {e}")))?;
+    let rgb = decoded.to_rgb8();
+    let frame = ImageFrame { header: Header::default(), width: rgb.width(), height: rgb.height(), encoding: ImageEncoding::Rgb8, data: rgb.into_raw() };
+    Ok(Message::image(stream, frame).expect("image routes feed image streams"))
+}
+
+/// At most one log line per (topic, reason) every 5 s, saying how many were
+/// suppressed in between.
+#[derive(Default)]
+struct LogLimiter {
+    last: BTreeMap<(String, &'static str), (std::time::Instant, u64)>,
+}
+
+impl LogLimiter {
+    fn warn(&mut self, topic: &str, reason: &'static str, detail: &str) {
+        let now = std::time::Instant::now();
+        match self.last.get_mut(&(topic.to_string(), reason)) {
+            Some((t, n)) if now.duration_since(*t) < std::time::Duration::from_secs(5) => *n += 1,
+            Some((t, n)) => {
+                tracing::warn!(topic, reason, suppressed = *n, "ROS 2 sample dropped: {detail}");
+                *t = now;
+                *n = 0;
+            }
+            None => {
+                tracing::warn!(topic, reason, "ROS 2 sample dropped: {detail}");
+                self.last.insert((topic.to_string(), reason), (now, 0));
+            }
+        }
+    }
+}
