@@ -38,10 +38,14 @@ fn resolve<'a>(schema: &'a Value, node: &'a Value) -> &'a Value {
 fn assert_matches_schema(schema: &Value, node: &Value, doc: &Value, path: &str) {
     let node = resolve(schema, node);
     if let Some(props) = node.get("properties") {
-        assert_eq!(keys(doc), keys(props), "property set of {path}");
+        // Every property written is in the schema; every required one is written (optional ones,
+        // such as `reference.contact`, may be left out).
+        let (written, listed) = (keys(doc), keys(props));
+        assert!(written.is_subset(&listed), "property set of {path}: {written:?} not within {listed:?}");
         assert_eq!(node["additionalProperties"], Value::Bool(false), "{path} must forbid unknown properties");
         for req in node["required"].as_array().expect("required list") {
             assert!(props.get(req.as_str().unwrap()).is_some(), "{path}: required {req} is not a property");
+            assert!(written.contains(req.as_str().unwrap()), "{path}: required {req} is not written");
         }
         for (k, v) in doc.as_object().unwrap() {
             if !v.is_null() {

@@ -161,6 +161,7 @@ def test_live_topics_to_archive(layout, tmp_path):
                 pub(robot, "/gripper/force_command", F64).put(cdr(float64(12.5), F64))
 
                 def command_seen():
+                    assert ing.alive(), ing.log.read_text()
                     t = ms(25 + len(good_js))
                     js.put(cdr(joint_state(t, order, [0.5] * 6 + [0.01, 0.0], [0.0] * 8, [0.0] * 6 + [6.0, 0.0]), JS))
                     good_js.append((t, [0.5] * 6, [0.0] * 6, 0.01, 6.0))

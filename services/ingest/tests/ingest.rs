@@ -182,3 +182,20 @@ fn mute_rules_parse_and_validate() {
     let e = format!("{:#}", cfg.validate().unwrap_err());
     assert!(e.contains("sim.mute"), "{e}");
 }
+
+/// The shipped ROS 2 example is a valid ingest config, and the importer reads the same file's topic map.
+#[test]
+fn the_ros2_example_config_is_valid() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/config/ingest-ros2.toml");
+    let cfg: IngestConfig = temu_runtime::load_toml(&path).unwrap();
+    assert_eq!(cfg.source, SourceKind::Ros2);
+    cfg.validate().unwrap();
+    let map = cfg.ros2.check().unwrap();
+    assert_eq!(map.robots.ids().len(), 2);
+    assert_eq!(temu_ros2::cli::load_map(&path).unwrap(), cfg.ros2);
+    // A map that names an unknown stream is refused at start, naming the key.
+    let mut bad = cfg.clone();
+    bad.ros2.topics[2].stream = "cam".into();
+    let e = format!("{:#}", bad.validate().unwrap_err());
+    assert!(e.contains("ros2.topics[2].stream"), "{e}");
+}

@@ -142,7 +142,7 @@ impl Converter {
         };
         for &i in routes {
             let route = self.map.routes[i].clone();
-            match self.convert(robot, &route, &decoded, receive_ns) {
+            match self.convert(robot, topic, &route, &decoded, receive_ns) {
                 Ok(Some(msg)) => {
                     out.push(msg);
                     self.report(topic).emitted += 1;
@@ -154,7 +154,7 @@ impl Converter {
     }
 
     fn report(&mut self, topic: &str) -> &mut TopicReport {
-        self.reports.get_mut(topic).expect("report made on receipt")
+        self.reports.entry(topic.to_string()).or_default()
     }
 
     fn drop(&mut self, topic: &str, r: Refusal) {
@@ -166,7 +166,7 @@ impl Converter {
         *self.report(topic).notes.entry(what.to_string()).or_default() += 1;
     }
 
-    fn convert(&mut self, robot: &RobotId, route: &crate::map::Route, d: &Decoded, receive_ns: i64) -> Result<Option<Message>, Refusal> {
+    fn convert(&mut self, robot: &RobotId, topic: &str, route: &crate::map::Route, d: &Decoded, receive_ns: i64) -> Result<Option<Message>, Refusal> {
         let stamp = match route.stamp {
             StampSource::Receive => receive_ns,
             StampSource::Header => match d.stamp() {
@@ -175,7 +175,6 @@ impl Converter {
                 None => receive_ns,
             },
         };
-        let topic = &route.topic;
         let key = (robot.clone(), route.stream);
         let st = self.streams.entry(key.clone()).or_default();
         // Build the message (or update held fields) first; the stamp and seq are checked only for what is emitted.
@@ -382,5 +381,82 @@ impl LogLimiter {
                 self.last.insert((topic.to_string(), reason), (now, 0));
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cdr::{encode, Float64 as RosF64, Header as RosHeader, JointState as RosJs, Time};
+    use crate::map::TopicMap;
+
+    fn fleet_map() -> CheckedMap {
+        let text = r#"
+robots = ["a1", "a2"]
+[[topics]]
+topic = "/js"
+type = "sensor_msgs/msg/JointState"
+stream = "joints"
+joints = ["j1", "j2", "j3", "j4", "j5", "j6"]
+[[topics]]
+topic = "/js"
+type = "sensor_msgs/msg/JointState"
+stream = "gripper"
+width_joint = "f"
+force_joint = "f"
+[[topics]]
+topic = "/cmd"
+type = "std_msgs/msg/Float64"
+stream = "gripper"
+field = "command"
+stamp = "receive"
+"#;
+        toml::from_str::<TopicMap>(text).unwrap().check().unwrap()
+    }
+
+    fn js(ns: i64, names: &[&str], pos: Vec<f64>, vel: Vec<f64>, eff: Vec<f64>) -> Vec<u8> {
+        encode(&RosJs {
+            header: RosHeader { stamp: Time::from_ns(ns), frame_id: String::new() },
+            name: names.iter().map(|s| s.to_string()).collect(),
+            position: pos,
+            velocity: vel,
+            effort: eff,
+        })
+    }
+
+    #[test]
+    fn one_topic_feeds_two_streams_and_the_gripper_holds_its_command() {
+        let map = fleet_map();
+        let index = map.topic_index();
+        let mut c = Converter::new(map);
+        let a2 = RobotId::new("a2").unwrap();
+        let (_, ty, routes) = index["/a2/js"].clone();
+        let names = ["j6", "f", "j1", "j2", "j3", "j4", "j5", "extra"];
+        let pos = vec![6.0, 0.04, 1.0, 2.0, 3.0, 4.0, 5.0, 9.0];
+        let mut out = Vec::new();
+        // No velocities: zero velocities, noted.
+        c.accept(&a2, "/a2/js", ty, &routes, &js(10, &names, pos.clone(), vec![], vec![0.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), 0, &mut out);
+        let (_, fty, froutes) = index["/a2/cmd"].clone();
+        c.accept(&a2, "/a2/cmd", fty, &froutes, &encode(&RosF64 { data: 12.5 }), 15, &mut out);
+        c.accept(&a2, "/a2/js", ty, &routes, &js(20, &names, pos, vec![0.5; 8], vec![0.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]), 0, &mut out);
+        assert_eq!(out.len(), 4);
+        match (&out[0], &out[1], &out[3]) {
+            (Message::Joints(j), Message::Gripper(g0), Message::Gripper(g1)) => {
+                assert_eq!(j.position, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+                assert_eq!(j.velocity, [0.0; 6]);
+                assert_eq!((j.header.stamp_ns, j.header.seq), (10, 0));
+                assert_eq!((g0.width_m, g0.force_n, g0.command_force_n), (0.04, 3.0, 0.0));
+                assert_eq!((g1.force_n, g1.command_force_n, g1.header.seq, g1.header.stamp_ns), (4.0, 12.5, 1, 20));
+            }
+            other => panic!("{other:?}"),
+        }
+        let r = &c.reports()["/a2/js"];
+        assert_eq!((r.received, r.emitted, r.notes["no_velocity"]), (2, 4, 1));
+        assert_eq!(c.reports()["/a2/cmd"].held, 1);
+        // Arrays of different lengths; a missing joint: refused for each stream, counted.
+        c.accept(&a2, "/a2/js", ty, &routes, &js(30, &names, vec![1.0], vec![], vec![]), 0, &mut out);
+        c.accept(&a2, "/a2/js", ty, &routes, &js(40, &["x"], vec![1.0], vec![], vec![]), 0, &mut out);
+        let r = &c.reports()["/a2/js"];
+        assert_eq!((r.dropped["invalid_joint_state"], r.dropped["missing_joint"], r.emitted), (2, 2, 4));
     }
 }
