@@ -142,7 +142,7 @@ pub fn main(args: IngestArgs) -> Result<()> {
         summary.muted
     );
     if let Some(r) = &summary.ros2 {
-        print!("{}", crate::ros2::report_lines(r));
+        print!("{}", temu_ros2::convert::report_lines(r, "published"));
     }
     Ok(())
 }

@@ -90,22 +90,3 @@ pub async fn run_ros2(map: &TopicMap, queue: usize, profile: QosProfile, ctx: &S
     summary.ros2 = Some(reports);
     Ok(summary)
 }
-
-/// The per-topic lines of the shutdown summary.
-pub fn report_lines(reports: &BTreeMap<String, TopicReport>) -> String {
-    let mut s = String::new();
-    for (topic, r) in reports {
-        s += &format!("  {topic} ({}): {} received, {} published", r.ty, r.received, r.emitted);
-        if r.held > 0 {
-            s += &format!(", {} held for the stream", r.held);
-        }
-        for (why, n) in &r.dropped {
-            s += &format!(", {n} dropped ({why})");
-        }
-        for (what, n) in &r.notes {
-            s += &format!(", {n} {what}");
-        }
-        s += "\n";
-    }
-    s
-}

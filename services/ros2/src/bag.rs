@@ -180,19 +180,7 @@ impl ImportReport {
             self.messages_written,
             self.out
         );
-        for (t, r) in &self.topics {
-            s += &format!("  {t} ({}): {} read, {} written", r.ty, r.received, r.emitted);
-            if r.held > 0 {
-                s += &format!(", {} held for the stream", r.held);
-            }
-            for (why, n) in &r.dropped {
-                s += &format!(", {n} skipped ({why})");
-            }
-            for (what, n) in &r.notes {
-                s += &format!(", {n} {what}");
-            }
-            s += "\n";
-        }
+        s += &crate::convert::report_lines(&self.topics, "written");
         for (t, u) in &self.unmapped {
             s += &format!("  {t} ({}): {} messages not imported ({})\n", u.ty, u.messages, u.reason);
         }

@@ -53,6 +53,26 @@ impl TopicReport {
     }
 }
 
+/// One line per topic: `  TOPIC (TYPE): N received, N <emitted>[, N held for the stream][, N dropped (why)]…`
+/// (`emitted` is "published" live, "written" for a bag).
+pub fn report_lines(reports: &BTreeMap<String, TopicReport>, emitted: &str) -> String {
+    let mut s = String::new();
+    for (topic, r) in reports {
+        s += &format!("  {topic} ({}): {} received, {} {emitted}", r.ty, r.received, r.emitted);
+        if r.held > 0 {
+            s += &format!(", {} held for the stream", r.held);
+        }
+        for (why, n) in &r.dropped {
+            s += &format!(", {n} dropped ({why})");
+        }
+        for (what, n) in &r.notes {
+            s += &format!(", {n} {what}");
+        }
+        s += "\n";
+    }
+    s
+}
+
 #[derive(Debug, Default)]
 struct StreamState {
     next_seq: u64,

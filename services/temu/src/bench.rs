@@ -120,7 +120,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("window assembly at emit (Streamer, seeds' spec), p99".into(), emit_p99_us, "µs per window"),
         ("ROS 2 CDR decode → TEMU frame, sensor_msgs/Image 640×480 rgb8 (GelSight-size)".into(), cdr_image_mbs, "MB/s CDR payload"),
         ("ROS 2 CDR decode → TEMU F/T, geometry_msgs/WrenchStamped".into(), cdr_wrench_mbs, "MB/s CDR payload"),
-        ("ROS 2 CDR decode → TEMU F/T, geometry_msgs/WrenchStamped".into(), cdr_wrench_per_s / 1e6, "M messages/s"),
+        ("ROS 2 CDR decode → TEMU F/T, geometry_msgs/WrenchStamped, message rate".into(), cdr_wrench_per_s / 1e6, "M messages/s"),
         ("payload".into(), payload as f64 / 1e6 / n as f64, "MB per episode"),
     ];
     let mut md = String::new();
