@@ -43,7 +43,7 @@ def default_run_config(iterations: int = 600) -> RunConfig:
 def _load_checkpoint(path: Path, ds):
     from .models import build_model
 
-    ck = torch.load(path, map_location="cpu", weights_only=False)
+    ck = torch.load(path, map_location="cpu", weights_only=True)
     cfg = RunConfig.from_dict(ck["config"])
     if ck.get("spec") is not None and ck["spec"] != ds.spec:
         raise ConfigError(f"{path}: the checkpoint was trained on another window spec than {ds.root}/spec.json")

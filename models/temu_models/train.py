@@ -296,7 +296,7 @@ def train(
         if not ckpt_path.is_file():
             raise ConfigError(f"--resume: {ckpt_path}: no checkpoint to resume")
         try:
-            ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+            ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         except Exception as e:  # noqa: BLE001 — a damaged file is a refusal, not a crash
             raise ConfigError(f"--resume: {ckpt_path}: unreadable checkpoint ({e})") from None
         _check_resume(ck, dataset, cfg, ckpt_path)

@@ -104,7 +104,7 @@ def small_cfg(**train_kw) -> RunConfig:
 
 
 def ck_of(path):
-    return torch.load(path, map_location="cpu", weights_only=False)
+    return torch.load(path, map_location="cpu", weights_only=True)
 
 
 def same_state(a: dict, b: dict, keys=None) -> bool:

@@ -45,7 +45,7 @@ async fn dead_tactile_sensor_degrades_and_a_corrupt_model_is_rejected() {
     let window = Proc::spawn("window", &logs, &args(vec![s("window"), s("--spec"), spec.display().to_string()]));
     let infer = Proc::spawn("infer", &logs, &args(vec![s("infer"), s("--model"), model.display().to_string(), s("--instance"), s("t1")]));
     let mut cfg = ZenohConfig::loopback(None, &[port]);
-    cfg.mode = Mode::Client;
+    cfg.mode = Some(Mode::Client);
     let session = cfg.open().await.unwrap();
     let preds = session.declare_subscriber(keys::topic_selector(None, Topic::Prediction)).await.unwrap();
     let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.unwrap();
@@ -157,7 +157,15 @@ async fn dead_tactile_sensor_degrades_and_a_corrupt_model_is_rejected() {
     let bad = reload(&[]);
     let out = String::from_utf8_lossy(&bad.stdout).to_string() + &String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && out.contains("rejected") && out.contains(&first_model), "{out}");
-    let good = reload(&["--model", default_model().to_str().unwrap()]);
+    // Only the models folder (here: the serving model's folder) can be loaded from.
+    let outside = reload(&["--model", default_model().to_str().unwrap()]);
+    let out = String::from_utf8_lossy(&outside.stdout).to_string() + &String::from_utf8_lossy(&outside.stderr);
+    assert!(!outside.status.success() && out.contains("outside the models folder"), "{out}");
+    let sneaky = dir.path().join("..").join(dir.path().file_name().unwrap()).join("good.onnx");
+    let out = reload(&["--model", sneaky.to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stdout).contains("`..` is not allowed"), "{out:?}");
+    std::fs::copy(default_model(), dir.path().join("good.onnx")).unwrap();
+    let good = reload(&["--model", dir.path().join("good.onnx").to_str().unwrap()]);
     let out = String::from_utf8_lossy(&good.stdout).to_string();
     assert!(good.status.success() && out.contains(&first_model), "{out}{}", String::from_utf8_lossy(&good.stderr));
 
@@ -165,6 +173,7 @@ async fn dead_tactile_sensor_degrades_and_a_corrupt_model_is_rejected() {
     assert!(log.contains("rejected"), "the watcher's reload was rejected and logged:\n{log}");
     // The file watcher's and the query's rejections, then the accepted query.
     assert!(log.contains("1 reloads (2 rejected)"), "{log}");
+    assert!(log.contains("reload refused"), "the out-of-folder requests never reached the model loader:\n{log}");
     window.stop(Duration::from_secs(30));
     session.close().await.unwrap();
     router.stop(Duration::from_secs(10));

@@ -20,7 +20,7 @@ fn zenoh_configs_load() {
 fn recorder_config_loads_and_validates() {
     let cfg: temu_recorder::RecorderConfig = temu_runtime::load_toml(&deploy("config/recorder.toml")).unwrap();
     cfg.validate().unwrap();
-    assert_eq!(cfg.zenoh.mode, temu_runtime::Mode::Client);
+    assert_eq!(cfg.zenoh.mode, Some(temu_runtime::Mode::Client));
     assert_eq!(cfg.selectors, temu_schemas::keys::all_streams(None));
 }
 

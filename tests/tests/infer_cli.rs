@@ -97,7 +97,7 @@ async fn a_windowing_service_with_another_spec_or_none_is_refused_at_start() {
     al.extend(client_args(port));
     let mut alerts = Proc::spawn("alerts", &logs, &al);
     let mut c = ZenohConfig::loopback(None, &[port]);
-    c.mode = Mode::Client;
+    c.mode = Some(Mode::Client);
     let s = c.open().await.unwrap();
     let alert = r#"{"format":"temu-slip-alert","version":1,"robot":"r4","episode":2,"window_end_ns":7250000000,"p_slip":0.93,"threshold":0.7,"consecutive":3,"model":"m@1#0","degraded":["rgb"],"latency_ms":6.5,"timing":{"sample_stamp_ns":0,"sample_rx_unix_ns":1,"window_tx_unix_ns":2,"window_rx_unix_ns":3,"infer_start_unix_ns":4,"infer_end_unix_ns":5,"batch_size":1},"published_unix_ns":6}"#;
     let key = keys::key(&temu_tests::robot("r4"), Topic::SlipAlert);

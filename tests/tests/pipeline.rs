@@ -70,7 +70,7 @@ async fn run_pipeline(archive: &Path, spec: &Path, dir: &Path, with_metrics: boo
     });
     let infer = Proc::spawn("infer", &logs, &args(vec![s("infer"), s("--model"), default_model().display().to_string()]));
     let mut cfg = ZenohConfig::loopback(None, &[port]);
-    cfg.mode = Mode::Client;
+    cfg.mode = Some(Mode::Client);
     let session = cfg.open().await.unwrap();
     let preds = session.declare_subscriber(keys::topic_selector(None, Topic::Prediction)).await.unwrap();
     let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.unwrap();

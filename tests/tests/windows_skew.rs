@@ -95,7 +95,7 @@ async fn offline_builder_and_live_windowing_agree_bit_for_bit() {
 
     // A router hub in this process; the services connect to it as clients.
     let port = free_port().unwrap();
-    let hub = ZenohConfig { mode: Mode::Router, ..ZenohConfig::loopback(Some(port), &[]) }.open().await.unwrap();
+    let hub = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router).open().await.unwrap();
     let sub = hub.declare_subscriber(keys::topic_selector(None, Topic::Window)).with(zenoh::handlers::FifoChannel::new(1 << 14)).await.unwrap();
     let connect = format!("tcp/127.0.0.1:{port}");
     let client = ["--mode", "client", "--connect", connect.as_str(), "--no-multicast"];

@@ -133,6 +133,9 @@ pub struct InferConfig {
     pub require_spec: bool,
     /// How long to wait for the windowing service's spec, ms.
     pub spec_timeout_ms: u64,
+    /// The only folder a reload request may load a model from (default: the
+    /// folder of `model`). A path outside it, `..`, or a symlink out of it is refused.
+    pub models_dir: Option<PathBuf>,
     /// Reload the model when its file changes.
     pub watch_model: bool,
     pub watch_interval_ms: u64,
@@ -157,6 +160,7 @@ impl Default for InferConfig {
             queue: 256,
             require_spec: true,
             spec_timeout_ms: 10_000,
+            models_dir: None,
             watch_model: true,
             watch_interval_ms: 1_000,
             alert: PolicySettings::default(),
@@ -178,6 +182,14 @@ impl InferConfig {
             self.ros2_alerts.validate().map_err(|e| anyhow!("invalid infer config: {e}"))?;
         }
         self.policy().validate()
+    }
+
+    /// The folder reload requests may load from: `models_dir`, or the folder of `model`.
+    pub fn models_dir(&self) -> PathBuf {
+        self.models_dir.clone().unwrap_or_else(|| match self.model.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        })
     }
 
     pub fn policy(&self) -> AlertPolicy {
@@ -433,15 +445,24 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     let queryable = ctx.session.declare_queryable(control_key.clone()).await.map_err(zerr)?;
     {
         let (tx, default_path) = (reload_tx.clone(), cfg.model.clone());
+        let models_dir = cfg.models_dir();
         tasks.push(tokio::spawn(async move {
             while let Ok(query) = queryable.recv_async().await {
                 let asked = query.payload().map(|p| String::from_utf8_lossy(&p.to_bytes()).trim().to_owned()).unwrap_or_default();
                 let path = if asked.is_empty() { default_path.clone() } else { PathBuf::from(asked) };
-                let (otx, orx) = tokio::sync::oneshot::channel();
-                let reply = if tx.send(Reload { path, reply: Some(otx) }).is_ok() {
-                    orx.await.unwrap_or(ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) })
-                } else {
-                    ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) }
+                let reply = match confine(&path, &models_dir) {
+                    Err(error) => {
+                        tracing::warn!(path = %path.display(), "reload refused: {error}");
+                        ReloadReply { ok: false, model: String::new(), error: Some(error) }
+                    }
+                    Ok(path) => {
+                        let (otx, orx) = tokio::sync::oneshot::channel();
+                        if tx.send(Reload { path, reply: Some(otx) }).is_ok() {
+                            orx.await.unwrap_or(ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) })
+                        } else {
+                            ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) }
+                        }
+                    }
                 };
                 let key = query.key_expr().clone();
                 if let Err(e) = query.reply(key, serde_json::to_string(&reply).expect("json")).await {
@@ -677,6 +698,21 @@ fn inference_loop(
 }
 
 /// Loads, validates and swaps; the old model keeps serving on any failure.
+/// `path` resolved (symlinks followed) if it lies inside `dir`; otherwise
+/// why not. A `..` component is refused before anything is resolved.
+pub fn confine(path: &std::path::Path, dir: &std::path::Path) -> std::result::Result<PathBuf, String> {
+    if path.components().any(|c| matches!(c, std::path::Component::ParentDir)) {
+        return Err(format!("{}: `..` is not allowed in a model path", path.display()));
+    }
+    let root = std::fs::canonicalize(dir).map_err(|e| format!("models_dir {}: {e}", dir.display()))?;
+    let full = if path.is_absolute() { path.to_path_buf() } else { root.join(path) };
+    let real = std::fs::canonicalize(&full).map_err(|e| format!("{}: {e}", path.display()))?;
+    if !real.starts_with(&root) {
+        return Err(format!("{}: outside the models folder {} (models_dir)", path.display(), root.display()));
+    }
+    Ok(real)
+}
+
 fn reload(model: &mut Model, path: &std::path::Path, threads: usize) -> ReloadReply {
     match Model::load(path, threads) {
         Ok(new) if new.info.spec_id != model.info.spec_id => {
@@ -705,6 +741,22 @@ fn reload(model: &mut Model, path: &std::path::Path, threads: usize) -> ReloadRe
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn reloads_stay_inside_the_models_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let models = dir.path().join("models");
+        std::fs::create_dir(&models).unwrap();
+        std::fs::write(models.join("m.onnx"), "x").unwrap();
+        std::fs::write(dir.path().join("outside.onnx"), "x").unwrap();
+        std::os::unix::fs::symlink(dir.path().join("outside.onnx"), models.join("link.onnx")).unwrap();
+        assert_eq!(confine(&models.join("m.onnx"), &models).unwrap(), std::fs::canonicalize(models.join("m.onnx")).unwrap());
+        assert!(confine(std::path::Path::new("m.onnx"), &models).is_ok(), "relative to the folder");
+        for bad in [dir.path().join("outside.onnx"), models.join("link.onnx"), models.join("../outside.onnx"), PathBuf::from("/etc/passwd")] {
+            let e = confine(&bad, &models).unwrap_err();
+            assert!(e.contains("outside") || e.contains(".."), "{}: {e}", bad.display());
+        }
+    }
 
     fn q(i: u8) -> Queued {
         Queued { robot: RobotId::new("r0").unwrap(), payload: vec![i], attachment: None, rx_unix_ns: 0 }

@@ -150,9 +150,9 @@ async fn services_talk_through_a_router_in_client_mode() {
     use temu_runtime::Mode;
     let dir = tempfile::tempdir().unwrap();
     let port = free_port().unwrap();
-    let router_cfg = ZenohConfig { mode: Mode::Router, ..ZenohConfig::loopback(Some(port), &[]) };
+    let router_cfg = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router);
     let router = router_cfg.open().await.unwrap();
-    let client = ZenohConfig { mode: Mode::Client, ..ZenohConfig::loopback(None, &[port]) };
+    let client = ZenohConfig::loopback(None, &[port]).with_mode(Mode::Client);
     let cfg = RecorderConfig { zenoh: client.clone(), out: dir.path().join("rec"), ..Default::default() };
     let (trigger, shutdown) = Shutdown::new();
     let ctx = ServiceContext::start("recorder", Some("via-router"), &cfg.zenoh, shutdown).await.unwrap();

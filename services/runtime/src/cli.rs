@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 
-use crate::config::{Mode, ZenohOverrides};
+use crate::config::{Mode, TlsFiles, ZenohOverrides};
 use crate::{ServiceContext, Shutdown, ZenohConfig};
 
 /// Zenoh flags, flattened into each service's arguments; they override the
@@ -25,6 +25,24 @@ pub struct ZenohArgs {
     /// Turn multicast scouting off (use explicit endpoints only).
     #[arg(long)]
     pub no_multicast: bool,
+    /// A native Zenoh JSON5 config to start from (the flags and the TOML `[zenoh]` table override it).
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// mTLS: the fleet CA certificate (PEM); needs --tls-cert and --tls-key.
+    #[arg(long, value_name = "PEM", requires_all = ["tls_cert", "tls_key"])]
+    pub tls_ca: Option<PathBuf>,
+    /// mTLS: this service's certificate (PEM, made by `temu certs`).
+    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_key"])]
+    pub tls_cert: Option<PathBuf>,
+    /// mTLS: this service's private key (PEM).
+    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_cert"])]
+    pub tls_key: Option<PathBuf>,
+    /// User name for Zenoh user/password authentication; needs --password-file.
+    #[arg(long, requires = "password_file")]
+    pub user: Option<String>,
+    /// File whose first line is the password (never given on the command line).
+    #[arg(long, value_name = "FILE", requires = "user")]
+    pub password_file: Option<PathBuf>,
     /// Service instance name in its liveliness token (default <host>-<pid>).
     #[arg(long)]
     pub instance: Option<String>,
@@ -41,11 +59,19 @@ fn parse_mode(s: &str) -> Result<Mode, String> {
 
 impl ZenohArgs {
     pub fn overrides(&self) -> ZenohOverrides {
+        let tls = match (&self.tls_ca, &self.tls_cert, &self.tls_key) {
+            (Some(ca), Some(cert), Some(key)) => Some(TlsFiles { ca: ca.clone(), cert: cert.clone(), key: key.clone() }),
+            _ => None,
+        };
         ZenohOverrides {
             mode: self.mode,
             listen: self.listen.clone(),
             connect: self.connect.clone(),
             no_multicast: self.no_multicast,
+            config_file: self.zenoh_config.clone(),
+            tls,
+            user: self.user.clone(),
+            password_file: self.password_file.clone(),
         }
     }
 }

@@ -39,7 +39,7 @@ pub enum Mode {
 }
 
 impl Mode {
-    fn as_str(self) -> &'static str {
+    pub fn as_str(self) -> &'static str {
         match self {
             Mode::Peer => "peer",
             Mode::Client => "client",
@@ -50,29 +50,45 @@ impl Mode {
 
 /// The `[zenoh]` table of every service config.
 ///
-/// Defaults work on one machine with no router: peer mode with multicast
-/// scouting, so services started in different shells find each other. On a
-/// robot network, point services at a router (`mode = "client"`,
-/// `connect = ["tcp/router-host:7447"]`) and turn scouting off; see `deploy/`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Every field is optional, so that one precedence holds for each setting:
+/// **command-line flag > this table > `config_file` > TEMU's default**.
+/// TEMU's defaults (used only where neither the table nor a `config_file`
+/// says anything) work on one machine with no router: peer mode, multicast
+/// scouting, no listen or connect endpoints. On a robot network, point
+/// services at a router (`mode = "client"`, `connect = ["tls/router-host:7447"]`)
+/// with scouting off, and give them their TLS identity; see `deploy/secure/`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ZenohConfig {
-    pub mode: Mode,
-    /// Endpoints to listen on, e.g. `tcp/0.0.0.0:7447`.
-    pub listen: Vec<String>,
-    /// Endpoints to connect to, e.g. `tcp/192.168.1.10:7447`.
-    pub connect: Vec<String>,
-    /// Multicast scouting (peer discovery on the LAN).
-    pub multicast_scouting: bool,
-    /// A native Zenoh JSON5 config file to start from; the fields above are
-    /// applied on top of it.
+    /// Session role (default peer).
+    pub mode: Option<Mode>,
+    /// Endpoints to listen on, e.g. `tcp/0.0.0.0:7447`, `tls/0.0.0.0:7447`.
+    pub listen: Option<Vec<String>>,
+    /// Endpoints to connect to, e.g. `tls/192.168.1.10:7447`.
+    pub connect: Option<Vec<String>>,
+    /// Multicast scouting (peer discovery on the LAN; default on).
+    pub multicast_scouting: Option<bool>,
+    /// A native Zenoh JSON5 config file to start from; the keys above, when
+    /// set, override it; where it is silent, Zenoh's own defaults apply.
     pub config_file: Option<PathBuf>,
+    /// This service's TLS identity (mTLS: the fleet CA, its certificate, its key).
+    pub tls: Option<TlsFiles>,
+    /// User name for Zenoh's user/password authentication.
+    pub user: Option<String>,
+    /// File holding the password (first line); never the password itself.
+    pub password_file: Option<PathBuf>,
 }
 
-impl Default for ZenohConfig {
-    fn default() -> Self {
-        ZenohConfig { mode: Mode::Peer, listen: Vec::new(), connect: Vec::new(), multicast_scouting: true, config_file: None }
-    }
+/// The files of one TLS identity (PEM): what `temu certs` writes per service.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TlsFiles {
+    /// The fleet CA's certificate: peers' certificates must chain to it.
+    pub ca: PathBuf,
+    /// This identity's certificate (its common name is what the ACL keys on).
+    pub cert: PathBuf,
+    /// This identity's private key.
+    pub key: PathBuf,
 }
 
 impl ZenohConfig {
@@ -80,16 +96,23 @@ impl ZenohConfig {
     /// scouting (what tests and single-machine demos with fixed ports use).
     pub fn loopback(listen: Option<u16>, connect: &[u16]) -> ZenohConfig {
         ZenohConfig {
-            mode: Mode::Peer,
-            listen: listen.map(|p| vec![format!("tcp/127.0.0.1:{p}")]).unwrap_or_default(),
-            connect: connect.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect(),
-            multicast_scouting: false,
-            config_file: None,
+            mode: Some(Mode::Peer),
+            listen: Some(listen.map(|p| vec![format!("tcp/127.0.0.1:{p}")]).unwrap_or_default()),
+            connect: Some(connect.iter().map(|p| format!("tcp/127.0.0.1:{p}")).collect()),
+            multicast_scouting: Some(false),
+            ..ZenohConfig::default()
         }
+    }
+
+    /// This config in another mode (e.g. `loopback(..).with_mode(Mode::Client)`).
+    pub fn with_mode(mut self, mode: Mode) -> ZenohConfig {
+        self.mode = Some(mode);
+        self
     }
 
     /// The Zenoh config these settings describe.
     pub fn to_zenoh(&self) -> Result<zenoh::Config> {
+        let from_file = self.config_file.is_some();
         let mut c = match &self.config_file {
             Some(p) => zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?,
             None => zenoh::Config::default(),
@@ -97,39 +120,100 @@ impl ZenohConfig {
         let set = |c: &mut zenoh::Config, key: &str, value: String| {
             c.insert_json5(key, &value).map_err(|e| anyhow::anyhow!("zenoh config `{key}` = {value}: {e}"))
         };
-        set(&mut c, "mode", format!("\"{}\"", self.mode.as_str()))?;
-        if !self.listen.is_empty() || self.config_file.is_none() {
-            set(&mut c, "listen/endpoints", serde_json::to_string(&self.listen)?)?;
+        // A setting is written when the table (or a flag) gives it, or, without a config file, as TEMU's default.
+        match (self.mode, from_file) {
+            (Some(m), _) => set(&mut c, "mode", format!("\"{}\"", m.as_str()))?,
+            (None, false) => set(&mut c, "mode", "\"peer\"".into())?,
+            (None, true) => {}
         }
-        if !self.connect.is_empty() || self.config_file.is_none() {
-            set(&mut c, "connect/endpoints", serde_json::to_string(&self.connect)?)?;
+        for (key, value) in [("listen/endpoints", &self.listen), ("connect/endpoints", &self.connect)] {
+            match (value, from_file) {
+                (Some(v), _) => set(&mut c, key, serde_json::to_string(v)?)?,
+                (None, false) => set(&mut c, key, "[]".into())?,
+                (None, true) => {}
+            }
         }
-        set(&mut c, "scouting/multicast/enabled", self.multicast_scouting.to_string())?;
+        match (self.multicast_scouting, from_file) {
+            (Some(b), _) => set(&mut c, "scouting/multicast/enabled", b.to_string())?,
+            (None, false) => set(&mut c, "scouting/multicast/enabled", "true".into())?,
+            (None, true) => {}
+        }
+        if let Some(t) = &self.tls {
+            for (what, p) in [("tls.ca", &t.ca), ("tls.cert", &t.cert), ("tls.key", &t.key)] {
+                if !p.is_file() {
+                    anyhow::bail!("zenoh `{what}`: {} is not a readable file", p.display());
+                }
+            }
+            let path = |p: &PathBuf| serde_json::to_string(&p.display().to_string());
+            set(&mut c, "transport/link/tls/root_ca_certificate", path(&t.ca)?)?;
+            // The same identity on both sides of a link: a service that listens (a router,
+            // a peer) presents it to those who dial it, and to those it dials.
+            set(&mut c, "transport/link/tls/listen_certificate", path(&t.cert)?)?;
+            set(&mut c, "transport/link/tls/listen_private_key", path(&t.key)?)?;
+            set(&mut c, "transport/link/tls/connect_certificate", path(&t.cert)?)?;
+            set(&mut c, "transport/link/tls/connect_private_key", path(&t.key)?)?;
+            set(&mut c, "transport/link/tls/enable_mtls", "true".into())?;
+            set(&mut c, "transport/link/tls/close_link_on_expiration", "true".into())?;
+        }
+        match (&self.user, &self.password_file) {
+            (Some(user), Some(pf)) => {
+                let text = std::fs::read_to_string(pf).map_err(|e| anyhow::anyhow!("zenoh `password_file` {}: {e}", pf.display()))?;
+                let password = text.lines().next().unwrap_or_default().trim_end_matches('\r');
+                if password.is_empty() {
+                    anyhow::bail!("zenoh `password_file` {}: the first line (the password) is empty", pf.display());
+                }
+                set(&mut c, "transport/auth/usrpwd/user", serde_json::to_string(user)?)?;
+                set(&mut c, "transport/auth/usrpwd/password", serde_json::to_string(password)?)?;
+            }
+            (Some(_), None) => anyhow::bail!("zenoh `user` is set without `password_file`"),
+            (None, Some(_)) => anyhow::bail!("zenoh `password_file` is set without `user`"),
+            (None, None) => {}
+        }
         Ok(c)
+    }
+
+    /// The effective mode (for messages): the table's, the config file's, or peer.
+    pub fn effective_mode(&self) -> String {
+        match (self.mode, self.to_zenoh()) {
+            (Some(m), _) => m.as_str().to_string(),
+            (None, Ok(c)) => c.get_json("mode").map(|m| m.trim_matches('"').to_string()).unwrap_or_else(|_| "peer".into()),
+            (None, Err(_)) => "peer".into(),
+        }
     }
 
     /// Opens a session.
     pub async fn open(&self) -> Result<zenoh::Session> {
         let cfg = self.to_zenoh()?;
-        zenoh::open(cfg)
-            .await
-            .map_err(crate::zerr)
-            .with_context(|| format!("opening zenoh session (mode {}, listen {:?}, connect {:?})", self.mode.as_str(), self.listen, self.connect))
+        zenoh::open(cfg).await.map_err(crate::zerr).with_context(|| {
+            format!("opening zenoh session (mode {}, listen {:?}, connect {:?})", self.effective_mode(), self.listen, self.connect)
+        })
     }
 
-    /// Applies command-line overrides.
+    /// Applies command-line overrides (they win over the table and the config file).
     pub fn apply(&mut self, o: &ZenohOverrides) {
         if let Some(m) = o.mode {
-            self.mode = m;
+            self.mode = Some(m);
         }
         if !o.listen.is_empty() {
-            self.listen = o.listen.clone();
+            self.listen = Some(o.listen.clone());
         }
         if !o.connect.is_empty() {
-            self.connect = o.connect.clone();
+            self.connect = Some(o.connect.clone());
         }
         if o.no_multicast {
-            self.multicast_scouting = false;
+            self.multicast_scouting = Some(false);
+        }
+        if let Some(f) = &o.config_file {
+            self.config_file = Some(f.clone());
+        }
+        if let Some(t) = &o.tls {
+            self.tls = Some(t.clone());
+        }
+        if let Some(u) = &o.user {
+            self.user = Some(u.clone());
+        }
+        if let Some(p) = &o.password_file {
+            self.password_file = Some(p.clone());
         }
     }
 }
@@ -141,6 +225,10 @@ pub struct ZenohOverrides {
     pub listen: Vec<String>,
     pub connect: Vec<String>,
     pub no_multicast: bool,
+    pub config_file: Option<PathBuf>,
+    pub tls: Option<TlsFiles>,
+    pub user: Option<String>,
+    pub password_file: Option<PathBuf>,
 }
 
 /// Loads a service config: the file if given, else defaults.
@@ -176,13 +264,62 @@ mod tests {
         assert!(e.contains("missing.toml"), "{e}");
         std::fs::write(&p, "rate = 2.0\n[zenoh]\nmode = \"client\"\nconnect = [\"tcp/127.0.0.1:7447\"]\nmulticast_scouting = false\n").unwrap();
         let s: Svc = load_toml(&p).unwrap();
-        assert_eq!((s.rate, s.zenoh.mode, s.zenoh.multicast_scouting), (2.0, Mode::Client, false));
+        assert_eq!((s.rate, s.zenoh.mode, s.zenoh.multicast_scouting), (2.0, Some(Mode::Client), Some(false)));
         s.zenoh.to_zenoh().unwrap();
+    }
+
+    /// One precedence for every setting: flag > TOML table > config_file > TEMU default.
+    #[test]
+    fn precedence_flag_table_file_default() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("client.json5");
+        std::fs::write(&file, r#"{ mode: "client", connect: { endpoints: ["tcp/10.1.1.1:7447"] }, scouting: { multicast: { enabled: false } } }"#).unwrap();
+        let get = |z: &ZenohConfig, k: &str| z.to_zenoh().unwrap().get_json(k).unwrap();
+        // TEMU's defaults where nothing is said.
+        let none = ZenohConfig::default();
+        assert_eq!((get(&none, "mode"), get(&none, "scouting/multicast/enabled"), get(&none, "connect/endpoints")), ("\"peer\"".into(), "true".into(), "[]".into()));
+        // The file's values where the table is silent (a client config stays a non-multicasting client).
+        let mut z = ZenohConfig { config_file: Some(file.clone()), ..Default::default() };
+        assert_eq!(get(&z, "mode"), "\"client\"");
+        assert_eq!(get(&z, "scouting/multicast/enabled"), "false");
+        assert_eq!(get(&z, "connect/endpoints"), r#"["tcp/10.1.1.1:7447"]"#);
+        assert_eq!(z.effective_mode(), "client");
+        // The table over the file.
+        z.mode = Some(Mode::Peer);
+        z.connect = Some(vec!["tcp/10.2.2.2:7447".into()]);
+        z.multicast_scouting = Some(true);
+        assert_eq!((get(&z, "mode"), get(&z, "scouting/multicast/enabled")), ("\"peer\"".into(), "true".into()));
+        assert_eq!(get(&z, "connect/endpoints"), r#"["tcp/10.2.2.2:7447"]"#);
+        // Flags over the table.
+        z.apply(&ZenohOverrides { mode: Some(Mode::Client), connect: vec!["tcp/10.3.3.3:7447".into()], no_multicast: true, ..Default::default() });
+        assert_eq!((get(&z, "mode"), get(&z, "scouting/multicast/enabled")), ("\"client\"".into(), "false".into()));
+        assert_eq!(get(&z, "connect/endpoints"), r#"["tcp/10.3.3.3:7447"]"#);
+    }
+
+    #[test]
+    fn tls_and_password_settings() {
+        let dir = tempfile::tempdir().unwrap();
+        for f in ["ca.pem", "c.pem", "k.pem"] {
+            std::fs::write(dir.path().join(f), "x").unwrap();
+        }
+        let tls = TlsFiles { ca: dir.path().join("ca.pem"), cert: dir.path().join("c.pem"), key: dir.path().join("k.pem") };
+        let pw = dir.path().join("pw");
+        std::fs::write(&pw, "s3cret\n").unwrap();
+        let z = ZenohConfig { tls: Some(tls.clone()), user: Some("infer".into()), password_file: Some(pw.clone()), ..Default::default() };
+        let c = z.to_zenoh().unwrap();
+        assert_eq!(c.get_json("transport/link/tls/enable_mtls").unwrap(), "true");
+        assert!(c.get_json("transport/link/tls/connect_certificate").unwrap().contains("c.pem"));
+        assert_eq!(c.get_json("transport/auth/usrpwd/password").unwrap(), "\"s3cret\"");
+        let e = ZenohConfig { user: Some("u".into()), ..Default::default() }.to_zenoh().unwrap_err().to_string();
+        assert!(e.contains("password_file"), "{e}");
+        let missing = TlsFiles { key: dir.path().join("nope.pem"), ..tls };
+        let e = ZenohConfig { tls: Some(missing), ..Default::default() }.to_zenoh().unwrap_err().to_string();
+        assert!(e.contains("tls.key") && e.contains("nope.pem"), "{e}");
     }
 
     #[test]
     fn bad_endpoints_are_refused() {
-        let z = ZenohConfig { listen: vec!["nonsense".into()], ..ZenohConfig::default() };
+        let z = ZenohConfig { listen: Some(vec!["nonsense".into()]), ..ZenohConfig::default() };
         assert!(z.to_zenoh().is_err());
     }
 }

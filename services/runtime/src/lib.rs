@@ -8,6 +8,7 @@
 //! signal; a thin `main` (or `temu <service>`) wires the signal to
 //! SIGINT/SIGTERM. Tests drive the same `run` with their own shutdown trigger.
 
+pub mod certs;
 pub mod cli;
 pub mod config;
 pub mod intake;
@@ -20,7 +21,7 @@ use temu_schemas::keys;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::Session;
 
-pub use config::{load_toml, ConfigError, Mode, ZenohConfig};
+pub use config::{load_toml, ConfigError, Mode, TlsFiles, ZenohConfig};
 pub use intake::{Inbound, Intake};
 pub use shutdown::{Shutdown, ShutdownTrigger};
 

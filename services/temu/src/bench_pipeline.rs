@@ -92,7 +92,7 @@ pub struct PipelineBench {
 
 fn client(port: u16) -> ZenohConfig {
     let mut c = ZenohConfig::loopback(None, &[port]);
-    c.mode = Mode::Client;
+    c.mode = Some(Mode::Client);
     c
 }
 
@@ -357,7 +357,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
 
     // Floors through a router in this process.
     let port = free_port()?;
-    let router = ZenohConfig { mode: Mode::Router, listen: vec![format!("tcp/127.0.0.1:{port}")], connect: vec![], multicast_scouting: false, config_file: None }
+    let router = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router)
         .open()
         .await?;
     // Payload sizes as the pipeline's own encoders produce them.

@@ -146,7 +146,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         rt.block_on(async {
             let mut cfg = ZenohConfig::loopback(None, &[port]);
-            cfg.mode = Mode::Client;
+            cfg.mode = Some(Mode::Client);
             let session = cfg.open().await?;
             let mut wanted = vec!["window", "infer", "metrics"];
             if !args.no_record {

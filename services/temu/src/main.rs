@@ -4,6 +4,7 @@
 mod archive_cmd;
 mod bench;
 mod bench_pipeline;
+mod certs_cmd;
 mod dataset_cmd;
 mod demo;
 mod router_cmd;
@@ -54,6 +55,8 @@ enum Command {
     Dataset(dataset_cmd::DatasetCommand),
     /// A Zenoh router in-process, for networks without zenohd.
     Router(router_cmd::RouterArgs),
+    /// A fleet CA, one TLS identity per service role, and the router's access control.
+    Certs(certs_cmd::CertsArgs),
     /// Import external datasets into an archive.
     #[command(subcommand)]
     Import(ImportCommand),
@@ -106,6 +109,7 @@ fn main() -> ExitCode {
         Command::Model(cmd) => temu_infer::cli::model_main(cmd),
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Router(args) => router_cmd::run(args),
+        Command::Certs(args) => certs_cmd::run(args),
         Command::Import(ImportCommand::Poseit(cmd)) => temu_poseit::cli::main(cmd),
         Command::Import(ImportCommand::Rosbag(args)) => temu_ros2::cli::main(args),
     };

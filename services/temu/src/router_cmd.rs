@@ -1,12 +1,14 @@
 //! `temu router`: a Zenoh router in-process, for robot networks without a
 //! `zenohd` installation. Services connect to it in client mode.
 
+use std::path::PathBuf;
+
 use anyhow::Result;
-use temu_runtime::{zerr, Mode, Shutdown, ZenohConfig};
+use temu_runtime::{zerr, Mode, Shutdown, TlsFiles, ZenohConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct RouterArgs {
-    /// Endpoint to listen on (repeatable).
+    /// Endpoint to listen on (repeatable), e.g. tls/0.0.0.0:7447 with --tls-*.
     #[arg(long = "listen", value_name = "ENDPOINT", default_value = "tcp/0.0.0.0:7447")]
     pub listen: Vec<String>,
     /// Other routers to connect to (repeatable).
@@ -15,20 +17,50 @@ pub struct RouterArgs {
     /// Turn multicast scouting off.
     #[arg(long)]
     pub no_multicast: bool,
+    /// A native Zenoh JSON5 config to start from, e.g. deploy/secure/router.json5 with its
+    /// `access_control` section (the flags above override its mode, endpoints and scouting).
+    #[arg(long, value_name = "FILE")]
+    pub zenoh_config: Option<PathBuf>,
+    /// mTLS: the fleet CA certificate (PEM).
+    #[arg(long, value_name = "PEM", requires_all = ["tls_cert", "tls_key"])]
+    pub tls_ca: Option<PathBuf>,
+    /// mTLS: the router's certificate (PEM, `temu certs` names it router).
+    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_key"])]
+    pub tls_cert: Option<PathBuf>,
+    /// mTLS: the router's private key (PEM).
+    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_cert"])]
+    pub tls_key: Option<PathBuf>,
+    /// User/password authentication: the dictionary of accepted `user:password` lines.
+    #[arg(long, value_name = "FILE")]
+    pub users: Option<PathBuf>,
 }
 
 pub fn run(args: RouterArgs) -> Result<()> {
-    let cfg = ZenohConfig {
-        mode: Mode::Router,
-        listen: args.listen,
-        connect: args.connect,
-        multicast_scouting: !args.no_multicast,
-        config_file: None,
+    let tls = match (args.tls_ca, args.tls_cert, args.tls_key) {
+        (Some(ca), Some(cert), Some(key)) => Some(TlsFiles { ca, cert, key }),
+        _ => None,
     };
+    let cfg = ZenohConfig {
+        mode: Some(Mode::Router),
+        listen: Some(args.listen),
+        connect: Some(args.connect),
+        multicast_scouting: Some(!args.no_multicast),
+        config_file: args.zenoh_config,
+        tls,
+        ..ZenohConfig::default()
+    };
+    let mut zc = cfg.to_zenoh()?;
+    if let Some(users) = &args.users {
+        if !users.is_file() {
+            anyhow::bail!("--users {}: not a readable file", users.display());
+        }
+        zc.insert_json5("transport/auth/usrpwd/dictionary_file", &serde_json::to_string(&users.display().to_string())?)
+            .map_err(|e| anyhow::anyhow!("--users: {e}"))?;
+    }
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async {
         let mut shutdown = Shutdown::on_signals();
-        let session = cfg.open().await?;
+        let session = zenoh::open(zc).await.map_err(zerr)?;
         tracing::info!(zid = %session.zid(), listen = ?cfg.listen, "router running");
         shutdown.wait().await;
         session.close().await.map_err(zerr)?;
