@@ -41,3 +41,75 @@ fn serving_configs_load_and_validate() {
     let e = temu_runtime::load_toml::<temu_infer::InferConfig>(&bad).unwrap_err().to_string();
     assert!(e.contains("threshhold"), "{e}");
 }
+
+/// The secure profile's service configs parse and validate, every one a client of the router with its own
+/// identity and no multicast.
+#[test]
+fn secure_service_configs_load() {
+    let check = |z: &temu_runtime::ZenohConfig, cn: &str| {
+        assert_eq!(z.mode, Some(temu_runtime::Mode::Client), "{cn}: only the router listens");
+        assert_eq!(z.multicast_scouting, Some(false), "{cn}");
+        assert_eq!(z.listen, Some(vec![]), "{cn}");
+        let tls = z.tls.as_ref().unwrap_or_else(|| panic!("{cn}: no TLS identity"));
+        assert!(tls.cert.ends_with(format!("{cn}/cert.pem")), "{cn}: {tls:?}");
+    };
+    let w: temu_windower::WindowerConfig = temu_runtime::load_toml(&deploy("secure/config/window.toml")).unwrap();
+    check(&w.zenoh, "temu-window");
+    let i: temu_infer::InferConfig = temu_runtime::load_toml(&deploy("secure/config/infer.toml")).unwrap();
+    i.validate().unwrap();
+    check(&i.zenoh, "temu-infer");
+    let m: temu_metrics::MetricsConfig = temu_runtime::load_toml(&deploy("secure/config/metrics.toml")).unwrap();
+    m.validate().unwrap();
+    assert_eq!(m.prometheus.as_deref(), Some("127.0.0.1:9464"));
+    check(&m.zenoh, "temu-metrics");
+    let r: temu_recorder::RecorderConfig = temu_runtime::load_toml(&deploy("secure/config/recorder.toml")).unwrap();
+    r.validate().unwrap();
+    check(&r.zenoh, "temu-recorder");
+    let g: temu_ingest::IngestConfig = temu_runtime::load_toml(&deploy("secure/config/ingest-r0.toml")).unwrap();
+    g.validate().unwrap();
+    check(&g.zenoh, "temu-ingest-r0");
+}
+
+/// deploy/secure/router.json5 is what `temu certs --robot r0 --robot r1 --router-host router.lab` writes
+/// (paths under /etc/temu/fleet), and Zenoh accepts it.
+#[test]
+fn secure_router_config_is_what_temu_certs_writes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("fleet");
+    temu_tests::procs::temu_ok(&["certs", "--out", out.to_str().unwrap(), "--robot", "r0", "--robot", "r1", "--router-host", "router.lab"]);
+    let made = std::fs::read_to_string(out.join("router.json5")).unwrap().replace(out.to_str().unwrap(), "/etc/temu/fleet");
+    let made: serde_json::Value = serde_json::from_str(&made).unwrap();
+    let shipped: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(deploy("secure/router.json5")).unwrap()).unwrap();
+    assert_eq!(made, shipped, "regenerate deploy/secure/router.json5 with temu certs");
+    zenoh::Config::from_file(out.join("router.json5")).unwrap();
+}
+
+/// The secure profile's systemd units pass `systemd-analyze verify` with the binary they name present.
+#[test]
+fn secure_systemd_units_verify() {
+    if std::process::Command::new("systemd-analyze").arg("--version").output().is_err() {
+        assert!(std::env::var("CI").as_deref() != Ok("true"), "systemd-analyze is missing on CI");
+        eprintln!("skipped: systemd-analyze is not installed");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let bin = temu_tests::procs::temu_bin();
+    let mut units = Vec::new();
+    for e in std::fs::read_dir(deploy("secure/systemd")).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_str().unwrap().replace("@.service", "@r0.service");
+        let text = std::fs::read_to_string(&p).unwrap();
+        assert!(text.contains("User=temu") && text.contains("NoNewPrivileges=yes") && text.contains("ProtectSystem=strict"), "{name}");
+        let dest = dir.path().join(&name);
+        std::fs::write(&dest, text.replace("/usr/local/bin/temu", bin.to_str().unwrap())).unwrap();
+        if name.contains('@') {
+            // A template is verified through an instance; the template file itself must exist beside it.
+            std::fs::write(dir.path().join(p.file_name().unwrap()), std::fs::read_to_string(&dest).unwrap()).unwrap();
+        }
+        units.push(dest);
+    }
+    assert!(units.len() >= 6);
+    let out = std::process::Command::new("systemd-analyze").arg("verify").args(&units).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "systemd-analyze verify failed:\n{err}");
+}

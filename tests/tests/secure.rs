@@ -1,5 +1,6 @@
 //! The secure profile with real processes and real Zenoh: `temu certs` makes a fleet, `temu router` runs
-//! its mTLS listener with the fleet's access control, and the services join with their identities.
+//! its mTLS listener (QUIC: see `temu_runtime::certs::router_config` for why not `tls/`) with the fleet's
+//! access control, and the services join with their identities.
 //!
 //! - the pipeline (ingest → window → infer → an alert consumer) works under the ACL;
 //! - a client without a certificate, with one from another CA, or with an expired one cannot connect;
@@ -28,7 +29,7 @@ fn fleet(dir: &Path) -> PathBuf {
 }
 
 /// `temu router` with the fleet's config (mTLS + ACL) on a free loopback port.
-fn secure_router(fleet: &Path, logs: &Path) -> (Proc, u16) {
+async fn secure_router(fleet: &Path, logs: &Path) -> (Proc, u16) {
     let port = free_port().unwrap();
     let id = fleet.join("temu-router");
     let p = Proc::spawn(
@@ -37,7 +38,7 @@ fn secure_router(fleet: &Path, logs: &Path) -> (Proc, u16) {
         &[
             s("router"),
             s("--listen"),
-            format!("tls/127.0.0.1:{port}"),
+            format!("quic/127.0.0.1:{port}"),
             s("--no-multicast"),
             s("--zenoh-config"),
             fleet.join("router.json5").display().to_string(),
@@ -49,8 +50,21 @@ fn secure_router(fleet: &Path, logs: &Path) -> (Proc, u16) {
             id.join("key.pem").display().to_string(),
         ],
     );
-    wait_port(port);
+    wait_quic(fleet, port).await;
     (p, port)
+}
+
+/// Until a fleet identity can open a session with the router (QUIC is UDP: no port to probe).
+async fn wait_quic(fleet: &Path, port: u16) {
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        if let Ok(z) = client(port, Some(identity(fleet, "temu-alerts"))).open().await {
+            z.close().await.unwrap();
+            return;
+        }
+        assert!(std::time::Instant::now() < deadline, "the router never accepted a fleet identity");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
 
 fn wait_port(port: u16) {
@@ -68,7 +82,7 @@ fn identity(fleet: &Path, cn: &str) -> TlsFiles {
 fn client(port: u16, tls: Option<TlsFiles>) -> ZenohConfig {
     ZenohConfig {
         mode: Some(Mode::Client),
-        connect: Some(vec![format!("tls/127.0.0.1:{port}")]),
+        connect: Some(vec![format!("quic/127.0.0.1:{port}")]),
         listen: Some(vec![]),
         multicast_scouting: Some(false),
         tls,
@@ -83,7 +97,7 @@ fn service_args(fleet: &Path, port: u16, cn: &str) -> Vec<String> {
         s("--mode"),
         s("client"),
         s("--connect"),
-        format!("tls/127.0.0.1:{port}"),
+        format!("quic/127.0.0.1:{port}"),
         s("--no-multicast"),
         s("--tls-ca"),
         t.ca.display().to_string(),
@@ -98,7 +112,7 @@ fn service_args(fleet: &Path, port: u16, cn: &str) -> Vec<String> {
 async fn only_fleet_identities_connect() {
     let dir = tempfile::tempdir().unwrap();
     let f = fleet(dir.path());
-    let (router, port) = secure_router(&f, &dir.path().join("logs"));
+    let (router, port) = secure_router(&f, &dir.path().join("logs")).await;
     // A fleet identity connects.
     client(port, Some(identity(&f, "temu-alerts"))).open().await.expect("a fleet identity connects").close().await.unwrap();
     // No client certificate (server-side TLS only): refused by mTLS.
@@ -129,7 +143,7 @@ async fn only_fleet_identities_connect() {
 async fn an_ingest_identity_cannot_forge_alerts_predictions_or_other_robots() {
     let dir = tempfile::tempdir().unwrap();
     let f = fleet(dir.path());
-    let (router, port) = secure_router(&f, &dir.path().join("logs"));
+    let (router, port) = secure_router(&f, &dir.path().join("logs")).await;
     let alerts = client(port, Some(identity(&f, "temu-alerts"))).open().await.unwrap();
     let recorder = client(port, Some(identity(&f, "temu-recorder"))).open().await.unwrap();
     let ingest = client(port, Some(identity(&f, "temu-ingest-r0"))).open().await.unwrap();
@@ -175,7 +189,7 @@ async fn the_pipeline_runs_under_the_acl_and_only_the_operator_may_reload() {
     let dir = tempfile::tempdir().unwrap();
     let logs = dir.path().join("logs");
     let f = fleet(dir.path());
-    let (router, port) = secure_router(&f, &logs);
+    let (router, port) = secure_router(&f, &logs).await;
     let models = dir.path().join("models");
     std::fs::create_dir_all(&models).unwrap();
     let model = models.join("model.onnx");
@@ -215,7 +229,7 @@ async fn the_pipeline_runs_under_the_acl_and_only_the_operator_may_reload() {
     let replies = consumer.get(&key).payload(model.display().to_string()).timeout(Duration::from_secs(3)).await.unwrap();
     assert!(replies.recv_async().await.is_err(), "a non-operator gets no reply");
     let replies = operator.get(&key).payload(model.display().to_string()).timeout(Duration::from_secs(20)).await.unwrap();
-    let r = replies.recv_async().await.expect("the operator gets a reply");
+    let r = replies.recv_async().await.unwrap_or_else(|e| panic!("the operator gets a reply: {e}\n{}\n--- router ---\n{}", infer.log_text(), router.log_text()));
     let text = String::from_utf8_lossy(&r.result().unwrap().payload().to_bytes()).to_string();
     assert!(text.contains("\"ok\":true"), "{text}");
     consumer.close().await.unwrap();

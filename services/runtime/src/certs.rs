@@ -223,13 +223,20 @@ pub fn make_fleet(req: &CertsRequest) -> Result<CertsReport> {
 }
 
 /// A complete router config for the fleet in `dir`: router mode, an mTLS
-/// listener on 0.0.0.0:7447, no scouting, the fleet's access control.
+/// QUIC listener on 0.0.0.0:7447, no scouting, the fleet's access control.
+///
+/// QUIC, not `tls/`: Zenoh 1.10's TLS link reads and writes one rustls stream
+/// from two tasks through an `UnsafeCell` (eclipse-zenoh/zenoh#2557); seen
+/// here as a router aborting ("memory allocation of 140024389670976 bytes
+/// failed" in rustls) when a client disconnected mid-write. The QUIC link has
+/// separate send and receive streams and the same certificate checks, mTLS
+/// and common names for the ACL.
 pub fn router_config(dir: &Path, acl: &serde_json::Value) -> serde_json::Value {
     let abs = |p: PathBuf| std::fs::canonicalize(&p).unwrap_or(p).display().to_string();
     let id = dir.join(common_name("router"));
     json!({
         "mode": "router",
-        "listen": {"endpoints": ["tls/0.0.0.0:7447"]},
+        "listen": {"endpoints": ["quic/0.0.0.0:7447"]},
         "scouting": {"multicast": {"enabled": false}, "gossip": {"enabled": false}},
         "transport": {"link": {"tls": {
             "root_ca_certificate": abs(dir.join("ca.pem")),
