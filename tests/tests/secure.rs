@@ -262,3 +262,23 @@ async fn a_wrong_password_is_refused() {
     assert!(with_password("wrong-password").open().await.is_err(), "a wrong password is refused");
     router.stop(Duration::from_secs(10));
 }
+
+/// `temu demo --secure`: the whole demo over mTLS and the ACL, certificates made on the fly.
+#[test]
+fn the_demo_runs_secure() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let o = std::process::Command::new(temu_tests::procs::temu_bin())
+        .args(["demo", "--secure", "--robots", "2", "--duration", "15", "--rate", "4", "--no-record", "--out", out.to_str().unwrap()])
+        .args(["--model", default_model().to_str().unwrap()])
+        .current_dir(temu_tests::procs::repo_root())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{text}");
+    assert!(out.join("fleet/temu-ingest-demo/cert.pem").is_file() && out.join("fleet/router.json5").is_file());
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert!(summary["predictions"].as_u64().unwrap() > 20, "{summary}");
+    let router_log = std::fs::read_to_string(out.join("logs/router.log")).unwrap();
+    assert!(router_log.contains("quic/127.0.0.1"), "{router_log}");
+}

@@ -45,6 +45,10 @@ pub struct DemoArgs {
     /// Do not record the sensor streams.
     #[arg(long)]
     pub no_record: bool,
+    /// The secure profile: a fleet CA and identities made in `<out>/fleet`, the router on an mTLS QUIC
+    /// listener with the fleet's access control, every process joining with its own identity.
+    #[arg(long)]
+    pub secure: bool,
 }
 
 pub(crate) struct Proc {
@@ -99,6 +103,18 @@ impl Proc {
     }
 }
 
+/// Opens `cfg`'s session, retrying until the router accepts it (a QUIC listener has no TCP port to probe).
+async fn open_when_listening(cfg: &ZenohConfig, timeout: Duration) -> Result<zenoh::Session> {
+    let deadline = tokio::time::Instant::now() + timeout;
+    loop {
+        match cfg.open().await {
+            Ok(s) => return Ok(s),
+            Err(e) if tokio::time::Instant::now() >= deadline => return Err(e.context("the router never accepted the demo's session")),
+            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+}
+
 pub fn run(args: DemoArgs) -> Result<()> {
     if !args.model.is_file() {
         bail!("model {} not found (run from the repository root, or pass --model)", args.model.display());
@@ -121,33 +137,68 @@ pub fn run(args: DemoArgs) -> Result<()> {
     drop(model);
 
     let port = free_port()?;
-    let endpoint = format!("tcp/127.0.0.1:{port}");
-    let client = |mut v: Vec<String>| {
+    let fleet = out.join("fleet");
+    let endpoint = if args.secure { format!("quic/127.0.0.1:{port}") } else { format!("tcp/127.0.0.1:{port}") };
+    if args.secure {
+        let robots = (0..args.robots).map(crate::sim_cmd::robot_id).collect();
+        temu_runtime::certs::make_fleet(&temu_runtime::certs::CertsRequest {
+            dir: fleet.clone(),
+            ingest: vec![("demo".into(), robots)],
+            days: 2,
+            ..Default::default()
+        })?;
+        println!("secure profile: fleet CA and identities in {}, mTLS (QUIC) and the fleet's access control", fleet.display());
+    }
+    let identity = |cn: &str| temu_runtime::TlsFiles {
+        ca: fleet.join("ca.pem"),
+        cert: fleet.join(cn).join("cert.pem"),
+        key: fleet.join(cn).join("key.pem"),
+    };
+    // The Zenoh flags of a process joining as `role` (its identity in the secure profile).
+    let client = |role: &str, mut v: Vec<String>| {
         v.extend(["--mode".into(), "client".into(), "--connect".into(), endpoint.clone(), "--no-multicast".into()]);
+        if args.secure {
+            let t = identity(role);
+            for (flag, path) in [("--tls-ca", &t.ca), ("--tls-cert", &t.cert), ("--tls-key", &t.key)] {
+                v.extend([flag.to_string(), path.display().to_string()]);
+            }
+        }
         v
+    };
+    let observer = {
+        let mut cfg = ZenohConfig::loopback(None, &[port]).with_mode(Mode::Client);
+        if args.secure {
+            cfg.connect = Some(vec![endpoint.clone()]);
+            cfg.tls = Some(identity("temu-operator"));
+        }
+        cfg
     };
     let s = |x: &str| x.to_string();
     let p = |x: &Path| x.display().to_string();
     let mut procs: Vec<Proc> = Vec::new();
     let result = (|| -> Result<()> {
-        procs.push(Proc::spawn("router", &logs, &[s("router"), s("--listen"), endpoint.clone(), s("--no-multicast")])?);
-        wait_port(port, Duration::from_secs(10))?;
-        procs.push(Proc::spawn("window", &logs, &client(vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")]))?);
+        let mut router = vec![s("router"), s("--listen"), endpoint.clone(), s("--no-multicast")];
+        if args.secure {
+            router.extend([s("--zenoh-config"), p(&fleet.join("router.json5"))]);
+        }
+        procs.push(Proc::spawn("router", &logs, &router)?);
+        if !args.secure {
+            wait_port(port, Duration::from_secs(10))?;
+        }
+        procs.push(Proc::spawn("window", &logs, &client("temu-window", vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")]))?);
         let mut metrics = vec![s("metrics"), s("--summary"), p(&out.join("summary.json")), s("--prometheus"), s("127.0.0.1:0"), s("--instance"), s("demo")];
         match &args.rerun_connect {
             Some(url) => metrics.extend([s("--rerun-connect"), url.clone()]),
             None => metrics.extend([s("--rrd"), p(&out.join("metrics.rrd"))]),
         }
-        procs.push(Proc::spawn("metrics", &logs, &client(metrics))?);
+        procs.push(Proc::spawn("metrics", &logs, &client("temu-metrics", metrics))?);
         if !args.no_record {
-            procs.push(Proc::spawn("record", &logs, &client(vec![s("record"), s("--out"), p(&out.join("archive")), s("--instance"), s("demo")]))?);
+            procs.push(Proc::spawn("record", &logs, &client("temu-recorder", vec![s("record"), s("--out"), p(&out.join("archive")), s("--instance"), s("demo")]))?);
         }
-        procs.push(Proc::spawn("infer", &logs, &client(vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")]))?);
+        procs.push(Proc::spawn("infer", &logs, &client("temu-infer", vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")]))?);
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         rt.block_on(async {
-            let mut cfg = ZenohConfig::loopback(None, &[port]);
-            cfg.mode = Some(Mode::Client);
-            let session = cfg.open().await?;
+            let session = open_when_listening(&observer, Duration::from_secs(20)).await?;
             let mut wanted = vec!["window", "infer", "metrics"];
             if !args.no_record {
                 wanted.push("recorder");
@@ -158,7 +209,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             procs.push(Proc::spawn(
                 "ingest",
                 &logs,
-                &client(vec![
+                &client("temu-ingest-demo", vec![
                     s("ingest"),
                     s("--robots"),
                     args.robots.to_string(),
