@@ -22,6 +22,9 @@ pub struct IngestArgs {
     /// Simulated robots r0, r1, …
     #[arg(long)]
     pub robots: Option<u64>,
+    /// Index of the first simulated robot (robots r<first>, r<first+1>, …): one ingest per robot host.
+    #[arg(long, value_name = "N")]
+    pub first_robot: Option<u64>,
     /// Simulator seed (the same seed as `temu sim` gives the same messages).
     #[arg(long)]
     pub seed: Option<u64>,
@@ -88,6 +91,9 @@ impl IngestArgs {
         }
         if let Some(s) = self.seed {
             cfg.sim.seed = s;
+        }
+        if let Some(f) = self.first_robot {
+            cfg.sim.first_robot = f;
         }
         if let Some(e) = self.episodes {
             cfg.sim.episodes = Some(e);

@@ -95,8 +95,12 @@ pub struct IngestConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimSourceConfig {
-    /// Robots `r0 … r{robots-1}`; 1..=[`MAX_ROBOTS`].
+    /// Robots `r{first_robot} … r{first_robot+robots-1}`; 1..=[`MAX_ROBOTS`].
     pub robots: u64,
+    /// The first robot's index: one ingest per robot host publishes its own
+    /// robot (`first_robot = 3, robots = 1` is robot r3, exactly as robot 3
+    /// of a larger run).
+    pub first_robot: u64,
     pub seed: u64,
     /// Episodes per robot; `None` = until shutdown.
     pub episodes: Option<u64>,
@@ -168,6 +172,7 @@ impl Default for SimSourceConfig {
     fn default() -> Self {
         SimSourceConfig {
             robots: 1,
+            first_robot: 0,
             seed: 0,
             episodes: None,
             rate: 1.0,
@@ -193,6 +198,9 @@ impl SimSourceConfig {
         let bad = |field: &'static str, problem: String| Err(InvalidConfig { field, problem }.into());
         if self.robots == 0 || self.robots > MAX_ROBOTS {
             return bad("sim.robots", format!("must be 1..={MAX_ROBOTS}, got {}", self.robots));
+        }
+        if self.first_robot.checked_add(self.robots).is_none_or(|end| end > MAX_ROBOTS) {
+            return bad("sim.first_robot", format!("first_robot + robots must be at most {MAX_ROBOTS}, got {} + {}", self.first_robot, self.robots));
         }
         if self.episodes == Some(0) {
             return bad("sim.episodes", "must be at least 1 (leave it out to run until shutdown)".into());
@@ -285,7 +293,7 @@ async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, ctx: &ServiceContext) -
     let started = Instant::now();
     let drops = Arc::new(DropCounter::new("ingest publish"));
     let mut tasks = tokio::task::JoinSet::new();
-    for i in 0..cfg.robots {
+    for i in cfg.first_robot..cfg.first_robot + cfg.robots {
         let robot = robot_id(i);
         let sim = Simulator::new(cfg.sim.clone(), cfg.seed, i)
             .map_err(|e| anyhow!(e))
