@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
-use temu_runtime::{free_port, zerr, Mode, ZenohConfig};
+use temu_runtime::{free_port, zerr, Mode, TlsFiles, ZenohConfig};
 use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
 use temu_schemas::keys::{self, Topic};
 
@@ -88,6 +88,8 @@ pub struct PipelineBench {
     pub encode_prediction_us: Dist,
     pub alerts: usize,
     pub steps: Vec<Step>,
+    /// The latency run (first capacity step) under the secure profile: mTLS over QUIC and the fleet's ACL.
+    pub secure_step: Option<Step>,
 }
 
 fn client(port: u16) -> ZenohConfig {
@@ -96,10 +98,11 @@ fn client(port: u16) -> ZenohConfig {
     c
 }
 
-/// Raw Zenoh half round trips through the router at each payload size.
-async fn zenoh_floors(port: u16, sizes: &[(&str, usize)], rounds: usize) -> Result<Vec<Floor>> {
-    let ping = client(port).open().await?;
-    let pong = client(port).open().await?;
+/// Raw Zenoh half round trips through the router at each payload size,
+/// between two clients opened with `ping` and `pong`.
+async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[(&str, usize)], rounds: usize) -> Result<Vec<Floor>> {
+    let ping = ping.open().await?;
+    let pong = pong.open().await?;
     let echo_pub = pong.declare_publisher("temu/bench/pong").express(true).await.map_err(zerr)?;
     let echo = pong.declare_subscriber("temu/bench/ping").await.map_err(zerr)?;
     let echo_task = tokio::spawn(async move {
@@ -165,35 +168,98 @@ struct Pipeline {
     infer: Proc,
 }
 
-async fn start_pipeline(dir: &Path, spec: &Path, model: &Path) -> Result<Pipeline> {
+/// The secure profile of a bench run: a fleet made for it (`temu certs`), every link mTLS over QUIC, the
+/// router enforcing the fleet's access control.
+#[derive(Clone)]
+struct Secure {
+    fleet: PathBuf,
+}
+
+impl Secure {
+    fn make(dir: &Path, robots: u64) -> Result<Secure> {
+        let fleet = dir.join("fleet");
+        temu_runtime::certs::make_fleet(&temu_runtime::certs::CertsRequest {
+            dir: fleet.clone(),
+            ingest: vec![("bench".into(), (0..robots).map(crate::sim_cmd::robot_id).collect())],
+            days: 2,
+            ..Default::default()
+        })?;
+        Ok(Secure { fleet })
+    }
+
+    fn identity(&self, cn: &str) -> TlsFiles {
+        TlsFiles { ca: self.fleet.join("ca.pem"), cert: self.fleet.join(cn).join("cert.pem"), key: self.fleet.join(cn).join("key.pem") }
+    }
+
+    fn flags(&self, cn: &str) -> Vec<String> {
+        let t = self.identity(cn);
+        [("--tls-ca", t.ca), ("--tls-cert", t.cert), ("--tls-key", t.key)].into_iter().flat_map(|(f, p)| [f.to_string(), p.display().to_string()]).collect()
+    }
+}
+
+/// The endpoint of the router on `port` for a run with or without the secure profile.
+fn endpoint(port: u16, secure: Option<&Secure>) -> String {
+    if secure.is_some() { format!("quic/127.0.0.1:{port}") } else { format!("tcp/127.0.0.1:{port}") }
+}
+
+/// A client session config of the run, as `cn` in the secure profile.
+fn run_client(port: u16, secure: Option<&Secure>, cn: &str) -> ZenohConfig {
+    let mut c = client(port);
+    if let Some(s) = secure {
+        c.connect = Some(vec![endpoint(port, secure)]);
+        c.tls = Some(s.identity(cn));
+    }
+    c
+}
+
+async fn start_pipeline(dir: &Path, spec: &Path, model: &Path, secure: Option<&Secure>) -> Result<Pipeline> {
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs)?;
     let port = free_port()?;
-    let ep = format!("tcp/127.0.0.1:{port}");
-    let c = |v: &[&str]| {
+    let ep = endpoint(port, secure);
+    let c = |cn: &str, v: &[&str]| {
         let mut v: Vec<String> = v.iter().map(|s| s.to_string()).collect();
         v.extend(["--mode", "client", "--connect", &ep, "--no-multicast"].iter().map(|s| s.to_string()));
+        if let Some(s) = secure {
+            v.extend(s.flags(cn));
+        }
         v
     };
-    let router = Proc::spawn("router", &logs, &["router".into(), "--listen".into(), ep.clone(), "--no-multicast".into()])?;
-    crate::demo::wait_port(port, Duration::from_secs(10))?;
-    let window = Proc::spawn("window", &logs, &c(&["window", "--spec", &spec.display().to_string()]))?;
-    let infer = Proc::spawn("infer", &logs, &c(&["infer", "--model", &model.display().to_string()]))?;
+    let mut r = vec!["router".to_string(), "--listen".into(), ep.clone(), "--no-multicast".into()];
+    if let Some(s) = secure {
+        r.extend(["--zenoh-config".to_string(), s.fleet.join("router.json5").display().to_string()]);
+    }
+    let router = Proc::spawn("router", &logs, &r)?;
+    if secure.is_none() {
+        crate::demo::wait_port(port, Duration::from_secs(10))?;
+    }
+    let window = Proc::spawn("window", &logs, &c("temu-window", &["window", "--spec", &spec.display().to_string()]))?;
+    let infer = Proc::spawn("infer", &logs, &c("temu-infer", &["infer", "--model", &model.display().to_string()]))?;
     Ok(Pipeline { port, logs, router, window, infer })
 }
 
 /// One capacity step: `robots` simulated robots in real time for `seconds`.
-async fn step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds: f64) -> Result<(Step, Vec<Prediction>, Vec<(SlipAlert, i64)>, Vec<i64>)> {
-    let p = start_pipeline(dir, spec, model).await?;
-    let session = client(p.port).open().await?;
+async fn step(
+    dir: &Path,
+    spec: &Path,
+    model: &Path,
+    robots: u64,
+    seconds: f64,
+    secure: Option<&Secure>,
+) -> Result<(Step, Vec<Prediction>, Vec<(SlipAlert, i64)>, Vec<i64>)> {
+    let p = start_pipeline(dir, spec, model, secure).await?;
+    let session = open_retrying(&run_client(p.port, secure, "temu-operator"), Duration::from_secs(20)).await?;
     let preds = session.declare_subscriber(keys::topic_selector(None, Topic::Prediction)).await.map_err(zerr)?;
     let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
     crate::demo::wait_services(&session, &["window", "infer"], &mut [], &p.logs, Duration::from_secs(60)).await?;
-    let ep = format!("tcp/127.0.0.1:{}", p.port);
-    let ingest_args: Vec<String> = ["ingest", "--robots", &robots.to_string(), "--seed", "1", "--mode", "client", "--connect", &ep, "--no-multicast"]
+    let ep = endpoint(p.port, secure);
+    let mut ingest_args: Vec<String> = ["ingest", "--robots", &robots.to_string(), "--seed", "1", "--mode", "client", "--connect", &ep, "--no-multicast"]
         .iter()
         .map(|s| s.to_string())
         .collect();
+    if let Some(s) = secure {
+        ingest_args.extend(s.flags("temu-ingest-bench"));
+    }
     let ingest = Proc::spawn("ingest", &p.logs, &ingest_args)?;
     let pids = [("ingest", ingest.child.id()), ("window", p.window.child.id()), ("infer", p.infer.child.id()), ("router", p.router.child.id())];
     let start_stats: Vec<Option<(f64, f64)>> = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
@@ -287,6 +353,18 @@ async fn step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds: f64) 
     Ok((st, got_preds, got_alerts, rx_ns))
 }
 
+/// Opens a session, retrying until the router accepts it (a QUIC listener has no TCP port to probe).
+async fn open_retrying(cfg: &ZenohConfig, timeout: Duration) -> Result<zenoh::Session> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        match cfg.open().await {
+            Ok(s) => return Ok(s),
+            Err(e) if Instant::now() >= deadline => return Err(e),
+            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+}
+
 /// Runs the whole pipeline part.
 pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     let model_path = PathBuf::from(temu_infer::DEFAULT_MODEL);
@@ -366,7 +444,28 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     let frame = ImageFrame { header: Default::default(), width: 32, height: 32, encoding: ImageEncoding::Rgb8, data: vec![0; 32 * 32 * 3] };
     let tactile = encoded_len(&Message::Tactile(frame));
     let sizes = [("small message", 64), ("F/T batch (10 readings)", ft_batch), ("tactile frame 32×32", tactile), ("window (default model)", wbytes.len()), ("prediction (JSON)", prediction)];
-    let floors = zenoh_floors(port, &sizes, if quick { 50 } else { 300 }).await?;
+    let rounds = if quick { 50 } else { 300 };
+    let mut floors = zenoh_floors(&client(port), &client(port), &sizes, rounds).await?;
+    router.close().await.map_err(zerr)?;
+    // The same floors with mTLS over QUIC (the secure profile's links; no access control here).
+    let secure = Secure::make(dir, 4)?;
+    let qport = free_port()?;
+    let router = ZenohConfig {
+        mode: Some(Mode::Router),
+        listen: Some(vec![endpoint(qport, Some(&secure))]),
+        connect: Some(vec![]),
+        multicast_scouting: Some(false),
+        tls: Some(secure.identity("temu-router")),
+        ..ZenohConfig::default()
+    }
+    .open()
+    .await?;
+    let (a, b) = (run_client(qport, Some(&secure), "temu-window"), run_client(qport, Some(&secure), "temu-infer"));
+    drop(open_retrying(&a, Duration::from_secs(20)).await?.close().await);
+    for mut f in zenoh_floors(&a, &b, &sizes, rounds).await? {
+        f.what = format!("{} (mTLS, QUIC)", f.what);
+        floors.push(f);
+    }
     router.close().await.map_err(zerr)?;
 
     // Latency run (4 robots) — also the first capacity step — then the capacity steps.
@@ -376,8 +475,9 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     let mut stages_ms = Vec::new();
     let mut enc = Vec::new();
     let mut n_alerts = 0;
+    let mut secure_step = None;
     for (i, &robots) in counts.iter().enumerate() {
-        let (st, preds, alerts, rx) = step(&dir.join(format!("step-{robots}")), &spec, &model_path, robots, secs).await?;
+        let (st, preds, alerts, rx) = step(&dir.join(format!("step-{robots}")), &spec, &model_path, robots, secs, None).await?;
         eprintln!(
             "capacity: {robots} robots: {} windows, {} predictions, {} lost, e2e p99 {:.1} ms",
             st.windows, st.predictions, st.windows_lost, st.e2e_ms.p99
@@ -409,6 +509,12 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         }
         let lost = st.windows_lost + st.queue_dropped;
         steps.push(st);
+        if i == 0 {
+            // The latency run again under the secure profile (mTLS over QUIC + the fleet's access control).
+            let (sst, _, _, _) = step(&dir.join(format!("step-{robots}-secure")), &spec, &model_path, robots, secs, Some(&secure)).await?;
+            eprintln!("secure profile: {robots} robots: {} predictions, e2e p99 {:.1} ms", sst.predictions, sst.e2e_ms.p99);
+            secure_step = Some(sst);
+        }
         if lost > 0 && !quick && robots >= 32 {
             break; // past the knee
         }
@@ -422,6 +528,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         encode_prediction_us: Dist::of(enc),
         alerts: n_alerts,
         steps,
+        secure_step,
     })
 }
 
@@ -459,6 +566,25 @@ pub fn markdown(b: &PipelineBench) -> String {
             100.0 * (e2e.p50 / f50 - 1.0),
             100.0 * (e2e.p99 / f99 - 1.0),
             b.alerts
+        );
+    }
+    if let (Some(sec), Some(plain)) = (&b.secure_step, b.steps.first()) {
+        let (a, c) = (plain.e2e_ms, sec.e2e_ms);
+        let _ = writeln!(
+            o,
+            "\nSecure profile (mTLS over QUIC, the fleet's access control), {} robots, {:.0} s: {} predictions ({} windows, {} lost); \
+             end to end p50 {:.2} ms, p99 {:.2} ms vs {:.2} / {:.2} ms over plain TCP in the same run ({:+.0} % at p50, {:+.0} % at p99).",
+            sec.robots,
+            sec.seconds,
+            sec.predictions,
+            sec.windows,
+            sec.windows_lost,
+            c.p50,
+            c.p99,
+            a.p50,
+            a.p99,
+            100.0 * (c.p50 / a.p50 - 1.0),
+            100.0 * (c.p99 / a.p99 - 1.0)
         );
     }
     let _ = writeln!(
