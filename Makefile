@@ -10,6 +10,7 @@ TEMU := $(CARGO_TARGET_DIR)/release/temu
 
 DEMO_DURATION ?= 60
 DEMO_ROBOTS ?= 8
+DEMO_FLAGS ?=
 
 .PHONY: demo test build venv ort bench bench-quick
 
@@ -43,7 +44,7 @@ $(VENV)/.installed: tests/python/requirements.txt models/requirements.txt models
 # over Zenoh (router, ingest, window, infer, metrics, record), alerts live,
 # then the metrics table; about a minute.
 demo: build ort
-	$(TEMU) demo --robots $(DEMO_ROBOTS) --duration $(DEMO_DURATION)
+	$(TEMU) demo --robots $(DEMO_ROBOTS) --duration $(DEMO_DURATION) $(DEMO_FLAGS)
 
 # Every test: Rust unit, property and integration tests, then the Python ones.
 test: build venv ort
