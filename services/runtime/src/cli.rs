@@ -28,15 +28,8 @@ pub struct ZenohArgs {
     /// A native Zenoh JSON5 config to start from (the flags and the TOML `[zenoh]` table override it).
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
-    /// mTLS: the fleet CA certificate (PEM); needs --tls-cert and --tls-key.
-    #[arg(long, value_name = "PEM", requires_all = ["tls_cert", "tls_key"])]
-    pub tls_ca: Option<PathBuf>,
-    /// mTLS: this service's certificate (PEM, made by `temu certs`).
-    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_key"])]
-    pub tls_cert: Option<PathBuf>,
-    /// mTLS: this service's private key (PEM).
-    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_cert"])]
-    pub tls_key: Option<PathBuf>,
+    #[command(flatten)]
+    pub tls: TlsArgs,
     /// User name for Zenoh user/password authentication; needs --password-file.
     #[arg(long, requires = "password_file")]
     pub user: Option<String>,
@@ -46,6 +39,30 @@ pub struct ZenohArgs {
     /// Service instance name in its liveliness token (default <host>-<pid>).
     #[arg(long)]
     pub instance: Option<String>,
+}
+
+/// An mTLS identity on the command line (the files `temu certs` makes).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct TlsArgs {
+    /// mTLS: the fleet CA certificate (PEM); needs --tls-cert and --tls-key.
+    #[arg(long, value_name = "PEM", requires_all = ["tls_cert", "tls_key"])]
+    pub tls_ca: Option<PathBuf>,
+    /// mTLS: this process's certificate (PEM, made by `temu certs`).
+    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_key"])]
+    pub tls_cert: Option<PathBuf>,
+    /// mTLS: this process's private key (PEM).
+    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_cert"])]
+    pub tls_key: Option<PathBuf>,
+}
+
+impl TlsArgs {
+    /// The identity, when all three files are given (clap enforces all or none).
+    pub fn files(&self) -> Option<TlsFiles> {
+        match (&self.tls_ca, &self.tls_cert, &self.tls_key) {
+            (Some(ca), Some(cert), Some(key)) => Some(TlsFiles { ca: ca.clone(), cert: cert.clone(), key: key.clone() }),
+            _ => None,
+        }
+    }
 }
 
 fn parse_mode(s: &str) -> Result<Mode, String> {
@@ -59,10 +76,7 @@ fn parse_mode(s: &str) -> Result<Mode, String> {
 
 impl ZenohArgs {
     pub fn overrides(&self) -> ZenohOverrides {
-        let tls = match (&self.tls_ca, &self.tls_cert, &self.tls_key) {
-            (Some(ca), Some(cert), Some(key)) => Some(TlsFiles { ca: ca.clone(), cert: cert.clone(), key: key.clone() }),
-            _ => None,
-        };
+        let tls = self.tls.files();
         ZenohOverrides {
             mode: self.mode,
             listen: self.listen.clone(),

@@ -4,11 +4,12 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use temu_runtime::{zerr, Mode, Shutdown, TlsFiles, ZenohConfig};
+use temu_runtime::cli::TlsArgs;
+use temu_runtime::{zerr, Mode, Shutdown, ZenohConfig};
 
 #[derive(Debug, clap::Args)]
 pub struct RouterArgs {
-    /// Endpoint to listen on (repeatable), e.g. tls/0.0.0.0:7447 with --tls-*.
+    /// Endpoint to listen on (repeatable), e.g. quic/0.0.0.0:7447 with --tls-* (mTLS over QUIC).
     #[arg(long = "listen", value_name = "ENDPOINT", default_value = "tcp/0.0.0.0:7447")]
     pub listen: Vec<String>,
     /// Other routers to connect to (repeatable).
@@ -21,25 +22,15 @@ pub struct RouterArgs {
     /// `access_control` section (the flags above override its mode, endpoints and scouting).
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
-    /// mTLS: the fleet CA certificate (PEM).
-    #[arg(long, value_name = "PEM", requires_all = ["tls_cert", "tls_key"])]
-    pub tls_ca: Option<PathBuf>,
-    /// mTLS: the router's certificate (PEM, `temu certs` names it router).
-    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_key"])]
-    pub tls_cert: Option<PathBuf>,
-    /// mTLS: the router's private key (PEM).
-    #[arg(long, value_name = "PEM", requires_all = ["tls_ca", "tls_cert"])]
-    pub tls_key: Option<PathBuf>,
+    #[command(flatten)]
+    pub tls: TlsArgs,
     /// User/password authentication: the dictionary of accepted `user:password` lines.
     #[arg(long, value_name = "FILE")]
     pub users: Option<PathBuf>,
 }
 
 pub fn run(args: RouterArgs) -> Result<()> {
-    let tls = match (args.tls_ca, args.tls_cert, args.tls_key) {
-        (Some(ca), Some(cert), Some(key)) => Some(TlsFiles { ca, cert, key }),
-        _ => None,
-    };
+    let tls = args.tls.files();
     let cfg = ZenohConfig {
         mode: Some(Mode::Router),
         listen: Some(args.listen),
