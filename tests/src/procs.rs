@@ -3,9 +3,10 @@
 //! liveliness tokens.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
+use temu_runtime::supervise::Supervised;
 use temu_schemas::keys;
 use zenoh::Session;
 
@@ -32,67 +33,32 @@ pub fn temu_ok(args: &[&str]) -> std::process::Output {
     o
 }
 
-/// A running `temu` service, its output in `<logs>/<name>.log`.
-pub struct Proc {
-    pub name: String,
-    pub child: Child,
-    pub log: PathBuf,
-}
+/// A running `temu` service, its output in `<logs>/<name>.log` (the one
+/// supervisor, `temu_runtime::supervise`, with the test's panics on failure).
+pub struct Proc(pub Supervised);
 
 impl Proc {
     pub fn spawn(name: &str, logs: &Path, args: &[String]) -> Proc {
-        std::fs::create_dir_all(logs).unwrap();
-        let log = logs.join(format!("{name}.log"));
-        let f = std::fs::File::create(&log).unwrap();
-        let child = Command::new(temu_bin())
-            .args(args)
-            .current_dir(repo_root())
-            .env("RUST_LOG", "info")
-            .stdin(Stdio::null())
-            .stdout(f.try_clone().unwrap())
-            .stderr(f)
-            .spawn()
-            .unwrap();
-        Proc { name: name.to_string(), child, log }
+        Proc(Supervised::spawn(&temu_bin(), name, logs, args, Some(&repo_root()), "info").unwrap())
     }
 
     pub fn log_text(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
+        self.0.log_text()
     }
 
     /// Whether it still runs.
     pub fn alive(&mut self) -> bool {
-        self.child.try_wait().unwrap().is_none()
+        self.0.alive()
     }
 
     /// SIGINT, then waits for a clean exit; returns the log.
-    pub fn stop(mut self, timeout: Duration) -> String {
-        let _ = Command::new("kill").args(["-INT", &self.child.id().to_string()]).status();
-        self.wait(timeout)
+    pub fn stop(self, timeout: Duration) -> String {
+        self.0.stop(timeout).unwrap_or_else(|e| panic!("{e:#}"))
     }
 
     /// Waits for exit 0 within `timeout`; returns the log.
     pub fn wait(&mut self, timeout: Duration) -> String {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if let Some(st) = self.child.try_wait().unwrap() {
-                let log = self.log_text();
-                assert!(st.success(), "{} exited with {st}:\n{log}", self.name);
-                return log;
-            }
-            if Instant::now() > deadline {
-                let _ = self.child.kill();
-                panic!("{} did not exit within {timeout:?}:\n{}", self.name, self.log_text());
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        self.0.wait(timeout).unwrap_or_else(|e| panic!("{e:#}"))
     }
 }
 

@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 
 use temu_archive::{repair, Archive};
 use temu_runtime::free_port;
+use temu_runtime::supervise::{send_signal, Signal};
 use temu_schemas::Stream;
 
 use temu_tests::procs::temu_bin;
@@ -27,8 +28,7 @@ fn recorder(out: &Path, port: u16) -> Child {
 
 /// SIGTERM, then wait (bounded) for a clean exit.
 fn stop(mut child: Child) -> Output {
-    let pid = child.id().to_string();
-    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    send_signal(child.id(), Signal::SIGTERM).unwrap();
     let deadline = Instant::now() + Duration::from_secs(30);
     loop {
         if child.try_wait().unwrap().is_some() {

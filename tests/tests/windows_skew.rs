@@ -127,7 +127,7 @@ async fn offline_builder_and_live_windowing_agree_bit_for_bit() {
         .unwrap();
     assert!(replay.success());
     tokio::time::sleep(Duration::from_millis(500)).await;
-    Command::new("kill").args(["-TERM", &windower.id().to_string()]).status().unwrap();
+    temu_runtime::supervise::send_signal(windower.id(), temu_runtime::supervise::Signal::SIGTERM).unwrap();
     windower.wait().unwrap();
 
     let mut live = BTreeMap::new();

@@ -51,6 +51,7 @@ use std::time::{Duration, SystemTime};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use temu_runtime::telemetry::DropCounter;
+use temu_runtime::qos::{declare_output_publisher, Output};
 use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{
     decode_window_timing, unix_now_ns, Prediction, SlipAlert, Timing, INFERENCE_MESSAGE_VERSION, PREDICTION_FORMAT,
@@ -59,7 +60,6 @@ use temu_schemas::inference::{
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::window::{decode_window, WindowSpec};
 use temu_schemas::Message;
-use zenoh::qos::{CongestionControl, Priority};
 
 use crate::alert::{AlertPolicy, AlertState, Decision, Observation, PolicySettings};
 use crate::episodes::EpisodeTracker;
@@ -83,13 +83,7 @@ impl Ros2Alerts {
 
     async fn publish(&mut self, session: &zenoh::Session, robot: &str, json: &str) -> Result<()> {
         if !self.pubs.contains_key(robot) {
-            let p = session
-                .declare_publisher(self.cfg.key(robot))
-                .priority(Priority::InteractiveHigh)
-                .congestion_control(CongestionControl::Block)
-                .express(true)
-                .await
-                .map_err(zerr)?;
+            let p = declare_output_publisher(session, self.cfg.key(robot), Output::SlipAlert).await?;
             tracing::info!(key = %p.key_expr(), "slip alerts also published to ROS 2");
             self.pubs.insert(robot.to_string(), (p, 0));
         }
@@ -505,17 +499,9 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
         };
         if !pubs.contains_key(&(robot.clone(), is_alert)) {
             let rid = RobotId::new(robot.clone()).map_err(|e| anyhow!("{e}"))?;
-            let (key, pri) =
-                if is_alert { (keys::key(&rid, Topic::SlipAlert), Priority::InteractiveHigh) } else { (keys::key(&rid, Topic::Prediction), Priority::DataHigh) };
-            // express: a prediction or alert goes out at once, never waiting in a batch.
-            let p = ctx
-                .session
-                .declare_publisher(key)
-                .priority(pri)
-                .congestion_control(CongestionControl::Block)
-                .express(true)
-                .await
-                .map_err(zerr)?;
+            let (key, output) =
+                if is_alert { (keys::key(&rid, Topic::SlipAlert), Output::SlipAlert) } else { (keys::key(&rid, Topic::Prediction), Output::Prediction) };
+            let p = declare_output_publisher(&ctx.session, key, output).await?;
             pubs.insert((robot.clone(), is_alert), p);
         }
         let publisher = &pubs[&(robot, is_alert)];

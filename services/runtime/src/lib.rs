@@ -14,6 +14,7 @@ pub mod config;
 pub mod intake;
 pub mod qos;
 pub mod shutdown;
+pub mod supervise;
 pub mod telemetry;
 
 use anyhow::{Context, Result};

@@ -16,7 +16,8 @@
 //!   losing data. Nothing is `express`: throughput matters more than the
 //!   latency of one message, and Zenoh's batching saves a syscall per message.
 //!
-//! Alerts (a later stage) are `Block` at `InteractiveHigh`.
+//! Serving outputs ([`output_qos`]): windows and predictions `Block` at
+//! `DataHigh`, slip alerts `Block` at `InteractiveHigh`, all `express`.
 
 use serde::{Deserialize, Serialize};
 use temu_schemas::Stream;
@@ -52,6 +53,38 @@ pub fn stream_qos(stream: Stream, profile: QosProfile) -> StreamQos {
         }
         Stream::Events => StreamQos { priority: Priority::InteractiveHigh, congestion: CongestionControl::Block, express: !lossless },
     }
+}
+
+/// What the serving stages publish, beyond the sensor streams.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Output {
+    /// Model windows (windowing service).
+    Window,
+    /// Predictions (inference service).
+    Prediction,
+    /// Slip alerts, on TEMU's key or as ROS 2 messages (inference service).
+    SlipAlert,
+}
+
+/// Publisher settings of a serving output: never dropped (`Block`; consumers
+/// bound their own queues), sent at once (`express`: a window, prediction or
+/// alert never waits in a batch); alerts at `InteractiveHigh`, ahead of data.
+pub fn output_qos(output: Output) -> StreamQos {
+    let priority = match output {
+        Output::Window | Output::Prediction => Priority::DataHigh,
+        Output::SlipAlert => Priority::InteractiveHigh,
+    };
+    StreamQos { priority, congestion: CongestionControl::Block, express: true }
+}
+
+/// Declares a publisher of a serving output on `key` with its QoS.
+pub async fn declare_output_publisher(
+    session: &zenoh::Session,
+    key: String,
+    output: Output,
+) -> anyhow::Result<zenoh::pubsub::Publisher<'static>> {
+    let q = output_qos(output);
+    session.declare_publisher(key).priority(q.priority).congestion_control(q.congestion).express(q.express).await.map_err(crate::zerr)
 }
 
 /// Declares the publisher of one (robot, stream) with its QoS.

@@ -229,12 +229,12 @@ async fn start_pipeline(dir: &Path, spec: &Path, model: &Path, secure: Option<&S
     if let Some(s) = secure {
         r.extend(["--zenoh-config".to_string(), s.fleet.join("router.json5").display().to_string()]);
     }
-    let router = Proc::spawn("router", &logs, &r)?;
+    let router = crate::demo::spawn("router", &logs, &r)?;
     if secure.is_none() {
         crate::demo::wait_port(port, Duration::from_secs(10))?;
     }
-    let window = Proc::spawn("window", &logs, &c("temu-window", &["window", "--spec", &spec.display().to_string()]))?;
-    let infer = Proc::spawn("infer", &logs, &c("temu-infer", &["infer", "--model", &model.display().to_string()]))?;
+    let window = crate::demo::spawn("window", &logs, &c("temu-window", &["window", "--spec", &spec.display().to_string()]))?;
+    let infer = crate::demo::spawn("infer", &logs, &c("temu-infer", &["infer", "--model", &model.display().to_string()]))?;
     Ok(Pipeline { port, logs, router, window, infer })
 }
 
@@ -247,7 +247,7 @@ async fn step(
     seconds: f64,
     secure: Option<&Secure>,
 ) -> Result<(Step, Vec<Prediction>, Vec<(SlipAlert, i64)>, Vec<i64>)> {
-    let p = start_pipeline(dir, spec, model, secure).await?;
+    let mut p = start_pipeline(dir, spec, model, secure).await?;
     let session = open_retrying(&run_client(p.port, secure, "temu-operator"), Duration::from_secs(20)).await?;
     let preds = session.declare_subscriber(keys::topic_selector(None, Topic::Prediction)).await.map_err(zerr)?;
     let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
@@ -260,8 +260,8 @@ async fn step(
     if let Some(s) = secure {
         ingest_args.extend(s.flags("temu-ingest-bench"));
     }
-    let ingest = Proc::spawn("ingest", &p.logs, &ingest_args)?;
-    let pids = [("ingest", ingest.child.id()), ("window", p.window.child.id()), ("infer", p.infer.child.id()), ("router", p.router.child.id())];
+    let mut ingest = crate::demo::spawn("ingest", &p.logs, &ingest_args)?;
+    let pids = [("ingest", ingest.pid()), ("window", p.window.pid()), ("infer", p.infer.pid()), ("router", p.router.pid())];
     let start_stats: Vec<Option<(f64, f64)>> = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
     let mut peak_rss = vec![0f64; pids.len()];
     let t0 = Instant::now();
@@ -300,7 +300,7 @@ async fn step(
     }
     let elapsed = t0.elapsed().as_secs_f64();
     ingest.interrupt();
-    ingest.wait(Duration::from_secs(30), &p.logs)?;
+    ingest.wait(Duration::from_secs(30))?;
     // Drain what is in flight (the windower's lateness, inference).
     let drain = tokio::time::Instant::now() + Duration::from_secs(2);
     while let Ok(Ok(s)) = tokio::time::timeout_at(drain, preds.recv_async()).await {
@@ -311,11 +311,11 @@ async fn step(
     drop(alerts);
     session.close().await.map_err(zerr)?;
     p.infer.interrupt();
-    p.infer.wait(Duration::from_secs(30), &p.logs)?;
+    p.infer.wait(Duration::from_secs(30))?;
     p.window.interrupt();
-    p.window.wait(Duration::from_secs(30), &p.logs)?;
+    p.window.wait(Duration::from_secs(30))?;
     p.router.interrupt();
-    let _ = p.router.wait(Duration::from_secs(10), &p.logs);
+    let _ = p.router.wait(Duration::from_secs(10));
     let wlog = std::fs::read_to_string(p.logs.join("window.log")).unwrap_or_default();
     let ilog = std::fs::read_to_string(p.logs.join("infer.log")).unwrap_or_default();
     let windows = parse_after(&wlog, "windowed", " windows;").unwrap_or(0);

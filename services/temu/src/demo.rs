@@ -11,7 +11,6 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
@@ -51,56 +50,15 @@ pub struct DemoArgs {
     pub secure: bool,
 }
 
-pub(crate) struct Proc {
-    name: &'static str,
-    pub(crate) child: Child,
-}
+/// A child process of the demo or the benchmark (`temu_runtime::supervise`).
+pub(crate) type Proc = temu_runtime::supervise::Supervised;
 
-impl Proc {
-    pub(crate) fn spawn(name: &'static str, logs: &Path, args: &[String]) -> Result<Proc> {
-        let exe = std::env::current_exe().context("finding the temu binary")?;
-        let log = std::fs::File::create(logs.join(format!("{name}.log")))?;
-        let child = Command::new(exe)
-            .args(args)
-            .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into()))
-            .stdin(Stdio::null())
-            .stdout(log.try_clone()?)
-            .stderr(log)
-            .spawn()
-            .with_context(|| format!("starting {name}"))?;
-        Ok(Proc { name, child })
-    }
-
-    pub(crate) fn interrupt(&self) {
-        // SIGINT: every service shuts down cleanly on it.
-        let _ = Command::new("kill").args(["-INT", &self.child.id().to_string()]).status();
-    }
-
-    pub(crate) fn wait(mut self, timeout: Duration, logs: &Path) -> Result<()> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if let Some(status) = self.child.try_wait()? {
-                if status.success() {
-                    return Ok(());
-                }
-                bail!("{} exited with {status}; see {}", self.name, logs.join(format!("{}.log", self.name)).display());
-            }
-            if Instant::now() > deadline {
-                let _ = self.child.kill();
-                bail!("{} did not stop within {timeout:?}; killed", self.name);
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-
-    fn check_alive(&mut self, logs: &Path) -> Result<()> {
-        if let Some(status) = self.child.try_wait()? {
-            let log = std::fs::read_to_string(logs.join(format!("{}.log", self.name))).unwrap_or_default();
-            let tail: Vec<&str> = log.lines().rev().take(5).collect();
-            bail!("{} exited early with {status}:\n{}", self.name, tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
-        }
-        Ok(())
-    }
+/// Starts this `temu` binary with `args` as the child `name`, its log in `<logs>/<name>.log`
+/// (`RUST_LOG` passed through, default `info,zenoh=warn`).
+pub(crate) fn spawn(name: &str, logs: &Path, args: &[String]) -> Result<Proc> {
+    let exe = std::env::current_exe().context("finding the temu binary")?;
+    let rust_log = std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into());
+    Proc::spawn(&exe, name, logs, args, None, &rust_log)
 }
 
 /// Opens `cfg`'s session, retrying until the router accepts it (a QUIC listener has no TCP port to probe).
@@ -181,21 +139,21 @@ pub fn run(args: DemoArgs) -> Result<()> {
         if args.secure {
             router.extend([s("--zenoh-config"), p(&fleet.join("router.json5"))]);
         }
-        procs.push(Proc::spawn("router", &logs, &router)?);
+        procs.push(spawn("router", &logs, &router)?);
         if !args.secure {
             wait_port(port, Duration::from_secs(10))?;
         }
-        procs.push(Proc::spawn("window", &logs, &client("temu-window", vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")]))?);
+        procs.push(spawn("window", &logs, &client("temu-window", vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")]))?);
         let mut metrics = vec![s("metrics"), s("--summary"), p(&out.join("summary.json")), s("--prometheus"), s("127.0.0.1:0"), s("--instance"), s("demo")];
         match &args.rerun_connect {
             Some(url) => metrics.extend([s("--rerun-connect"), url.clone()]),
             None => metrics.extend([s("--rrd"), p(&out.join("metrics.rrd"))]),
         }
-        procs.push(Proc::spawn("metrics", &logs, &client("temu-metrics", metrics))?);
+        procs.push(spawn("metrics", &logs, &client("temu-metrics", metrics))?);
         if !args.no_record {
-            procs.push(Proc::spawn("record", &logs, &client("temu-recorder", vec![s("record"), s("--out"), p(&out.join("archive")), s("--instance"), s("demo")]))?);
+            procs.push(spawn("record", &logs, &client("temu-recorder", vec![s("record"), s("--out"), p(&out.join("archive")), s("--instance"), s("demo")]))?);
         }
-        procs.push(Proc::spawn("infer", &logs, &client("temu-infer", vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")]))?);
+        procs.push(spawn("infer", &logs, &client("temu-infer", vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")]))?);
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         rt.block_on(async {
             let session = open_when_listening(&observer, Duration::from_secs(20)).await?;
@@ -206,7 +164,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             wait_services(&session, &wanted, &mut procs, &logs, Duration::from_secs(60)).await?;
             let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
             println!("services up; simulating {} robots for {} s (rate ×{}) — slip alerts:", args.robots, args.duration, args.rate);
-            procs.push(Proc::spawn(
+            procs.push(spawn(
                 "ingest",
                 &logs,
                 &client("temu-ingest-demo", vec![
@@ -240,15 +198,15 @@ pub fn run(args: DemoArgs) -> Result<()> {
                     }
                     _ = tokio::time::sleep(Duration::from_millis(500)) => {
                         for pr in procs.iter_mut() {
-                            pr.check_alive(&logs)?;
+                            pr.check_alive()?;
                         }
                     }
                 }
             }
             // Stop the source, let the last windows (lateness) and predictions through.
-            let ingest = procs.pop().expect("ingest is last");
+            let mut ingest = procs.pop().expect("ingest is last");
             ingest.interrupt();
-            ingest.wait(Duration::from_secs(20), &logs)?;
+            ingest.wait(Duration::from_secs(20))?;
             let drain = tokio::time::Instant::now() + Duration::from_secs(2);
             while let Ok(Ok(sample)) = tokio::time::timeout_at(drain, alerts.recv_async()).await {
                 n += 1;
@@ -264,7 +222,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     })();
     // Stop the services in pipeline order (router last), whatever happened.
     let mut stop_err = None;
-    while let Some(pr) = procs.pop() {
+    while let Some(mut pr) = procs.pop() {
         if pr.name == "router" {
             procs.insert(0, pr);
             if procs.len() == 1 {
@@ -273,13 +231,13 @@ pub fn run(args: DemoArgs) -> Result<()> {
             continue;
         }
         pr.interrupt();
-        if let Err(e) = pr.wait(Duration::from_secs(30), &logs) {
+        if let Err(e) = pr.wait(Duration::from_secs(30)) {
             stop_err.get_or_insert(e);
         }
     }
-    if let Some(router) = procs.pop() {
+    if let Some(mut router) = procs.pop() {
         router.interrupt();
-        let _ = router.wait(Duration::from_secs(10), &logs);
+        let _ = router.wait(Duration::from_secs(10));
     }
     result?;
     if let Some(e) = stop_err {
@@ -325,7 +283,7 @@ pub(crate) async fn wait_services(session: &zenoh::Session, wanted: &[&str], pro
             return Ok(());
         }
         for pr in procs.iter_mut() {
-            pr.check_alive(logs)?;
+            pr.check_alive()?;
         }
         if Instant::now() > deadline {
             bail!("services not up within {timeout:?}: up {up:?}, wanted {wanted:?}; see {}", logs.display());

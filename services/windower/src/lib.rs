@@ -25,12 +25,12 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
+use temu_runtime::qos::{declare_output_publisher, Output};
 use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{encode_window_timing, unix_now_ns, WindowTiming};
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::window::{encode_window, Window, WindowSpec};
 use temu_window::{Push, Streamer};
-use zenoh::qos::{CongestionControl, Priority};
 
 /// The service name (liveliness token `temu/v1/@service/window/<instance>`).
 pub const SERVICE: &str = "window";
@@ -87,13 +87,6 @@ pub struct WindowerSummary {
     pub dropped: u64,
 }
 
-/// Publisher settings of windows: never dropped (consumers bound their own
-/// queues), above the image streams so a frame burst does not delay them,
-/// and `express` (sent at once, not batched).
-pub fn window_publisher_qos() -> (Priority, CongestionControl) {
-    (Priority::DataHigh, CongestionControl::Block)
-}
-
 struct RobotState {
     streamer: Streamer,
     publisher: zenoh::pubsub::Publisher<'static>,
@@ -138,7 +131,6 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     }
     let (mut rx, subscriptions) = temu_runtime::subscribe_all(&ctx.session, &selectors, cfg.queue).await?;
     tracing::info!(spec = %spec_id, selectors = ?selectors, "windowing");
-    let (priority, congestion) = window_publisher_qos();
     let mut robots: BTreeMap<RobotId, RobotState> = BTreeMap::new();
     let mut summary = WindowerSummary::default();
     let mut out: Vec<Window> = Vec::new();
@@ -157,14 +149,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
                 intake.reject(&format_args!("{robot}: more than max_robots = {} robots", cfg.max_robots));
                 continue;
             }
-            let publisher = ctx
-                .session
-                .declare_publisher(keys::key(&robot, Topic::Window))
-                .priority(priority)
-                .congestion_control(congestion)
-                .express(true)
-                .await
-                .map_err(zerr)?;
+            let publisher = declare_output_publisher(&ctx.session, keys::key(&robot, Topic::Window), Output::Window).await?;
             let streamer = Streamer::new(spec.clone()).map_err(|e| anyhow::anyhow!("window spec: {e}"))?;
             tracing::info!(%robot, "new robot");
             robots.insert(robot.clone(), RobotState { streamer, publisher });
