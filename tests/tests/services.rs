@@ -158,3 +158,24 @@ fn bad_service_flags_are_refused_clearly() {
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("rec.toml") && e.contains("rotate_sec"), "{e}");
 }
+
+/// A service that finds no one says so once, naming its mode, its scouting and the flag that connects it.
+#[test]
+fn a_lonely_service_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec = dir.path().join("spec.json");
+    std::fs::write(&spec, temu_tests::procs::temu_ok(&["dataset", "default-spec"]).stdout).unwrap();
+    let p = temu_tests::procs::Proc::spawn(
+        "window",
+        &dir.path().join("logs"),
+        &["window".into(), "--spec".into(), spec.display().to_string(), "--no-multicast".into()],
+    );
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !p.log_text().contains("found no peer or router") {
+        assert!(Instant::now() < deadline, "no warning:\n{}", p.log_text());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let log = p.stop(Duration::from_secs(30));
+    assert!(log.contains("mode peer, multicast scouting off") && log.contains("--connect tcp/ROUTER_HOST:7447"), "{log}");
+    assert_eq!(log.matches("found no peer or router").count(), 1, "said once");
+}

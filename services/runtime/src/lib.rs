@@ -49,6 +49,7 @@ impl ServiceContext {
         let session = zenoh.open().await?;
         let token = session.liveliness().declare_token(key.clone()).await.map_err(zerr).context("declaring liveliness token")?;
         tracing::info!(service, instance = %instance, zid = %session.zid(), "service started");
+        warn_if_alone(&session, zenoh, service);
         Ok(ServiceContext { session, shutdown, service: service.to_string(), instance, _token: token })
     }
 
@@ -60,6 +61,42 @@ impl ServiceContext {
         tracing::info!(service, "service stopped");
         Ok(())
     }
+}
+
+/// How long a service may have found no peer or router before it says so.
+pub const ALONE_AFTER: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// After [`ALONE_AFTER`], if the session knows no router and no peer, says
+/// so once — naming the mode, the scouting and the flag that connects it —
+/// instead of running silently with no one to talk to.
+fn warn_if_alone(session: &Session, zenoh: &ZenohConfig, service: &str) {
+    let mode = zenoh.effective_mode();
+    if mode == "router" {
+        return;
+    }
+    let scouting = zenoh
+        .to_zenoh()
+        .ok()
+        .and_then(|c| c.get_json("scouting/multicast/enabled").ok())
+        .map(|v| if v == "true" { "multicast scouting on" } else { "multicast scouting off" })
+        .unwrap_or("multicast scouting unknown");
+    let (session, service) = (session.clone(), service.to_string());
+    tokio::spawn(async move {
+        tokio::time::sleep(ALONE_AFTER).await;
+        if session.is_closed() {
+            return;
+        }
+        let routers = session.info().routers_zid().await.count();
+        let peers = session.info().peers_zid().await.count();
+        if routers + peers == 0 {
+            tracing::warn!(
+                service,
+                "found no peer or router after {} s (mode {mode}, {scouting}): nothing will reach this service. \
+                 Start `temu router` and join it explicitly with `--mode client --connect tcp/ROUTER_HOST:7447 --no-multicast`",
+                ALONE_AFTER.as_secs()
+            );
+        }
+    });
 }
 
 /// `<host>-<pid>`, restricted to the characters a key chunk allows.

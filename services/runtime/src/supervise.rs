@@ -134,12 +134,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let sh = Path::new("/bin/sh");
         // Exits 0 on SIGINT (as a service does), after saying so.
+        // The signal must come after the script set its trap: it says "up" then.
+        let up = |p: &Supervised| {
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while !p.log_text().contains("up") {
+                assert!(Instant::now() < deadline, "{} never came up", p.name);
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        };
         let p = Supervised::spawn(sh, "svc", dir.path(), &["-c".into(), "trap 'echo bye; exit 0' INT; echo up; while :; do sleep 0.05; done".into()], None, "info").unwrap();
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while !p.log_text().contains("up") {
-            assert!(Instant::now() < deadline);
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        up(&p);
         let log = p.stop(Duration::from_secs(10)).unwrap();
         assert!(log.contains("bye"), "{log}");
         // A failure quotes the log.
@@ -148,7 +152,8 @@ mod tests {
         assert!(e.contains("bad exited") && e.contains("broken"), "{e}");
         assert!(f.check_alive().is_err());
         // A process that ignores SIGINT is killed after the timeout.
-        let s = Supervised::spawn(sh, "stuck", dir.path(), &["-c".into(), "trap '' INT; while :; do sleep 0.05; done".into()], None, "info").unwrap();
+        let s = Supervised::spawn(sh, "stuck", dir.path(), &["-c".into(), "trap '' INT; echo up; while :; do sleep 0.05; done".into()], None, "info").unwrap();
+        up(&s);
         let e = s.stop(Duration::from_millis(300)).unwrap_err().to_string();
         assert!(e.contains("did not exit"), "{e}");
     }
