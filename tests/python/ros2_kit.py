@@ -149,6 +149,22 @@ def png_rgb(w: int, h: int, rgb: bytes) -> bytes:
             + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
 
 
+def toml_value(v) -> str:
+    return json.dumps(v)  # strings, numbers and lists of strings are the same in TOML and JSON
+
+
+def topic_map(header: dict, topics: list) -> str:
+    """The `[ros2]` topic map TOML: `header` keys, then one `[[ros2.topics]]` per dict of `topics`."""
+    out = ["[ros2]"] + [f"{k} = {toml_value(v)}" for k, v in header.items()]
+    for t in topics:
+        out += ["", "[[ros2.topics]]"] + [f"{k} = {toml_value(v)}" for k, v in t.items()]
+    return "\n".join(out) + "\n"
+
+
+def entry(topic: str, typename: str, stream: str, **fields) -> dict:
+    return {"topic": topic, "type": typename, "stream": stream, **fields}
+
+
 def rmw_key(domain: int, topic: str, typename: str) -> str:
     """rmw_zenoh's data key, with the type hash `rosbags` computes."""
     pkg, _, name = typename.split("/")

@@ -10,67 +10,35 @@ import struct
 
 import pytest
 
-from ros2_kit import (BASE_NS, Router, Service, await_matching, cdr, compressed, float64, image,
+from ros2_kit import (BASE_NS, Router, Service, await_matching, cdr, compressed, entry, float64, image, topic_map,
                       joint_state, png_rgb, read_stream, rmw_key, wait_until, wrench)
 
 ARM = ["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint"]
-
-MAP = """
-[ros2]
-layout = "{layout}"
-{robots}
-{extra}
-
-[[ros2.topics]]
-topic = "/gelsight/image_raw"
-type = "sensor_msgs/msg/Image"
-stream = "tactile"
-
-[[ros2.topics]]
-topic = "/camera/main/compressed"
-type = "sensor_msgs/msg/CompressedImage"
-stream = "rgb"
-
-[[ros2.topics]]
-topic = "/wrist/ft"
-type = "geometry_msgs/msg/WrenchStamped"
-stream = "ft"
-
-[[ros2.topics]]
-topic = "/joint_states"
-type = "sensor_msgs/msg/JointState"
-stream = "joints"
-joints = {arm}
-
-[[ros2.topics]]
-topic = "/joint_states"
-type = "sensor_msgs/msg/JointState"
-stream = "gripper"
-width_joint = "finger_joint"
-force_joint = "finger_joint"
-
-[[ros2.topics]]
-topic = "/gripper/force_command"
-type = "std_msgs/msg/Float64"
-stream = "gripper"
-field = "command"
-stamp = "receive"
-"""
-
-LAYOUTS = {
-    # zenoh-bridge-ros2dds with namespace "lab"; two robots, each under /<robot>/.
-    "bridge": dict(robots='robots = ["arm1", "arm2"]', extra='bridge_namespace = "lab"', fleet=["arm1", "arm2"],
-                   key=lambda robot, topic, ty: f"lab/{robot}{topic}".lstrip("/")),
-    # rmw_zenoh on domain 7; one robot named in the map.
-    "rmw_zenoh": dict(robots='robot = "arm1"', extra="domain_id = 7", fleet=["arm1"],
-                      key=lambda robot, topic, ty: rmw_key(7, topic, ty)),
-}
 
 IMG = "sensor_msgs/msg/Image"
 CIMG = "sensor_msgs/msg/CompressedImage"
 WR = "geometry_msgs/msg/WrenchStamped"
 JS = "sensor_msgs/msg/JointState"
 F64 = "std_msgs/msg/Float64"
+
+TOPICS = [
+    entry("/gelsight/image_raw", IMG, "tactile"),
+    entry("/camera/main/compressed", CIMG, "rgb"),
+    entry("/wrist/ft", WR, "ft"),
+    entry("/joint_states", JS, "joints", joints=ARM),
+    entry("/joint_states", JS, "gripper", width_joint="finger_joint", force_joint="finger_joint"),  # one topic, two streams
+    entry("/gripper/force_command", F64, "gripper", field="command", stamp="receive"),
+]
+
+LAYOUTS = {
+    # zenoh-bridge-ros2dds with namespace "lab"; two robots, each under /<robot>/.
+    "bridge": dict(header={"layout": "bridge", "robots": ["arm1", "arm2"], "bridge_namespace": "lab"}, fleet=["arm1", "arm2"],
+                   key=lambda robot, topic, ty: f"lab/{robot}{topic}".lstrip("/")),
+    # rmw_zenoh on domain 7; one robot named in the map.
+    "rmw_zenoh": dict(header={"layout": "rmw_zenoh", "robot": "arm1", "domain_id": 7}, fleet=["arm1"],
+                      key=lambda robot, topic, ty: rmw_key(7, topic, ty)),
+}
+
 
 
 def ms(k: float) -> int:
@@ -81,7 +49,7 @@ def ms(k: float) -> int:
 def test_live_topics_to_archive(layout, tmp_path):
     L = LAYOUTS[layout]
     cfg = tmp_path / "ingest.toml"
-    cfg.write_text(MAP.format(layout=layout, robots=L["robots"], extra=L["extra"], arm=str(ARM).replace("'", '"')))
+    cfg.write_text(topic_map(L["header"], TOPICS))
     router = Router()
     try:
         with router.session() as z:

@@ -15,61 +15,22 @@ import subprocess
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 
-from ros2_kit import (BASE_NS, ROOT, TEMU, TS, Router, Service, await_matching, cdr, compressed, float64, image, joint_state,
+from ros2_kit import (BASE_NS, ROOT, TEMU, TS, Router, Service, await_matching, cdr, compressed, entry, float64, image, joint_state, topic_map,
                       png_rgb, read_stream, rmw_key, wait_until, wrench)
 
 ARM = ["j1", "j2", "j3", "j4", "j5", "j6"]
 BAG_ORDER = ["j6", "j2", "tool_changer", "j1", "j5", "j3", "j4"]
 
-MAP = """
-[ros2]
-robot = "arm1"
-
-[[ros2.topics]]
-topic = "/gelsight/image_raw"
-type = "sensor_msgs/msg/Image"
-stream = "tactile"
-
-[[ros2.topics]]
-topic = "/camera/main/compressed"
-type = "sensor_msgs/msg/CompressedImage"
-stream = "rgb"
-
-[[ros2.topics]]
-topic = "/camera/side/image_raw"
-type = "sensor_msgs/msg/Image"
-stream = "side_cam"
-
-[[ros2.topics]]
-topic = "/camera/top/image_raw"
-type = "sensor_msgs/msg/Image"
-stream = "top_cam"
-
-[[ros2.topics]]
-topic = "/wrist/ft"
-type = "geometry_msgs/msg/WrenchStamped"
-stream = "ft"
-
-[[ros2.topics]]
-topic = "/arm/joint_states"
-type = "sensor_msgs/msg/JointState"
-stream = "joints"
-joints = ["j1", "j2", "j3", "j4", "j5", "j6"]
-
-[[ros2.topics]]
-topic = "/gripper/joint_states"
-type = "sensor_msgs/msg/JointState"
-stream = "gripper"
-width_joint = "finger"
-force_joint = "finger"
-
-[[ros2.topics]]
-topic = "/gripper/force_command"
-type = "std_msgs/msg/Float64"
-stream = "gripper"
-field = "command"
-stamp = "receive"
-"""
+MAP = topic_map({"robot": "arm1"}, [
+    entry("/gelsight/image_raw", "sensor_msgs/msg/Image", "tactile"),
+    entry("/camera/main/compressed", "sensor_msgs/msg/CompressedImage", "rgb"),
+    entry("/camera/side/image_raw", "sensor_msgs/msg/Image", "side_cam"),
+    entry("/camera/top/image_raw", "sensor_msgs/msg/Image", "top_cam"),
+    entry("/wrist/ft", "geometry_msgs/msg/WrenchStamped", "ft"),
+    entry("/arm/joint_states", "sensor_msgs/msg/JointState", "joints", joints=ARM),
+    entry("/gripper/joint_states", "sensor_msgs/msg/JointState", "gripper", width_joint="finger", force_joint="finger"),
+    entry("/gripper/force_command", "std_msgs/msg/Float64", "gripper", field="command", stamp="receive"),
+])
 
 STREAMS = ["tactile", "rgb", "side_cam", "top_cam", "ft", "joints", "gripper"]
 

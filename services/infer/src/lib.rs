@@ -354,13 +354,56 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     let counters = Arc::new(Counters { summary: Mutex::new(InferSummary { model: model.info.id.clone(), ..Default::default() }) });
     let queue = Arc::new(WindowQueue { inner: Mutex::new((VecDeque::new(), false)), ready: Condvar::new(), cap: cfg.queue });
     let tracker = Arc::new(Mutex::new(EpisodeTracker::default()));
-    let queue_drops = Arc::new(DropCounter::new("window dropped (inference queue full, oldest first)"));
-
-    // Windows → queue.
-    let window_sel = keys::topic_selectors(&cfg.robots, Topic::Window);
     let refused = Arc::new(Intake::new("window refused"));
+
+    let mut subscribers = subscribe_windows(ctx, &cfg, &queue, &counters, &refused).await?;
+    subscribers.extend(subscribe_events(ctx, &cfg, &tracker).await?);
+    let (reload_tx, reload_rx) = std::sync::mpsc::channel::<Reload>();
+    let mut tasks = Vec::new();
+    if cfg.watch_model {
+        tasks.push(watch_model_file(&cfg, reload_tx.clone(), ctx.shutdown.clone()));
+    }
+    tasks.push(serve_reload_queryable(ctx, &cfg, reload_tx).await?);
+    tracing::info!(windows = ?keys::topic_selectors(&cfg.robots, Topic::Window), "serving");
+
+    // The inference thread: windows from the queue, batches, reloads between batches.
+    let (out_tx, out_rx) = tokio::sync::mpsc::channel::<Out>(1024);
+    let worker = {
+        let (queue, counters, tracker, refused) = (queue.clone(), counters.clone(), tracker.clone(), refused.clone());
+        let cfg = cfg.clone();
+        std::thread::Builder::new()
+            .name("temu-infer".into())
+            .spawn(move || inference_loop(model, cfg, queue, reload_rx, out_tx, counters, tracker, refused))
+            .context("starting the inference thread")?
+    };
+
+    let published = publish_outputs(ctx, &cfg, out_rx, &queue).await;
+    queue.close();
+    drop(subscribers);
+    for t in &tasks {
+        t.abort();
+    }
+    let result = worker.join().map_err(|_| anyhow!("the inference thread panicked"))?;
+    published?;
+    result?;
+    let summary = counters.summary.lock().expect("counters lock").clone();
+    tracing::info!(?summary, "inference stopped");
+    Ok(summary)
+}
+
+/// Windows → the bounded queue (drop-oldest, counted), one callback
+/// subscriber per robot selector; samples on a key that is not a window key
+/// are refused and counted.
+async fn subscribe_windows(
+    ctx: &ServiceContext,
+    cfg: &InferConfig,
+    queue: &Arc<WindowQueue>,
+    counters: &Arc<Counters>,
+    refused: &Arc<Intake>,
+) -> Result<Vec<zenoh::pubsub::Subscriber<()>>> {
+    let queue_drops = Arc::new(DropCounter::new("window dropped (inference queue full, oldest first)"));
     let mut subscribers = Vec::new();
-    for sel in &window_sel {
+    for sel in keys::topic_selectors(&cfg.robots, Topic::Window) {
         let (q, c, d, r) = (queue.clone(), counters.clone(), queue_drops.clone(), refused.clone());
         let sub = ctx
             .session
@@ -387,10 +430,18 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
             .with_context(|| format!("subscribing to {sel}"))?;
         subscribers.push(sub);
     }
-    // Episode events → tracker.
-    let event_sel = keys::topic_selectors(&cfg.robots, Topic::Stream(temu_schemas::Stream::Events));
+    Ok(subscribers)
+}
+
+/// Episode events → the episode tracker (episode and phase of each window).
+async fn subscribe_events(
+    ctx: &ServiceContext,
+    cfg: &InferConfig,
+    tracker: &Arc<Mutex<EpisodeTracker>>,
+) -> Result<Vec<zenoh::pubsub::Subscriber<()>>> {
     let bad_events = Arc::new(Intake::new("episode event dropped"));
-    for sel in &event_sel {
+    let mut subscribers = Vec::new();
+    for sel in keys::topic_selectors(&cfg.robots, Topic::Stream(temu_schemas::Stream::Events)) {
         let (t, bad) = (tracker.clone(), bad_events.clone());
         let sub = ctx
             .session
@@ -401,84 +452,90 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
                 }
             })
             .await
-            .map_err(zerr)?;
+            .map_err(zerr)
+            .with_context(|| format!("subscribing to {sel}"))?;
         subscribers.push(sub);
     }
+    Ok(subscribers)
+}
 
-    // Reload requests: the file watcher and the control queryable.
-    let (reload_tx, reload_rx) = std::sync::mpsc::channel::<Reload>();
-    let mut tasks = Vec::new();
-    if cfg.watch_model {
-        let (path, tx, every) = (cfg.model.clone(), reload_tx.clone(), Duration::from_millis(cfg.watch_interval_ms));
-        let mut shutdown = ctx.shutdown.clone();
-        tasks.push(tokio::spawn(async move {
-            let mut last = file_stamp(&path);
-            loop {
-                tokio::select! {
-                    _ = shutdown.wait() => break,
-                    _ = tokio::time::sleep(every) => {}
+/// Polls the model file every `watch_interval_ms`; once a change has held
+/// for one more tick (the writer has finished), asks for a reload.
+fn watch_model_file(cfg: &InferConfig, tx: std::sync::mpsc::Sender<Reload>, mut shutdown: temu_runtime::Shutdown) -> tokio::task::JoinHandle<()> {
+    let (path, every) = (cfg.model.clone(), Duration::from_millis(cfg.watch_interval_ms));
+    tokio::spawn(async move {
+        let mut last = file_stamp(&path);
+        loop {
+            tokio::select! {
+                _ = shutdown.wait() => break,
+                _ = tokio::time::sleep(every) => {}
+            }
+            let now = file_stamp(&path);
+            if now != last {
+                // Wait for the writer to finish: the stamp must hold for one more tick.
+                tokio::time::sleep(every.min(Duration::from_millis(200))).await;
+                let settled = file_stamp(&path);
+                if settled != now {
+                    continue;
                 }
-                let now = file_stamp(&path);
-                if now != last {
-                    // Wait for the writer to finish: the stamp must hold for one more tick.
-                    tokio::time::sleep(every.min(Duration::from_millis(200))).await;
-                    let settled = file_stamp(&path);
-                    if settled != now {
-                        continue;
-                    }
-                    last = settled;
-                    tracing::info!(path = %path.display(), "model file changed; reloading");
-                    if tx.send(Reload { path: path.clone(), reply: None }).is_err() {
-                        break;
-                    }
+                last = settled;
+                tracing::info!(path = %path.display(), "model file changed; reloading");
+                if tx.send(Reload { path: path.clone(), reply: None }).is_err() {
+                    break;
                 }
             }
-        }));
-    }
+        }
+    })
+}
+
+/// The reload queryable `temu/v1/@control/infer/<instance>/reload`: a path
+/// (or nothing: the configured model) confined to `models_dir`, handed to the
+/// inference thread, its verdict replied as JSON.
+async fn serve_reload_queryable(
+    ctx: &ServiceContext,
+    cfg: &InferConfig,
+    tx: std::sync::mpsc::Sender<Reload>,
+) -> Result<tokio::task::JoinHandle<()>> {
     let control_key = keys::control_key(SERVICE, &ctx.instance, "reload").context("reload key")?;
     let queryable = ctx.session.declare_queryable(control_key.clone()).await.map_err(zerr)?;
-    {
-        let (tx, default_path) = (reload_tx.clone(), cfg.model.clone());
-        let models_dir = cfg.models_dir();
-        tasks.push(tokio::spawn(async move {
-            while let Ok(query) = queryable.recv_async().await {
-                let asked = query.payload().map(|p| String::from_utf8_lossy(&p.to_bytes()).trim().to_owned()).unwrap_or_default();
-                let path = if asked.is_empty() { default_path.clone() } else { PathBuf::from(asked) };
-                let reply = match confine(&path, &models_dir) {
-                    Err(error) => {
-                        tracing::warn!(path = %path.display(), "reload refused: {error}");
-                        ReloadReply { ok: false, model: String::new(), error: Some(error) }
-                    }
-                    Ok(path) => {
-                        let (otx, orx) = tokio::sync::oneshot::channel();
-                        if tx.send(Reload { path, reply: Some(otx) }).is_ok() {
-                            orx.await.unwrap_or(ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) })
-                        } else {
-                            ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) }
-                        }
-                    }
-                };
-                let key = query.key_expr().clone();
-                if let Err(e) = query.reply(key, serde_json::to_string(&reply).expect("json")).await {
-                    tracing::warn!("reload reply failed: {e}");
+    tracing::info!(reload = %control_key, "reload queryable declared");
+    let (default_path, models_dir) = (cfg.model.clone(), cfg.models_dir());
+    Ok(tokio::spawn(async move {
+        while let Ok(query) = queryable.recv_async().await {
+            let asked = query.payload().map(|p| String::from_utf8_lossy(&p.to_bytes()).trim().to_owned()).unwrap_or_default();
+            let path = if asked.is_empty() { default_path.clone() } else { PathBuf::from(asked) };
+            let reply = match confine(&path, &models_dir) {
+                Err(error) => {
+                    tracing::warn!(path = %path.display(), "reload refused: {error}");
+                    ReloadReply { ok: false, model: String::new(), error: Some(error) }
                 }
+                Ok(path) => {
+                    let (otx, orx) = tokio::sync::oneshot::channel();
+                    if tx.send(Reload { path, reply: Some(otx) }).is_ok() {
+                        orx.await.unwrap_or(ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) })
+                    } else {
+                        ReloadReply { ok: false, model: String::new(), error: Some("service stopping".into()) }
+                    }
+                }
+            };
+            let key = query.key_expr().clone();
+            if let Err(e) = query.reply(key, serde_json::to_string(&reply).expect("json")).await {
+                tracing::warn!("reload reply failed: {e}");
             }
-        }));
-    }
-    tracing::info!(windows = ?window_sel, reload = %control_key, "serving");
+        }
+    }))
+}
 
-    // The inference thread.
-    let (out_tx, mut out_rx) = tokio::sync::mpsc::channel::<Out>(1024);
-    let worker = {
-        let (queue, counters, tracker, refused) = (queue.clone(), counters.clone(), tracker.clone(), refused.clone());
-        let cfg = cfg.clone();
-        std::thread::Builder::new()
-            .name("temu-infer".into())
-            .spawn(move || inference_loop(model, cfg, queue, reload_rx, out_tx, counters, tracker, refused))
-            .context("starting the inference thread")?
-    };
-
-    // Publishing.
+/// Puts every prediction and alert the inference thread makes (one publisher
+/// per robot and kind, declared on first use; alerts also to ROS 2 when
+/// configured), until the thread's channel closes. On shutdown it closes the
+/// queue so the thread drains and ends, then publishes what is left.
+async fn publish_outputs(
+    ctx: &ServiceContext,
+    cfg: &InferConfig,
+    mut out_rx: tokio::sync::mpsc::Receiver<Out>,
+    queue: &Arc<WindowQueue>,
+) -> Result<()> {
     let mut pubs: BTreeMap<(String, bool), zenoh::pubsub::Publisher<'static>> = BTreeMap::new();
     let mut ros2 = cfg.ros2_alerts.enabled.then(|| Ros2Alerts::new(cfg.ros2_alerts.clone(), &ctx.session));
     let mut shutdown = ctx.shutdown.clone();
@@ -523,16 +580,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
         };
         publisher.put(json).await.map_err(zerr)?;
     }
-    queue.close();
-    drop(subscribers);
-    for t in &tasks {
-        t.abort();
-    }
-    let result = worker.join().map_err(|_| anyhow!("the inference thread panicked"))?;
-    result?;
-    let summary = counters.summary.lock().expect("counters lock").clone();
-    tracing::info!(?summary, "inference stopped");
-    Ok(summary)
+    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]
