@@ -151,6 +151,8 @@ async fn an_ingest_identity_cannot_forge_alerts_predictions_or_other_robots() {
     let got_alerts = alerts.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.unwrap();
     let got_preds = alerts.declare_subscriber(keys::topic_selector(None, Topic::Prediction)).await.unwrap();
     let got_sensors = recorder.declare_subscriber("temu/v1/*/sensor/*").await.unwrap();
+    // The inference identity may read windows and episode events, not raw sensor data.
+    let infer_sensors = infer.declare_subscriber("temu/v1/*/sensor/*").await.unwrap();
     // Every subscriber is known to the publishers before anything is put (the legitimate ones prove it).
     let legit_alert = infer.declare_publisher("temu/v1/r0/alert/slip").await.unwrap();
     let legit_sensor = ingest.declare_publisher("temu/v1/r0/sensor/ft").await.unwrap();
@@ -178,6 +180,7 @@ async fn an_ingest_identity_cannot_forge_alerts_predictions_or_other_robots() {
     assert_eq!(a.payload().to_bytes().as_ref(), b"second real alert");
     assert!(got_alerts.try_recv().unwrap().is_none() && got_preds.try_recv().unwrap().is_none());
     assert!(got_sensors.try_recv().unwrap().is_none(), "r1's key stays r1's");
+    assert!(infer_sensors.try_recv().unwrap().is_none(), "the inference identity reads no sensor data");
     for z in [alerts, recorder, ingest, infer] {
         z.close().await.unwrap();
     }

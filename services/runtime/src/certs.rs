@@ -267,7 +267,7 @@ fn strs(v: &[&str]) -> Vec<String> {
 ///   the fleet's `ros2_keys`);
 /// - window: subscribe to sensors and events, put windows, declare and answer
 ///   `temu/v1/*/window/spec`;
-/// - infer: subscribe to windows and events, query the window spec, put
+/// - infer: subscribe to windows and episode events (not sensor data), query the window spec, put
 ///   predictions and alerts (and `ros2_alert_keys`), declare and answer its
 ///   reload queryable `temu/v1/@control/infer/*/reload`;
 /// - recorder: subscribe to sensors and events; metrics: sensors, events,
@@ -277,6 +277,7 @@ fn strs(v: &[&str]) -> Vec<String> {
 /// - every role: its own liveliness token `temu/v1/@service/<service>/*`.
 pub fn access_control(fleet: &Fleet) -> serde_json::Value {
     let sensors = strs(&["temu/v1/*/sensor/*", "temu/v1/*/episode/events"]);
+    let events = strs(&["temu/v1/*/episode/events"]);
     let windows = strs(&["temu/v1/*/window"]);
     let spec = strs(&["temu/v1/*/window/spec"]);
     let outputs = strs(&["temu/v1/*/prediction", "temu/v1/*/alert/slip"]);
@@ -287,6 +288,8 @@ pub fn access_control(fleet: &Fleet) -> serde_json::Value {
         // Receiving what one subscribes to: the put leaves the router towards the subscriber.
         rule("sensors-in", &sub, &["ingress"], &sensors),
         rule("sensors-out", &put, &["egress"], &sensors),
+        rule("events-in", &sub, &["ingress"], &events),
+        rule("events-out", &put, &["egress"], &events),
         rule("windows-in", &sub, &["ingress"], &windows),
         rule("windows-out", &put, &["egress"], &windows),
         rule("outputs-in", &sub, &["ingress"], &outputs),
@@ -339,7 +342,7 @@ pub fn access_control(fleet: &Fleet) -> serde_json::Value {
     add(
         &common_name("infer"),
         "infer",
-        vec!["windows-in", "windows-out", "sensors-in", "sensors-out", "infer-pub", "infer-spec", "infer-spec-reply", "infer-reload", "infer-reload-query"],
+        vec!["windows-in", "windows-out", "events-in", "events-out", "infer-pub", "infer-spec", "infer-spec-reply", "infer-reload", "infer-reload-query"],
         vec![],
         &mut rules,
     );
