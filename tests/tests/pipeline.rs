@@ -79,6 +79,15 @@ async fn run_pipeline(archive: &Path, spec: &Path, dir: &Path, with_metrics: boo
         wanted.push("metrics");
     }
     wait_services(&session, &wanted, Duration::from_secs(60)).await;
+    // The liveliness token comes before the model is loaded: wait until inference has subscribed (it
+    // subscribes to episode events before windows), so no episode start is missed.
+    let probe = session.declare_publisher(keys::key(&temu_tests::robot("r0"), Topic::Window)).await.unwrap();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+    while !probe.matching_status().await.unwrap().matching() {
+        assert!(tokio::time::Instant::now() < deadline, "inference never subscribed to windows");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    drop(probe);
     let mut replay = Proc::spawn(
         "replay",
         &logs,

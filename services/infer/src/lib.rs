@@ -356,8 +356,9 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     let tracker = Arc::new(Mutex::new(EpisodeTracker::default()));
     let refused = Arc::new(Intake::new("window refused"));
 
-    let mut subscribers = subscribe_windows(ctx, &cfg, &queue, &counters, &refused).await?;
-    subscribers.extend(subscribe_events(ctx, &cfg, &tracker).await?);
+    // Events first: once a window key has a match, the episode events of that robot are heard too.
+    let mut subscribers = subscribe_events(ctx, &cfg, &tracker).await?;
+    subscribers.extend(subscribe_windows(ctx, &cfg, &queue, &counters, &refused).await?);
     let (reload_tx, reload_rx) = std::sync::mpsc::channel::<Reload>();
     let mut tasks = Vec::new();
     if cfg.watch_model {
