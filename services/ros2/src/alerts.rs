@@ -44,13 +44,10 @@ impl Ros2AlertsConfig {
     /// Checks the topic (with a sample robot id in place of `{robot}`).
     pub fn validate(&self) -> Result<(), String> {
         let t = self.topic.replace("{robot}", "r0");
-        let ok = t.starts_with('/')
-            && t[1..].split('/').all(|tok| {
-                !tok.is_empty() && tok.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') && !tok.starts_with(|c: char| c.is_ascii_digit())
-            });
-        if !ok {
+        if !t.starts_with('/') {
             return Err(format!("`ros2_alerts.topic`: `{}` is not an absolute ROS name (e.g. /temu/slip_alert)", self.topic));
         }
+        crate::map::check_ros_name(&t).map_err(|e| format!("`ros2_alerts.topic`: {e}"))?;
         Ok(())
     }
 

@@ -202,7 +202,7 @@ pub fn import(src: &Path, out: &Path, map: CheckedMap) -> Result<ImportReport> {
         report.files.push(path.display().to_string());
         let mut each = |m: BagMessage<'_>| -> Result<()> {
             report.messages_read += 1;
-            let routed = index.get(m.topic).cloned();
+            let routed = index.get(m.topic);
             let unmapped = |reason: String| UnmappedTopic { ty: m.ty.to_string(), messages: 0, reason };
             let Some((robot, ty, routes)) = routed else {
                 report.unmapped.entry(m.topic.to_string()).or_insert_with(|| unmapped("not in the topic map".into())).messages += 1;
@@ -212,6 +212,7 @@ pub fn import(src: &Path, out: &Path, map: CheckedMap) -> Result<ImportReport> {
                 report.unmapped.entry(m.topic.to_string()).or_insert_with(|| unmapped(format!("serialization `{}` (cdr only)", m.encoding))).messages += 1;
                 return Ok(());
             }
+            let ty = *ty;
             if RosType::from_name(m.ty) != Some(ty) {
                 report
                     .unmapped
@@ -220,9 +221,9 @@ pub fn import(src: &Path, out: &Path, map: CheckedMap) -> Result<ImportReport> {
                     .messages += 1;
                 return Ok(());
             }
-            conv.accept(&robot, m.topic, ty, &routes, m.data, m.log_time_ns, &mut msgs);
+            conv.accept(robot, m.topic, ty, routes, m.data, m.log_time_ns, &mut msgs);
             for msg in msgs.drain(..) {
-                writer.write(&robot, msg)?;
+                writer.write(robot, msg)?;
                 report.messages_written += 1;
             }
             Ok(())

@@ -154,15 +154,16 @@ impl Converter {
         receive_ns: i64,
         out: &mut Vec<Message>,
     ) {
-        let rep = self.reports.entry(topic.to_string()).or_insert_with(|| TopicReport { ty: ty.name().into(), ..Default::default() });
-        rep.received += 1;
+        if !self.reports.contains_key(topic) {
+            self.reports.insert(topic.to_string(), TopicReport { ty: ty.name().into(), ..Default::default() });
+        }
+        self.report(topic).received += 1;
         let decoded = match decode(ty, payload) {
             Ok(d) => d,
             Err(r) => return self.drop(topic, r),
         };
         for &i in routes {
-            let route = self.map.routes[i].clone();
-            match self.convert(robot, topic, &route, &decoded, receive_ns) {
+            match self.convert(robot, topic, i, &decoded, receive_ns) {
                 Ok(Some(msg)) => {
                     out.push(msg);
                     self.report(topic).emitted += 1;
@@ -173,8 +174,9 @@ impl Converter {
         }
     }
 
+    /// The report of `topic`, made on its first sample (no allocation per sample after that).
     fn report(&mut self, topic: &str) -> &mut TopicReport {
-        self.reports.entry(topic.to_string()).or_default()
+        report_of(&mut self.reports, topic)
     }
 
     fn drop(&mut self, topic: &str, r: Refusal) {
@@ -182,11 +184,10 @@ impl Converter {
         self.log.warn(topic, r.reason, &r.detail);
     }
 
-    fn note(&mut self, topic: &str, what: &'static str) {
-        *self.report(topic).notes.entry(what.to_string()).or_default() += 1;
-    }
 
-    fn convert(&mut self, robot: &RobotId, topic: &str, route: &crate::map::Route, d: &Decoded, receive_ns: i64) -> Result<Option<Message>, Refusal> {
+    /// Route `index` of the map applied to one decoded sample (the route is borrowed from the map, not copied).
+    fn convert(&mut self, robot: &RobotId, topic: &str, index: usize, d: &Decoded, receive_ns: i64) -> Result<Option<Message>, Refusal> {
+        let route = &self.map.routes[index];
         let stamp = match route.stamp {
             StampSource::Receive => receive_ns,
             StampSource::Header => match d.stamp() {
@@ -229,7 +230,7 @@ impl Converter {
                     return Err(refuse("non_finite", "joint state has a non-finite value"));
                 }
                 if js.velocity.is_empty() {
-                    self.note(topic, "no_velocity");
+                    *report_of(&mut self.reports, topic).notes.entry("no_velocity".to_string()).or_default() += 1;
                 }
                 Some(Message::Joints(JointState { header: Header::default(), position, velocity }))
             }
@@ -285,6 +286,13 @@ impl Converter {
         st.last_stamp = Some(stamp);
         Ok(Some(msg))
     }
+}
+
+fn report_of<'a>(reports: &'a mut BTreeMap<String, TopicReport>, topic: &str) -> &'a mut TopicReport {
+    if !reports.contains_key(topic) {
+        reports.insert(topic.to_string(), TopicReport::default());
+    }
+    reports.get_mut(topic).expect("inserted above")
 }
 
 fn gripper(st: &StreamState) -> Message {

@@ -246,7 +246,7 @@ fn err(key: impl Into<String>, problem: impl Into<String>) -> MapError {
 }
 
 /// Checks a ROS name: `/`-separated tokens of `[A-Za-z0-9_]`, not starting with a digit.
-fn check_ros_name(name: &str) -> Result<String, String> {
+pub(crate) fn check_ros_name(name: &str) -> Result<String, String> {
     let trimmed = name.strip_prefix('/').unwrap_or(name);
     if trimmed.is_empty() {
         return Err("is empty".into());

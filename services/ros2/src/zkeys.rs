@@ -11,7 +11,7 @@
 //!   publishes on the exact key, hash included, because rmw_zenoh subscribers
 //!   declare exact keys.
 
-use crate::map::{Layout, RosType};
+use crate::map::Layout;
 
 /// The DDS type name rmw_zenoh puts in keys: `sensor_msgs/msg/Image` → `sensor_msgs::msg::dds_::Image_`.
 pub fn dds_type_name(ros_type: &str) -> String {
@@ -20,22 +20,12 @@ pub fn dds_type_name(ros_type: &str) -> String {
     format!("{}::dds_::{name}_", parts.join("::"))
 }
 
-/// RIHS01 type hashes (ROS 2 Jazzy) of the types TEMU reads or writes, from
-/// `share/<pkg>/msg/<Type>.json` (`type_hashes[0].hash_string`); only needed
-/// to publish (subscriptions match any hash).
+/// The RIHS01 type hash (ROS 2 Jazzy) of the one type TEMU publishes, from
+/// `share/std_msgs/msg/String.json` (`type_hashes[0].hash_string`; the same as
+/// `rosbags`' `hash_rihs01`). Subscriptions match any hash, so the types TEMU
+/// reads need none.
 pub const STRING_TYPE: &str = "std_msgs/msg/String";
 pub const STRING_RIHS01: &str = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18";
-
-/// The type hash of a type TEMU reads, for documentation and diagnostics.
-pub fn rihs01(ty: RosType) -> &'static str {
-    match ty {
-        RosType::Image => "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47",
-        RosType::CompressedImage => "RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a",
-        RosType::WrenchStamped => "RIHS01_8dc3deaf06b2ab281f9f9a742a8961c328ca7cec16e3fd6586d3a5c83fa78f77",
-        RosType::JointState => "RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e",
-        RosType::Float64 => "RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a",
-    }
-}
 
 /// Key settings shared by the ingest source and the alert publisher.
 #[derive(Debug, Clone, PartialEq, Eq)]
