@@ -12,7 +12,7 @@ DEMO_DURATION ?= 60
 DEMO_ROBOTS ?= 8
 DEMO_FLAGS ?=
 
-.PHONY: demo test build venv ort bench bench-quick
+.PHONY: demo test build venv ort bench bench-quick reliability
 
 build:
 	cargo build --release --locked --workspace --bins
@@ -56,3 +56,9 @@ bench: build ort
 
 bench-quick: build ort
 	$(TEMU) bench --quick
+
+# Minutes of machine time, not in `make test`: the recorder SIGKILLed
+# TEMU_KILLS (default 100) times at random moments under load. Figures go
+# into RELIABILITY.md.
+reliability: build ort
+	cargo test --release --locked -p temu-tests --test reliability -- --ignored --nocapture

@@ -19,11 +19,21 @@ use crate::{io_err, ArchiveError, Result};
 const MAX_FRAME: usize = wire::MAX_IMAGE_BYTES + 4096;
 
 /// Appends messages of one (robot, stream) to `.part-<N>.wal`.
+///
+/// A failed write never leaves a torn frame behind a later one: a frame is
+/// either wholly in the buffer or not at all (the buffer is flushed first
+/// when it lacks room; when that fails the frame is not taken and
+/// [`WalWriter::append`] can be called again with it), and a frame larger
+/// than the buffer is written directly, resumed from where it stopped by the
+/// next `append` or `flush`. So after a write error (a full disk) the caller
+/// retries, and the log stays a valid prefix throughout.
 pub struct WalWriter {
     path: PathBuf,
     out: BufWriter<File>,
     bytes: u64,
     frames: u64,
+    /// A large frame taken but not yet wholly written, and how much of it was.
+    pending: Option<(Vec<u8>, usize)>,
 }
 
 impl WalWriter {
@@ -40,29 +50,69 @@ impl WalWriter {
         header.push(id.len() as u8);
         header.extend_from_slice(id);
         out.write_all(&header).map_err(io_err(&path))?;
-        Ok(WalWriter { bytes: header.len() as u64, path, out, frames: 0 })
+        Ok(WalWriter { bytes: header.len() as u64, path, out, frames: 0, pending: None })
     }
 
-    /// Appends one wire-encoded message.
+    /// Appends one wire-encoded message. `Err` means it was not taken (a
+    /// write failed before any of it was buffered): call again with it.
     pub fn append(&mut self, payload: &[u8]) -> Result<()> {
+        self.resume()?;
         let mut head = [0u8; 8];
         head[..4].copy_from_slice(&(payload.len() as u32).to_le_bytes());
         head[4..].copy_from_slice(&crc32fast::hash(payload).to_le_bytes());
-        self.out.write_all(&head).and_then(|_| self.out.write_all(payload)).map_err(io_err(&self.path))?;
-        self.bytes += 8 + payload.len() as u64;
+        let len = head.len() + payload.len();
+        if self.out.capacity() - self.out.buffer().len() < len {
+            self.out.flush().map_err(io_err(&self.path))?;
+        }
+        if len <= self.out.capacity() {
+            // Fits in the (flushed) buffer: these writes only copy.
+            self.out.write_all(&head).and_then(|_| self.out.write_all(payload)).map_err(io_err(&self.path))?;
+        } else {
+            let mut frame = Vec::with_capacity(len);
+            frame.extend_from_slice(&head);
+            frame.extend_from_slice(payload);
+            self.pending = Some((frame, 0));
+            // Taken: a failure here is finished by the next append or flush.
+            let _ = self.resume();
+        }
+        self.bytes += len as u64;
         self.frames += 1;
         Ok(())
     }
 
-    /// Hands buffered frames to the OS: they survive the process being killed.
+    /// Writes what is left of a large frame (the buffer is empty then).
+    fn resume(&mut self) -> Result<()> {
+        let Some((frame, done)) = &mut self.pending else { return Ok(()) };
+        let file = self.out.get_mut();
+        while *done < frame.len() {
+            match file.write(&frame[*done..]) {
+                Ok(0) => return Err(io_err(&self.path)(std::io::Error::from(std::io::ErrorKind::WriteZero))),
+                Ok(n) => *done += n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(io_err(&self.path)(e)),
+            }
+        }
+        self.pending = None;
+        Ok(())
+    }
+
+    /// Hands buffered frames to the OS: they survive the process being
+    /// killed. After an error nothing is lost: call again.
     pub fn flush(&mut self) -> Result<()> {
+        self.resume()?;
         self.out.flush().map_err(io_err(&self.path))
     }
 
-    /// Flushes and fsyncs; returns the log's path.
-    pub fn finish(mut self) -> Result<PathBuf> {
-        self.out.flush().map_err(io_err(&self.path))?;
-        self.out.get_ref().sync_all().map_err(io_err(&self.path))?;
+    /// Flushes and fsyncs; returns the log's path. On an error the log is
+    /// handed back, nothing lost, to try again.
+    pub fn finish(mut self) -> std::result::Result<PathBuf, (WalWriter, ArchiveError)> {
+        if let Err(e) = self.flush() {
+            return Err((self, e));
+        }
+        if let Err(e) = self.out.get_ref().sync_all() {
+            let e = io_err(&self.path)(e);
+            return Err((self, e));
+        }
         Ok(self.path)
     }
 

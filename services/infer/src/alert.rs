@@ -18,7 +18,11 @@
 //!
 //! A new episode resets the robot's state (streak, latch, cooldown).
 //! Windows older than the newest one seen are ignored (counted by the
-//! service).
+//! service) — unless they end more than `restart_back_ms` before it: then
+//! the robot's stream restarted (its clock started again, as a restarted
+//! driver's or simulator's does), and its state resets onto the new clock
+//! (counted in [`AlertState::restarts`]) instead of ignoring the robot until
+//! its new clock catches up with the old one.
 
 use std::collections::BTreeMap;
 
@@ -36,6 +40,9 @@ pub struct PolicySettings {
     pub cooldown_ms: u64,
     pub arm_phases: Vec<Phase>,
     pub arm_without_events: bool,
+    /// A window ending this long (sensor ms) before the newest one seen is a
+    /// stream restart: the state resets. Closer ones are out of order.
+    pub restart_back_ms: u64,
 }
 
 impl Default for PolicySettings {
@@ -50,6 +57,7 @@ impl Default for PolicySettings {
             cooldown_ms: 5_000,
             arm_phases: vec![Phase::Pose, Phase::Stability],
             arm_without_events: true,
+            restart_back_ms: 2_000,
         }
     }
 }
@@ -122,16 +130,28 @@ pub struct AlertState {
     latched: bool,
     last_alert_ns: Option<i64>,
     newest_ns: Option<i64>,
+    restarts: u64,
 }
 
 impl AlertState {
+    /// How often the robot's stream restarted (windows jumped back by more
+    /// than `restart_back_ms`).
+    pub fn restarts(&self) -> u64 {
+        self.restarts
+    }
+
     pub fn update(&mut self, s: &PolicySettings, o: &Observation) -> Decision {
-        if self.newest_ns.is_some_and(|n| o.window_end_ns <= n) {
-            return Decision::OutOfOrder;
+        if let Some(n) = self.newest_ns {
+            let back = i128::from(n) - i128::from(o.window_end_ns);
+            if back > i128::from(s.restart_back_ms) * 1_000_000 {
+                *self = AlertState { restarts: self.restarts + 1, ..AlertState::default() };
+            } else if back >= 0 {
+                return Decision::OutOfOrder;
+            }
         }
         self.newest_ns = Some(o.window_end_ns);
         if o.episode != self.episode {
-            *self = AlertState { episode: o.episode, newest_ns: self.newest_ns, ..AlertState::default() };
+            *self = AlertState { episode: o.episode, newest_ns: self.newest_ns, restarts: self.restarts, ..AlertState::default() };
         }
         let armed = if o.events_known {
             o.phase.is_some_and(|p| s.arm_phases.contains(&p))
@@ -239,6 +259,22 @@ mod tests {
         o.episode = Some(2);
         assert_eq!(st.update(&s, &o), Decision::Quiet, "the streak restarts with the episode");
         assert_eq!(st.update(&s, &obs(2, 0.9)), Decision::OutOfOrder);
+    }
+
+    #[test]
+    fn a_restarted_stream_resets_instead_of_being_ignored() {
+        let s = PolicySettings { cooldown_ms: 60_000, ..PolicySettings::default() };
+        let mut st = AlertState::default();
+        for i in 100..103 {
+            st.update(&s, &obs(i, 0.9));
+        }
+        assert_eq!(st.update(&s, &obs(101, 0.9)), Decision::OutOfOrder, "a window back by 0.5 s is out of order");
+        assert_eq!(st.restarts(), 0);
+        // The robot's clock starts again at 0: its windows are served, and the cooldown
+        // of the old clock does not silence the new one.
+        let got: Vec<Decision> = (1..=3).map(|i| st.update(&s, &obs(i, 0.9))).collect();
+        assert_eq!(got, vec![Decision::Quiet, Decision::Quiet, Decision::Fire { consecutive: 3 }]);
+        assert_eq!(st.restarts(), 1);
     }
 
     #[test]

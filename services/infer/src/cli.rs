@@ -37,6 +37,12 @@ pub struct InferArgs {
     /// ONNX Runtime intra-op threads.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Windows queued per robot before that robot's oldest is dropped.
+    #[arg(long)]
+    pub queue: Option<usize>,
+    /// Forget a robot after this many seconds without a window (default 300).
+    #[arg(long, value_name = "SECONDS")]
+    pub idle_evict_s: Option<f64>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -66,6 +72,12 @@ impl InferArgs {
         if let Some(t) = self.threads {
             cfg.threads = t;
         }
+        if let Some(q) = self.queue {
+            cfg.queue = q;
+        }
+        if let Some(s) = self.idle_evict_s {
+            cfg.idle_evict_s = s;
+        }
         cfg.validate()?;
         if !cfg.model.is_file() {
             bail!("model {} does not exist (pass --model, or run from the repository root for the shipped default)", cfg.model.display());
@@ -84,6 +96,10 @@ pub fn main(args: InferArgs) -> Result<()> {
         "inferred {} windows in {} batches: {} predictions ({} degraded), {} alerts; {} dropped by the full queue, {} refused; \
          {} reloads ({} rejected); serving {}",
         s.windows, s.batches, s.predictions, s.degraded_predictions, s.alerts, s.queue_dropped, s.refused, s.reloads, s.reloads_rejected, s.model
+    );
+    println!(
+        "queue drops by robot {:?}; {} stream restarts; {} robots forgotten idle; {} puts failed; {} windows out of order",
+        s.queue_dropped_by_robot, s.stream_restarts, s.evicted, s.put_failed, s.out_of_order
     );
     Ok(())
 }

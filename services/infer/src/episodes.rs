@@ -11,6 +11,10 @@ use temu_schemas::messages::{EpisodeEvent, EventKind, Phase};
 /// Phase starts kept per robot (a few episodes' worth).
 const HISTORY: usize = 64;
 
+/// An event stamped this far before the robot's newest one is a restarted
+/// stream (its clock started again): the robot's history is cleared.
+const RESTART_BACK_NS: i64 = 2_000_000_000;
+
 #[derive(Debug, Default)]
 struct RobotTrack {
     /// (stamp, episode, phase), in stamp order.
@@ -20,6 +24,7 @@ struct RobotTrack {
 #[derive(Debug, Default)]
 pub struct EpisodeTracker {
     robots: BTreeMap<String, RobotTrack>,
+    restarts: u64,
 }
 
 impl EpisodeTracker {
@@ -27,12 +32,26 @@ impl EpisodeTracker {
         let EventKind::PhaseStart { phase } = ev.kind else { return };
         let t = self.robots.entry(robot.to_owned()).or_default();
         let item = (ev.header.stamp_ns, ev.episode, phase);
+        if t.starts.back().is_some_and(|newest| i128::from(newest.0) - i128::from(item.0) > i128::from(RESTART_BACK_NS)) {
+            t.starts.clear();
+            self.restarts += 1;
+        }
         // Events of one robot arrive in order; tolerate a reordering anyway.
         let at = t.starts.iter().rposition(|s| s.0 <= item.0).map_or(0, |i| i + 1);
         t.starts.insert(at, item);
         while t.starts.len() > HISTORY {
             t.starts.pop_front();
         }
+    }
+
+    /// Robots whose events jumped back in time (restarted streams).
+    pub fn restarts(&self) -> u64 {
+        self.restarts
+    }
+
+    /// Forgets a robot (evicted as idle).
+    pub fn forget(&mut self, robot: &str) {
+        self.robots.remove(robot);
     }
 
     /// Whether any event of this robot was seen.
@@ -80,5 +99,11 @@ mod tests {
         assert_eq!(tr.at("r0", 25), (Some(0), Some(Phase::Stability)));
         assert_eq!(tr.at("r0", 31), (Some(1), Some(Phase::Grasping)));
         assert!(tr.knows("r0") && !tr.knows("r1"));
+        // Ten seconds on, the robot's stream restarts: its clock starts again at 0.
+        tr.push("r0", &ev(10_000_000_000, 2, Phase::Grasping));
+        assert_eq!(tr.restarts(), 0);
+        tr.push("r0", &ev(0, 0, Phase::Grasping));
+        assert_eq!(tr.restarts(), 1);
+        assert_eq!(tr.at("r0", 25), (Some(0), Some(Phase::Grasping)), "the old clock's phases are gone");
     }
 }

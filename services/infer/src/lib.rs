@@ -121,8 +121,14 @@ pub struct InferConfig {
     pub max_batch: usize,
     /// How long to wait for more windows once one is queued, µs (0 = run what is queued).
     pub batch_wait_us: u64,
-    /// Window queue length; beyond it the oldest window is dropped (counted).
+    /// Windows queued per robot; beyond it that robot's oldest window is dropped (counted).
     pub queue: usize,
+    /// Bytes queued over all robots; beyond it the oldest window of the robot
+    /// holding the most is dropped (counted).
+    pub queue_bytes: u64,
+    /// A robot that sent no window for this long (seconds, wall clock) is
+    /// forgotten: its alert state and episode history are freed (counted).
+    pub idle_evict_s: f64,
     /// Ask the windowing service for its spec at start and refuse to start without an answer.
     pub require_spec: bool,
     /// How long to wait for the windowing service's spec, ms.
@@ -152,6 +158,8 @@ impl Default for InferConfig {
             max_batch: 32,
             batch_wait_us: 0,
             queue: 256,
+            queue_bytes: 256 << 20,
+            idle_evict_s: 300.0,
             require_spec: true,
             spec_timeout_ms: 10_000,
             models_dir: None,
@@ -168,6 +176,12 @@ impl InferConfig {
     pub fn validate(&self) -> Result<()> {
         if self.threads == 0 || self.max_batch == 0 || self.queue == 0 {
             bail!("invalid infer config: `threads`, `max_batch` and `queue` must be positive");
+        }
+        if self.queue_bytes < 1 << 20 {
+            bail!("invalid infer config: `queue_bytes` must be at least 1048576, got {}", self.queue_bytes);
+        }
+        if !(self.idle_evict_s.is_finite() && self.idle_evict_s > 0.0) {
+            bail!("invalid infer config: `idle_evict_s` must be a positive number of seconds, got {}", self.idle_evict_s);
         }
         if self.watch_interval_ms == 0 {
             bail!("invalid infer config: `watch_interval_ms` must be positive");
@@ -198,12 +212,21 @@ pub struct InferSummary {
     pub predictions: u64,
     pub alerts: u64,
     pub batches: u64,
-    /// Windows dropped by the full queue (oldest first).
+    /// Windows dropped by the full queue (the robot's oldest first).
     pub queue_dropped: u64,
+    /// … per robot.
+    pub queue_dropped_by_robot: BTreeMap<String, u64>,
     /// Windows refused: undecodable, spec mismatch, wrong shapes, bad key.
     pub refused: u64,
     /// Windows ignored by the alert policy as older than one already seen.
     pub out_of_order: u64,
+    /// Robots whose windows or episode events jumped back in time (a
+    /// restarted stream): their alert state or episode history was reset.
+    pub stream_restarts: u64,
+    /// Robots forgotten after `idle_evict_s` without a window.
+    pub evicted: u64,
+    /// Predictions or alerts whose put failed (logged; the others still go out).
+    pub put_failed: u64,
     pub degraded_predictions: u64,
     pub reloads: u64,
     pub reloads_rejected: u64,
@@ -217,40 +240,95 @@ struct Queued {
     rx_unix_ns: i64,
 }
 
-/// The bounded drop-oldest window queue.
+impl Queued {
+    fn bytes(&self) -> u64 {
+        (self.payload.len() + self.attachment.as_ref().map_or(0, Vec::len)) as u64
+    }
+}
+
+/// Queued windows, one lane per robot.
+#[derive(Default)]
+struct Lanes {
+    lanes: BTreeMap<RobotId, VecDeque<Queued>>,
+    len: usize,
+    bytes: u64,
+    /// The robot served last; the next batch starts after it.
+    cursor: Option<RobotId>,
+    closed: bool,
+}
+
+impl Lanes {
+    fn pop(&mut self, robot: &RobotId) -> Option<Queued> {
+        let lane = self.lanes.get_mut(robot)?;
+        let q = lane.pop_front()?;
+        if lane.is_empty() {
+            self.lanes.remove(robot);
+        }
+        self.len -= 1;
+        self.bytes -= q.bytes();
+        Some(q)
+    }
+}
+
+/// The bounded, fair, drop-oldest window queue: one lane per robot, at most
+/// `per_robot` windows in a lane (a robot's oldest window goes when its lane
+/// is full) and `max_bytes` in all (the oldest window of the robot holding
+/// the most bytes goes); batches take one window per robot in turn. So a
+/// robot that floods the service loses its own windows, never the others'.
 struct WindowQueue {
-    inner: Mutex<(VecDeque<Queued>, bool)>,
+    inner: Mutex<Lanes>,
     ready: Condvar,
-    cap: usize,
+    per_robot: usize,
+    max_bytes: u64,
 }
 
 impl WindowQueue {
-    fn push(&self, q: Queued) -> Option<Queued> {
+    fn new(per_robot: usize, max_bytes: u64) -> WindowQueue {
+        WindowQueue { inner: Mutex::new(Lanes::default()), ready: Condvar::new(), per_robot, max_bytes }
+    }
+
+    /// Queues a window; returns the windows dropped to make room.
+    fn push(&self, q: Queued) -> Vec<Queued> {
         let mut g = self.inner.lock().expect("queue lock");
-        let dropped = if g.0.len() >= self.cap { g.0.pop_front() } else { None };
-        g.0.push_back(q);
+        let mut dropped = Vec::new();
+        let robot = q.robot.clone();
+        if g.lanes.get(&robot).is_some_and(|l| l.len() >= self.per_robot) {
+            dropped.extend(g.pop(&robot));
+        }
+        g.len += 1;
+        g.bytes += q.bytes();
+        g.lanes.entry(robot).or_default().push_back(q);
+        while g.bytes > self.max_bytes && g.len > 1 {
+            let heaviest = g
+                .lanes
+                .iter()
+                .max_by_key(|(_, l)| l.iter().map(Queued::bytes).sum::<u64>())
+                .map(|(r, _)| r.clone())
+                .expect("len > 1");
+            dropped.extend(g.pop(&heaviest));
+        }
         self.ready.notify_one();
         dropped
     }
 
     fn close(&self) {
-        self.inner.lock().expect("queue lock").1 = true;
+        self.inner.lock().expect("queue lock").closed = true;
         self.ready.notify_all();
     }
 
-    /// Waits (up to `tick`) for windows; takes up to `max` of them, waiting
-    /// `wait` more for stragglers. `None` once closed.
+    /// Waits (up to `tick`) for windows; takes up to `max` of them, one per
+    /// robot in turn, waiting `wait` more for stragglers. `None` once closed.
     fn take(&self, max: usize, wait: Duration, tick: Duration) -> Option<Vec<Queued>> {
         let mut g = self.inner.lock().expect("queue lock");
-        if g.0.is_empty() && !g.1 {
+        if g.len == 0 && !g.closed {
             g = self.ready.wait_timeout(g, tick).expect("queue lock").0;
         }
-        if g.1 {
+        if g.closed {
             return None;
         }
-        if !g.0.is_empty() && g.0.len() < max && !wait.is_zero() {
+        if g.len > 0 && g.len < max && !wait.is_zero() {
             let deadline = std::time::Instant::now() + wait;
-            while g.0.len() < max && !g.1 {
+            while g.len < max && !g.closed {
                 let left = deadline.saturating_duration_since(std::time::Instant::now());
                 if left.is_zero() {
                     break;
@@ -258,8 +336,20 @@ impl WindowQueue {
                 g = self.ready.wait_timeout(g, left).expect("queue lock").0;
             }
         }
-        let n = g.0.len().min(max);
-        Some(g.0.drain(..n).collect())
+        let mut out = Vec::with_capacity(max.min(g.len));
+        while out.len() < max && g.len > 0 {
+            // The next robot after the one served last, wrapping around.
+            let next = match &g.cursor {
+                Some(c) => g.lanes.range::<RobotId, _>((std::ops::Bound::Excluded(c), std::ops::Bound::Unbounded)).next(),
+                None => None,
+            }
+            .or_else(|| g.lanes.iter().next())
+            .map(|(r, _)| r.clone())
+            .expect("len > 0");
+            out.extend(g.pop(&next));
+            g.cursor = Some(next);
+        }
+        Some(out)
     }
 }
 
@@ -352,7 +442,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     check_served_spec(&ctx.session, &cfg, &model.info.spec_id).await?;
 
     let counters = Arc::new(Counters { summary: Mutex::new(InferSummary { model: model.info.id.clone(), ..Default::default() }) });
-    let queue = Arc::new(WindowQueue { inner: Mutex::new((VecDeque::new(), false)), ready: Condvar::new(), cap: cfg.queue });
+    let queue = Arc::new(WindowQueue::new(cfg.queue, cfg.queue_bytes));
     let tracker = Arc::new(Mutex::new(EpisodeTracker::default()));
     let refused = Arc::new(Intake::new("window refused"));
 
@@ -378,7 +468,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
             .context("starting the inference thread")?
     };
 
-    let published = publish_outputs(ctx, &cfg, out_rx, &queue).await;
+    let published = publish_outputs(ctx, &cfg, out_rx, &queue, &counters).await;
     queue.close();
     drop(subscribers);
     for t in &tasks {
@@ -402,7 +492,7 @@ async fn subscribe_windows(
     counters: &Arc<Counters>,
     refused: &Arc<Intake>,
 ) -> Result<Vec<zenoh::pubsub::Subscriber<()>>> {
-    let queue_drops = Arc::new(DropCounter::new("window dropped (inference queue full, oldest first)"));
+    let queue_drops = Arc::new(DropCounter::new("window dropped (the robot's inference queue lane is full, oldest first)"));
     let mut subscribers = Vec::new();
     for sel in keys::topic_selectors(&cfg.robots, Topic::Window) {
         let (q, c, d, r) = (queue.clone(), counters.clone(), queue_drops.clone(), refused.clone());
@@ -421,9 +511,12 @@ async fn subscribe_windows(
                     attachment: sample.attachment().map(|a| a.to_bytes().into_owned()),
                     rx_unix_ns: unix_now_ns(),
                 };
-                if let Some(old) = q.push(item) {
-                    d.record(&format_args!("{} window dropped", old.robot));
-                    c.add(|s| s.queue_dropped += 1);
+                for old in q.push(item) {
+                    d.record(&format_args!("{}: window dropped", old.robot));
+                    c.add(|s| {
+                        s.queue_dropped += 1;
+                        *s.queue_dropped_by_robot.entry(old.robot.as_str().to_owned()).or_default() += 1;
+                    });
                 }
             })
             .await
@@ -536,8 +629,10 @@ async fn publish_outputs(
     cfg: &InferConfig,
     mut out_rx: tokio::sync::mpsc::Receiver<Out>,
     queue: &Arc<WindowQueue>,
+    counters: &Arc<Counters>,
 ) -> Result<()> {
     let mut pubs: BTreeMap<(String, bool), zenoh::pubsub::Publisher<'static>> = BTreeMap::new();
+    let put_failed = DropCounter::new("output put failed");
     let mut ros2 = cfg.ros2_alerts.enabled.then(|| Ros2Alerts::new(cfg.ros2_alerts.clone(), &ctx.session));
     let mut shutdown = ctx.shutdown.clone();
     let mut stopping = false;
@@ -562,7 +657,8 @@ async fn publish_outputs(
             let p = declare_output_publisher(&ctx.session, key, output).await?;
             pubs.insert((robot.clone(), is_alert), p);
         }
-        let publisher = &pubs[&(robot, is_alert)];
+        let publisher = &pubs[&(robot.clone(), is_alert)];
+        let out_robot = robot;
         let json = match out {
             Out::Prediction(mut p) => {
                 p.published_unix_ns = unix_now_ns();
@@ -574,12 +670,18 @@ async fn publish_outputs(
                 tracing::info!(robot = %a.robot, episode = ?a.episode, p_slip = a.p_slip, degraded = ?a.degraded, "slip alert");
                 let json = a.to_json();
                 if let Some(r) = &mut ros2 {
-                    r.publish(&ctx.session, &a.robot, &json).await?;
+                    if let Err(e) = r.publish(&ctx.session, &a.robot, &json).await {
+                        counters.add(|s| s.put_failed += 1);
+                        put_failed.record(&format_args!("{}: ROS 2 alert not published: {e:#}", a.robot));
+                    }
                 }
                 json
             }
         };
-        publisher.put(json).await.map_err(zerr)?;
+        if let Err(e) = publisher.put(json).await {
+            counters.add(|s| s.put_failed += 1);
+            put_failed.record(&format_args!("{} {}: not published: {e}", out_robot, if is_alert { "alert" } else { "prediction" }));
+        }
     }
     Ok(())
 }
@@ -596,10 +698,28 @@ fn inference_loop(
     refused: Arc<Intake>,
 ) -> Result<()> {
     let policy = cfg.policy();
-    let mut states: BTreeMap<String, AlertState> = BTreeMap::new();
+    let mut states: BTreeMap<String, (AlertState, std::time::Instant)> = BTreeMap::new();
     let wait = Duration::from_micros(cfg.batch_wait_us);
     let tick = Duration::from_millis(100);
+    let idle_after = Duration::from_secs_f64(cfg.idle_evict_s);
+    let mut last_sweep = std::time::Instant::now();
+    let mut tracker_restarts = 0;
     loop {
+        if last_sweep.elapsed() >= idle_after.min(Duration::from_secs(1)) {
+            last_sweep = std::time::Instant::now();
+            let idle: Vec<String> = states.iter().filter(|(_, (_, seen))| seen.elapsed() >= idle_after).map(|(r, _)| r.clone()).collect();
+            for robot in idle {
+                states.remove(&robot);
+                tracker.lock().expect("tracker lock").forget(&robot);
+                counters.add(|s| s.evicted += 1);
+                tracing::info!(%robot, idle_s = cfg.idle_evict_s, "robot forgotten (idle)");
+            }
+            let r = tracker.lock().expect("tracker lock").restarts();
+            if r > tracker_restarts {
+                counters.add(|s| s.stream_restarts += r - tracker_restarts);
+                tracker_restarts = r;
+            }
+        }
         while let Ok(r) = reloads.try_recv() {
             let reply = reload(&mut model, &r.path, cfg.threads);
             counters.add(|s| {
@@ -673,10 +793,17 @@ fn inference_loop(
             };
             let probes: BTreeMap<String, f32> = model.info.modalities.iter().cloned().zip(o.probes.iter().copied()).collect();
             let settings = policy.for_robot(&robot);
-            let decision = states.entry(robot.clone()).or_default().update(
+            let (state, seen) = states.entry(robot.clone()).or_insert_with(|| (AlertState::default(), std::time::Instant::now()));
+            *seen = std::time::Instant::now();
+            let restarts = state.restarts();
+            let decision = state.update(
                 settings,
                 &Observation { episode, phase, events_known, reference_found: w.reference_found, window_end_ns: w.end_ns, p_slip: o.p_slip },
             );
+            if state.restarts() > restarts {
+                counters.add(|s| s.stream_restarts += 1);
+                tracing::warn!(%robot, window_end_ns = w.end_ns, "the robot's windows jumped back in time (stream restarted): its alert state is reset");
+            }
             let pred = Prediction {
                 format: PREDICTION_FORMAT.into(),
                 version: INFERENCE_MESSAGE_VERSION,
@@ -793,24 +920,48 @@ mod tests {
         }
     }
 
-    fn q(i: u8) -> Queued {
-        Queued { robot: RobotId::new("r0").unwrap(), payload: vec![i], attachment: None, rx_unix_ns: 0 }
+    fn q(robot: &str, i: u8) -> Queued {
+        Queued { robot: RobotId::new(robot).unwrap(), payload: vec![i; 100], attachment: None, rx_unix_ns: 0 }
+    }
+
+    fn taken(queue: &WindowQueue, max: usize) -> Vec<(String, u8)> {
+        queue.take(max, Duration::ZERO, Duration::from_millis(1)).unwrap().iter().map(|b| (b.robot.as_str().to_owned(), b.payload[0])).collect()
     }
 
     #[test]
     fn the_queue_drops_the_oldest_and_batches_what_is_there() {
-        let queue = WindowQueue { inner: Mutex::new((VecDeque::new(), false)), ready: Condvar::new(), cap: 3 };
+        let queue = WindowQueue::new(3, 1 << 20);
         for i in 0..3 {
-            assert!(queue.push(q(i)).is_none());
+            assert!(queue.push(q("r0", i)).is_empty());
         }
-        let dropped = queue.push(q(3)).expect("full: the oldest goes");
-        assert_eq!(dropped.payload, vec![0]);
-        let batch = queue.take(2, Duration::ZERO, Duration::from_millis(1)).unwrap();
-        assert_eq!(batch.iter().map(|b| b.payload[0]).collect::<Vec<_>>(), vec![1, 2], "at most max_batch, oldest first");
-        let batch = queue.take(8, Duration::ZERO, Duration::from_millis(1)).unwrap();
-        assert_eq!(batch.len(), 1);
-        assert!(queue.take(8, Duration::ZERO, Duration::from_millis(1)).unwrap().is_empty(), "empty after the tick");
+        let dropped = queue.push(q("r0", 3));
+        assert_eq!(dropped.iter().map(|d| d.payload[0]).collect::<Vec<_>>(), vec![0], "full: the oldest goes");
+        assert_eq!(taken(&queue, 2), vec![("r0".into(), 1), ("r0".into(), 2)], "at most max_batch, oldest first");
+        assert_eq!(taken(&queue, 8).len(), 1);
+        assert!(taken(&queue, 8).is_empty(), "empty after the tick");
         queue.close();
         assert!(queue.take(8, Duration::ZERO, Duration::from_millis(1)).is_none());
+    }
+
+    #[test]
+    fn a_flooding_robot_loses_its_own_windows_not_the_others() {
+        let queue = WindowQueue::new(4, 1 << 20);
+        assert!(queue.push(q("quiet", 0)).is_empty());
+        let mut dropped = Vec::new();
+        for i in 0..50 {
+            dropped.extend(queue.push(q("flood", i)));
+        }
+        assert!(queue.push(q("quiet", 1)).is_empty());
+        assert_eq!(dropped.len(), 46);
+        assert!(dropped.iter().all(|d| d.robot.as_str() == "flood"));
+        // Batches take one window per robot in turn.
+        assert_eq!(taken(&queue, 2), vec![("flood".into(), 46), ("quiet".into(), 0)]);
+        assert_eq!(taken(&queue, 2), vec![("flood".into(), 47), ("quiet".into(), 1)]);
+        // The byte bound drops from the robot holding the most bytes.
+        let queue = WindowQueue::new(100, 1000);
+        queue.push(q("quiet", 0));
+        let dropped: Vec<Queued> = (0..20).flat_map(|i| queue.push(q("flood", i))).collect();
+        assert!(!dropped.is_empty() && dropped.iter().all(|d| d.robot.as_str() == "flood"));
+        assert!(taken(&queue, 100).contains(&("quiet".into(), 0)));
     }
 }

@@ -33,6 +33,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use temu_schemas::episodes::EpisodeRecord;
 use temu_schemas::inference::{Prediction, SlipAlert};
+use temu_runtime::histogram::Histogram;
 use temu_schemas::messages::{EpisodeEvent, EventKind, Phase};
 
 /// A confusion matrix and the seeds' scores.
@@ -84,6 +85,12 @@ pub struct Stats {
     pub p99: Option<f64>,
     pub min: Option<f64>,
     pub max: Option<f64>,
+}
+
+impl From<temu_runtime::histogram::Summary> for Stats {
+    fn from(h: temu_runtime::histogram::Summary) -> Stats {
+        Stats { n: h.n, mean: h.mean, p50: h.p50, p99: h.p99, min: h.min, max: h.max }
+    }
 }
 
 impl Stats {
@@ -139,10 +146,20 @@ pub struct Summary {
     pub latency_ms: BTreeMap<String, Stats>,
     /// Messages that could not be read (counted and logged by the service).
     pub malformed: u64,
+    /// Episodes finalised after `episode_timeout_s` without ground truth or
+    /// their end (a real robot sends no ground truth): counted as seen, not scored.
+    pub episodes_timed_out: u64,
+    /// Robots whose episode events jumped back in time (a restarted stream):
+    /// their pending episodes were finalised and their episode ids may repeat.
+    pub stream_restarts: u64,
+    /// Robots forgotten after `idle_evict_s` without a message.
+    pub robots_evicted: u64,
 }
 
 #[derive(Debug, Default)]
 struct EpisodeState {
+    /// Receive clock of the episode's latest message.
+    last_rx_ns: i64,
     events: Vec<EpisodeEvent>,
     ended: bool,
     /// (window_end_ns, p_slip, probes, phase)
@@ -154,9 +171,12 @@ struct EpisodeState {
 /// older ones are forgotten, so memory stays bounded on long runs.
 const FINALISED_MEMORY: usize = 16_384;
 
-/// Upper bound on samples kept per latency stage (the oldest are replaced
-/// round-robin beyond it, so memory stays bounded on long runs).
-const MAX_LATENCY_SAMPLES: usize = 200_000;
+/// How many of the most recent lead times are kept for their statistics.
+const MAX_LEAD_TIMES: usize = 10_000;
+
+/// An episode's first phase starting this long (sensor time) before the
+/// robot's newest event is a restarted stream (its clock started again).
+const RESTART_BACK_NS: i64 = 2_000_000_000;
 
 #[derive(Debug, Default)]
 pub struct Scorer {
@@ -165,11 +185,15 @@ pub struct Scorer {
     newest_pred: BTreeMap<String, (u64, i64)>,
     summary: Summary,
     oracle: Scores,
-    lead: Vec<f64>,
+    lead: std::collections::VecDeque<f64>,
     conf_sum: BTreeMap<String, f64>,
     conf_n: u64,
-    latency: BTreeMap<&'static str, (Vec<f64>, usize)>,
-    robots: std::collections::BTreeSet<String>,
+    /// Per stage, fixed memory (HDR histograms), so nothing grows or sorts on long runs.
+    latency: BTreeMap<&'static str, Histogram>,
+    /// Robots active now: when each was last heard (receive clock) and its newest event stamp.
+    active: BTreeMap<String, (i64, Option<i64>)>,
+    /// The receive clock of the latest message.
+    now_ns: i64,
     /// Recently finalised (robot, episode), oldest first, and as a set.
     finalised_order: std::collections::VecDeque<(String, u64)>,
     finalised: std::collections::HashSet<(String, u64)>,
@@ -186,13 +210,70 @@ impl Scorer {
 
     fn latency(&mut self, stage: &'static str, v: Option<f64>) {
         let Some(v) = v else { return };
-        let (vals, next) = self.latency.entry(stage).or_default();
-        if vals.len() < MAX_LATENCY_SAMPLES {
-            vals.push(v);
-        } else {
-            vals[*next] = v;
-            *next = (*next + 1) % MAX_LATENCY_SAMPLES;
+        self.latency.entry(stage).or_insert_with(Histogram::millis).record(v);
+    }
+
+    /// The receive clock of the message about to be given (the service
+    /// calls it before each one): idle robots and stale episodes are judged on it.
+    pub fn tick(&mut self, rx_unix_ns: i64) {
+        self.now_ns = self.now_ns.max(rx_unix_ns);
+    }
+
+    fn heard(&mut self, robot: &str) {
+        let now = self.now_ns;
+        match self.active.get_mut(robot) {
+            Some(a) => a.0 = now,
+            None => {
+                self.active.insert(robot.to_owned(), (now, None));
+                self.summary.robots += 1;
+            }
         }
+    }
+
+    /// Finalises episodes with no message for `episode_timeout_ns` (they
+    /// never got ground truth, or their end) and forgets robots with none for
+    /// `idle_ns` (receive clock). Returns the episodes finalised.
+    pub fn expire(&mut self, episode_timeout_ns: i64, idle_ns: i64) -> Vec<FinalisedEpisode> {
+        let now = i128::from(self.now_ns);
+        let stale: Vec<(String, u64)> = self
+            .episodes
+            .iter()
+            .filter(|(_, st)| now - i128::from(st.last_rx_ns) >= i128::from(episode_timeout_ns))
+            .map(|(k, _)| k.clone())
+            .collect();
+        let mut out = Vec::new();
+        for k in stale {
+            let ended = self.episodes.get(&k).is_some_and(|st| st.ended);
+            if let Some(f) = self.finalise(&k) {
+                if !ended {
+                    self.summary.episodes_timed_out += 1;
+                }
+                out.push(f);
+            }
+        }
+        let idle: Vec<String> =
+            self.active.iter().filter(|(_, a)| now - i128::from(a.0) >= i128::from(idle_ns)).map(|(r, _)| r.clone()).collect();
+        for r in idle {
+            if self.episodes.keys().any(|(er, _)| *er == r) {
+                continue; // pending episodes first (they expire above)
+            }
+            self.active.remove(&r);
+            self.newest_pred.remove(&r);
+            self.summary.robots_evicted += 1;
+        }
+        out
+    }
+
+    /// A robot's events jumped back: finalise what it has pending and forget
+    /// which of its episode ids were finalised (the new clock reuses them).
+    fn restarted(&mut self, robot: &str) -> Vec<FinalisedEpisode> {
+        self.summary.stream_restarts += 1;
+        let pending: Vec<(String, u64)> = self.episodes.keys().filter(|(r, _)| r == robot).cloned().collect();
+        let out = pending.iter().filter_map(|k| self.finalise(k)).collect();
+        self.finalised.retain(|(r, _)| r != robot);
+        self.finalised_order.retain(|(r, _)| r != robot);
+        self.newest_pred.remove(robot);
+        out
     }
 
     pub fn malformed(&mut self) {
@@ -201,23 +282,37 @@ impl Scorer {
 
     /// An episode event. Events never finalise an episode alone: that waits
     /// for a prediction past the episode's end ([`Scorer::prediction`]).
-    pub fn event(&mut self, robot: &str, ev: &EpisodeEvent) {
-        self.robots.insert(robot.to_owned());
+    pub fn event(&mut self, robot: &str, ev: &EpisodeEvent) -> Vec<FinalisedEpisode> {
+        self.heard(robot);
+        let t = ev.header.stamp_ns;
+        let newest = self.active.get(robot).and_then(|a| a.1);
+        let mut out = Vec::new();
+        let starts_episode = matches!(ev.kind, EventKind::PhaseStart { phase: Phase::Grasping });
+        if starts_episode && newest.is_some_and(|n| i128::from(n) - i128::from(t) > i128::from(RESTART_BACK_NS)) {
+            out = self.restarted(robot);
+            self.active.get_mut(robot).expect("heard").1 = Some(t);
+        } else if newest.is_none_or(|n| t > n) {
+            self.active.get_mut(robot).expect("heard").1 = Some(t);
+        }
         let key = (robot.to_owned(), ev.episode);
         if self.finalised.contains(&key) {
-            return;
+            return out;
         }
+        let now = self.now_ns;
         let st = self.episodes.entry(key).or_default();
+        st.last_rx_ns = now;
         if matches!(ev.kind, EventKind::GroundTruth { .. } | EventKind::PhaseStart { phase: Phase::Done }) {
             st.ended = true;
         }
         st.events.push(ev.clone());
+        out
     }
 
     /// A prediction; `rx_unix_ns` is when it arrived here. Returns the
     /// episodes it finalised.
     pub fn prediction(&mut self, p: &Prediction, rx_unix_ns: i64) -> Vec<FinalisedEpisode> {
-        self.robots.insert(p.robot.clone());
+        self.tick(rx_unix_ns);
+        self.heard(&p.robot);
         self.summary.predictions += 1;
         if !p.degraded.is_empty() {
             self.summary.degraded_predictions += 1;
@@ -234,7 +329,9 @@ impl Scorer {
             Some(ep) => {
                 let key = (p.robot.clone(), ep);
                 if !self.finalised.contains(&key) {
+                    let now = self.now_ns;
                     let st = self.episodes.entry(key).or_default();
+                    st.last_rx_ns = now;
                     st.preds.push((p.window_end_ns, p.p_slip, p.probes.clone(), p.phase));
                 }
                 let newest = self.newest_pred.entry(p.robot.clone()).or_insert((ep, p.window_end_ns));
@@ -248,13 +345,17 @@ impl Scorer {
     }
 
     pub fn alert(&mut self, a: &SlipAlert, rx_unix_ns: i64) {
-        self.robots.insert(a.robot.clone());
+        self.tick(rx_unix_ns);
+        self.heard(&a.robot);
         self.summary.alerts += 1;
         self.latency("alert_e2e", ms(a.timing.sample_rx_unix_ns, Some(rx_unix_ns)));
         if let Some(ep) = a.episode {
             let key = (a.robot.clone(), ep);
             if !self.finalised.contains(&key) {
-                self.episodes.entry(key).or_default().alerts.push(a.window_end_ns);
+                let now = self.now_ns;
+                let st = self.episodes.entry(key).or_default();
+                st.last_rx_ns = now;
+                st.alerts.push(a.window_end_ns);
             }
         }
     }
@@ -332,7 +433,10 @@ impl Scorer {
         self.summary.alert_episodes.add(!alerts.is_empty(), unstable);
         if let (true, Some(onset), Some(first)) = (unstable, rec.slip_onset_ns, alerts.iter().min()) {
             let lead = (onset - first) as f64 / 1e9;
-            self.lead.push(lead);
+            self.lead.push_back(lead);
+            if self.lead.len() > MAX_LEAD_TIMES {
+                self.lead.pop_front();
+            }
             out.lead_time_s = Some(lead);
         }
         Some(out)
@@ -340,11 +444,10 @@ impl Scorer {
 
     pub fn summary(&self) -> Summary {
         let mut s = self.summary.clone();
-        s.robots = self.robots.len() as u64;
         s.episodes_seen = self.summary.episodes_finalised + self.episodes.values().filter(|e| !e.events.is_empty()).count() as u64;
         s.decision_threshold = self.decision_threshold;
         s.oracle_accuracy = self.oracle.accuracy;
-        s.lead_time_s = Stats::of(&self.lead);
+        s.lead_time_s = Stats::of(&self.lead.iter().copied().collect::<Vec<f64>>());
         if self.conf_n > 0 {
             s.confidence = self.conf_sum.iter().map(|(m, v)| (m.clone(), v / self.conf_n as f64)).collect();
             if s.confidence.len() > 1 {
@@ -358,8 +461,8 @@ impl Scorer {
             }
         }
         for stage in STAGES {
-            if let Some((v, _)) = self.latency.get(stage) {
-                s.latency_ms.insert(stage.to_string(), Stats::of(v));
+            if let Some(h) = self.latency.get(stage) {
+                s.latency_ms.insert(stage.to_string(), h.summary().into());
             }
         }
         s

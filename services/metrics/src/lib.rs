@@ -62,6 +62,11 @@ pub struct MetricsConfig {
     /// Summary JSON written at shutdown.
     pub summary: Option<PathBuf>,
     pub queue: usize,
+    /// An episode with no message for this long (seconds, receive clock) is
+    /// finalised as it stands (a real robot never sends ground truth).
+    pub episode_timeout_s: f64,
+    /// A robot with no message for this long (seconds) is forgotten.
+    pub idle_evict_s: f64,
 }
 
 impl Default for MetricsConfig {
@@ -76,6 +81,8 @@ impl Default for MetricsConfig {
             prometheus: Some("127.0.0.1:9464".into()),
             summary: None,
             queue: 4096,
+            episode_timeout_s: 120.0,
+            idle_evict_s: 300.0,
         }
     }
 }
@@ -87,6 +94,11 @@ impl MetricsConfig {
         }
         if self.queue == 0 {
             anyhow::bail!("invalid metrics config: `queue` must be positive");
+        }
+        for (name, v) in [("episode_timeout_s", self.episode_timeout_s), ("idle_evict_s", self.idle_evict_s)] {
+            if !(v.is_finite() && v > 0.0) {
+                anyhow::bail!("invalid metrics config: `{name}` must be a positive number of seconds, got {v}");
+            }
         }
         Ok(())
     }
@@ -127,6 +139,7 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
             m = rx.recv() => match m { Some(m) => m, None => break },
         };
         let rx_ns = unix_now_ns();
+        scorer.tick(rx_ns);
         let accepted = match intake.classify(&key, &payload) {
             Some(Inbound::Other { robot, topic: Topic::Prediction }) => match Prediction::from_json(&payload) {
                 Ok(p) if p.robot == robot.as_str() => {
@@ -157,7 +170,9 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
                 }
             },
             Some(Inbound::Sensor { robot, msg: Message::Event(ev) }) => {
-                scorer.event(robot.as_str(), &ev);
+                for fin in scorer.event(robot.as_str(), &ev) {
+                    viz.episode(&fin);
+                }
                 true
             }
             Some(Inbound::Sensor { robot, msg: Message::Tactile(f) }) => {
@@ -172,6 +187,10 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
             scorer.malformed();
         }
         if last_snapshot.elapsed() >= std::time::Duration::from_millis(500) {
+            let s = |v: f64| (v * 1e9) as i64;
+            for fin in scorer.expire(s(cfg.episode_timeout_s), s(cfg.idle_evict_s)) {
+                viz.episode(&fin);
+            }
             *snapshot.lock().expect("snapshot lock") = scorer.summary();
             last_snapshot = std::time::Instant::now();
         }

@@ -18,6 +18,17 @@
 //! Malformed payloads — undecodable bytes, or a message whose type differs
 //! from its key's stream — are counted and logged (rate-limited) and never
 //! reach a file.
+//!
+//! Faults: a write that fails (a full disk) pauses recording — the message
+//! is kept and written again every `flush_ms` until it goes through, and
+//! meanwhile nothing more is taken from the subscription (bounded in
+//! messages and bytes), so Zenoh applies backpressure and nothing received
+//! is dropped; recording resumes by itself when space returns. A segment
+//! conversion that fails is logged, counted and retried (backoff up to 60
+//! s); its log stays on disk until its Parquet segment is durable. At
+//! shutdown, logs that still cannot be converted are left for the next
+//! start (which recovers them) and reported. The recorder never drops:
+//! it is lossless by backpressure.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -54,6 +65,8 @@ pub struct RecorderConfig {
     pub flush_ms: u64,
     /// Subscriber queue length (messages); when full, Zenoh applies backpressure.
     pub queue: usize,
+    /// … and its bound in payload bytes.
+    pub queue_bytes: u64,
     pub zstd_level: i32,
     /// On shutdown, keep receiving until nothing arrives for this long.
     pub drain_ms: u64,
@@ -69,6 +82,7 @@ impl Default for RecorderConfig {
             rotate_bytes: 256 << 20,
             flush_ms: 100,
             queue: 16 * 1024,
+            queue_bytes: 256 << 20,
             zstd_level: 1,
             drain_ms: 300,
         }
@@ -89,6 +103,9 @@ impl RecorderConfig {
         if self.flush_ms == 0 || self.queue == 0 {
             bail!("recorder: `flush_ms` and `queue` must be positive");
         }
+        if self.queue_bytes < 1 << 20 {
+            bail!("recorder: `queue_bytes` must be at least 1048576, got {}", self.queue_bytes);
+        }
         if self.selectors.is_empty() {
             bail!("recorder: `selectors` must name at least one key expression");
         }
@@ -105,6 +122,54 @@ pub struct RecordSummary {
     pub segments: u64,
     pub episodes_added: u64,
     pub recovered_at_start: u64,
+    /// Writes that failed (each retried until it went through).
+    pub write_errors: u64,
+    /// Segment conversions that failed (each retried).
+    pub conversion_failures: u64,
+    /// Logs left unconverted at shutdown (kept; the next start recovers them).
+    pub unconverted_logs: u64,
+    /// Messages received but not written when the recorder had to stop
+    /// with its disk still failing (never acknowledged as recorded).
+    pub unwritten: u64,
+}
+
+/// Closing a log: fsync it, then convert it. What is left to do comes back
+/// with the error, so it can be retried.
+enum Job {
+    Finish(WalWriter),
+    Convert(PathBuf),
+}
+
+impl Job {
+    fn run(self, props: &WriterProperties) -> std::result::Result<(), (Job, String)> {
+        let path = match self {
+            Job::Finish(w) => match w.finish() {
+                Ok(p) => p,
+                Err((w, e)) => return Err((Job::Finish(w), e.to_string())),
+            },
+            Job::Convert(p) => p,
+        };
+        match convert_wal(&path, props) {
+            Ok(_) => Ok(()),
+            // Published (atomically) before a failure to delete the log: the log is done.
+            Err(temu_archive::ArchiveError::SegmentExists(_)) => std::fs::remove_file(&path).map_err(|e| (Job::Convert(path.clone()), e.to_string())),
+            Err(e) => Err((Job::Convert(path), e.to_string())),
+        }
+    }
+
+    fn path(&self) -> &std::path::Path {
+        match self {
+            Job::Finish(w) => w.path(),
+            Job::Convert(p) => p,
+        }
+    }
+}
+
+/// A conversion running, or waiting to be retried.
+struct Conversion {
+    task: Option<JoinHandle<std::result::Result<(), (Job, String)>>>,
+    retry: Option<(Job, Instant)>,
+    attempts: u32,
 }
 
 struct OpenLog {
@@ -149,36 +214,160 @@ impl OpenLogs {
 /// The state of a running recording.
 struct Recording {
     logs: OpenLogs,
-    converting: Vec<JoinHandle<Result<()>>>,
+    converting: Vec<Conversion>,
     props: Arc<WriterProperties>,
     summary: RecordSummary,
     intake: Intake,
     progress: Arc<AtomicU64>,
+    /// A validated message whose write failed: written again before anything else is taken.
+    stalled: Option<(RobotId, Stream, Vec<u8>, Instant)>,
 }
 
 impl Recording {
     /// Validates and appends one sample; rotates its log when full.
-    fn accept(&mut self, key: &str, payload: &[u8]) -> Result<()> {
-        let Some((robot, msg)) = self.intake.sensor(key, payload) else { return Ok(()) };
-        let stream = msg.stream();
-        self.summary.messages += 1;
-        self.summary.payload_bytes += payload.len() as u64;
-        self.progress.fetch_add(1, Ordering::Relaxed);
-        if let Some(full) = self.logs.append(robot, stream, payload)? {
-            self.close(full);
+    fn accept(&mut self, key: &str, payload: Vec<u8>) {
+        let Some((robot, msg)) = self.intake.sensor(key, &payload) else { return };
+        if let Err((robot, stream, payload, e)) = self.write(robot, msg.stream(), payload) {
+            self.summary.write_errors += 1;
+            tracing::error!(
+                "archive write failed: {e:#} — recording paused (is the disk full?); the message is kept and \
+                 written again every flush interval, nothing received is dropped (senders are held back meanwhile)"
+            );
+            self.stalled = Some((robot, stream, payload, Instant::now()));
         }
-        Ok(())
+    }
+
+    /// Appends; on failure hands the message back, not taken.
+    #[allow(clippy::type_complexity)]
+    fn write(&mut self, robot: RobotId, stream: Stream, payload: Vec<u8>) -> std::result::Result<(), (RobotId, Stream, Vec<u8>, anyhow::Error)> {
+        match self.logs.append(robot.clone(), stream, &payload) {
+            Ok(full) => {
+                self.summary.messages += 1;
+                self.summary.payload_bytes += payload.len() as u64;
+                self.progress.fetch_add(1, Ordering::Relaxed);
+                if let Some(full) = full {
+                    self.close(full);
+                }
+                Ok(())
+            }
+            Err(e) => Err((robot, stream, payload, e)),
+        }
+    }
+
+    /// Retries a stalled write; whether recording can go on.
+    fn unstall(&mut self) -> bool {
+        if let Some((robot, stream, payload, since)) = self.stalled.take() {
+            match self.write(robot, stream, payload) {
+                Ok(()) => tracing::warn!(paused_s = since.elapsed().as_secs_f64(), "archive writes succeed again: recording resumed"),
+                Err((robot, stream, payload, _)) => {
+                    self.summary.write_errors += 1;
+                    self.stalled = Some((robot, stream, payload, since));
+                }
+            }
+        }
+        self.stalled.is_none()
     }
 
     /// Fsyncs a log and converts it into its Parquet segment on a blocking thread.
     fn close(&mut self, log: OpenLog) {
-        let props = self.props.clone();
-        self.converting.push(tokio::task::spawn_blocking(move || {
-            let path = log.wal.finish()?;
-            convert_wal(&path, &props)?;
-            Ok(())
-        }));
         self.summary.segments += 1;
+        let c = Conversion { task: Some(self.spawn(Job::Finish(log.wal))), retry: None, attempts: 1 };
+        self.converting.push(c);
+    }
+
+    fn spawn(&self, job: Job) -> JoinHandle<std::result::Result<(), (Job, String)>> {
+        let props = self.props.clone();
+        tokio::task::spawn_blocking(move || job.run(&props))
+    }
+
+    /// Reaps finished conversions; failed ones are logged, counted and
+    /// scheduled again (backoff 1, 2, 4 … 60 s); due retries start.
+    async fn tend_conversions(&mut self) {
+        let mut i = 0;
+        while i < self.converting.len() {
+            let c = &mut self.converting[i];
+            if c.task.as_ref().is_some_and(|t| t.is_finished()) {
+                let task = c.task.take().expect("checked");
+                match task.await {
+                    Ok(Ok(())) => {
+                        self.converting.swap_remove(i);
+                        continue;
+                    }
+                    Ok(Err((job, e))) => {
+                        self.summary.conversion_failures += 1;
+                        let c = &mut self.converting[i];
+                        let wait = Duration::from_secs(1u64 << c.attempts.min(6)).min(Duration::from_secs(60));
+                        tracing::error!(log = %job.path().display(), attempt = c.attempts, retry_in_s = wait.as_secs(), "segment conversion failed: {e} (the log is kept)");
+                        c.retry = Some((job, Instant::now() + wait));
+                    }
+                    Err(e) => {
+                        // A panic in the converter: the log stays on disk for the next start's recovery.
+                        self.summary.conversion_failures += 1;
+                        tracing::error!("segment conversion task failed: {e}; its log is left for recovery");
+                        self.converting.swap_remove(i);
+                        continue;
+                    }
+                }
+            }
+            let c = &mut self.converting[i];
+            if c.retry.as_ref().is_some_and(|(_, due)| Instant::now() >= *due) {
+                let (job, _) = c.retry.take().expect("checked");
+                c.attempts += 1;
+                let task = self.spawn(job);
+                self.converting[i].task = Some(task);
+            }
+            i += 1;
+        }
+    }
+
+    /// Shutdown: every conversion finished, failed ones tried `tries` more
+    /// times; returns how many logs are left unconverted.
+    async fn finish_conversions(&mut self, tries: u32) -> u64 {
+        let mut left = 0;
+        for mut c in std::mem::take(&mut self.converting) {
+            let mut job = match c.task.take() {
+                Some(t) => match t.await {
+                    Ok(Ok(())) => continue,
+                    Ok(Err((job, e))) => {
+                        self.summary.conversion_failures += 1;
+                        tracing::error!(log = %job.path().display(), "segment conversion failed: {e}");
+                        job
+                    }
+                    Err(e) => {
+                        tracing::error!("segment conversion task failed: {e}");
+                        left += 1;
+                        continue;
+                    }
+                },
+                None => match c.retry.take() {
+                    Some((job, _)) => job,
+                    None => continue,
+                },
+            };
+            let mut done = false;
+            for _ in 0..tries {
+                match self.spawn(job).await {
+                    Ok(Ok(())) => {
+                        done = true;
+                        break;
+                    }
+                    Ok(Err((j, e))) => {
+                        self.summary.conversion_failures += 1;
+                        tracing::error!(log = %j.path().display(), "segment conversion failed again: {e}");
+                        job = j;
+                        tokio::time::sleep(Duration::from_millis(500)).await;
+                    }
+                    Err(e) => {
+                        tracing::error!("segment conversion task failed: {e}");
+                        break;
+                    }
+                }
+            }
+            if !done {
+                left += 1;
+            }
+        }
+        left
     }
 }
 
@@ -217,26 +406,46 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
         summary,
         intake: Intake::new("malformed payload"),
         progress,
+        stalled: None,
     };
     let mut flush = tokio::time::interval(Duration::from_millis(cfg.flush_ms));
     let mut shutdown = ctx.shutdown.clone();
     let rotate_after = Duration::from_secs_f64(cfg.rotate_secs);
+    let mut flush_failing = false;
     loop {
         tokio::select! {
             biased;
             _ = shutdown.wait() => break,
-            msg = rx.recv() => {
+            msg = rx.recv(), if rec.stalled.is_none() => {
                 let Some((key, payload)) = msg else { break };
-                rec.accept(&key, &payload)?;
+                rec.accept(&key, payload);
             }
             _ = flush.tick() => {
+                rec.unstall();
                 for log in rec.logs.take_older_than(rotate_after) {
                     rec.close(log);
                 }
+                let mut failed = None;
                 for log in rec.logs.logs.values_mut() {
-                    log.wal.flush()?;
+                    if let Err(e) = log.wal.flush() {
+                        failed = Some(e);
+                    }
                 }
-                rec.converting.retain(|h| !h.is_finished());
+                match failed {
+                    Some(e) => {
+                        rec.summary.write_errors += 1;
+                        if !flush_failing {
+                            tracing::error!("archive flush failed: {e:#} — the frames stay buffered and are written again every flush interval (is the disk full?)");
+                        }
+                        flush_failing = true;
+                    }
+                    None if flush_failing => {
+                        tracing::warn!("archive flushes succeed again");
+                        flush_failing = false;
+                    }
+                    None => {}
+                }
+                rec.tend_conversions().await;
             }
         }
     }
@@ -245,17 +454,29 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
     // `drain_ms` (at most 5 s), then stop receiving.
     let deadline = Instant::now() + Duration::from_secs(5);
     while Instant::now() < deadline {
+        if !rec.unstall() {
+            tokio::time::sleep(Duration::from_millis(cfg.flush_ms)).await;
+            continue;
+        }
         match tokio::time::timeout(Duration::from_millis(cfg.drain_ms), rx.recv()).await {
-            Ok(Some((key, payload))) => rec.accept(&key, &payload)?,
+            Ok(Some((key, payload))) => rec.accept(&key, payload),
             _ => break,
         }
     }
     subscriptions.stop();
+    if rec.stalled.take().is_some() {
+        rec.summary.unwritten += 1;
+        tracing::error!("stopping with a write still failing: 1 message received was not recorded");
+    }
     for log in rec.logs.take_older_than(Duration::ZERO) {
         rec.close(log);
     }
-    for h in std::mem::take(&mut rec.converting) {
-        h.await.context("segment conversion task")??;
+    rec.summary.unconverted_logs = rec.finish_conversions(3).await;
+    if rec.summary.unconverted_logs > 0 {
+        tracing::error!(
+            logs = rec.summary.unconverted_logs,
+            "write-ahead logs left unconverted (kept on disk; the next recorder start or `temu archive recover` converts them)"
+        );
     }
     let robots = std::mem::take(&mut rec.logs.robots);
     let r = root.clone();

@@ -11,6 +11,7 @@
 pub mod certs;
 pub mod cli;
 pub mod config;
+pub mod histogram;
 pub mod intake;
 pub mod qos;
 pub mod shutdown;
@@ -115,13 +116,18 @@ pub fn free_port() -> std::io::Result<u16> {
 
 /// Running subscriptions made by [`subscribe_all`]; dropping them (or
 /// [`Subscriptions::stop`]) undeclares the subscribers.
-pub struct Subscriptions(Vec<tokio::task::JoinHandle<()>>);
+pub struct Subscriptions {
+    subs: std::sync::Mutex<Vec<zenoh::pubsub::Subscriber<()>>>,
+    gate: Option<std::sync::Arc<inbox::Gate>>,
+}
 
 impl Subscriptions {
+    /// Undeclares the subscribers (callbacks blocked on a full inbox return).
     pub fn stop(&self) {
-        for h in &self.0 {
-            h.abort();
+        if let Some(g) = &self.gate {
+            g.close();
         }
+        self.subs.lock().unwrap_or_else(|p| p.into_inner()).clear();
     }
 }
 
@@ -131,51 +137,65 @@ impl Drop for Subscriptions {
     }
 }
 
-/// Subscribes to every selector (each with a bounded FIFO of `queue`
-/// samples) and forwards `(key, payload)` into one bounded channel. One task
-/// per subscriber keeps each key's arrival order; when the channel is full,
-/// the FIFO fills and Zenoh applies backpressure — nothing is dropped here.
-pub async fn subscribe_all(
+pub mod inbox;
+pub use inbox::{Bounds, Inbox};
+
+/// `(key, payload)` of a sample: the item of [`subscribe_all`].
+pub fn key_and_payload(_: usize, sample: &zenoh::sample::Sample) -> (String, Vec<u8>) {
+    (sample.key_expr().as_str().to_string(), sample.payload().to_bytes().into_owned())
+}
+
+/// Subscribes to every selector; every sample becomes `item(selector index,
+/// sample)` in one [`Inbox`] bounded by `bounds` — in messages and in payload
+/// bytes. When it is full the subscriber's callback waits, and Zenoh applies
+/// backpressure: nothing is dropped here. Each key's arrival order is kept.
+pub async fn subscribe_bounded<T, F>(
     session: &Session,
     selectors: &[String],
-    queue: usize,
-) -> Result<(tokio::sync::mpsc::Receiver<(String, Vec<u8>)>, Subscriptions)> {
-    subscribe_with(session, selectors, queue, |_, sample| {
-        (sample.key_expr().as_str().to_string(), sample.payload().to_bytes().into_owned())
-    })
-    .await
+    bounds: Bounds,
+    item: F,
+) -> Result<(Inbox<T>, Subscriptions)>
+where
+    T: Send + 'static,
+    F: Fn(usize, &zenoh::sample::Sample) -> T + Clone + Send + Sync + 'static,
+{
+    let (gate, tx, inbox) = inbox::channel(bounds);
+    let mut subs = Vec::with_capacity(selectors.len());
+    for (i, sel) in selectors.iter().enumerate() {
+        let (tx, item, gate) = (tx.clone(), item.clone(), gate.clone());
+        let sub = session
+            .declare_subscriber(sel.clone())
+            .callback(move |sample| {
+                let bytes = sample.payload().len() as u64;
+                if gate.acquire(bytes) {
+                    if tx.send((item(i, &sample), bytes)).is_err() {
+                        gate.release(bytes);
+                    }
+                }
+            })
+            .await
+            .map_err(zerr)
+            .with_context(|| format!("subscribing to {sel}"))?;
+        subs.push(sub);
+    }
+    Ok((inbox, Subscriptions { subs: std::sync::Mutex::new(subs), gate: Some(gate) }))
+}
+
+/// Subscribes to every selector and forwards `(key, payload)` into one
+/// [`Inbox`] of at most `queue` samples (and [`Bounds::DEFAULT_BYTES`]
+/// payload bytes); when it is full, Zenoh applies backpressure — nothing is
+/// dropped here.
+pub async fn subscribe_all(session: &Session, selectors: &[String], queue: usize) -> Result<(Inbox<(String, Vec<u8>)>, Subscriptions)> {
+    subscribe_bounded(session, selectors, Bounds::messages(queue), key_and_payload).await
 }
 
 /// [`subscribe_all`], forwarding what `item(selector index, sample)` makes
 /// of each sample (e.g. the sample tagged with its subscription, or stamped
 /// with its receive time as it arrives).
-pub async fn subscribe_with<T, F>(
-    session: &Session,
-    selectors: &[String],
-    queue: usize,
-    item: F,
-) -> Result<(tokio::sync::mpsc::Receiver<T>, Subscriptions)>
+pub async fn subscribe_with<T, F>(session: &Session, selectors: &[String], queue: usize, item: F) -> Result<(Inbox<T>, Subscriptions)>
 where
     T: Send + 'static,
-    F: Fn(usize, &zenoh::sample::Sample) -> T + Clone + Send + 'static,
+    F: Fn(usize, &zenoh::sample::Sample) -> T + Clone + Send + Sync + 'static,
 {
-    let (tx, rx) = tokio::sync::mpsc::channel(queue.max(1));
-    let mut tasks = Vec::with_capacity(selectors.len());
-    for (i, sel) in selectors.iter().enumerate() {
-        let sub = session
-            .declare_subscriber(sel.clone())
-            .with(zenoh::handlers::FifoChannel::new(queue.max(1)))
-            .await
-            .map_err(zerr)
-            .with_context(|| format!("subscribing to {sel}"))?;
-        let (tx, item) = (tx.clone(), item.clone());
-        tasks.push(tokio::spawn(async move {
-            while let Ok(sample) = sub.recv_async().await {
-                if tx.send(item(i, &sample)).await.is_err() {
-                    break;
-                }
-            }
-        }));
-    }
-    Ok((rx, Subscriptions(tasks)))
+    subscribe_bounded(session, selectors, Bounds::messages(queue), item).await
 }

@@ -353,7 +353,6 @@ fn window_costs(archive: &std::path::Path, out: &std::path::Path) -> Result<(f64
             out_windows.clear();
         }
     }
-    emit_us.sort_by(f64::total_cmp);
-    let q = |p: f64| emit_us.get(((emit_us.len() as f64 - 1.0) * p).round() as usize).copied().unwrap_or(f64::NAN);
-    Ok((windows_per_s, q(0.5), q(0.99)))
+    let d = crate::bench_pipeline::Dist::of(emit_us);
+    Ok((windows_per_s, d.p50, d.p99))
 }

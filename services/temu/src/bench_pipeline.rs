@@ -18,6 +18,7 @@ use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
 use temu_schemas::keys::{self, Topic};
 
 use crate::demo::Proc;
+use temu_runtime::histogram::Histogram;
 
 /// p50 / p99 / max of a sample.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -29,13 +30,15 @@ pub struct Dist {
 }
 
 impl Dist {
-    pub fn of(mut v: Vec<f64>) -> Dist {
-        if v.is_empty() {
-            return Dist { n: 0, p50: f64::NAN, p99: f64::NAN, max: f64::NAN };
-        }
-        v.sort_by(f64::total_cmp);
-        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
-        Dist { n: v.len(), p50: q(0.5), p99: q(0.99), max: v[v.len() - 1] }
+    /// From the shared fixed-memory histogram (`temu_runtime::histogram`,
+    /// as the metrics service's latencies); NaN when empty.
+    pub fn of(v: Vec<f64>) -> Dist {
+        Dist::from_histogram(&Histogram::of(v, Histogram::new(1e-3, 1e9)))
+    }
+
+    pub fn from_histogram(h: &Histogram) -> Dist {
+        let s = h.summary();
+        Dist { n: s.n as usize, p50: s.p50.unwrap_or(f64::NAN), p99: s.p99.unwrap_or(f64::NAN), max: s.max.unwrap_or(f64::NAN) }
     }
 }
 

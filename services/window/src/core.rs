@@ -26,6 +26,11 @@ pub enum Push {
     /// An F/T, joint or gripper value is NaN or infinite: dropped (and counted
     /// in the `dropped_non_finite` of windows holding its stamp).
     NonFinite,
+    /// Adjusted stamp implausibly far ahead of the watermark (the
+    /// [`crate::ClockPolicy`] of a [`crate::Streamer`]): refused, so one
+    /// sample stamped in the future cannot move the watermark. Only a
+    /// `Streamer` returns it; the [`Assembler`] itself accepts any stamp.
+    Ahead,
     /// The stream is not used by the spec (events, or a stream the spec has
     /// no input for): ignored.
     Unused,
@@ -54,6 +59,7 @@ pub struct StreamCounters {
     pub non_finite: u64,
     pub undecodable: u64,
     pub unused: u64,
+    pub ahead: u64,
 }
 
 impl StreamCounters {
@@ -64,6 +70,7 @@ impl StreamCounters {
         self.non_finite += o.non_finite;
         self.undecodable += o.undecodable;
         self.unused += o.unused;
+        self.ahead += o.ahead;
     }
 }
 
@@ -93,13 +100,14 @@ impl Counters {
         t
     }
 
-    fn count(&mut self, s: Stream, p: &Push) {
+    pub(crate) fn count(&mut self, s: Stream, p: &Push) {
         let c = &mut self.streams[stream_index(s)];
         match p {
             Push::Accepted => c.accepted += 1,
             Push::Duplicate => c.duplicates += 1,
             Push::TooLate => c.too_late += 1,
             Push::NonFinite => c.non_finite += 1,
+            Push::Ahead => c.ahead += 1,
             Push::Unused => c.unused += 1,
             Push::Undecodable(_) => c.undecodable += 1,
         }
@@ -416,6 +424,28 @@ impl Assembler {
 
     pub fn counters(&self) -> &Counters {
         &self.counters
+    }
+
+    pub(crate) fn counters_mut(&mut self) -> &mut Counters {
+        &mut self.counters
+    }
+
+    /// Forgets every buffered sample and the watermark, as if new (the
+    /// counters are kept): a clock restart (see [`crate::Streamer`]).
+    pub fn reset(&mut self) {
+        for slot in &mut self.images {
+            slot.frames = Buffer::default();
+        }
+        self.ft = Buffer::default();
+        self.gripper = Buffer::default();
+        self.joints = Buffer::default();
+        self.watermark = None;
+    }
+
+    /// A message's adjusted stamp (its stamp plus the spec's clock offset
+    /// for its stream); `None` when that overflows.
+    pub fn adjusted_stamp(&self, msg: &Message) -> Option<i64> {
+        msg.header().stamp_ns.checked_add(self.spec.clock_offset_ns(msg.stream()))
     }
 
     /// Samples currently buffered, over all streams (for memory accounting).

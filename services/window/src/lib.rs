@@ -29,9 +29,10 @@
 //!    permutation in which no sample comes more than `lateness_ns` (in sensor
 //!    time) behind the newest one changes nothing, and the window ending at
 //!    `end` is final once [`Assembler::ready`]`(end)`: `watermark >= end +
-//!    lateness_ns`. (A single sample stamped far in the future — a clock
-//!    jump — moves the watermark and makes everything older too late; align
-//!    clocks with `clock_offsets_ns`.)
+//!    lateness_ns`. (The [`Assembler`] accepts any stamp: a single sample
+//!    stamped far in the future would move its watermark. The streaming
+//!    [`Streamer`] refuses such samples and resets a robot whose clock jumps,
+//!    by its [`ClockPolicy`]; align steady offsets with `clock_offsets_ns`.)
 //! 4. **Gaps are masked, never interpolated.** A timestep with no sample of a
 //!    stream has mask 0 (zeros) for the inputs using it. Samples are picked
 //!    only from inside their timestep ([`temu_schemas::window::Sampling`]), so
@@ -97,5 +98,5 @@ pub mod stream;
 
 pub use crate::core::{Assembler, Counters, Push, Reference, StreamCounters, Undecodable};
 pub use crate::image::ImageError;
-pub use crate::stream::{grid_ceil, hop_ends, windows_at, HopEnds, Streamer};
+pub use crate::stream::{grid_ceil, hop_ends, windows_at, ClockCounters, ClockPolicy, HopEnds, Jump, Streamer};
 pub use temu_schemas::window::{SpecError, Window, WindowInput, WindowSpec};

@@ -1,8 +1,9 @@
 //! The hop grid and the streaming driver shared by the live service and the
 //! offline builder.
 
+use serde::{Deserialize, Serialize};
 use temu_schemas::window::{SpecError, Window, WindowSpec};
-use temu_schemas::Message;
+use temu_schemas::{Message, Stream};
 
 use crate::core::{Assembler, Push};
 
@@ -41,6 +42,64 @@ impl Iterator for HopEnds {
     }
 }
 
+/// How a [`Streamer`] treats a robot's clock: what is implausibly far ahead,
+/// and how many refused samples make a clock jump (a stream restart).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClockPolicy {
+    /// A sample stamped more than this ahead of the watermark (sensor time,
+    /// ms) is refused ([`Push::Ahead`]) instead of moving it.
+    pub max_ahead_ms: u64,
+    /// This many consecutive refused samples — all too late, or all ahead —
+    /// from at least two streams, stamped within one window span of each
+    /// other, with no sample accepted in between, are a clock jump: the
+    /// robot's state is reset onto the new clock.
+    pub confirm: u32,
+}
+
+impl Default for ClockPolicy {
+    /// 30 s ahead (the seeds' reference history: a gap that long leaves no
+    /// window and no reference spanning it anyway); 8 samples (at the
+    /// simulator's rates, under 30 ms of a restarted stream).
+    fn default() -> Self {
+        ClockPolicy { max_ahead_ms: 30_000, confirm: 8 }
+    }
+}
+
+impl ClockPolicy {
+    pub fn validate(&self) -> Result<(), String> {
+        if self.confirm < 2 {
+            return Err(format!("`clock.confirm` must be at least 2 (samples from two streams), got {}", self.confirm));
+        }
+        if self.max_ahead_ms == 0 || self.max_ahead_ms > 365 * 86_400_000 {
+            return Err(format!("`clock.max_ahead_ms` must be in 1..=31536000000, got {}", self.max_ahead_ms));
+        }
+        Ok(())
+    }
+}
+
+/// Which way a robot's clock jumped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Jump {
+    /// Stamps went back by more than the lateness bound (a restarted stream,
+    /// a replayed bag, a clock set back).
+    Backward,
+    /// Stamps went forward by more than `max_ahead_ms` and stayed there.
+    Forward,
+}
+
+/// What the clock rules of a [`Streamer`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct ClockCounters {
+    /// Resets onto a clock that went back.
+    pub backward_resets: u64,
+    /// Resets onto a clock that went forward.
+    pub forward_resets: u64,
+    /// Refused samples re-offered to the reset state (counted again there).
+    pub replayed: u64,
+}
+
 /// The streaming policy on top of an [`Assembler`], so that the live service
 /// and an offline replay emit the same windows for the same samples:
 ///
@@ -51,17 +110,66 @@ impl Iterator for HopEnds {
 ///   are evicted;
 /// - ends whose window holds no accepted sample are skipped (a silent stretch
 ///   or a clock jump emits nothing rather than a flood of empty windows).
+///
+/// # Clock rules ([`ClockPolicy`])
+///
+/// A robot's clock can restart (its driver or `temu ingest` restarted, a bag
+/// replayed again) or a single sample can carry a wild stamp. Without rules,
+/// one sample an hour ahead would make everything after it too late, and a
+/// restarted stream would be too late forever.
+///
+/// - A sample stamped more than `max_ahead_ms` past the watermark is
+///   [`Push::Ahead`]: refused and counted; the watermark does not move.
+/// - `confirm` consecutive refused samples in the same direction (too late,
+///   or ahead), from at least two streams (or `4 × confirm` of one, when it
+///   is the only one left alive), within one span of each other,
+///   with no accepted sample in between, are a **clock jump**. Then the
+///   windows the old clock can still make are emitted (as [`Streamer::flush`]
+///   would; unless the old clock had fewer than `confirm` accepted samples —
+///   a lone wild first sample), the assembler is [`Assembler::reset`], the
+///   hop grid restarts, and the refused samples are offered again, in arrival
+///   order, to the fresh state. Nothing of the new clock is lost.
+///
+/// A late sample of one stream among accepted samples of the others (a
+/// lagging camera) is only ever too late: accepted samples break the streak.
+/// Input in stamp order within the lateness bound — everything the offline
+/// builder reads — never triggers either rule, so the equivalence with
+/// [`Assembler`] holds unchanged.
 #[derive(Debug, Clone)]
 pub struct Streamer {
     asm: Assembler,
     next_end: Option<i64>,
     /// The grid ran past i64; nothing more is emitted.
     exhausted: bool,
+    clock: ClockPolicy,
+    /// Refused samples of a possible jump: (message, adjusted stamp).
+    candidates: Vec<(Message, i64)>,
+    candidate_jump: Option<Jump>,
+    /// Accepted samples since the last reset.
+    accepted_since_reset: u64,
+    clock_counters: ClockCounters,
+    last_jump: Option<Jump>,
 }
 
 impl Streamer {
     pub fn new(spec: WindowSpec) -> Result<Streamer, SpecError> {
-        Ok(Streamer { asm: Assembler::new(spec)?, next_end: None, exhausted: false })
+        Streamer::with_clock(spec, ClockPolicy::default())
+    }
+
+    /// A streamer with its own clock rules (`clock` is assumed valid: see
+    /// [`ClockPolicy::validate`]).
+    pub fn with_clock(spec: WindowSpec, clock: ClockPolicy) -> Result<Streamer, SpecError> {
+        Ok(Streamer {
+            asm: Assembler::new(spec)?,
+            next_end: None,
+            exhausted: false,
+            clock,
+            candidates: Vec::new(),
+            candidate_jump: None,
+            accepted_since_reset: 0,
+            clock_counters: ClockCounters::default(),
+            last_jump: None,
+        })
     }
 
     pub fn assembler(&self) -> &Assembler {
@@ -73,10 +181,43 @@ impl Streamer {
         self.next_end
     }
 
+    pub fn clock_counters(&self) -> &ClockCounters {
+        &self.clock_counters
+    }
+
+    /// The jump the last [`Streamer::push`] reset onto, if it did.
+    pub fn jumped(&self) -> Option<Jump> {
+        self.last_jump
+    }
+
     /// Offers a message; appends every window that became final to `out`.
     pub fn push(&mut self, msg: &Message, out: &mut Vec<Window>) -> Push {
+        self.last_jump = None;
+        let stream = msg.stream();
+        if self.asm.uses(stream) {
+            if let (Some(w), Some(s)) = (self.asm.watermark(), self.asm.adjusted_stamp(msg)) {
+                if i128::from(s) > i128::from(w) + i128::from(self.clock.max_ahead_ms) * 1_000_000 {
+                    self.asm.counters_mut().count(stream, &Push::Ahead);
+                    return self.refused(msg, s, Jump::Forward, Push::Ahead, out);
+                }
+            }
+        }
+        let p = self.offer(msg, out);
+        if p == Push::TooLate {
+            if let Some(s) = self.asm.adjusted_stamp(msg) {
+                return self.refused(msg, s, Jump::Backward, p, out);
+            }
+        }
+        p
+    }
+
+    /// The assembler's verdict and the hop grid, without the clock rules.
+    fn offer(&mut self, msg: &Message, out: &mut Vec<Window>) -> Push {
         let p = self.asm.push(msg);
         if p == Push::Accepted {
+            self.candidates.clear();
+            self.candidate_jump = None;
+            self.accepted_since_reset += 1;
             if self.next_end.is_none() && !self.exhausted {
                 // The first accepted sample set the watermark to its stamp.
                 self.next_end = self
@@ -89,6 +230,47 @@ impl Streamer {
             self.drain(out, false);
         }
         p
+    }
+
+    /// A sample refused as too late or ahead: one more for the streak, and
+    /// the reset once the streak confirms a jump.
+    fn refused(&mut self, msg: &Message, stamp: i64, jump: Jump, verdict: Push, out: &mut Vec<Window>) -> Push {
+        let span = i128::from(self.asm.spec().span_ns());
+        let coherent = self.candidates.iter().all(|(_, s)| (i128::from(*s) - i128::from(stamp)).abs() <= span);
+        if self.candidate_jump != Some(jump) || !coherent {
+            self.candidates.clear();
+            self.candidate_jump = Some(jump);
+        }
+        self.candidates.push((msg.clone(), stamp));
+        let mut streams: Vec<Stream> = self.candidates.iter().map(|(m, _)| m.stream()).collect();
+        streams.sort_by_key(|s| s.tag());
+        streams.dedup();
+        let n = self.candidates.len();
+        let confirm = self.clock.confirm as usize;
+        if n < confirm || (streams.len() < 2 && n < 4 * confirm) {
+            return verdict;
+        }
+        // A jump: what the old clock can still give, then a fresh state for the new one.
+        if self.accepted_since_reset >= u64::from(self.clock.confirm) {
+            self.drain(out, true);
+        }
+        let replay = std::mem::take(&mut self.candidates);
+        self.candidate_jump = None;
+        self.asm.reset();
+        self.next_end = None;
+        self.exhausted = false;
+        self.accepted_since_reset = 0;
+        match jump {
+            Jump::Backward => self.clock_counters.backward_resets += 1,
+            Jump::Forward => self.clock_counters.forward_resets += 1,
+        }
+        self.clock_counters.replayed += replay.len() as u64;
+        let mut last = verdict;
+        for (m, _) in &replay {
+            last = self.offer(m, out);
+        }
+        self.last_jump = Some(jump);
+        last
     }
 
     /// End of input: appends the remaining non-empty windows, final or not,

@@ -19,6 +19,9 @@ pub struct WindowArgs {
     /// Robot to window (repeatable; default: every robot seen).
     #[arg(long = "robot", value_name = "ID")]
     pub robots: Vec<RobotId>,
+    /// Evict a robot after this many seconds without a sample (default 300).
+    #[arg(long, value_name = "SECONDS")]
+    pub idle_evict_s: Option<f64>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -33,6 +36,9 @@ impl WindowArgs {
         if !self.robots.is_empty() {
             cfg.robots = self.robots.clone();
         }
+        if let Some(s) = self.idle_evict_s {
+            cfg.idle_evict_s = s;
+        }
         cfg.validate()?;
         cfg.load_spec()?;
         Ok(cfg)
@@ -46,8 +52,8 @@ pub fn main(args: WindowArgs) -> Result<()> {
         (ctx, r)
     })?;
     println!(
-        "windowed {} samples of {} robots into {} windows; {} inputs dropped",
-        summary.samples, summary.robots, summary.windows, summary.dropped
+        "windowed {} samples of {} robots into {} windows; {} inputs dropped; {} clock resets, {} samples refused as ahead, {} robots evicted idle, {} puts failed",
+        summary.samples, summary.robots, summary.windows, summary.dropped, summary.clock_resets, summary.ahead, summary.evicted, summary.put_failed
     );
     Ok(())
 }

@@ -12,11 +12,20 @@
 //! window (every window also carries the spec id).
 //!
 //! Bounded: each robot's buffers are evicted as windows are emitted (the spec's
-//! span plus the reference history); at most `max_robots` robots are tracked
-//! (samples of further robots are counted and dropped); the subscriber queue
-//! is bounded (Zenoh backpressure beyond it). Undecodable payloads, samples of
-//! unused streams, duplicates, late and non-finite samples are counted and
-//! logged (rate-limited), never fatal.
+//! span plus the reference history); a robot that sent nothing for
+//! `idle_evict_s` is evicted (its last windows emitted first, counted), so
+//! ids that come and go never exhaust `max_robots` (samples of robots beyond
+//! it are counted and dropped); the subscriber queue is bounded in messages
+//! and bytes (Zenoh backpressure beyond it). Undecodable payloads, samples of
+//! unused streams, duplicates, late, non-finite and implausibly-ahead samples
+//! are counted and logged (rate-limited), never fatal.
+//!
+//! Clocks ([`temu_window::ClockPolicy`], `[clock]` in the config): a robot
+//! whose clock jumps — its stream restarted, a bag replayed again, a clock
+//! set forward — is reset onto the new clock (logged, counted in
+//! `clock_resets`), and one sample stamped far ahead is refused, not
+//! followed; the other robots never notice. A put that fails is logged and
+//! counted for its robot; it never stops the service.
 
 pub mod cli;
 
@@ -30,7 +39,8 @@ use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{encode_window_timing, unix_now_ns, WindowTiming};
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::window::{encode_window, Window, WindowSpec};
-use temu_window::{Push, Streamer};
+use temu_runtime::telemetry::DropCounter;
+use temu_window::{ClockPolicy, Push, Streamer};
 
 /// The service name (liveliness token `temu/v1/@service/window/<instance>`).
 pub const SERVICE: &str = "window";
@@ -48,11 +58,27 @@ pub struct WindowerConfig {
     pub max_robots: usize,
     /// Subscriber queue length (samples).
     pub queue: usize,
+    /// … and its bound in payload bytes (whichever is reached first).
+    pub queue_bytes: u64,
+    /// A robot that sent nothing for this long (seconds, wall clock) is
+    /// evicted: its last windows are emitted and its state freed.
+    pub idle_evict_s: f64,
+    /// Clock-jump and wild-stamp rules.
+    pub clock: ClockPolicy,
 }
 
 impl Default for WindowerConfig {
     fn default() -> Self {
-        WindowerConfig { zenoh: ZenohConfig::default(), spec: None, robots: Vec::new(), max_robots: 256, queue: 16 * 1024 }
+        WindowerConfig {
+            zenoh: ZenohConfig::default(),
+            spec: None,
+            robots: Vec::new(),
+            max_robots: 256,
+            queue: 16 * 1024,
+            queue_bytes: 256 << 20,
+            idle_evict_s: 300.0,
+            clock: ClockPolicy::default(),
+        }
     }
 }
 
@@ -61,6 +87,13 @@ impl WindowerConfig {
         if self.max_robots == 0 || self.queue == 0 {
             bail!("invalid window config: `max_robots` and `queue` must be positive");
         }
+        if self.queue_bytes < 1 << 20 {
+            bail!("invalid window config: `queue_bytes` must be at least 1048576, got {}", self.queue_bytes);
+        }
+        if !(self.idle_evict_s.is_finite() && self.idle_evict_s > 0.0) {
+            bail!("invalid window config: `idle_evict_s` must be a positive number of seconds, got {}", self.idle_evict_s);
+        }
+        self.clock.validate().map_err(|e| anyhow::anyhow!("invalid window config: {e}"))?;
         Ok(())
     }
 
@@ -83,13 +116,37 @@ impl WindowerConfig {
 pub struct WindowerSummary {
     pub samples: u64,
     pub windows: u64,
+    /// Robots seen over the run.
     pub robots: u64,
     pub dropped: u64,
+    /// Robots reset onto a new clock (stream restarts, clock jumps).
+    pub clock_resets: u64,
+    /// Samples refused as stamped implausibly far ahead.
+    pub ahead: u64,
+    /// Robots evicted after `idle_evict_s` without a sample.
+    pub evicted: u64,
+    /// Window puts that failed (logged; the robot's next windows still go out).
+    pub put_failed: u64,
 }
 
 struct RobotState {
     streamer: Streamer,
     publisher: zenoh::pubsub::Publisher<'static>,
+    last_rx: std::time::Instant,
+}
+
+/// Publishes a robot's windows; a failed put is logged and counted, never fatal.
+async fn publish(st: &RobotState, robot: &RobotId, windows: &mut Vec<Window>, timing: WindowTiming, summary: &mut WindowerSummary, failed: &DropCounter) {
+    for w in windows.drain(..) {
+        let t = WindowTiming { window_tx_unix_ns: unix_now_ns(), ..timing };
+        match st.publisher.put(encode_window(&w)).attachment(encode_window_timing(&t).to_vec()).await {
+            Ok(()) => summary.windows += 1,
+            Err(e) => {
+                summary.put_failed += 1;
+                failed.record(&format_args!("{robot}: window {} not published: {e}", w.end_ns));
+            }
+        }
+    }
 }
 
 /// Runs until `ctx.shutdown`.
@@ -129,17 +186,36 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
             }
         }));
     }
-    let (mut rx, subscriptions) = temu_runtime::subscribe_all(&ctx.session, &selectors, cfg.queue).await?;
+    let bounds = temu_runtime::Bounds { messages: cfg.queue, bytes: cfg.queue_bytes };
+    let (mut rx, subscriptions) = temu_runtime::subscribe_bounded(&ctx.session, &selectors, bounds, temu_runtime::key_and_payload).await?;
     tracing::info!(spec = %spec_id, selectors = ?selectors, "windowing");
     let mut robots: BTreeMap<RobotId, RobotState> = BTreeMap::new();
+    let mut seen: std::collections::BTreeSet<RobotId> = std::collections::BTreeSet::new();
     let mut summary = WindowerSummary::default();
     let mut out: Vec<Window> = Vec::new();
     let mut shutdown = ctx.shutdown.clone();
+    let failed = DropCounter::new("window put failed");
+    let idle_after = std::time::Duration::from_secs_f64(cfg.idle_evict_s);
+    let mut sweep = tokio::time::interval(idle_after.min(std::time::Duration::from_secs(1)));
+    sweep.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         let (key, payload) = tokio::select! {
             biased;
             _ = shutdown.wait() => break,
             m = rx.recv() => match m { Some(m) => m, None => break },
+            _ = sweep.tick() => {
+                let idle: Vec<RobotId> = robots.iter().filter(|(_, st)| st.last_rx.elapsed() >= idle_after).map(|(r, _)| r.clone()).collect();
+                for robot in idle {
+                    let mut st = robots.remove(&robot).expect("listed above");
+                    st.streamer.flush(&mut out);
+                    let timing = WindowTiming { sample_rx_unix_ns: unix_now_ns(), window_tx_unix_ns: 0, sample_stamp_ns: st.streamer.assembler().watermark().unwrap_or(0) };
+                    publish(&st, &robot, &mut out, timing, &mut summary, &failed).await;
+                    summary.ahead += st.streamer.assembler().counters().total().ahead;
+                    summary.evicted += 1;
+                    tracing::info!(%robot, idle_s = cfg.idle_evict_s, "robot evicted (idle)");
+                }
+                continue;
+            }
         };
         summary.samples += 1;
         let rx_unix_ns = unix_now_ns();
@@ -150,29 +226,49 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
                 continue;
             }
             let publisher = declare_output_publisher(&ctx.session, keys::key(&robot, Topic::Window), Output::Window).await?;
-            let streamer = Streamer::new(spec.clone()).map_err(|e| anyhow::anyhow!("window spec: {e}"))?;
+            let streamer = Streamer::with_clock(spec.clone(), cfg.clock).map_err(|e| anyhow::anyhow!("window spec: {e}"))?;
             tracing::info!(%robot, "new robot");
-            robots.insert(robot.clone(), RobotState { streamer, publisher });
+            seen.insert(robot.clone());
+            robots.insert(robot.clone(), RobotState { streamer, publisher, last_rx: std::time::Instant::now() });
         }
         let st = robots.get_mut(&robot).expect("inserted above");
+        st.last_rx = std::time::Instant::now();
         match st.streamer.push(&msg, &mut out) {
             // Events (subscribed with the sensor keys) and streams the spec does not use.
             Push::Accepted | Push::Unused => {}
+            Push::Ahead => intake.reject(&format_args!(
+                "{key} seq {}: stamped {} ns, more than {} ms ahead of the robot's other samples (refused)",
+                msg.header().seq,
+                msg.header().stamp_ns,
+                cfg.clock.max_ahead_ms
+            )),
             other => intake.reject(&format_args!("{key} seq {}: {other:?}", msg.header().seq)),
         }
-        for w in out.drain(..) {
-            let timing = WindowTiming { sample_rx_unix_ns: rx_unix_ns, window_tx_unix_ns: unix_now_ns(), sample_stamp_ns: msg.header().stamp_ns };
-            st.publisher.put(encode_window(&w)).attachment(encode_window_timing(&timing).to_vec()).await.map_err(zerr)?;
-            summary.windows += 1;
+        if let Some(jump) = st.streamer.jumped() {
+            summary.clock_resets += 1;
+            tracing::warn!(%robot, ?jump, stamp_ns = msg.header().stamp_ns, "the robot's clock jumped (stream restarted?): its windowing state is reset onto the new clock");
         }
+        let timing = WindowTiming { sample_rx_unix_ns: rx_unix_ns, window_tx_unix_ns: 0, sample_stamp_ns: msg.header().stamp_ns };
+        let st = &robots[&robot];
+        publish(st, &robot, &mut out, timing, &mut summary, &failed).await;
     }
     subscriptions.stop();
     for q in &queryables {
         q.abort();
     }
-    summary.robots = robots.len() as u64;
+    summary.robots = seen.len() as u64;
+    summary.ahead += robots.values().map(|st| st.streamer.assembler().counters().total().ahead).sum::<u64>();
     summary.dropped = intake.dropped();
-    tracing::info!(windows = summary.windows, robots = summary.robots, dropped = summary.dropped, "windowing stopped");
+    tracing::info!(
+        windows = summary.windows,
+        robots = summary.robots,
+        dropped = summary.dropped,
+        clock_resets = summary.clock_resets,
+        ahead = summary.ahead,
+        evicted = summary.evicted,
+        put_failed = summary.put_failed,
+        "windowing stopped"
+    );
     Ok(summary)
 }
 
