@@ -93,13 +93,15 @@ async fn a_full_disk_pauses_recording_and_nothing_received_is_lost() {
     wait_for("the recorder to report the full disk", Duration::from_secs(60), || rec.log_text().contains("archive write failed"));
     let log = rec.log_text();
     assert!(log.contains("recording paused") && log.contains("No space left on device"), "{log}");
+    // Still full when the open logs are due for rotation (every 0.5 s): their fsync and conversion fail.
+    wait_for("a rotation to fail", Duration::from_secs(60), || rec.log_text().contains("segment conversion failed"));
     // Space returns: recording resumes by itself.
     std::fs::remove_file(&filler).unwrap();
     wait_for("recording to resume", Duration::from_secs(60), || rec.log_text().contains("recording resumed"));
 
     session.close().await.unwrap();
     let log = rec.stop(Duration::from_secs(60));
-    assert!(log.contains("segment conversion failed"), "a rotation during the outage failed and was retried:\n{log}");
+    assert!(!log.contains("left unconverted") && !log.contains("not recorded"), "{log}");
 
     let check = Command::new(temu_bin()).args(["archive", "check", out.to_str().unwrap()]).output().unwrap();
     assert!(check.status.success(), "archive check: {}", String::from_utf8_lossy(&check.stdout));

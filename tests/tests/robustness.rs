@@ -20,7 +20,7 @@ use temu_runtime::{Mode, ZenohConfig};
 use temu_schemas::inference::Prediction;
 use temu_schemas::keys::{self, Topic};
 use temu_schemas::{wire, ForceTorque, Header, Message, Stream};
-use temu_tests::procs::{client_args, default_model, router, wait_services, Proc};
+use temu_tests::procs::{client_args, default_model, router, temu_ok, wait_services, Proc};
 
 /// The seeds' hop.
 const HOP_NS: i64 = 250_000_000;
@@ -67,7 +67,9 @@ async fn pipeline(infer_extra: &[&str]) -> Pipeline {
     let dir = tempfile::tempdir().unwrap();
     let logs = dir.path().join("logs");
     let (router, port) = router(&logs);
-    let mut w = vec![s("window")];
+    let spec = dir.path().join("spec.json");
+    std::fs::write(&spec, temu_ok(&["model", "spec", default_model().to_str().unwrap()]).stdout).unwrap();
+    let mut w = vec![s("window"), s("--spec"), spec.display().to_string()];
     w.extend(client_args(port));
     let window = Proc::spawn("window", &logs, &w);
     let mut i = vec![s("infer"), s("--model"), default_model().display().to_string()];
@@ -129,6 +131,7 @@ async fn a_restarted_robot_resumes_and_a_wild_stamp_changes_nothing() {
         assert!(restarted.elapsed() < Duration::from_secs(30), "r0 never resumed");
     };
     assert!(resumed < Duration::from_secs(5), "r0's predictions resumed after {resumed:?}");
+    println!("r0's ingest restarted: its predictions resumed after {resumed:?}");
 
     // r0 keeps going on its new clock, while one F/T sample stamped an hour ahead arrives.
     let wild = Message::ForceTorque(ForceTorque {
@@ -176,9 +179,11 @@ async fn a_flooding_robot_costs_another_robot_nothing() {
     let flood = ends.get("r1").map_or(0, Vec::len);
     assert!(flood >= 5 * ends["r0"].len(), "the flooding robot flooded: {flood} windows vs {}", ends["r0"].len());
     assert_every_hop("the calm robot", &ends["r0"]);
+    println!("flood: {flood} windows of the flooding robot while the calm one got all {} of its hops", ends["r0"].len());
     p.window.stop(Duration::from_secs(30));
     let ilog = p.infer.stop(Duration::from_secs(30));
     assert!(!ilog.contains("\"r0\""), "the calm robot lost no window in the queue:\n{ilog}");
+    println!("{}", ilog.lines().filter(|l| l.contains("queue drops by robot")).collect::<Vec<_>>().join("\n"));
     p.session.close().await.unwrap();
 }
 
@@ -208,6 +213,7 @@ async fn predictions_resume_after_the_router_restarts() {
     }
     let took = restarted.elapsed();
     assert!(took < Duration::from_secs(10), "predictions resumed {took:?} after the router restarted");
+    println!("router restarted: predictions resumed after {took:?}");
     assert!(p.window.alive() && p.infer.alive(), "no service restarted");
     p.window.stop(Duration::from_secs(30));
     p.infer.stop(Duration::from_secs(30));
