@@ -12,7 +12,7 @@ DEMO_DURATION ?= 60
 DEMO_ROBOTS ?= 8
 DEMO_FLAGS ?=
 
-.PHONY: demo test build venv ort bench bench-quick reliability
+.PHONY: demo test build venv ort bench bench-quick reliability fuzz
 
 build:
 	cargo build --release --locked --workspace --bins
@@ -62,3 +62,18 @@ bench-quick: build ort
 # into RELIABILITY.md.
 reliability: build ort
 	cargo test --release --locked -p temu-tests --test reliability -- --ignored --nocapture
+
+# Every fuzz target for FUZZ_SECONDS each, from (and adding to) its committed
+# corpus fuzz/corpus/<target>; a crash fails and leaves its input under
+# fuzz/artifacts/. cargo-fuzz is installed (pinned) on first use; libFuzzer
+# needs RUSTC_BOOTSTRAP=1 on the stable toolchain.
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS := wire_decode key_parse window_decode spec_json config_toml poseit_csv ros2_cdr
+CARGO_FUZZ_VERSION := 0.13.1
+fuzz:
+	command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked --version $(CARGO_FUZZ_VERSION)
+	cd fuzz && for t in $(FUZZ_TARGETS); do \
+	  mkdir -p corpus/$$t && \
+	  RUSTC_BOOTSTRAP=1 cargo fuzz run --sanitizer none --debug-assertions --release $$t corpus/$$t -- \
+	    -max_total_time=$(FUZZ_SECONDS) -print_final_stats=1 || exit 1; \
+	done

@@ -236,7 +236,10 @@ enum HeaderRule {
 }
 
 fn read_csv(path: &Path, rule: HeaderRule) -> std::io::Result<Csv> {
-    let text = std::fs::read_to_string(path)?;
+    Ok(parse_csv(&std::fs::read_to_string(path)?, rule))
+}
+
+fn parse_csv(text: &str, rule: HeaderRule) -> Csv {
     let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
     let mut header = None;
     let mut rows = Vec::new();
@@ -255,7 +258,33 @@ fn read_csv(path: &Path, rule: HeaderRule) -> std::io::Result<Csv> {
     for (n, l) in lines {
         rows.push((n + 1, l.split(',').map(|c| c.trim().to_string()).collect()));
     }
-    Ok(Csv { header, rows })
+    Csv { header, rows }
+}
+
+/// Entry points for the fuzz targets (`fuzz/`): the CSV parsing of one
+/// PoseIt file, from its text, as the importer does it. Not an API.
+#[doc(hidden)]
+pub mod fuzzing {
+    use super::*;
+
+    /// Parses `text` as the importer parses `file` (`stages.csv`, `label.csv`,
+    /// `robot.csv`, or any numeric file), with `cols` as its numeric columns;
+    /// returns the numeric rows and the warnings.
+    pub fn csv_file(file: &str, text: &str, cols: &[usize]) -> (usize, Vec<String>) {
+        let rule = match file {
+            "stages.csv" => HeaderRule::Named(&["stage", "stages", "name", "phase"]),
+            "label.csv" => HeaderRule::Named(&["phase", "stage", "name"]),
+            _ => HeaderRule::Numeric,
+        };
+        let csv = parse_csv(text, rule);
+        let mut w = Vec::new();
+        if let Some(h) = &csv.header {
+            let _ = map_robot_columns(h);
+        }
+        let cols = if cols.is_empty() { &[0][..] } else { cols };
+        let rows = numeric_rows(&csv, cols, file, &mut w);
+        (rows.len(), w)
+    }
 }
 
 /// Numeric rows of a CSV with `cols` columns (time first); malformed rows are
