@@ -61,7 +61,7 @@ bench-quick: build ort
 # TEMU_KILLS (default 100) times at random moments under load. Figures go
 # into RELIABILITY.md.
 reliability: build ort
-	cargo test --release --locked -p temu-tests --test reliability -- --ignored --nocapture
+	cargo test --release --locked --workspace --test reliability -- --ignored --nocapture
 
 # Every fuzz target for FUZZ_SECONDS each, from (and adding to) its committed
 # corpus fuzz/corpus/<target>; a crash fails and leaves its input under

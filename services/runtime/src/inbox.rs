@@ -165,3 +165,187 @@ mod tests {
         assert!(!waiter.join().unwrap(), "refused once closed");
     }
 }
+
+/// Bounds of a [`FairInbox`]: each lane's, and all lanes' bytes together.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FairBounds {
+    pub per_lane: Bounds,
+    pub total_bytes: u64,
+}
+
+struct FairItem<T> {
+    item: T,
+    bytes: u64,
+    key: String,
+}
+
+struct FairState<T> {
+    lanes: std::collections::BTreeMap<String, (std::collections::VecDeque<FairItem<T>>, u64)>,
+    total_bytes: u64,
+    /// The lane served last; the next receive starts after it.
+    cursor: Option<String>,
+    closed: bool,
+    dropped: std::collections::BTreeMap<String, u64>,
+}
+
+pub(crate) struct FairShared<T> {
+    state: Mutex<FairState<T>>,
+    ready: tokio::sync::Notify,
+    bounds: FairBounds,
+    log: crate::telemetry::DropCounter,
+}
+
+impl<T> FairShared<T> {
+    fn lock(&self) -> std::sync::MutexGuard<'_, FairState<T>> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Queues an item in its lane; drops (and counts, per key) what does not fit:
+    /// the newest of a full lane, or, over the total, the oldest of the lane holding the most.
+    pub(crate) fn push(&self, lane: &str, key: &str, item: T, bytes: u64) {
+        let mut g = self.lock();
+        if g.closed {
+            return;
+        }
+        let b = self.bounds;
+        let (len, lane_bytes) = g.lanes.get(lane).map_or((0, 0), |(q, n)| (q.len(), *n));
+        if len >= b.per_lane.messages.max(1) || (len > 0 && lane_bytes + bytes > b.per_lane.bytes) {
+            *g.dropped.entry(key.to_owned()).or_default() += 1;
+            drop(g);
+            self.log.record(&format_args!("{key}: the robot's input lane is full ({len} messages, {lane_bytes} bytes): sample dropped"));
+            return;
+        }
+        while g.total_bytes + bytes > b.total_bytes && g.total_bytes > 0 {
+            let heaviest = g.lanes.iter().max_by_key(|(_, (_, n))| *n).map(|(l, _)| l.clone()).expect("bytes held");
+            let Some(old) = pop_lane(&mut g, &heaviest) else { break };
+            *g.dropped.entry(old.key.clone()).or_default() += 1;
+            self.log.record(&format_args!("{}: input over its total bound: the oldest sample of the busiest robot dropped", old.key));
+        }
+        g.total_bytes += bytes;
+        let e = g.lanes.entry(lane.to_owned()).or_default();
+        e.1 += bytes;
+        e.0.push_back(FairItem { item, bytes, key: key.to_owned() });
+        drop(g);
+        self.ready.notify_one();
+    }
+
+    pub(crate) fn close(&self) {
+        self.lock().closed = true;
+        self.ready.notify_one();
+    }
+}
+
+fn pop_lane<T>(g: &mut FairState<T>, lane: &str) -> Option<FairItem<T>> {
+    let (q, n) = g.lanes.get_mut(lane)?;
+    let it = q.pop_front()?;
+    *n -= it.bytes;
+    if q.is_empty() {
+        g.lanes.remove(lane);
+    }
+    g.total_bytes -= it.bytes;
+    Some(it)
+}
+
+/// The consumer's end of per-lane (per-robot) queues served one item per lane
+/// in turn, so that a lane that floods loses its own items — dropped and
+/// counted per key — and never delays or costs another lane anything. Unlike
+/// [`Inbox`] it never blocks the subscriber (for services where one robot
+/// must not hold back the others: windowing).
+pub struct FairInbox<T> {
+    shared: Arc<FairShared<T>>,
+}
+
+pub(crate) fn fair_channel<T>(bounds: FairBounds, what: &'static str) -> (Arc<FairShared<T>>, FairInbox<T>) {
+    let shared = Arc::new(FairShared {
+        state: Mutex::new(FairState {
+            lanes: Default::default(),
+            total_bytes: 0,
+            cursor: None,
+            closed: false,
+            dropped: Default::default(),
+        }),
+        ready: tokio::sync::Notify::new(),
+        bounds,
+        log: crate::telemetry::DropCounter::new(what),
+    });
+    (shared.clone(), FairInbox { shared })
+}
+
+impl<T> FairInbox<T> {
+    /// The next item, one lane after another; `None` once closed and empty.
+    pub async fn recv(&mut self) -> Option<T> {
+        loop {
+            let ready = self.shared.ready.notified();
+            {
+                let mut g = self.shared.lock();
+                let next = match &g.cursor {
+                    Some(c) => g.lanes.range::<String, _>((std::ops::Bound::Excluded(c), std::ops::Bound::Unbounded)).next(),
+                    None => None,
+                }
+                .or_else(|| g.lanes.iter().next())
+                .map(|(l, _)| l.clone());
+                if let Some(lane) = next {
+                    let it = pop_lane(&mut g, &lane).expect("lanes are never empty");
+                    g.cursor = Some(lane);
+                    return Some(it.item);
+                }
+                if g.closed {
+                    return None;
+                }
+            }
+            ready.await;
+        }
+    }
+
+    /// Items dropped so far, per key.
+    pub fn dropped(&self) -> std::collections::BTreeMap<String, u64> {
+        self.shared.lock().dropped.clone()
+    }
+}
+
+impl<T> Drop for FairInbox<T> {
+    fn drop(&mut self) {
+        self.shared.close();
+    }
+}
+
+#[cfg(test)]
+mod fair_tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_flooding_lane_loses_its_own_items_and_the_others_none() {
+        let (shared, mut inbox) = fair_channel::<(String, u32)>(
+            FairBounds { per_lane: Bounds { messages: 4, bytes: 1 << 20 }, total_bytes: 1 << 20 },
+            "test drop",
+        );
+        for i in 0..100 {
+            shared.push("flood", "temu/v1/flood/sensor/ft", ("flood".into(), i), 10);
+            if i % 10 == 0 {
+                shared.push("calm", "temu/v1/calm/sensor/ft", ("calm".into(), i), 10);
+            }
+        }
+        let mut got = Vec::new();
+        while got.len() < 8 {
+            got.push(inbox.recv().await.unwrap());
+        }
+        let calm: Vec<u32> = got.iter().filter(|g| g.0 == "calm").map(|g| g.1).collect();
+        assert_eq!(calm, vec![0, 10, 20, 30], "the calm lane's first four, in turn with the flood");
+        let dropped = inbox.dropped();
+        assert_eq!(dropped.get("temu/v1/flood/sensor/ft"), Some(&96));
+        assert_eq!(dropped.get("temu/v1/calm/sensor/ft"), Some(&6), "its own lane bound, not the flood's");
+        // The total bound takes from the lane holding the most.
+        let (shared, mut inbox) = fair_channel::<u32>(FairBounds { per_lane: Bounds { messages: 100, bytes: 1000 }, total_bytes: 100 }, "test drop");
+        for i in 0..10 {
+            shared.push("flood", "f", i, 10);
+        }
+        shared.push("calm", "c", 99, 10);
+        let mut all = Vec::new();
+        while all.len() < 10 {
+            all.push(inbox.recv().await.unwrap());
+        }
+        assert!(all.contains(&99));
+        assert_eq!(inbox.dropped().get("f"), Some(&1));
+        drop(shared);
+    }
+}

@@ -138,7 +138,7 @@ impl Drop for Subscriptions {
 }
 
 pub mod inbox;
-pub use inbox::{Bounds, Inbox};
+pub use inbox::{Bounds, FairBounds, FairInbox, Inbox};
 
 /// `(key, payload)` of a sample: the item of [`subscribe_all`].
 pub fn key_and_payload(_: usize, sample: &zenoh::sample::Sample) -> (String, Vec<u8>) {
@@ -179,6 +179,38 @@ where
         subs.push(sub);
     }
     Ok((inbox, Subscriptions { subs: std::sync::Mutex::new(subs), gate: Some(gate) }))
+}
+
+/// Subscribes to every selector; every sample goes, as `(key, payload)`, to
+/// the lane of its robot (the key's third chunk, `temu/v1/<robot>/…`) of one
+/// [`FairInbox`]: lanes are served in turn, and a robot whose lane is full
+/// loses its own samples (counted per key, logged rate-limited), never
+/// another's. The subscriber is never blocked.
+pub async fn subscribe_fair(
+    session: &Session,
+    selectors: &[String],
+    bounds: FairBounds,
+    what: &'static str,
+) -> Result<(FairInbox<(String, Vec<u8>)>, Subscriptions)> {
+    let (shared, inbox) = inbox::fair_channel(bounds, what);
+    let mut subs = Vec::with_capacity(selectors.len());
+    for sel in selectors {
+        let shared = shared.clone();
+        let sub = session
+            .declare_subscriber(sel.clone())
+            .callback(move |sample| {
+                let key = sample.key_expr().as_str();
+                let lane = key.split('/').nth(2).unwrap_or("");
+                let payload = sample.payload().to_bytes().into_owned();
+                let bytes = payload.len() as u64;
+                shared.push(lane, key, (key.to_owned(), payload), bytes);
+            })
+            .await
+            .map_err(zerr)
+            .with_context(|| format!("subscribing to {sel}"))?;
+        subs.push(sub);
+    }
+    Ok((inbox, Subscriptions { subs: std::sync::Mutex::new(subs), gate: None }))
 }
 
 /// Subscribes to every selector and forwards `(key, payload)` into one

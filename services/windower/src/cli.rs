@@ -52,8 +52,16 @@ pub fn main(args: WindowArgs) -> Result<()> {
         (ctx, r)
     })?;
     println!(
-        "windowed {} samples of {} robots into {} windows; {} inputs dropped; {} clock resets, {} samples refused as ahead, {} robots evicted idle, {} puts failed",
-        summary.samples, summary.robots, summary.windows, summary.dropped, summary.clock_resets, summary.ahead, summary.evicted, summary.put_failed
+        "windowed {} samples of {} robots into {} windows; {} inputs dropped; {} clock resets, {} samples refused as ahead, {} robots evicted idle, {} puts failed; input dropped (lane full) {:?}",
+        summary.samples,
+        summary.robots,
+        summary.windows,
+        summary.dropped,
+        summary.clock_resets,
+        summary.ahead,
+        summary.evicted,
+        summary.put_failed,
+        summary.input_dropped
     );
     Ok(())
 }

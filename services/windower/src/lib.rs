@@ -15,8 +15,10 @@
 //! span plus the reference history); a robot that sent nothing for
 //! `idle_evict_s` is evicted (its last windows emitted first, counted), so
 //! ids that come and go never exhaust `max_robots` (samples of robots beyond
-//! it are counted and dropped); the subscriber queue is bounded in messages
-//! and bytes (Zenoh backpressure beyond it). Undecodable payloads, samples of
+//! it are counted and dropped); input is queued per robot and served one
+//! robot after another, each robot's lane bounded in messages and bytes, so
+//! a robot that floods the service loses its own samples (counted per key)
+//! and never delays another's. Undecodable payloads, samples of
 //! unused streams, duplicates, late, non-finite and implausibly-ahead samples
 //! are counted and logged (rate-limited), never fatal.
 //!
@@ -56,10 +58,14 @@ pub struct WindowerConfig {
     pub robots: Vec<RobotId>,
     /// Most robots tracked at once.
     pub max_robots: usize,
-    /// Subscriber queue length (samples).
+    /// Samples queued per robot (its input lane); a robot whose lane is full
+    /// loses its newest samples (counted per key), never another robot's.
     pub queue: usize,
-    /// … and its bound in payload bytes (whichever is reached first).
+    /// … and payload bytes per robot.
     pub queue_bytes: u64,
+    /// Payload bytes queued over all robots; beyond it the robot holding the
+    /// most loses its oldest sample (counted).
+    pub queue_total_bytes: u64,
     /// A robot that sent nothing for this long (seconds, wall clock) is
     /// evicted: its last windows are emitted and its state freed.
     pub idle_evict_s: f64,
@@ -76,6 +82,7 @@ impl Default for WindowerConfig {
             max_robots: 256,
             queue: 16 * 1024,
             queue_bytes: 256 << 20,
+            queue_total_bytes: 1 << 30,
             idle_evict_s: 300.0,
             clock: ClockPolicy::default(),
         }
@@ -87,8 +94,12 @@ impl WindowerConfig {
         if self.max_robots == 0 || self.queue == 0 {
             bail!("invalid window config: `max_robots` and `queue` must be positive");
         }
-        if self.queue_bytes < 1 << 20 {
-            bail!("invalid window config: `queue_bytes` must be at least 1048576, got {}", self.queue_bytes);
+        if self.queue_bytes < 1 << 20 || self.queue_total_bytes < self.queue_bytes {
+            bail!(
+                "invalid window config: `queue_bytes` must be at least 1048576 and `queue_total_bytes` at least `queue_bytes`, got {} and {}",
+                self.queue_bytes,
+                self.queue_total_bytes
+            );
         }
         if !(self.idle_evict_s.is_finite() && self.idle_evict_s > 0.0) {
             bail!("invalid window config: `idle_evict_s` must be a positive number of seconds, got {}", self.idle_evict_s);
@@ -127,6 +138,8 @@ pub struct WindowerSummary {
     pub evicted: u64,
     /// Window puts that failed (logged; the robot's next windows still go out).
     pub put_failed: u64,
+    /// Samples dropped because their robot's input lane was full, per key.
+    pub input_dropped: BTreeMap<String, u64>,
 }
 
 struct RobotState {
@@ -186,8 +199,11 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
             }
         }));
     }
-    let bounds = temu_runtime::Bounds { messages: cfg.queue, bytes: cfg.queue_bytes };
-    let (mut rx, subscriptions) = temu_runtime::subscribe_bounded(&ctx.session, &selectors, bounds, temu_runtime::key_and_payload).await?;
+    let bounds = temu_runtime::FairBounds {
+        per_lane: temu_runtime::Bounds { messages: cfg.queue, bytes: cfg.queue_bytes },
+        total_bytes: cfg.queue_total_bytes,
+    };
+    let (mut rx, subscriptions) = temu_runtime::subscribe_fair(&ctx.session, &selectors, bounds, "window input dropped (the robot's lane is full)").await?;
     tracing::info!(spec = %spec_id, selectors = ?selectors, "windowing");
     let mut robots: BTreeMap<RobotId, RobotState> = BTreeMap::new();
     let mut seen: std::collections::BTreeSet<RobotId> = std::collections::BTreeSet::new();
@@ -253,6 +269,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         publish(st, &robot, &mut out, timing, &mut summary, &failed).await;
     }
     subscriptions.stop();
+    summary.input_dropped = rx.dropped();
     for q in &queryables {
         q.abort();
     }
@@ -267,6 +284,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         ahead = summary.ahead,
         evicted = summary.evicted,
         put_failed = summary.put_failed,
+        input_dropped = ?summary.input_dropped,
         "windowing stopped"
     );
     Ok(summary)
