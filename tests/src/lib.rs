@@ -154,3 +154,29 @@ pub async fn assert_no_more(sub: &Subscriber<FifoChannelHandler<Sample>>, grace:
 pub fn of_stream(v: &[(RobotId, Message)], r: &RobotId, s: Stream) -> Vec<Message> {
     v.iter().filter(|(rr, m)| rr == r && m.stream() == s).map(|(_, m)| m.clone()).collect()
 }
+
+/// Every finalised segment of robot `r0` under an archive root (each
+/// stream's `part-*.parquet`).
+pub fn final_segments(root: &Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for s in Stream::ALL {
+        out.extend(temu_archive::list_segments(&root.join("robot=r0").join(format!("stream={}", s.name()))).unwrap());
+    }
+    out
+}
+
+/// Opens and reads every finalised segment of `r0` (panics naming the first
+/// that does not); returns how many there are.
+pub fn assert_final_segments_open(root: &Path) -> usize {
+    let files = final_segments(root);
+    for f in &files {
+        let file = std::fs::File::open(f).unwrap();
+        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+            .and_then(|b| b.build())
+            .unwrap_or_else(|e| panic!("{} does not open: {e}", f.display()));
+        for b in reader {
+            b.unwrap_or_else(|e| panic!("{} does not read: {e}", f.display()));
+        }
+    }
+    files.len()
+}

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use temu_archive::{list_segments, Archive};
+use temu_archive::Archive;
 use temu_runtime::{free_port, ZenohConfig};
 use temu_schemas::keys::RobotId;
 use temu_schemas::{wire, Message, Stream};
@@ -62,26 +62,6 @@ fn temu(args: &[&str]) -> std::process::Output {
     Command::new(temu_bin()).args(args).env("RUST_LOG", "warn").output().unwrap()
 }
 
-fn final_files(root: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for s in Stream::ALL {
-        out.extend(list_segments(&root.join("robot=r0").join(format!("stream={}", s.name()))).unwrap());
-    }
-    out
-}
-
-fn assert_all_final_files_open(root: &Path) {
-    for f in final_files(root) {
-        let file = std::fs::File::open(&f).unwrap();
-        let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-            .and_then(|b| b.build())
-            .unwrap_or_else(|e| panic!("{} does not open: {e}", f.display()));
-        for b in reader {
-            b.unwrap_or_else(|e| panic!("{} does not read: {e}", f.display()));
-        }
-    }
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn sigkill_leaves_readable_files_and_recover_salvages_the_rest() {
     let dir = tempfile::tempdir().unwrap();
@@ -96,8 +76,8 @@ async fn sigkill_leaves_readable_files_and_recover_salvages_the_rest() {
     tokio::time::sleep(Duration::from_millis(150)).await;
     rec.kill().unwrap(); // SIGKILL
     rec.wait().unwrap();
-    assert_all_final_files_open(&out);
-    assert!(!final_files(&out).is_empty(), "rotation every 0.3 s published segments before the kill");
+    temu_tests::assert_final_segments_open(&out);
+    assert!(!temu_tests::final_segments(&out).is_empty(), "rotation every 0.3 s published segments before the kill");
     let check = temu(&["archive", "check", out.to_str().unwrap()]);
     let report = String::from_utf8_lossy(&check.stdout).into_owned();
     assert_eq!(check.status.code(), Some(1), "check reports the crash: {report}");
@@ -105,7 +85,7 @@ async fn sigkill_leaves_readable_files_and_recover_salvages_the_rest() {
 
     // Run 2 on the same folder: the recorder salvages run 1 first, never
     // overwrites its segments, and is killed again.
-    let before: Vec<(PathBuf, Vec<u8>)> = final_files(&out).into_iter().map(|f| { let b = std::fs::read(&f).unwrap(); (f, b) }).collect();
+    let before: Vec<(PathBuf, Vec<u8>)> = temu_tests::final_segments(&out).into_iter().map(|f| { let b = std::fs::read(&f).unwrap(); (f, b) }).collect();
     let port = free_port().unwrap();
     let mut rec = spawn_recorder(&out, port);
     publish(port, second, 2500.0).await;
@@ -115,7 +95,7 @@ async fn sigkill_leaves_readable_files_and_recover_salvages_the_rest() {
     for (f, bytes) in &before {
         assert_eq!(&std::fs::read(f).unwrap(), bytes, "{} was changed", f.display());
     }
-    assert_all_final_files_open(&out);
+    temu_tests::assert_final_segments_open(&out);
 
     let o = temu(&["archive", "recover", out.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -10,12 +10,11 @@
 //! holds.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::Path;
 use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use temu_archive::{list_segments, Archive};
+use temu_archive::Archive;
 use temu_runtime::supervise::Signal;
 use temu_runtime::{Mode, ZenohConfig};
 use temu_schemas::keys::RobotId;
@@ -38,23 +37,6 @@ impl Rng {
         self.0 ^= self.0 >> 27;
         (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
     }
-}
-
-fn all_files_open(root: &Path) -> usize {
-    let mut n = 0;
-    for s in Stream::ALL {
-        for f in list_segments(&root.join("robot=r0").join(format!("stream={}", s.name()))).unwrap() {
-            let file = std::fs::File::open(&f).unwrap();
-            let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
-                .and_then(|b| b.build())
-                .unwrap_or_else(|e| panic!("{} does not open: {e}", f.display()));
-            for b in reader {
-                b.unwrap_or_else(|e| panic!("{} does not read: {e}", f.display()));
-            }
-            n += 1;
-        }
-    }
-    n
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -149,7 +131,7 @@ async fn recorder_sigkilled_at_random_moments_loses_at_most_a_flush_interval() {
     }
     session.close().await.unwrap();
 
-    let files = all_files_open(&out);
+    let files = temu_tests::assert_final_segments_open(&out);
     let check = Command::new(temu_bin()).args(["archive", "check", out.to_str().unwrap()]).output().unwrap();
     assert!(check.status.success(), "archive check after the clean stop: {}", String::from_utf8_lossy(&check.stdout));
     let archive = Archive::open(&out).unwrap();

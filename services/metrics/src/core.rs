@@ -76,41 +76,10 @@ impl Scores {
     }
 }
 
-/// Summary statistics of a sample.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct Stats {
-    pub n: u64,
-    pub mean: Option<f64>,
-    pub p50: Option<f64>,
-    pub p99: Option<f64>,
-    pub min: Option<f64>,
-    pub max: Option<f64>,
-}
-
-impl From<temu_runtime::histogram::Summary> for Stats {
-    fn from(h: temu_runtime::histogram::Summary) -> Stats {
-        Stats { n: h.n, mean: h.mean, p50: h.p50, p99: h.p99, min: h.min, max: h.max }
-    }
-}
-
-impl Stats {
-    pub fn of(values: &[f64]) -> Stats {
-        if values.is_empty() {
-            return Stats::default();
-        }
-        let mut v = values.to_vec();
-        v.sort_by(f64::total_cmp);
-        let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
-        Stats {
-            n: v.len() as u64,
-            mean: Some(v.iter().sum::<f64>() / v.len() as f64),
-            p50: Some(q(0.5)),
-            p99: Some(q(0.99)),
-            min: Some(v[0]),
-            max: Some(v[v.len() - 1]),
-        }
-    }
-}
+/// Summary statistics of a sample: the shared histogram's summary type
+/// (latencies come from HDR histograms; lead times, which can be negative
+/// and are few, from [`Stats::exact`]).
+pub use temu_runtime::histogram::Summary as Stats;
 
 /// Latency stages, ms, computed from a prediction's timing.
 /// `sensor_wait` is in sensor time: the completing sample's stamp − the
@@ -447,7 +416,7 @@ impl Scorer {
         s.episodes_seen = self.summary.episodes_finalised + self.episodes.values().filter(|e| !e.events.is_empty()).count() as u64;
         s.decision_threshold = self.decision_threshold;
         s.oracle_accuracy = self.oracle.accuracy;
-        s.lead_time_s = Stats::of(&self.lead.iter().copied().collect::<Vec<f64>>());
+        s.lead_time_s = Stats::exact(&self.lead.iter().copied().collect::<Vec<f64>>());
         if self.conf_n > 0 {
             s.confidence = self.conf_sum.iter().map(|(m, v)| (m.clone(), v / self.conf_n as f64)).collect();
             if s.confidence.len() > 1 {
@@ -462,7 +431,7 @@ impl Scorer {
         }
         for stage in STAGES {
             if let Some(h) = self.latency.get(stage) {
-                s.latency_ms.insert(stage.to_string(), h.summary().into());
+                s.latency_ms.insert(stage.to_string(), h.summary());
             }
         }
         s
@@ -574,9 +543,9 @@ mod tests {
 
     #[test]
     fn stats_and_scores_by_hand() {
-        let st = Stats::of(&[3.0, 1.0, 2.0, 10.0]);
+        let st = Stats::exact(&[3.0, 1.0, 2.0, 10.0]);
         assert_eq!((st.n, st.min, st.max, st.mean), (4, Some(1.0), Some(10.0), Some(4.0)));
-        assert_eq!(Stats::of(&[]).n, 0);
+        assert_eq!(Stats::exact(&[]).n, 0);
         let mut sc = Scores::default();
         for (p, a) in [(true, true), (true, false), (false, false), (false, true), (true, true)] {
             sc.add(p, a);

@@ -37,6 +37,27 @@ pub struct Summary {
     pub max: Option<f64>,
 }
 
+impl Summary {
+    /// Exact figures of a small sample (sorted; any sign), for figures too
+    /// few to need a histogram (e.g. one lead time per episode).
+    pub fn exact(values: &[f64]) -> Summary {
+        if values.is_empty() {
+            return Summary::default();
+        }
+        let mut v = values.to_vec();
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+        Summary {
+            n: v.len() as u64,
+            mean: Some(v.iter().sum::<f64>() / v.len() as f64),
+            p50: Some(q(0.5)),
+            p99: Some(q(0.99)),
+            min: Some(v[0]),
+            max: Some(v[v.len() - 1]),
+        }
+    }
+}
+
 impl Histogram {
     /// Values from 0 to `highest`, stored at `resolution` (same unit).
     pub fn new(resolution: f64, highest: f64) -> Histogram {
