@@ -49,9 +49,22 @@ async fn a_full_disk_pauses_recording_and_nothing_received_is_lost() {
     let dir = tempfile::tempdir().unwrap();
     let fs = Tmpfs::mount(&dir.path().join("fs"), "6m");
     let out = fs.0.join("archive");
-    // Most of the filesystem taken: about 1.5 MB left.
+    // The filesystem taken but for 128 KB: filled until the OS refuses, then
+    // trimmed, so the first flushes overflow it however fast data arrives
+    // (rotations convert and free the logs, so a looser fill is timing-dependent).
     let filler = fs.0.join("filler");
-    std::fs::write(&filler, vec![7u8; 4_608 << 10]).unwrap();
+    {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&filler).unwrap();
+        let chunk = vec![7u8; 64 << 10];
+        let mut len = 0u64;
+        while f.write_all(&chunk).is_ok() {
+            len += chunk.len() as u64;
+        }
+        drop(f);
+        let f = std::fs::OpenOptions::new().write(true).open(&filler).unwrap();
+        f.set_len(len.saturating_sub(128 << 10)).unwrap();
+    }
 
     let logs = dir.path().join("logs");
     let port = free_port().unwrap();
