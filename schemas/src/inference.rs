@@ -54,8 +54,9 @@ pub const SLIP_ALERT_JSON_SCHEMA: &str = include_str!("../json/slip_alert.schema
 #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Timing {
-    /// Sensor time of the sample that completed the window (its arrival moved
-    /// the watermark past the window's end plus the lateness bound), ns;
+    /// Sensor time of the sample that completed the window (its arrival took
+    /// the window's last stream past its final point, or the watermark past
+    /// the window's end plus the lateness bound), ns;
     /// minus `window_end_ns` it is the window's wait in sensor time.
     pub sample_stamp_ns: Option<i64>,
     /// The sample that completed the window reached the windower.

@@ -307,6 +307,14 @@ pub fn parse(key: &str) -> Result<(RobotId, Topic), KeyError> {
     Ok((robot, topic))
 }
 
+/// The robot chunk of a TEMU key (`temu/v1/<robot>/…`), borrowed and not
+/// validated: what routes a sample to its robot's queue before it is parsed
+/// ([`parse`] checks it). `None` when the key is not under `temu/v1`.
+pub fn robot_chunk(key: &str) -> Option<&str> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?.strip_prefix(VERSION)?.strip_prefix('/')?;
+    Some(rest.split('/').next().unwrap_or(rest))
+}
+
 fn check_root<'a>(chunks: &mut impl Iterator<Item = &'a str>) -> Result<(), KeyError> {
     // `split` yields at least one chunk, so the root is never "missing".
     match chunks.next().unwrap_or("") {

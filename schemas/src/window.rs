@@ -234,9 +234,20 @@ pub struct WindowSpec {
     /// Streaming hop between window ends, ns (window ends lie on `k * hop_ns`).
     pub hop_ns: i64,
     /// How late (in sensor time, behind the newest sample seen) a sample may
-    /// arrive and still count, ns; a window is final once the watermark is
-    /// `lateness_ns` past its end.
+    /// arrive and still count, ns — and the emission deadline: a window is
+    /// emitted as soon as every stream it uses has passed the last point at
+    /// which it could still change the window (per-stream watermarks, see the
+    /// `temu-window` crate), and at the latest once any stream is
+    /// `lateness_ns` past its end (a stream that has gone quiet is then
+    /// masked rather than waited for).
     pub lateness_ns: i64,
+    /// How far a stream's own samples may arrive out of stamp order (sensor
+    /// time, ns): a stream counts as past a point once its newest sample is
+    /// `skew_ns` beyond it. 0 (the default, and left out of the JSON) when
+    /// each stream arrives in stamp order, as one publisher per key over
+    /// Zenoh delivers it. At most `lateness_ns`.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub skew_ns: i64,
     /// How far back gripper and tactile history is kept for the pre-contact
     /// reference, ns (>= the window span).
     pub history_ns: i64,
@@ -271,6 +282,7 @@ impl WindowSpec {
             timesteps: 9,
             hop_ns: 250_000_000,
             lateness_ns: 200_000_000,
+            skew_ns: 0,
             history_ns: 30_000_000_000,
             images,
             ft: Some(FtInput { readings: 10 }),
@@ -333,6 +345,12 @@ impl WindowSpec {
             return Err(invalid(
                 "lateness_ns",
                 format!("must be >= 0 and less than the span {span} ns, got {}", self.lateness_ns),
+            ));
+        }
+        if !(0..=self.lateness_ns).contains(&self.skew_ns) {
+            return Err(invalid(
+                "skew_ns",
+                format!("must be >= 0 and at most lateness_ns ({} ns), got {}", self.lateness_ns, self.skew_ns),
             ));
         }
         if !(span..=MAX_DURATION_NS).contains(&self.history_ns) {
@@ -514,6 +532,10 @@ impl WindowSpec {
     }
 }
 
+fn is_zero(v: &i64) -> bool {
+    *v == 0
+}
+
 /// FNV-1a, 64 bit.
 pub fn fnv1a64(bytes: &[u8]) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -539,7 +561,8 @@ pub const WINDOW_SPEC_JSON_SCHEMA: &str = r##"{
     "timestep_ns": { "type": "integer", "minimum": 1, "maximum": 86400000000000, "description": "length of a timestep" },
     "timesteps": { "type": "integer", "minimum": 1, "maximum": 4096, "description": "timesteps per window; timesteps * timestep_ns <= 24 h" },
     "hop_ns": { "type": "integer", "minimum": 1, "maximum": 86400000000000, "description": "streaming hop; window ends lie on k * hop_ns" },
-    "lateness_ns": { "type": "integer", "minimum": 0, "description": "how late a sample may arrive and still count; less than the span" },
+    "lateness_ns": { "type": "integer", "minimum": 0, "description": "how late a sample may arrive and still count, and the emission deadline (a window is emitted at the latest once any stream is this far past its end); less than the span" },
+    "skew_ns": { "type": "integer", "minimum": 0, "description": "how far a stream's own samples may arrive out of stamp order; at most lateness_ns; absent means 0" },
     "history_ns": { "type": "integer", "minimum": 1, "maximum": 86400000000000, "description": "gripper/tactile history kept for the pre-contact reference; at least the span" },
     "images": {
       "type": "object",

@@ -442,7 +442,42 @@ pub fn decode(bytes: &[u8]) -> Result<Message, DecodeError> {
     Ok(msg)
 }
 
-fn read_image(r: &mut Reader<'_>, header: Header) -> Result<ImageFrame, DecodeError> {
+/// Checks that `bytes` hold exactly one valid encoding — accepting exactly
+/// what [`decode`] accepts, with the same error — without building the
+/// message: no copy of the image data, no allocation at all. What the
+/// recorder runs on every sample (it stores the bytes, not the message).
+pub fn check(bytes: &[u8]) -> Result<(Stream, Header), DecodeError> {
+    let mut r = Reader::new(bytes);
+    let stream = read_prefix(&mut r)?;
+    let header = Header { stamp_ns: r.i64("header.stamp_ns")?, seq: r.u64("header.seq")? };
+    match stream {
+        Stream::Tactile | Stream::Rgb | Stream::SideCam | Stream::TopCam => {
+            read_image_parts(&mut r)?;
+        }
+        Stream::ForceTorque => {
+            r.f32s::<3>("ft.force")?;
+            r.f32s::<3>("ft.torque")?;
+        }
+        Stream::Gripper => {
+            r.f32("gripper.width_m")?;
+            r.f32("gripper.force_n")?;
+            r.f32("gripper.command_force_n")?;
+        }
+        Stream::Joints => {
+            r.f32s::<6>("joints.position")?;
+            r.f32s::<6>("joints.velocity")?;
+        }
+        // Events are small and rare: the decoder itself (it allocates the object name).
+        Stream::Events => {
+            read_event(&mut r, header)?;
+        }
+    }
+    r.finish()?;
+    Ok((stream, header))
+}
+
+/// An image body's fields, the data borrowed.
+fn read_image_parts<'a>(r: &mut Reader<'a>) -> Result<(u32, u32, ImageEncoding, &'a [u8]), DecodeError> {
     let width = r.u32("image.width")?;
     check_dim("image.width", width)?;
     let height = r.u32("image.height")?;
@@ -452,10 +487,14 @@ fn read_image(r: &mut Reader<'_>, header: Header) -> Result<ImageFrame, DecodeEr
     let len = usize::try_from(len).unwrap_or(usize::MAX);
     // Limits before the read: the declared length is untrusted.
     check_image_len(width, height, encoding, len)?;
-    // `take` checks `len` against the remaining input, so the allocation below
-    // is bounded by the input's length.
-    let data = r.take(len, "image.data")?.to_vec();
-    Ok(ImageFrame { header, width, height, encoding, data })
+    Ok((width, height, encoding, r.take(len, "image.data")?))
+}
+
+fn read_image(r: &mut Reader<'_>, header: Header) -> Result<ImageFrame, DecodeError> {
+    // `take` checked the length against the remaining input, so the
+    // allocation below is bounded by the input's length.
+    let (width, height, encoding, data) = read_image_parts(r)?;
+    Ok(ImageFrame { header, width, height, encoding, data: data.to_vec() })
 }
 
 fn read_event(r: &mut Reader<'_>, header: Header) -> Result<EpisodeEvent, DecodeError> {

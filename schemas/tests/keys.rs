@@ -365,3 +365,16 @@ fn topic_selectors_per_robot_or_all() {
         vec!["temu/v1/r1/window".to_string(), "temu/v1/r2/window".to_string()]
     );
 }
+
+#[test]
+fn robot_chunk_is_the_parsed_robot_of_every_valid_key() {
+    for key in ["temu/v1/r7/sensor/ft", "temu/v1/arm-2/episode/events", "temu/v1/r0/window", "temu/v1/r0/window/spec"] {
+        let (robot, _) = keys::parse(key).unwrap();
+        assert_eq!(keys::robot_chunk(key), Some(robot.as_str()), "{key}");
+    }
+    assert_eq!(keys::robot_chunk("temu/v1/r1"), Some("r1"));
+    assert_eq!(keys::robot_chunk("temu/v2/r1/sensor/ft"), None);
+    assert_eq!(keys::robot_chunk("other/v1/r1/sensor/ft"), None);
+    assert_eq!(keys::robot_chunk("temu/v1"), None);
+    assert_eq!(keys::robot_chunk("temuv1/r1"), None);
+}

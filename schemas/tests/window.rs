@@ -112,6 +112,22 @@ fn spec_json_round_trips_and_is_stable() {
     assert_eq!(WindowSpec::seeds_default().id(), "6c29e81f1b56d632");
 }
 
+/// `skew_ns` is written only when set, so every spec written before it
+/// existed keeps its id; set, it is part of the id and round-trips.
+#[test]
+fn skew_is_left_out_of_the_json_unless_set() {
+    let mut s = WindowSpec::seeds_default();
+    assert!(!s.canonical_json().contains("skew_ns"));
+    s.skew_ns = 20_000_000;
+    let json = s.to_json();
+    assert!(json.contains("\"skew_ns\": 20000000"), "{json}");
+    let back = WindowSpec::from_json(&json).unwrap();
+    assert_eq!(back.skew_ns, 20_000_000);
+    assert_ne!(back.id(), WindowSpec::seeds_default().id());
+    let old = WindowSpec::seeds_default().to_json();
+    assert_eq!(WindowSpec::from_json(&old).unwrap().skew_ns, 0);
+}
+
 #[test]
 fn canonical_json_of_the_default_is_pinned() {
     let want = r#"{"format":"temu-window-spec","version":1,"timestep_ns":1000000000,"timesteps":9,"hop_ns":250000000,"lateness_ns":200000000,"history_ns":30000000000,"images":{"rgb":{"frames":3,"width":32,"height":24},"tactile":{"frames":3,"width":32,"height":32}},"ft":{"readings":10},"proprio":true,"sampling":"nearest","reference":{"contact_force_n":1.0,"subtract":true},"clock_offsets_ns":{},"normalization":null}"#;
@@ -144,6 +160,8 @@ fn validation_names_the_field() {
         ("hop_ns", |s| s.hop_ns = 0),
         ("lateness_ns", |s| s.lateness_ns = -1),
         ("lateness_ns", |s| s.lateness_ns = s.span_ns()),
+        ("skew_ns", |s| s.skew_ns = -1),
+        ("skew_ns", |s| s.skew_ns = s.lateness_ns + 1),
         ("history_ns", |s| s.history_ns = s.span_ns() - 1),
         ("history_ns", |s| s.history_ns = MAX_DURATION_NS + 1),
         ("images.ft", |s| {

@@ -393,8 +393,12 @@ fn valid_prefix() -> impl Strategy<Value = Vec<u8>> {
 }
 
 /// Decoding is canonical: whatever decodes re-encodes to the same bytes.
+/// And the recorder's cheap [`wire::check`] accepts exactly what `decode`
+/// accepts, failing with the same error.
 fn check_decode(bytes: &[u8]) -> Result<(), TestCaseError> {
-    if let Ok(m) = wire::decode(bytes) {
+    let decoded = wire::decode(bytes);
+    prop_assert_eq!(wire::check(bytes), decoded.as_ref().map(|m| (m.stream(), *m.header())).map_err(|e| e.clone()));
+    if let Ok(m) = decoded {
         prop_assert_eq!(wire::encode(&m), bytes.to_vec());
         prop_assert_eq!(wire::validate(&m), Ok(()));
     }
@@ -427,7 +431,9 @@ proptest! {
     #[test]
     fn prop_every_strict_prefix_is_truncated(m in message()) {
         let bytes = wire::encode(&m);
+        check_decode(&bytes)?;
         for n in 0..bytes.len() {
+            check_decode(&bytes[..n])?;
             let r = wire::decode(&bytes[..n]);
             prop_assert!(matches!(r, Err(DecodeError::Truncated { .. })), "prefix {} of {:?}: {:?}", n, m, r);
         }
@@ -457,6 +463,7 @@ proptest! {
         let mut bytes = wire::encode(&m);
         bytes.extend_from_slice(&extra);
         prop_assert_eq!(wire::decode(&bytes), Err(DecodeError::TrailingBytes(extra.len())));
+        check_decode(&bytes)?;
     }
 
     #[test]
@@ -491,5 +498,6 @@ proptest! {
         let valid = wire::validate(&m);
         let decoded = wire::decode(&wire::encode(&m));
         prop_assert_eq!(valid.is_ok(), decoded.is_ok(), "{:?} vs {:?}", valid, decoded);
+        check_decode(&wire::encode(&m))?;
     }
 }

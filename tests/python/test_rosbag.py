@@ -3,7 +3,9 @@ one the bag was made from; then that archive through windowing and inference, wi
 published to ROS 2 in the rmw_zenoh layout and decoded by `rosbags` as `std_msgs/msg/String`.
 
 The bag is made from a simulated archive (`temu sim`): every message becomes its ROS 2 counterpart — the
-GelSight frame a raw rgb8 `Image`, the main camera a PNG `CompressedImage`, the side camera bgr8, the top
+GelSight frame a raw rgb8 `Image`, the main camera a JPEG `CompressedImage` (the frames of the same simulation
+stored as JPEG, `temu sim --jpeg-quality 90`: they must come back as the same bytes, passed through undecoded),
+the side camera bgr8, the top
 camera rgba8 with padded rows, F/T a `WrenchStamped`, the arm a `JointState` in another joint order with
 an extra joint, the gripper a `JointState` (finger position = width, effort = force) plus the grasp-force
 command on a `Float64` stamped by receive time — and must come back exactly."""
@@ -16,7 +18,7 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from ros2_kit import (BASE_NS, ROOT, TEMU, TS, Router, Service, await_matching, cdr, compressed, entry, float64, image, joint_state, topic_map,
-                      png_rgb, read_stream, rmw_key, wait_until, wrench)
+                      read_stream, rmw_key, wait_until, wrench)
 
 ARM = ["j1", "j2", "j3", "j4", "j5", "j6"]
 BAG_ORDER = ["j6", "j2", "tool_changer", "j1", "j5", "j3", "j4"]
@@ -39,21 +41,30 @@ STREAMS = ["tactile", "rgb", "side_cam", "top_cam", "ft", "joints", "gripper"]
 def sim(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "archive"
     subprocess.run([TEMU, "sim", "--episodes", "2", "--robots", "1", "--seed", "11", "--out", str(out)], check=True)
+    # The same simulation with its frames stored as JPEG: the main camera's source.
+    subprocess.run([TEMU, "sim", "--episodes", "2", "--robots", "1", "--seed", "11", "--jpeg-quality", "90",
+                    "--out", str(out.parent / "jpeg")], check=True)
     return out
+
+
+def source(sim, s):
+    """The archive a stream of the bag is made from: the main camera's JPEG frames, the rest raw."""
+    return sim.parent / "jpeg" if s == "rgb" else sim
 
 
 def bag_messages(sim):
     """(receive ns, topic, type, CDR bytes) for every message of the simulated robot, in time order."""
     out = []
     for s in STREAMS:
-        for r in read_stream(sim, "r0", s):
+        for r in read_stream(source(sim, s), "r0", s):
             t = BASE_NS + r["stamp_ns"]
             if s in ("tactile", "rgb", "side_cam", "top_cam"):
                 w, h, px = r["width"], r["height"], r["data"]
                 if s == "tactile":
                     out.append((t, 0, "/gelsight/image_raw", "sensor_msgs/msg/Image", image(t, w, h, "rgb8", px)))
                 elif s == "rgb":
-                    out.append((t, 0, "/camera/main/compressed", "sensor_msgs/msg/CompressedImage", compressed(t, "png", png_rgb(w, h, px))))
+                    assert r["encoding"] == "jpeg"
+                    out.append((t, 0, "/camera/main/compressed", "sensor_msgs/msg/CompressedImage", compressed(t, "jpeg", px)))
                 elif s == "side_cam":
                     bgr = b"".join(px[i:i + 3][::-1] for i in range(0, len(px), 3))
                     out.append((t, 0, "/camera/side/image_raw", "sensor_msgs/msg/Image", image(t, w, h, "bgr8", bgr)))
@@ -109,7 +120,7 @@ def imported(request, sim, tmp_path_factory):
 def test_the_bag_comes_back_as_the_archive_it_was_made_from(sim, imported):
     out = imported["archive"]
     for s in STREAMS:
-        want, got = read_stream(sim, "r0", s), read_stream(out, "arm1", s)
+        want, got = read_stream(source(sim, s), "r0", s), read_stream(out, "arm1", s)
         assert len(got) == len(want) > 0, s
         for a, b in zip(want, got):
             b = dict(b)

@@ -69,24 +69,46 @@ fn assert_same_archive(a: &Path, b: &Path) {
 
 #[test]
 fn live_simulation_recorded_equals_offline_simulation() {
+    recorded_equals_offline(&[]);
+}
+
+/// Frames published as JPEG (`temu ingest --jpeg-quality`) are recorded as
+/// the same bytes `temu sim --jpeg-quality` writes offline: nothing on the
+/// way (wire, Zenoh, WAL, Parquet) re-encodes them.
+#[test]
+fn live_jpeg_frames_are_recorded_byte_for_byte() {
+    recorded_equals_offline(&["--jpeg-quality", "90"]);
+}
+
+fn recorded_equals_offline(extra: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let offline = tmp.path().join("offline");
     let live = tmp.path().join("live");
-    let o = temu(&["sim", "--episodes", "2", "--robots", "2", "--seed", "5", "--out", offline.to_str().unwrap()]);
+    let mut args = vec!["sim", "--episodes", "2", "--robots", "2", "--seed", "5", "--out", offline.to_str().unwrap()];
+    args.extend(extra);
+    let o = temu(&args);
     assert!(o.status.success());
 
     let port = free_port().unwrap();
     let rec = recorder(&live, port);
     let connect = format!("tcp/127.0.0.1:{port}");
-    let ingest = spawn(&[
+    let mut args = vec![
         "ingest", "--robots", "2", "--seed", "5", "--episodes", "2", "--fast", "--qos", "lossless",
         "--await-subscribers", "20", "--connect", &connect, "--no-multicast",
-    ]);
+    ];
+    args.extend(extra);
+    let ingest = spawn(&args);
     let out = run_to_end(ingest, "temu ingest");
     assert!(String::from_utf8_lossy(&out.stdout).contains("4 episodes"), "{}", String::from_utf8_lossy(&out.stdout));
     let out = stop(rec);
     assert!(out.status.success(), "recorder exit");
     assert_same_archive(&offline, &live);
+    if !extra.is_empty() {
+        let a = Archive::open(&live).unwrap();
+        let r0 = a.robots().unwrap()[0].clone();
+        let frames = a.read_stream(&r0, Stream::Tactile).unwrap();
+        assert!(!frames.is_empty() && frames.iter().all(|m| m.as_image().is_some_and(|f| f.encoding == temu_schemas::ImageEncoding::Jpeg)));
+    }
     let report = repair::check(&live).unwrap();
     assert!(report.findings.is_empty(), "{:?}", report.findings);
 }

@@ -80,11 +80,51 @@ fn bits(w: &Window) -> (BTreeMap<String, (Vec<u32>, Vec<u8>)>, bool) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn offline_builder_and_live_windowing_agree_bit_for_bit() {
+    builder_equals_live(None).await;
+}
+
+/// The same with every frame stored and published as JPEG: the archive holds
+/// the encoder's bytes unchanged, and the builder and the service decode them
+/// to the same windows.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn offline_builder_and_live_windowing_agree_bit_for_bit_on_jpeg_frames() {
+    builder_equals_live(Some(90)).await;
+}
+
+async fn builder_equals_live(jpeg: Option<u8>) {
     let tmp = tempfile::tempdir().unwrap();
     let (sim_cfg, spec0) = write_configs(tmp.path());
     let archive = tmp.path().join("archive");
     let dataset = tmp.path().join("dataset");
-    temu(&["sim", "--episodes", "3", "--robots", "2", "--seed", "11", "--config", sim_cfg.to_str().unwrap(), "--out", archive.to_str().unwrap()]);
+    let mut args = vec!["sim", "--episodes", "3", "--robots", "2", "--seed", "11", "--config", sim_cfg.to_str().unwrap(), "--out", archive.to_str().unwrap()];
+    let q = jpeg.map(|q| q.to_string());
+    if let Some(q) = &q {
+        args.extend(["--jpeg-quality", q.as_str()]);
+    }
+    temu(&args);
+    if let Some(q) = jpeg {
+        // Every frame in the archive is the JPEG of the simulator's raw frame, byte for byte.
+        let text = std::fs::read_to_string(&sim_cfg).unwrap();
+        let cfg: temu_sim::SimConfig = toml::from_str(&text).unwrap();
+        let a = temu_archive::Archive::open(&archive).unwrap();
+        let r0 = RobotId::new("r0").unwrap();
+        let raw = temu_tests::simulate(&cfg, 11, 0, 3);
+        for s in [temu_schemas::Stream::Tactile, temu_schemas::Stream::Rgb] {
+            let stored = a.read_stream(&r0, s).unwrap();
+            let want: Vec<_> = raw
+                .iter()
+                .filter(|m| m.stream() == s)
+                .map(|m| {
+                    let mut m = m.clone();
+                    temu_ingest::encode_frame(&mut m, q);
+                    m
+                })
+                .collect();
+            assert!(!stored.is_empty());
+            assert!(stored == want, "{s}: the archive holds the encoded frames unchanged");
+            assert!(stored.iter().all(|m| matches!(m, temu_schemas::Message::Tactile(f) | temu_schemas::Message::Rgb(f) if f.encoding == temu_schemas::ImageEncoding::Jpeg)));
+        }
+    }
     temu(&["dataset", "build", "--archive", archive.to_str().unwrap(), "--spec", spec0.to_str().unwrap(), "--out", dataset.to_str().unwrap(), "--sliding"]);
     // The builder's spec (with the normalisation it computed) is what the service runs.
     let spec_path = dataset.join("spec.json");

@@ -192,23 +192,6 @@ fn plan(archive: &Archive, seed: u64) -> Result<Plan> {
     Ok(Plan { robots, object_splits, pose_splits, excluded })
 }
 
-/// The streams a spec reads (plus gripper and tactile when the reference rule needs them).
-fn spec_streams(spec: &WindowSpec) -> Vec<Stream> {
-    let mut v: Vec<Stream> = Stream::ALL.into_iter().filter(|s| s.is_image() && spec.image(*s).is_some()).collect();
-    if spec.ft.is_some() {
-        v.push(Stream::ForceTorque);
-    }
-    if spec.proprio {
-        v.push(Stream::Gripper);
-        v.push(Stream::Joints);
-    }
-    if spec.image(Stream::Tactile).is_some() && spec.reference.subtract && !v.contains(&Stream::Gripper) {
-        v.push(Stream::Gripper);
-    }
-    v.sort();
-    v
-}
-
 /// Runs the assembler over one robot's streams and calls `each` with every
 /// anchored window, in anchor order, exactly when the live service would
 /// take it (once the assembler is ready for its end, or at the end of the data).
@@ -221,7 +204,10 @@ fn windows_of_robot(
 ) -> Result<()> {
     let mut asm = Assembler::new(spec.clone()).context("window spec")?;
     let mut next = 0;
-    for msg in MergedReader::new(archive, robot, &spec_streams(spec))? {
+    // Exactly the streams the assembler uses (the live service's too), so that its emission rule waits
+    // for the same streams and the reference sees the same gripper history.
+    let streams: Vec<Stream> = asm.used_streams().collect();
+    for msg in MergedReader::new(archive, robot, &streams)? {
         let msg = msg?;
         asm.push(&msg);
         while next < anchors.len() && asm.ready(anchors[next].end_ns) {

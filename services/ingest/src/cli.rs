@@ -53,6 +53,10 @@ pub struct IngestArgs {
     /// seconds, STREAM@FROM[-TO] (repeatable), e.g. tactile@20-40.
     #[arg(long, value_name = "STREAM@FROM[-TO]", value_parser = crate::MuteRule::parse)]
     pub mute: Vec<crate::MuteRule>,
+    /// Publish raw image frames as JPEG at this quality (1..=100; sim and
+    /// ros2 sources).
+    #[arg(long, value_name = "QUALITY")]
+    pub jpeg_quality: Option<u8>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -125,6 +129,9 @@ impl IngestArgs {
         }
         if !self.mute.is_empty() {
             cfg.sim.mute = self.mute.clone();
+        }
+        if let Some(q) = self.jpeg_quality {
+            cfg.jpeg_quality = Some(q);
         }
         cfg.validate()?;
         Ok(cfg)

@@ -14,6 +14,9 @@
 //!   recording of the live stream equals the offline archive message for
 //!   message (same messages, seqs and stamps). Each episode's messages are
 //!   published in the simulator's order (sensor time, then stream tag).
+//! - `jpeg_quality`: the sim and ros2 sources publish raw frames as JPEG
+//!   at that quality ([`temu_window::image::encode_jpeg`], encoded on the
+//!   simulator's blocking thread); a recording then holds the JPEG bytes.
 //! - `replay`: [`temu_replay::run`] with `replay` (which has its own `qos`,
 //!   default lossless; the top-level `qos` applies to the sim source).
 //!
@@ -89,6 +92,12 @@ pub struct IngestConfig {
     pub qos: QosProfile,
     /// The topic map of the `ros2` source.
     pub ros2: temu_ros2::TopicMap,
+    /// Encode raw image frames (rgb8, mono8) as JPEG at this quality (1..=100)
+    /// before publishing them: the sim and ros2 sources (a ROS
+    /// `CompressedImage` JPEG is passed through as it came either way). The
+    /// windowing service decodes them; a fleet's bandwidth and archive size
+    /// become a setting. Unset: raw frames as the source gives them.
+    pub jpeg_quality: Option<u8>,
 }
 
 /// The simulator source.
@@ -223,6 +232,18 @@ impl SimSourceConfig {
 impl IngestConfig {
     /// Checks the settings of the selected source.
     pub fn validate(&self) -> Result<()> {
+        if let Some(q) = self.jpeg_quality {
+            if !(1..=100).contains(&q) {
+                return Err(InvalidConfig { field: "jpeg_quality", problem: format!("must be in 1..=100, got {q}") }.into());
+            }
+            if self.source == SourceKind::Replay {
+                return Err(InvalidConfig {
+                    field: "jpeg_quality",
+                    problem: "applies to the sim and ros2 sources; replay publishes the archive as it was recorded".into(),
+                }
+                .into());
+            }
+        }
         match self.source {
             SourceKind::Sim => self.sim.validate(),
             SourceKind::Replay => self.replay.validate().context("invalid ingest config: `replay`"),
@@ -262,7 +283,7 @@ pub fn robot_id(i: u64) -> RobotId {
 pub async fn run(cfg: IngestConfig, ctx: &ServiceContext) -> Result<IngestSummary> {
     cfg.validate()?;
     match cfg.source {
-        SourceKind::Sim => run_sim(&cfg.sim, cfg.qos, ctx).await,
+        SourceKind::Sim => run_sim(&cfg.sim, cfg.qos, cfg.jpeg_quality, ctx).await,
         SourceKind::Replay => {
             let r = temu_replay::run(cfg.replay, ctx).await?;
             Ok(IngestSummary {
@@ -276,7 +297,7 @@ pub async fn run(cfg: IngestConfig, ctx: &ServiceContext) -> Result<IngestSummar
                 ros2: None,
             })
         }
-        SourceKind::Ros2 => ros2::run_ros2(&cfg.ros2, ROS2_QUEUE, cfg.qos, ctx).await,
+        SourceKind::Ros2 => ros2::run_ros2(&cfg.ros2, ROS2_QUEUE, cfg.qos, cfg.jpeg_quality, ctx).await,
     }
 }
 
@@ -289,7 +310,7 @@ struct RobotStats {
     muted: u64,
 }
 
-async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, ctx: &ServiceContext) -> Result<IngestSummary> {
+async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, jpeg: Option<u8>, ctx: &ServiceContext) -> Result<IngestSummary> {
     let started = Instant::now();
     let drops = Arc::new(DropCounter::new("ingest publish"));
     let mut tasks = tokio::task::JoinSet::new();
@@ -317,6 +338,7 @@ async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, ctx: &ServiceContext) -
             episodes: cfg.episodes,
             pacer: Pacer::new(cfg.rate, cfg.fast),
             mute: cfg.mute.clone(),
+            jpeg,
             session: ctx.session.clone(),
             shutdown: ctx.shutdown.clone(),
             drops: Arc::clone(&drops),
@@ -353,16 +375,37 @@ struct RobotTask {
     episodes: Option<u64>,
     pacer: Pacer,
     mute: Vec<MuteRule>,
+    jpeg: Option<u8>,
     session: Session,
     shutdown: Shutdown,
     drops: Arc<DropCounter>,
 }
 
-/// Simulates one episode on a blocking thread (the physics and rendering
-/// are CPU-bound).
-fn generate(sim: &Arc<Simulator>, plan: EpisodePlan) -> JoinHandle<Episode> {
+/// Simulates one episode on a blocking thread (the physics, rendering and
+/// JPEG encoding are CPU-bound).
+fn generate(sim: &Arc<Simulator>, plan: EpisodePlan, jpeg: Option<u8>) -> JoinHandle<Episode> {
     let sim = Arc::clone(sim);
-    tokio::task::spawn_blocking(move || sim.generate(&plan))
+    tokio::task::spawn_blocking(move || {
+        let mut episode = sim.generate(&plan);
+        if let Some(q) = jpeg {
+            for m in &mut episode.messages {
+                encode_frame(m, q);
+            }
+        }
+        episode
+    })
+}
+
+/// Replaces a raw image frame by its JPEG at `quality` (a frame that cannot
+/// be encoded — empty, wrong length — is left as it is, for the windowing
+/// service to count).
+pub fn encode_frame(msg: &mut temu_schemas::Message, quality: u8) {
+    use temu_schemas::Message;
+    if let Message::Tactile(f) | Message::Rgb(f) | Message::SideCam(f) | Message::TopCam(f) = msg {
+        if let Ok(j) = temu_window::image::encode_jpeg(f, quality) {
+            *f = j;
+        }
+    }
 }
 
 impl RobotTask {
@@ -377,7 +420,7 @@ impl RobotTask {
                 return None;
             }
             *issued += 1;
-            plans.next().map(|plan| generate(&sim, plan))
+            plans.next().map(|plan| generate(&sim, plan, self.jpeg))
         };
         let mut pending = next_episode(&mut issued);
         let mut seqs = EventSeq::default();

@@ -33,7 +33,13 @@ struct Sub {
 }
 
 /// Runs the ROS 2 source until `ctx.shutdown`.
-pub async fn run_ros2(map: &TopicMap, queue: usize, profile: QosProfile, ctx: &ServiceContext) -> Result<IngestSummary> {
+pub async fn run_ros2(
+    map: &TopicMap,
+    queue: usize,
+    profile: QosProfile,
+    jpeg: Option<u8>,
+    ctx: &ServiceContext,
+) -> Result<IngestSummary> {
     let started = std::time::Instant::now();
     let map = map.check().context("invalid ingest config: `ros2`")?;
     let space = KeySpace { layout: map.layout, bridge_namespace: map.bridge_namespace.clone(), domain_id: map.domain_id };
@@ -70,7 +76,10 @@ pub async fn run_ros2(map: &TopicMap, queue: usize, profile: QosProfile, ctx: &S
         };
         let s = &subs[i];
         conv.accept(&s.robot, &s.topic, s.ty, &s.routes, &payload, rx_ns, &mut out);
-        for msg in out.drain(..) {
+        for mut msg in out.drain(..) {
+            if let Some(q) = jpeg {
+                crate::encode_frame(&mut msg, q);
+            }
             let publisher = &publishers[&(s.robot.clone(), msg.stream())];
             match put_message(&ctx.session, publisher, &msg, &mut buf, &drops).await? {
                 Some(n) => {

@@ -145,6 +145,53 @@ fn bad_configs_are_refused_naming_the_field() {
     assert!(e.contains("`replay`") && e.contains("`start_s`"), "{e}");
     let e = err(IngestConfig { source: SourceKind::Replay, replay: ReplayConfig { rate: 0.0, ..replay.clone() }, ..ok.clone() });
     assert!(e.contains("`rate`"), "{e}");
+    for q in [0u8, 101] {
+        let e = err(IngestConfig { jpeg_quality: Some(q), ..ok.clone() });
+        assert!(e.contains("`jpeg_quality`") && e.contains("1..=100"), "{e}");
+    }
+    let e = err(IngestConfig { source: SourceKind::Replay, replay: replay.clone(), jpeg_quality: Some(90), ..ok.clone() });
+    assert!(e.contains("`jpeg_quality`") && e.contains("as it was recorded"), "{e}");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn jpeg_quality_publishes_every_frame_as_the_jpeg_of_the_offline_frame() {
+    let want = simulate(&short_sim(), 3, 0, 1);
+    let net = net("ingest").await;
+    let cfg = IngestConfig {
+        sim: SimSourceConfig { fast: true, ..sim_source(1, Some(1)) },
+        qos: QosProfile::Lossless,
+        jpeg_quality: Some(90),
+        ..IngestConfig::default()
+    };
+    let summary = temu_ingest::run(cfg, &net.ctx).await.unwrap();
+    let got = collect(&net.sub, want.len(), T).await;
+    assert_no_more(&net.sub, Duration::from_millis(300)).await;
+    assert_eq!(summary.messages as usize, want.len());
+    let raw_bytes: usize = want.iter().map(|m| temu_schemas::wire::encode(m).len()).sum();
+    assert!((summary.payload_bytes as usize) < raw_bytes, "JPEG is smaller: {} vs {raw_bytes}", summary.payload_bytes);
+    let r = robot("r0");
+    let mut frames = 0;
+    for s in Stream::ALL {
+        let want_s: Vec<Message> = want
+            .iter()
+            .filter(|m| m.stream() == s)
+            .map(|m| {
+                let mut m = m.clone();
+                temu_ingest::encode_frame(&mut m, 90);
+                m
+            })
+            .collect();
+        let got_s = of_stream(&got, &r, s);
+        if s.is_image() {
+            for m in &got_s {
+                let (Message::Tactile(f) | Message::Rgb(f) | Message::SideCam(f) | Message::TopCam(f)) = m else { unreachable!() };
+                assert_eq!(f.encoding, temu_schemas::ImageEncoding::Jpeg);
+                frames += 1;
+            }
+        }
+        assert_eq!(got_s, want_s, "stream {s}: the offline messages, frames as their JPEG");
+    }
+    assert!(frames > 100, "{frames}");
 }
 
 #[test]

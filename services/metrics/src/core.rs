@@ -83,8 +83,8 @@ pub use temu_runtime::histogram::Summary as Stats;
 
 /// Latency stages, ms, computed from a prediction's timing.
 /// `sensor_wait` is in sensor time: the completing sample's stamp − the
-/// window's end (the lateness bound the windower waits for, plus hop
-/// granularity); the others are wall clock.
+/// window's end (until the window's last stream passes its final point, at
+/// most the lateness bound); the others are wall clock.
 pub const STAGES: [&str; 8] = ["sensor_wait", "window", "transport", "queue", "inference", "publish", "prediction_e2e", "alert_e2e"];
 
 /// What the metrics service reports.

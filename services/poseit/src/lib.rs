@@ -7,8 +7,10 @@
 //!
 //! ## Mapping
 //! - `gelsight/`, `rgb/`, `side_cam/`, `top_cam/`: every `<prefix>_<idx>_<ts>.jpg` is
-//!   decoded and stored as `ImageEncoding::Rgb8` (original resolution, or `max_width`
-//!   wide keeping the aspect) on `tactile`, `rgb`, `side_cam`, `top_cam`.
+//!   stored as it is on disk, `ImageEncoding::Jpeg` (the file's bytes, after a decode
+//!   that refuses undecodable files), on `tactile`, `rgb`, `side_cam`, `top_cam`; with
+//!   `max_width` (`--downscale W`) a wider frame is resized to W wide keeping the aspect
+//!   and re-encoded as JPEG at [`DOWNSCALE_JPEG_QUALITY`] (90).
 //! - `f_t.csv` (`time,Fx,Fy,Fz,Tx,Ty,Tz`) → `ft`; `gripper.csv` (`timestamp,left,right`)
 //!   → `gripper` with `width_m = left + right` (if every value is within ±0.2 they are
 //!   taken as finger positions in metres; otherwise the sum is stored in the file's
@@ -32,8 +34,7 @@
 //! ## Parallelism
 //! Folders are planned (CSVs parsed, frames listed) in parallel over folders; JPEGs
 //! are decoded in parallel in batches of 32 frames of one stream, and everything is
-//! written in episode order, so the output is deterministic and memory stays bounded
-//! (a full-resolution PoseIt folder decodes to gigabytes of rgb8).
+//! written in episode order, so the output is deterministic and memory stays bounded.
 //!
 //! ## Resume
 //! Folders are imported in chunks. Each chunk is written by an [`ArchiveWriter`] into
@@ -627,17 +628,29 @@ fn plan_folder(dir: &Path) -> std::result::Result<Plan, FolderReport> {
 
 // ---------------------------------------------------------------- writing
 
+/// JPEG quality of the frames `--downscale` re-encodes.
+pub const DOWNSCALE_JPEG_QUALITY: u8 = 90;
+
+/// A frame file as it goes into the archive: the file's own JPEG bytes, or,
+/// when it is wider than `max_width`, resized (triangle filter, aspect kept)
+/// and re-encoded at [`DOWNSCALE_JPEG_QUALITY`]. The file is decoded either
+/// way, so an undecodable one is refused here rather than in every window.
 fn decode(path: &Path, max_width: Option<u32>) -> std::result::Result<(u32, u32, Vec<u8>), String> {
     let bytes = std::fs::read(path).map_err(|e| e.to_string())?;
     let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Jpeg).map_err(|e| e.to_string())?;
-    let mut rgb = img.to_rgb8();
-    if let Some(mw) = max_width {
-        if rgb.width() > mw && mw > 0 {
+    match max_width {
+        Some(mw) if mw > 0 && img.width() > mw => {
+            let rgb = img.to_rgb8();
             let h = ((rgb.height() as u64 * mw as u64 + rgb.width() as u64 / 2) / rgb.width() as u64).max(1) as u32;
-            rgb = image::imageops::resize(&rgb, mw, h, image::imageops::FilterType::Triangle);
+            let small = image::imageops::resize(&rgb, mw, h, image::imageops::FilterType::Triangle);
+            let mut out = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, DOWNSCALE_JPEG_QUALITY)
+                .encode(small.as_raw(), small.width(), small.height(), image::ExtendedColorType::Rgb8)
+                .map_err(|e| e.to_string())?;
+            Ok((small.width(), small.height(), out))
         }
+        _ => Ok((img.width(), img.height(), bytes)),
     }
-    Ok((rgb.width(), rgb.height(), rgb.into_raw()))
 }
 
 struct Sink<'a> {
@@ -720,7 +733,7 @@ fn write_folder(p: Plan, episode: u64, sink: &mut Sink, max_width: Option<u32>) 
             for (stamp, d, path) in decoded {
                 match d {
                     Ok((width, height, data)) => {
-                        let frame = ImageFrame { header: header(stamp), width, height, encoding: ImageEncoding::Rgb8, data };
+                        let frame = ImageFrame { header: header(stamp), width, height, encoding: ImageEncoding::Jpeg, data };
                         let ok = sink.put(Message::image(*stream, frame).expect("image stream"), false)?;
                         note(ok, *stream, &mut counts);
                     }

@@ -184,8 +184,30 @@ fn imports_quirky_tree() {
     let first: Vec<i64> = tac[..8].iter().map(|m| m.header().stamp_ns - s0).collect();
     assert_eq!(first, vec![0, 250_000_000, 500_000_000, 750_000_000, 1_000_000_000, 1_250_000_000, 1_500_000_000, 1_750_000_000]);
     let f = tac[0].as_image().unwrap();
-    assert_eq!((f.width, f.height, f.data.len()), (W, H, (W * H * 3) as usize));
-    assert!(f.data[0] > 150 && f.data[1] < 60);
+    assert_eq!((f.width, f.height, f.encoding), (W, H, temu_schemas::ImageEncoding::Jpeg));
+    let px = image::load_from_memory(&f.data).unwrap().to_rgb8();
+    assert_eq!(px.dimensions(), (W, H));
+    assert!(px.as_raw()[0] > 150 && px.as_raw()[1] < 60);
+    // Every stored frame is one of the tree's JPEG files, byte for byte (passed through, not re-encoded).
+    let mut files = std::collections::BTreeSet::new();
+    let mut dirs = vec![src.clone()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else if p.extension().is_some_and(|x| x == "jpg") {
+                files.insert(std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    for s in [Stream::Tactile, Stream::Rgb, Stream::SideCam, Stream::TopCam] {
+        for m in a.read_stream(&robot, s).unwrap() {
+            let f = m.as_image().unwrap();
+            assert_eq!(f.encoding, temu_schemas::ImageEncoding::Jpeg);
+            assert!(files.contains(&f.data), "{s}: a frame that is not one of the source files");
+        }
+    }
     // rgb fractional stamps kept exactly
     let rgb = a.read_stream(&robot, Stream::Rgb).unwrap();
     assert_eq!(rgb[0].header().stamp_ns - s0, 250_000_000);
@@ -292,7 +314,9 @@ fn downscale_keeps_aspect() {
     let robot = RobotId::new("poseit").unwrap();
     let f = a.read_stream(&robot, Stream::Rgb).unwrap();
     let f = f[0].as_image().unwrap();
-    assert_eq!((f.width, f.height, f.data.len()), (8, 6, 8 * 6 * 3));
+    // Re-encoded at the downscaled size.
+    assert_eq!((f.width, f.height, f.encoding), (8, 6, temu_schemas::ImageEncoding::Jpeg));
+    assert_eq!(image::load_from_memory(&f.data).unwrap().to_rgb8().dimensions(), (8, 6));
     let eps = a.read_episodes(&robot).unwrap();
     assert_eq!(eps[0].unstable, Some(false));
 }

@@ -17,7 +17,9 @@
 //!
 //! Malformed payloads — undecodable bytes, or a message whose type differs
 //! from its key's stream — are counted and logged (rate-limited) and never
-//! reach a file.
+//! reach a file. They are found by `temu_schemas::wire::check`, which
+//! refuses exactly what a full decode refuses (a property test says so)
+//! without copying the frame: the recorder stores the bytes it received.
 //!
 //! Faults: a write that fails (a full disk) pauses recording — the message
 //! is kept and written again every `flush_ms` until it goes through, and
@@ -226,8 +228,8 @@ struct Recording {
 impl Recording {
     /// Validates and appends one sample; rotates its log when full.
     fn accept(&mut self, key: &str, payload: Vec<u8>) {
-        let Some((robot, msg)) = self.intake.sensor(key, &payload) else { return };
-        if let Err((robot, stream, payload, e)) = self.write(robot, msg.stream(), payload) {
+        let Some((robot, stream)) = self.intake.sensor_checked(key, &payload) else { return };
+        if let Err((robot, stream, payload, e)) = self.write(robot, stream, payload) {
             self.summary.write_errors += 1;
             tracing::error!(
                 "archive write failed: {e:#} — recording paused (is the disk full?); the message is kept and \

@@ -363,9 +363,11 @@ fn image_frame(stream: Stream, img: &cdr::Image) -> Result<Message, Refusal> {
     Ok(Message::image(stream, frame).expect("image routes feed image streams"))
 }
 
-/// A `sensor_msgs/CompressedImage` (JPEG or PNG, told by its bytes), decoded
-/// to rgb8: the windowing core takes raw frames only until encoded frames
-/// are a first-class payload.
+/// A `sensor_msgs/CompressedImage` (JPEG or PNG, told by its bytes). A JPEG
+/// is passed through as it came — `ImageEncoding::Jpeg`, its size read from
+/// its header (no decode here: the windowing core decodes it once, and
+/// counts one whose body does not decode); a PNG is decoded to rgb8 (the
+/// wire format has no PNG encoding yet).
 fn compressed_frame(stream: Stream, img: &cdr::CompressedImage) -> Result<Message, Refusal> {
     let format = match image::guess_format(img.data) {
         Ok(f @ (image::ImageFormat::Jpeg | image::ImageFormat::Png)) => f,
@@ -381,6 +383,15 @@ fn compressed_frame(stream: Stream, img: &cdr::CompressedImage) -> Result<Messag
     limits.max_image_height = Some(wire::MAX_IMAGE_DIM);
     limits.max_alloc = Some(wire::MAX_IMAGE_BYTES as u64 * 2);
     reader.limits(limits);
+    if format == image::ImageFormat::Jpeg {
+        let (width, height) =
+            reader.into_dimensions().map_err(|e| refuse("invalid_image", format!("{format:?} header: {e}")))?;
+        if width == 0 || height == 0 || img.data.len() > wire::MAX_IMAGE_BYTES {
+            return Err(refuse("invalid_image", format!("{width}x{height} JPEG of {} bytes", img.data.len())));
+        }
+        let frame = ImageFrame { header: Header::default(), width, height, encoding: ImageEncoding::Jpeg, data: img.data.to_vec() };
+        return Ok(Message::image(stream, frame).expect("image routes feed image streams"));
+    }
     let decoded = reader.decode().map_err(|e| refuse("invalid_image", format!("{format:?}: {e}")))?;
     let rgb = decoded.to_rgb8();
     let frame = ImageFrame { header: Header::default(), width: rgb.width(), height: rgb.height(), encoding: ImageEncoding::Rgb8, data: rgb.into_raw() };

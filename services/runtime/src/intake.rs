@@ -78,6 +78,30 @@ impl Intake {
         }
     }
 
+    /// The robot and stream of a sensor/event sample whose payload is a
+    /// valid message of its key's stream, checked by [`wire::check`] (it
+    /// refuses exactly what [`Intake::sensor`] refuses, without decoding):
+    /// for a consumer that stores the bytes (the recorder). `None` (counted)
+    /// otherwise.
+    pub fn sensor_checked(&self, key: &str, payload: &[u8]) -> Option<(RobotId, Stream)> {
+        let (robot, topic) = self.key(key)?;
+        let Topic::Stream(stream) = topic else {
+            self.reject(&format_args!("{key}: not a sensor stream key"));
+            return None;
+        };
+        match wire::check(payload) {
+            Ok((s, _)) if s == stream => Some((robot, stream)),
+            Ok((s, _)) => {
+                self.reject(&format_args!("{key}: carries a {s} message"));
+                None
+            }
+            Err(e) => {
+                self.reject(&format_args!("{key}: {e}"));
+                None
+            }
+        }
+    }
+
     /// Decodes `payload` as a message of `stream`; `None` (counted) otherwise.
     pub fn decode(&self, key: &str, stream: Stream, payload: &[u8]) -> Option<Message> {
         match wire::decode(payload) {

@@ -200,7 +200,7 @@ pub async fn subscribe_fair(
             .declare_subscriber(sel.clone())
             .callback(move |sample| {
                 let key = sample.key_expr().as_str();
-                let lane = key.split('/').nth(2).unwrap_or("");
+                let lane = temu_schemas::keys::robot_chunk(key).unwrap_or("");
                 let payload = sample.payload().to_bytes().into_owned();
                 let bytes = payload.len() as u64;
                 shared.push(lane, key, (key.to_owned(), payload), bytes);

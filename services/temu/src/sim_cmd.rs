@@ -28,6 +28,10 @@ pub struct SimArgs {
     /// Simulator config (TOML or JSON); unset fields keep their defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Store image frames as JPEG at this quality (1..=100) instead of raw
+    /// pixels, as `temu ingest --jpeg-quality` publishes them.
+    #[arg(long, value_name = "QUALITY", value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub jpeg_quality: Option<u8>,
 }
 
 /// Reads a simulator config file; errors name the file and the field.
@@ -57,6 +61,7 @@ pub fn run(args: SimArgs) -> Result<()> {
         "seed": args.seed,
         "robots": args.robots,
         "episodes_per_robot": args.episodes,
+        "jpeg_quality": args.jpeg_quality,
         "config": cfg,
     });
     let mut writer = ArchiveWriter::create(&args.out, WriterOptions::default(), source)?;
@@ -75,7 +80,16 @@ pub fn run(args: SimArgs) -> Result<()> {
         let mut seq = EventSeq::default();
         // Generate in parallel, a chunk at a time (bounded memory), write in order.
         for chunk in plans.chunks(4 * rayon::current_num_threads().max(1)) {
-            let mut episodes: Vec<_> = chunk.par_iter().map(|p| sim.generate(p)).collect();
+            let mut episodes: Vec<_> = chunk
+                .par_iter()
+                .map(|p| {
+                    let mut ep = sim.generate(p);
+                    if let Some(q) = args.jpeg_quality {
+                        ep.messages.par_iter_mut().for_each(|m| temu_ingest::encode_frame(m, q));
+                    }
+                    ep
+                })
+                .collect();
             for ep in &mut episodes {
                 seq.assign(ep);
                 for m in ep.messages.drain(..) {

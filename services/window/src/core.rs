@@ -60,6 +60,13 @@ pub struct StreamCounters {
     pub undecodable: u64,
     pub unused: u64,
     pub ahead: u64,
+    /// Accepted after a window it could have changed had already been
+    /// emitted — stamped at or before its stream's final point of the last
+    /// window out (the stream broke its stamp order by more than `skew_ns`,
+    /// or came back after the deadline): it counts for later windows only,
+    /// so that window may differ from what the offline builder makes.
+    /// Counted by a [`crate::Streamer`] (the [`Assembler`] emits nothing).
+    pub after_emit: u64,
 }
 
 impl StreamCounters {
@@ -71,6 +78,7 @@ impl StreamCounters {
         self.undecodable += o.undecodable;
         self.unused += o.unused;
         self.ahead += o.ahead;
+        self.after_emit += o.after_emit;
     }
 }
 
@@ -98,6 +106,10 @@ impl Counters {
             t.add(c);
         }
         t
+    }
+
+    pub(crate) fn count_after_emit(&mut self, s: Stream) {
+        self.streams[stream_index(s)].after_emit += 1;
     }
 
     pub(crate) fn count(&mut self, s: Stream, p: &Push) {
@@ -282,6 +294,10 @@ pub struct Assembler {
     joints: Buffer<[f32; 12]>,
     use_gripper: bool,
     watermark: Option<i64>,
+    /// Per stream (indexed like [`Stream::ALL`]): the largest adjusted stamp
+    /// the stream has delivered — accepted, non-finite or an undecodable
+    /// frame: each shows the stream has got that far.
+    progress: [Option<i64>; 8],
     counters: Counters,
 }
 
@@ -303,6 +319,7 @@ impl Assembler {
             joints: Buffer::default(),
             use_gripper,
             watermark: None,
+            progress: [None; 8],
             counters: Counters::default(),
             spec,
         })
@@ -389,6 +406,10 @@ impl Assembler {
         if p == Push::Accepted {
             self.watermark = Some(self.watermark.map_or(stamp, |w| w.max(stamp)));
         }
+        if matches!(p, Push::Accepted | Push::NonFinite | Push::Undecodable(Undecodable::Image(_))) {
+            let w = &mut self.progress[stream_index(stream)];
+            *w = Some(w.map_or(stamp, |w| w.max(stamp)));
+        }
         p
     }
 
@@ -397,10 +418,66 @@ impl Assembler {
         self.watermark
     }
 
-    /// Whether the window ending at `end_ns` is final: `watermark >= end_ns +
-    /// lateness_ns`, so every sample it could still get would be too late.
+    /// How far a stream has got: the largest adjusted stamp it delivered
+    /// (accepted, non-finite, or an undecodable frame), if any.
+    pub fn stream_watermark(&self, s: Stream) -> Option<i64> {
+        self.progress[stream_index(s)]
+    }
+
+    /// The streams the spec uses, in [`Stream::ALL`] order.
+    pub fn used_streams(&self) -> impl Iterator<Item = Stream> + '_ {
+        Stream::ALL.into_iter().filter(|s| self.uses(*s))
+    }
+
+    /// The last adjusted stamp at which a sample of `s` can still change the
+    /// window ending at `end_ns`, given that the stream arrives in stamp
+    /// order: once the stream has delivered a sample at or after it, no later
+    /// sample of that stream can change the window. (`None`: the spec does
+    /// not use the stream.)
+    ///
+    /// - nearest-sampled slots (image frames, F/T readings): the target of
+    ///   the last slot of the last timestep — a sample after it is farther
+    ///   from every target than the one already there (ties go to the
+    ///   earlier stamp), and the timestep's mask is then known;
+    /// - `tactile` and `gripper` (the pre-contact reference reads their whole
+    ///   history up to the end), and `joints` (`proprio` takes the latest
+    ///   sample of a timestep): the window's last nanosecond, `end_ns - 1`.
+    pub fn final_point(&self, s: Stream, end_ns: i64) -> Option<i128> {
+        let last = i128::from(end_ns) - 1;
+        let ts = i128::from(self.spec.timestep_ns);
+        let lo = i128::from(end_ns) - ts;
+        let slots = match s {
+            Stream::Events => return None,
+            Stream::Tactile | Stream::Gripper | Stream::Joints => return self.uses(s).then_some(last),
+            Stream::ForceTorque => self.spec.ft?.readings as usize,
+            image => self.images.iter().find(|i| i.stream == image)?.input.frames as usize,
+        };
+        Some(target(lo, ts, slots.saturating_sub(1), slots.max(1)))
+    }
+
+    /// Whether the window ending at `end_ns` is final and can be emitted:
+    ///
+    /// - every stream the spec uses has got (its [`Assembler::stream_watermark`])
+    ///   `skew_ns` past its [`Assembler::final_point`] for that window; with
+    ///   streams arriving in stamp order (give or take `skew_ns`), nothing
+    ///   still to come can change it; or
+    /// - the deadline: some stream is `lateness_ns` past `end_ns` (sensor
+    ///   time). Streams still short of their final point then — gone quiet,
+    ///   dead, or lagging by more than the lateness bound — are not waited
+    ///   for: the window holds what they delivered, and the rest is masked.
+    ///
+    /// Both judge sensor time only, never arrival order or a wall clock.
     pub fn ready(&self, end_ns: i64) -> bool {
-        self.watermark.is_some_and(|w| i128::from(w) >= i128::from(end_ns) + i128::from(self.spec.lateness_ns))
+        let lateness = i128::from(self.spec.lateness_ns);
+        let Some(w) = self.watermark else { return false };
+        if i128::from(w) >= i128::from(end_ns) + lateness {
+            return true;
+        }
+        let skew = i128::from(self.spec.skew_ns);
+        self.used_streams().all(|s| match (self.final_point(s, end_ns), self.stream_watermark(s)) {
+            (Some(point), Some(got)) => i128::from(got) >= point + skew,
+            _ => false,
+        })
     }
 
     /// Drops samples that no window ending at or after `before_ns` needs:
@@ -440,6 +517,7 @@ impl Assembler {
         self.gripper = Buffer::default();
         self.joints = Buffer::default();
         self.watermark = None;
+        self.progress = [None; 8];
     }
 
     /// A message's adjusted stamp (its stamp plus the spec's clock offset

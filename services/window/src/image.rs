@@ -3,6 +3,21 @@
 //! A prepared frame is `[3, H, W]` (R plane, G plane, B plane; rows top
 //! first), values `pixel / 255`. Mono8 sources give three equal planes.
 //!
+//! # JPEG
+//!
+//! A `jpeg` frame is decoded with the `image` crate (its `zune-jpeg`
+//! decoder, full resolution, no DCT scaling), grayscale JPEGs as Mono8 and
+//! everything else as rgb8, then resized exactly as a raw frame of the
+//! decoded pixels would be — so a JPEG frame and the rgb8 frame `image`
+//! decodes from it give bit-identical tensors. The frame's declared
+//! `width`/`height` must be the JPEG's own ([`ImageError::JpegSize`]
+//! otherwise); a stream that does not decode is [`ImageError::JpegInvalid`].
+//! Each frame is decoded and resized once, when it is pushed: the
+//! [`crate::Assembler`] keeps prepared frames, shared by every window that
+//! overlaps them, and evicts them with the rest of the stream's samples (so
+//! the per-stream cache is bounded by the window span, or `history_ns` for
+//! tactile).
+//!
 //! # Resize (bit-reproducible)
 //!
 //! From a `sw x sh` source to `dw x dh`:
@@ -32,9 +47,13 @@ use temu_schemas::{ImageEncoding, ImageFrame};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 #[non_exhaustive]
 pub enum ImageError {
-    /// JPEG decoding is not implemented yet (a later issue adds it).
-    #[error("JPEG frames are not decoded yet")]
-    Jpeg,
+    /// The JPEG stream does not decode (corrupt, truncated, not a JPEG, or
+    /// over the wire format's size limits).
+    #[error("the JPEG frame does not decode")]
+    JpegInvalid,
+    /// The JPEG decodes to another size than the frame declares.
+    #[error("the frame declares {width}x{height}, its JPEG is {decoded_width}x{decoded_height}")]
+    JpegSize { width: u32, height: u32, decoded_width: u32, decoded_height: u32 },
     /// A frame with no pixels.
     #[error("empty {width}x{height} frame")]
     Empty { width: u32, height: u32 },
@@ -46,12 +65,72 @@ pub enum ImageError {
 /// Decodes and resizes `frame` to planar `[3, height, width]`, values in
 /// `[0, 1]`. `width` and `height` must be at least 1 (a validated spec's are).
 pub fn prepare(frame: &ImageFrame, width: u32, height: u32) -> Result<Vec<f32>, ImageError> {
-    let bpp = match frame.encoding.bytes_per_pixel() {
-        Some(b) => b,
-        None => return Err(ImageError::Jpeg),
-    };
     let (sw, sh) = (frame.width as usize, frame.height as usize);
     if sw == 0 || sh == 0 {
+        return Err(ImageError::Empty { width: frame.width, height: frame.height });
+    }
+    let decoded;
+    let (pixels, bpp): (&[u8], usize) = match frame.encoding.bytes_per_pixel() {
+        Some(bpp) => {
+            let expected = frame.expected_len().unwrap_or(usize::MAX);
+            if expected != frame.data.len() {
+                return Err(ImageError::SizeMismatch {
+                    width: frame.width,
+                    height: frame.height,
+                    encoding: frame.encoding,
+                    expected,
+                    found: frame.data.len(),
+                });
+            }
+            (&frame.data, bpp)
+        }
+        None => {
+            let (px, bpp) = decode_jpeg(&frame.data, frame.width, frame.height)?;
+            decoded = px;
+            (&decoded, bpp)
+        }
+    };
+    let (dw, dh) = (width.max(1) as usize, height.max(1) as usize);
+    let mut out = vec![0.0f32; 3 * dw * dh];
+    let src = Source { data: pixels, w: sw, bpp };
+    if sw % dw == 0 && sh % dh == 0 {
+        area(&src, sh, dw, dh, &mut out);
+    } else {
+        bilinear(&src, sh, dw, dh, &mut out);
+    }
+    Ok(out)
+}
+
+/// Decodes a JPEG frame that declares `width` x `height`: its pixels (Mono8
+/// for a grayscale JPEG, else rgb8) and bytes per pixel.
+pub fn decode_jpeg(data: &[u8], width: u32, height: u32) -> Result<(Vec<u8>, usize), ImageError> {
+    let mut reader = ::image::ImageReader::with_format(std::io::Cursor::new(data), ::image::ImageFormat::Jpeg);
+    let mut limits = ::image::Limits::default();
+    limits.max_image_width = Some(temu_schemas::wire::MAX_IMAGE_DIM);
+    limits.max_image_height = Some(temu_schemas::wire::MAX_IMAGE_DIM);
+    limits.max_alloc = Some(temu_schemas::wire::MAX_IMAGE_BYTES as u64 * 2);
+    reader.limits(limits);
+    let img = reader.decode().map_err(|_| ImageError::JpegInvalid)?;
+    if (img.width(), img.height()) != (width, height) {
+        return Err(ImageError::JpegSize { width, height, decoded_width: img.width(), decoded_height: img.height() });
+    }
+    Ok(match img {
+        ::image::DynamicImage::ImageLuma8(g) => (g.into_raw(), 1),
+        other => (other.to_rgb8().into_raw(), 3),
+    })
+}
+
+/// A raw frame (rgb8 or mono8) as a baseline JPEG at `quality` (1..=100),
+/// with the same header and size; a JPEG frame is returned unchanged. What
+/// `temu ingest --jpeg-quality` and the PoseIt importer's `--downscale`
+/// publish. Errors: an empty frame, a wrong data length, quality 0.
+pub fn encode_jpeg(frame: &ImageFrame, quality: u8) -> Result<ImageFrame, ImageError> {
+    let color = match frame.encoding {
+        ImageEncoding::Jpeg => return Ok(frame.clone()),
+        ImageEncoding::Rgb8 => ::image::ExtendedColorType::Rgb8,
+        ImageEncoding::Mono8 => ::image::ExtendedColorType::L8,
+    };
+    if frame.width == 0 || frame.height == 0 {
         return Err(ImageError::Empty { width: frame.width, height: frame.height });
     }
     let expected = frame.expected_len().unwrap_or(usize::MAX);
@@ -64,15 +143,14 @@ pub fn prepare(frame: &ImageFrame, width: u32, height: u32) -> Result<Vec<f32>, 
             found: frame.data.len(),
         });
     }
-    let (dw, dh) = (width.max(1) as usize, height.max(1) as usize);
-    let mut out = vec![0.0f32; 3 * dw * dh];
-    let src = Source { data: &frame.data, w: sw, bpp };
-    if sw % dw == 0 && sh % dh == 0 {
-        area(&src, sh, dw, dh, &mut out);
-    } else {
-        bilinear(&src, sh, dw, dh, &mut out);
+    if !(1..=100).contains(&quality) {
+        return Err(ImageError::JpegInvalid);
     }
-    Ok(out)
+    let mut out = Vec::with_capacity(frame.data.len() / 4);
+    ::image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
+        .encode(&frame.data, frame.width, frame.height, color)
+        .map_err(|_| ImageError::JpegInvalid)?;
+    Ok(ImageFrame { header: frame.header, width: frame.width, height: frame.height, encoding: ImageEncoding::Jpeg, data: out })
 }
 
 struct Source<'a> {
@@ -218,10 +296,52 @@ mod tests {
         f.data.pop();
         assert!(matches!(prepare(&f, 2, 2), Err(ImageError::SizeMismatch { expected: 12, found: 11, .. })));
         f.encoding = ImageEncoding::Jpeg;
-        assert_eq!(prepare(&f, 2, 2), Err(ImageError::Jpeg));
+        assert_eq!(prepare(&f, 2, 2), Err(ImageError::JpegInvalid));
         let e =
             ImageFrame { header: Header::default(), width: 0, height: 5, encoding: ImageEncoding::Rgb8, data: vec![] };
         assert_eq!(prepare(&e, 2, 2), Err(ImageError::Empty { width: 0, height: 5 }));
+    }
+
+    #[test]
+    fn a_jpeg_frame_gives_the_tensor_of_the_pixels_image_decodes_from_it() {
+        let raw = rgb(40, 30, |x, y, c| ((x * 7 + y * 13 + c * 60) % 256) as u8);
+        let jpeg = encode_jpeg(&raw, 90).unwrap();
+        assert_eq!(jpeg.encoding, ImageEncoding::Jpeg);
+        assert!(jpeg.data.starts_with(&[0xFF, 0xD8]) && jpeg.data.len() < raw.data.len());
+        // What the `image` crate decodes, as a raw frame, through the same resize.
+        let decoded = ::image::load_from_memory_with_format(&jpeg.data, ::image::ImageFormat::Jpeg).unwrap().to_rgb8();
+        let as_raw = ImageFrame { data: decoded.into_raw(), ..raw.clone() };
+        for (w, h) in [(40, 30), (20, 15), (8, 6), (13, 11)] {
+            assert_eq!(prepare(&jpeg, w, h).unwrap(), prepare(&as_raw, w, h).unwrap(), "{w}x{h}");
+        }
+        // Close to the original pixels at quality 90 (a smooth gradient).
+        let (a, b) = (prepare(&jpeg, 40, 30).unwrap(), prepare(&raw, 40, 30).unwrap());
+        let mean = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f32>() / a.len() as f32;
+        assert!(mean < 0.05, "{mean}");
+        // Grayscale JPEGs decode as Mono8: three equal planes.
+        let mono = ImageFrame { encoding: ImageEncoding::Mono8, data: vec![128; 16 * 8], width: 16, height: 8, header: Header::default() };
+        let out = prepare(&encode_jpeg(&mono, 95).unwrap(), 16, 8).unwrap();
+        assert_eq!(out[..128], out[128..256]);
+        assert_eq!(out[..128], out[256..]);
+    }
+
+    #[test]
+    fn corrupt_or_mis_sized_jpegs_are_errors() {
+        let raw = rgb(16, 16, |x, y, _| (x * 16 + y) as u8);
+        let jpeg = encode_jpeg(&raw, 80).unwrap();
+        let mut truncated = jpeg.clone();
+        truncated.data.truncate(jpeg.data.len() / 2);
+        assert_eq!(prepare(&truncated, 8, 8), Err(ImageError::JpegInvalid));
+        let mut garbage = jpeg.clone();
+        garbage.data = vec![0xFF, 0xD8, 0xFF, 0xE0, 1, 2, 3];
+        assert_eq!(prepare(&garbage, 8, 8), Err(ImageError::JpegInvalid));
+        let mut wrong = jpeg.clone();
+        wrong.width = 32;
+        assert_eq!(
+            prepare(&wrong, 8, 8),
+            Err(ImageError::JpegSize { width: 32, height: 16, decoded_width: 16, decoded_height: 16 })
+        );
+        assert_eq!(encode_jpeg(&raw, 0), Err(ImageError::JpegInvalid));
     }
 
     #[test]

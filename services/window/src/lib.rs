@@ -23,16 +23,34 @@
 //!    redeliveries therefore never matter. Two *different* messages claiming
 //!    the same seq or stamp are a source fault: the first to arrive wins
 //!    (the one place arrival order can matter; it is counted).
-//! 3. **Lateness.** The watermark is the largest adjusted stamp of an accepted
-//!    sample over all used streams. A sample stamped before `watermark -
-//!    lateness_ns` is [`Push::TooLate`]: counted and dropped. So any arrival
-//!    permutation in which no sample comes more than `lateness_ns` (in sensor
-//!    time) behind the newest one changes nothing, and the window ending at
-//!    `end` is final once [`Assembler::ready`]`(end)`: `watermark >= end +
-//!    lateness_ns`. (The [`Assembler`] accepts any stamp: a single sample
-//!    stamped far in the future would move its watermark. The streaming
-//!    [`Streamer`] refuses such samples and resets a robot whose clock jumps,
-//!    by its [`ClockPolicy`]; align steady offsets with `clock_offsets_ns`.)
+//! 3. **Lateness and emission.** The watermark is the largest adjusted stamp
+//!    of an accepted sample over all used streams. A sample stamped before
+//!    `watermark - lateness_ns` is [`Push::TooLate`]: counted and dropped.
+//!    Each stream also has its own watermark ([`Assembler::stream_watermark`]:
+//!    the largest stamp it delivered). The window ending at `end` is final —
+//!    [`Assembler::ready`] — as soon as **every used stream has got
+//!    `skew_ns` past its [`Assembler::final_point`]** for that window (the
+//!    last stamp at which a sample of that stream could still change it: the
+//!    target of its last slot, or `end - 1` for the streams read up to the
+//!    end — tactile and gripper for the reference, joints for `proprio`), or
+//!    at the latest at the **deadline**, once the watermark is `lateness_ns`
+//!    past `end`; a stream still short of its final point then (quiet, dead,
+//!    lagging) is not waited for and what it did not deliver is masked. No
+//!    fixed wait: with the simulator's rates and the seeds' spec a window is
+//!    final when its slowest stream (the 10 Hz gripper) delivers its next
+//!    sample. All of this is sensor time, never arrival order or wall clock.
+//!    So a window is the same whatever the arrival order, as long as every
+//!    sample arrives (a) before its own stream has delivered a sample stamped
+//!    `skew_ns` or more after it, and (b) before any stream has delivered one
+//!    stamped `lateness_ns` or more after it: every permutation in which each
+//!    stream keeps its stamp order (give or take `skew_ns`) and lags the
+//!    others by less than `lateness_ns`. A sample breaking (a) that is not
+//!    too late still counts for later windows, and the [`Streamer`] counts it
+//!    ([`StreamCounters::after_emit`]). (The [`Assembler`] accepts any stamp:
+//!    a single sample stamped far in the future would move its watermark.
+//!    The streaming [`Streamer`] refuses such samples and resets a robot
+//!    whose clock jumps, by its [`ClockPolicy`]; align steady offsets with
+//!    `clock_offsets_ns`.)
 //! 4. **Gaps are masked, never interpolated.** A timestep with no sample of a
 //!    stream has mask 0 (zeros) for the inputs using it. Samples are picked
 //!    only from inside their timestep ([`temu_schemas::window::Sampling`]), so
@@ -78,13 +96,17 @@
 //!    windows on every run. Standardisation is `(v - mean) / std` in `f32`,
 //!    applied to unmasked values only.
 //!
-//! Messages that cannot be used are [`Push::Undecodable`] (JPEG frames — not
-//! decoded yet —, empty frames, wrong data lengths, a stamp overflowing with
-//! its clock offset); streams the spec does not use are [`Push::Unused`].
+//! Messages that cannot be used are [`Push::Undecodable`] (JPEG frames that
+//! do not decode or decode to another size than they declare, empty frames,
+//! wrong data lengths, a stamp overflowing with its clock offset): counted per
+//! stream; the windows mask what they would have filled; streams the spec does not use are [`Push::Unused`].
 //!
 //! [`Streamer`] adds the streaming policy (hop grid, emit when final, evict)
 //! that the service and an offline replay share; [`windows_at`] is the plain
 //! offline form.
+//!
+//! JPEG frames are decoded (the `image` crate) and resized once, on push; see
+//! [`image`].
 //!
 //! Memory: buffered image frames are stored already resized (`3*W*H` `f32`
 //! each); tactile frames are kept for `history_ns`, so a 30 Hz tactile input

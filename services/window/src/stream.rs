@@ -147,6 +147,8 @@ pub struct Streamer {
     candidate_jump: Option<Jump>,
     /// Accepted samples since the last reset.
     accepted_since_reset: u64,
+    /// The end of the last window emitted since the last reset.
+    emitted_end: Option<i64>,
     clock_counters: ClockCounters,
     last_jump: Option<Jump>,
 }
@@ -167,6 +169,7 @@ impl Streamer {
             candidates: Vec::new(),
             candidate_jump: None,
             accepted_since_reset: 0,
+            emitted_end: None,
             clock_counters: ClockCounters::default(),
             last_jump: None,
         })
@@ -214,7 +217,18 @@ impl Streamer {
     /// The assembler's verdict and the hop grid, without the clock rules.
     fn offer(&mut self, msg: &Message, out: &mut Vec<Window>) -> Push {
         let p = self.asm.push(msg);
+        if matches!(p, Push::NonFinite | Push::Undecodable(_)) {
+            // The stream got this far: a window waiting on it may be final now.
+            self.drain(out, false);
+        }
         if p == Push::Accepted {
+            // Could it have changed the last window out? Only up to its stream's final point there (a later
+            // sample of an in-order stream never could).
+            if let (Some(e), Some(s)) = (self.emitted_end, self.asm.adjusted_stamp(msg)) {
+                if self.asm.final_point(msg.stream(), e).is_some_and(|p| i128::from(s) <= p) {
+                    self.asm.counters_mut().count_after_emit(msg.stream());
+                }
+            }
             self.candidates.clear();
             self.candidate_jump = None;
             self.accepted_since_reset += 1;
@@ -260,6 +274,7 @@ impl Streamer {
         self.next_end = None;
         self.exhausted = false;
         self.accepted_since_reset = 0;
+        self.emitted_end = None;
         match jump {
             Jump::Backward => self.clock_counters.backward_resets += 1,
             Jump::Forward => self.clock_counters.forward_resets += 1,
@@ -294,6 +309,7 @@ impl Streamer {
             }
             let next = if self.asm.has_samples(e) {
                 out.push(self.asm.window(e));
+                self.emitted_end = Some(e);
                 e.checked_add(hop)
             } else {
                 match self.asm.next_stamp(e) {

@@ -56,12 +56,16 @@ fn fixture_covers_every_stream_and_windows_have_data() {
 proptest! {
     #![proptest_config(config())]
 
-    /// Arrival permutations within the lateness bound change no window, live
-    /// (streaming, evicting) or offline.
+    /// Arrival permutations within the lateness bound change no window offline;
+    /// those that also keep each stream's stamp order (give or take `skew_ns`)
+    /// change none live either (streaming, evicting, emitting as soon as final).
     #[test]
-    fn permutations_within_lateness_change_nothing(seed in any::<u64>(), with_offset in any::<bool>(), rule in 0usize..3) {
+    fn permutations_within_lateness_change_nothing(seed in any::<u64>(), with_offset in any::<bool>(), rule in 0usize..3, skewed in any::<bool>()) {
         let mut spec = test_spec();
         spec.reference.contact = contact_rules()[rule];
+        if skewed {
+            spec.skew_ns = 30 * MS;
+        }
         if with_offset {
             // A clock offset reorders streams relative to each other.
             spec.clock_offsets_ns.insert("ft".into(), 3 * MS + 7);
@@ -77,6 +81,9 @@ proptest! {
             assert_same(&a.window(e), w, "offline, permuted");
         }
 
+        let arrivals = permuted_streams(&spec, messages(), spec.lateness_ns, spec.skew_ns, seed);
+        let inversions = arrivals.windows(2).filter(|p| adjusted(&spec, &p[0]) > adjusted(&spec, &p[1])).count();
+        prop_assert!(inversions > 100, "only {} inversions", inversions);
         let mut live = Streamer::new(spec.clone()).unwrap();
         let mut got = Vec::new();
         for m in &arrivals {
@@ -84,6 +91,7 @@ proptest! {
         }
         live.flush(&mut got);
         prop_assert_eq!(live.assembler().counters().total().too_late, 0);
+        prop_assert_eq!(live.assembler().counters().total().after_emit, 0);
         prop_assert!(got.len() >= 20, "only {} windows streamed", got.len());
         let by_end: BTreeMap<i64, &Window> = want.iter().map(|w| (w.end_ns, w)).collect();
         for pair in got.windows(2) {
@@ -615,7 +623,7 @@ fn unusable_messages_are_typed_and_counted() {
         data,
     };
     let jpeg = Message::Tactile(frame(ImageEncoding::Jpeg, vec![0xFF, 0xD8]));
-    assert!(matches!(a.push(&jpeg), Push::Undecodable(temu_window::Undecodable::Image(temu_window::ImageError::Jpeg))));
+    assert!(matches!(a.push(&jpeg), Push::Undecodable(temu_window::Undecodable::Image(temu_window::ImageError::JpegInvalid))));
     let short = Message::Rgb(frame(ImageEncoding::Rgb8, vec![0; 11]));
     assert!(matches!(a.push(&short), Push::Undecodable(_)));
     let mono = Message::Rgb(frame(ImageEncoding::Mono8, vec![0; 4]));

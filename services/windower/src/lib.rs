@@ -134,6 +134,11 @@ pub struct WindowerSummary {
     pub clock_resets: u64,
     /// Samples refused as stamped implausibly far ahead.
     pub ahead: u64,
+    /// Samples accepted after a window holding their stamp had already gone
+    /// out (a stream out of its stamp order by more than the spec's
+    /// `skew_ns`, or back after the deadline): they count for later windows
+    /// only. 0 means every window was what the offline builder makes.
+    pub after_emit: u64,
     /// Robots evicted after `idle_evict_s` without a sample.
     pub evicted: u64,
     /// Window puts that failed (logged; the robot's next windows still go out).
@@ -227,6 +232,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
                     let timing = WindowTiming { sample_rx_unix_ns: unix_now_ns(), window_tx_unix_ns: 0, sample_stamp_ns: st.streamer.assembler().watermark().unwrap_or(0) };
                     publish(&st, &robot, &mut out, timing, &mut summary, &failed).await;
                     summary.ahead += st.streamer.assembler().counters().total().ahead;
+                    summary.after_emit += st.streamer.assembler().counters().total().after_emit;
                     summary.evicted += 1;
                     tracing::info!(%robot, idle_s = cfg.idle_evict_s, "robot evicted (idle)");
                 }
@@ -275,6 +281,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     }
     summary.robots = seen.len() as u64;
     summary.ahead += robots.values().map(|st| st.streamer.assembler().counters().total().ahead).sum::<u64>();
+    summary.after_emit += robots.values().map(|st| st.streamer.assembler().counters().total().after_emit).sum::<u64>();
     summary.dropped = intake.dropped();
     tracing::info!(
         windows = summary.windows,
@@ -282,6 +289,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         dropped = summary.dropped,
         clock_resets = summary.clock_resets,
         ahead = summary.ahead,
+        after_emit = summary.after_emit,
         evicted = summary.evicted,
         put_failed = summary.put_failed,
         input_dropped = ?summary.input_dropped,

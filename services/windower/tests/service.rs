@@ -7,7 +7,8 @@ use std::time::Duration;
 use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
 use temu_schemas::keys::{self, Topic};
 use temu_schemas::window::{decode_window, WindowSpec};
-use temu_schemas::{wire, Stream};
+use temu_schemas::{wire, Message, Stream};
+use temu_window::Streamer;
 use temu_windower::{run, WindowerConfig};
 
 fn short_spec() -> WindowSpec {
@@ -110,4 +111,97 @@ fn bad_configs_are_refused() {
     let cfg = WindowerConfig { spec: Some(dir.path().join("missing.json")), ..Default::default() };
     assert!(format!("{:#}", cfg.load_spec().unwrap_err()).contains("missing.json"));
     assert!(WindowerConfig { max_robots: 0, ..Default::default() }.validate().is_err());
+}
+
+/// JPEG frames are decoded by the service; one that does not decode is
+/// counted and the windows are those of the stream without it (its slots
+/// masked or filled by its neighbours, as for a frame never sent), and the
+/// service goes on.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn jpeg_frames_are_decoded_and_a_corrupt_one_is_counted_and_masked() {
+    let dir = tempfile::tempdir().unwrap();
+    let spec_path = dir.path().join("spec.json");
+    let spec = short_spec();
+    std::fs::write(&spec_path, spec.to_json()).unwrap();
+    let port = free_port().unwrap();
+    let hub = ZenohConfig::loopback(Some(port), &[]).open().await.unwrap();
+    let windows = hub
+        .declare_subscriber(keys::topic_selector(None, Topic::Window))
+        .with(zenoh::handlers::FifoChannel::new(4096))
+        .await
+        .unwrap();
+    let zenoh = ZenohConfig::loopback(None, &[port]);
+    let cfg = WindowerConfig { zenoh: zenoh.clone(), spec: Some(spec_path), ..Default::default() };
+    let (trigger, shutdown) = Shutdown::new();
+    let ctx = ServiceContext::start("window", Some("test"), &zenoh, shutdown).await.unwrap();
+    let service = tokio::spawn(async move {
+        let r = run(cfg, &ctx).await;
+        ctx.close().await.unwrap();
+        r
+    });
+
+    let robot = keys::RobotId::new("r4").unwrap();
+    let mut msgs: Vec<Message> = temu_tests::simulate(&temu_tests::short_sim(), 2, 4, 1);
+    for m in &mut msgs {
+        if let Message::Tactile(f) | Message::Rgb(f) | Message::SideCam(f) | Message::TopCam(f) = m {
+            *f = temu_window::image::encode_jpeg(f, 90).unwrap();
+        }
+    }
+    // The main camera's frame nearest the middle of the episode: its JPEG cut short.
+    let mid = msgs.last().unwrap().header().stamp_ns / 2;
+    let bad = msgs
+        .iter()
+        .enumerate()
+        .filter(|(_, m)| m.stream() == Stream::Rgb)
+        .min_by_key(|(_, m)| (m.header().stamp_ns - mid).abs())
+        .map(|(i, _)| i)
+        .unwrap();
+    if let Message::Rgb(f) = &mut msgs[bad] {
+        f.data.truncate(f.data.len() / 3);
+    }
+    let mut pubs = std::collections::BTreeMap::new();
+    for s in Stream::ALL {
+        let p = temu_runtime::qos::declare_stream_publisher(&hub, &robot, s, temu_runtime::qos::QosProfile::Lossless)
+            .await
+            .unwrap();
+        pubs.insert(s, p);
+    }
+    for _ in 0..400 {
+        if pubs[&Stream::Rgb].matching_status().await.unwrap().matching() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    for m in &msgs {
+        pubs[&m.stream()].put(wire::encode(m)).await.unwrap();
+    }
+    // Offline: the same stream without the corrupt frame, streamed the same way.
+    let without: Vec<Message> = msgs.iter().enumerate().filter(|(i, _)| *i != bad).map(|(_, m)| m.clone()).collect();
+    let mut offline = Streamer::new(spec.clone()).unwrap();
+    let mut want = Vec::new();
+    for m in &without {
+        offline.push(m, &mut want);
+    }
+    assert!(want.len() >= 10, "{}", want.len());
+    let mut got = Vec::new();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
+    while got.len() < want.len() {
+        let s = tokio::time::timeout_at(deadline, windows.recv_async()).await.expect("windows keep coming").unwrap();
+        got.push(decode_window(&s.payload().to_bytes()).unwrap());
+    }
+    trigger.trigger();
+    let summary = service.await.unwrap().unwrap();
+    assert_eq!(summary.dropped, 1, "the corrupt frame, counted: {summary:?}");
+    let bad_stamp = msgs[bad].header().stamp_ns;
+    let mut around_bad = 0;
+    for (g, w) in got.iter().zip(&want) {
+        assert_eq!(g.end_ns, w.end_ns);
+        assert_eq!(g, w, "window {} is the one without the corrupt frame", g.end_ns);
+        around_bad += usize::from(g.end_ns > bad_stamp && g.end_ns - spec.span_ns() <= bad_stamp);
+        // JPEG pixels reached the tensors.
+        let rgb = g.input("rgb").unwrap();
+        assert!(rgb.mask.iter().any(|m| *m == 1) && rgb.data.iter().any(|v| *v > 0.0));
+    }
+    assert!(around_bad >= 3, "{around_bad} windows span the corrupt frame");
+    hub.close().await.unwrap();
 }

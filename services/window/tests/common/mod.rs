@@ -151,3 +151,38 @@ pub fn permuted(spec: &WindowSpec, msgs: &[Message], max_delay: i64, seed: u64) 
     keyed.sort_by_key(|k| (k.0, k.1));
     keyed.into_iter().map(|k| k.2).collect()
 }
+
+/// `msgs` in an arrival order that keeps the emission guarantee of the
+/// crate docs: each message is delayed by a random amount in
+/// `[0, lateness)` of sensor time, and each stream keeps its stamp order
+/// give or take `skew` (a message arrives before any message of its stream
+/// stamped `skew` or more after it). Streams overtake each other freely.
+pub fn permuted_streams(spec: &WindowSpec, msgs: &[Message], lateness: i64, skew: i64, seed: u64) -> Vec<Message> {
+    let mut rng = Lcg(seed);
+    let mut by_stream: BTreeMap<u8, Vec<(i64, i64, u64, Message)>> = BTreeMap::new();
+    for m in msgs {
+        let s = adjusted(spec, m);
+        let key = s + rng.below(lateness.max(1) as u64) as i64;
+        by_stream.entry(m.stream().tag()).or_default().push((key, s, rng.next(), m.clone()));
+    }
+    let mut all = Vec::new();
+    for (_, mut v) in by_stream {
+        v.sort_by_key(|k| k.1);
+        // key'_i = max(key_i, key'_j for every j stamped <= stamp_i - skew): a running maximum over the
+        // samples at least `skew` older.
+        let mut fixed: Vec<i64> = Vec::with_capacity(v.len());
+        let (mut j, mut best) = (0usize, i64::MIN);
+        for i in 0..v.len() {
+            while j < i && v[j].1 <= v[i].1 - skew {
+                best = best.max(fixed[j]);
+                j += 1;
+            }
+            fixed.push(v[i].0.max(best));
+        }
+        for (k, (_, s, r, m)) in fixed.into_iter().zip(v) {
+            all.push((k, s, r, m));
+        }
+    }
+    all.sort_by_key(|k| (k.0, k.1, k.2));
+    all.into_iter().map(|k| k.3).collect()
+}
