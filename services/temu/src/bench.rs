@@ -98,6 +98,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
 
     let (cdr_image_mbs, cdr_wrench_mbs, cdr_wrench_per_s) = ros2_decode_rates(if args.quick { 200 } else { 2_000 })?;
     let (windows_per_s, emit_p50_us, emit_p99_us) = window_costs(&root, &dir.path().join("dataset"))?;
+    let jpeg = jpeg_costs(if args.quick { 20 } else { 100 })?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let rec_mbs = rt.block_on(recorder_throughput(&encoded_all, payload, &dir.path().join("recorded")))?;
     let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds))?;
@@ -121,6 +122,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("ROS 2 CDR decode → TEMU frame, sensor_msgs/Image 640×480 rgb8 (GelSight-size)".into(), cdr_image_mbs, "MB/s CDR payload"),
         ("ROS 2 CDR decode → TEMU F/T, geometry_msgs/WrenchStamped".into(), cdr_wrench_mbs, "MB/s CDR payload"),
         ("ROS 2 CDR decode → TEMU F/T, geometry_msgs/WrenchStamped, message rate".into(), cdr_wrench_per_s / 1e6, "M messages/s"),
+        ("JPEG encode q90, 640×480 tactile frame (ingest --jpeg-quality)".into(), jpeg.encode_per_s, "frames/s"),
+        ("JPEG decode + resize 640×480 → 32×32 (windowing core, per frame)".into(), jpeg.decode_per_s, "frames/s"),
+        ("JPEG q90 size of a 640×480 tactile frame".into(), jpeg.ratio * 100.0, "% of rgb8"),
         ("payload".into(), payload as f64 / 1e6 / n as f64, "MB per episode"),
     ];
     let mut md = String::new();
@@ -327,6 +331,52 @@ async fn replay_speed(archive: &std::path::Path, total: u64, payload: u64, sim_s
     drop(subs);
     sub_session.close().await.map_err(temu_runtime::zerr)?;
     Ok((sim_seconds / secs, payload as f64 / 1e6 / secs))
+}
+
+/// What JPEG frames cost: encode and decode + resize rates, size vs rgb8.
+struct JpegCosts {
+    encode_per_s: f64,
+    decode_per_s: f64,
+    ratio: f64,
+}
+
+/// `frames` tactile frames of a simulated grasp rendered at 640×480 (PoseIt's
+/// GelSight size), from the middle of the episode (in contact), encoded at
+/// quality 90 as `temu ingest --jpeg-quality 90` does, then decoded and
+/// resized to the seeds' 32×32 input as the windowing core does on push.
+fn jpeg_costs(frames: usize) -> Result<JpegCosts> {
+    let mut cfg = SimConfig::default();
+    cfg.resolutions.tactile = temu_sim::config::ImageSize { width: 640, height: 480 };
+    // A short episode (≈ 5 s, ≈ 150 frames of 0.9 MB): enough frames, bounded memory.
+    cfg.phases.grasping_s = 1.5;
+    cfg.phases.pose_s = 1.0;
+    cfg.phases.stability_s = 1.5;
+    cfg.phases.retract_s = 0.5;
+    cfg.phases.release_s = 0.5;
+    let sim = Simulator::new(cfg, 0, 0)?;
+    let plan = sim.plans().next().expect("plans are infinite");
+    let ep = sim.generate(&plan);
+    let tactile: Vec<temu_schemas::ImageFrame> = ep
+        .messages
+        .iter()
+        .filter_map(|m| match m {
+            Message::Tactile(f) => Some(f.clone()),
+            _ => None,
+        })
+        .collect();
+    let start = tactile.len().saturating_sub(frames) / 2;
+    let raw: Vec<_> = tactile.into_iter().skip(start).take(frames).collect();
+    anyhow::ensure!(!raw.is_empty(), "the simulator rendered no tactile frame");
+    let t = Instant::now();
+    let jpegs = raw.iter().map(|f| temu_window::image::encode_jpeg(f, 90)).collect::<Result<Vec<_>, _>>()?;
+    let encode_per_s = raw.len() as f64 / t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    for j in &jpegs {
+        std::hint::black_box(temu_window::image::prepare(j, 32, 32)?);
+    }
+    let decode_per_s = jpegs.len() as f64 / t.elapsed().as_secs_f64();
+    let ratio = jpegs.iter().map(|j| j.data.len()).sum::<usize>() as f64 / raw.iter().map(|f| f.data.len()).sum::<usize>() as f64;
+    Ok(JpegCosts { encode_per_s, decode_per_s, ratio })
 }
 
 /// Dataset-build windows/s over the bench archive, and the time a streaming

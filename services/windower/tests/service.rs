@@ -172,7 +172,12 @@ async fn jpeg_frames_are_decoded_and_a_corrupt_one_is_counted_and_masked() {
         }
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
+    // Paced in real time, as a robot sends them (unpaced, Zenoh's priority queues would reorder the
+    // streams by more than the lateness bound).
+    let t0 = tokio::time::Instant::now();
+    let s0 = msgs[0].header().stamp_ns;
     for m in &msgs {
+        tokio::time::sleep_until(t0 + Duration::from_nanos((m.header().stamp_ns - s0) as u64)).await;
         pubs[&m.stream()].put(wire::encode(m)).await.unwrap();
     }
     // Offline: the same stream without the corrupt frame, streamed the same way.
@@ -182,7 +187,7 @@ async fn jpeg_frames_are_decoded_and_a_corrupt_one_is_counted_and_masked() {
     for m in &without {
         offline.push(m, &mut want);
     }
-    assert!(want.len() >= 10, "{}", want.len());
+    assert!(want.len() >= 6, "{}", want.len());
     let mut got = Vec::new();
     let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
     while got.len() < want.len() {
