@@ -353,6 +353,7 @@ fn jpeg_costs(frames: usize) -> Result<JpegCosts> {
     cfg.phases.stability_s = 1.5;
     cfg.phases.retract_s = 0.5;
     cfg.phases.release_s = 0.5;
+    cfg.phases.jitter_s = 0.0;
     let sim = Simulator::new(cfg, 0, 0)?;
     let plan = sim.plans().next().expect("plans are infinite");
     let ep = sim.generate(&plan);
