@@ -72,16 +72,7 @@ pub fn prepare(frame: &ImageFrame, width: u32, height: u32) -> Result<Vec<f32>, 
     let decoded;
     let (pixels, bpp): (&[u8], usize) = match frame.encoding.bytes_per_pixel() {
         Some(bpp) => {
-            let expected = frame.expected_len().unwrap_or(usize::MAX);
-            if expected != frame.data.len() {
-                return Err(ImageError::SizeMismatch {
-                    width: frame.width,
-                    height: frame.height,
-                    encoding: frame.encoding,
-                    expected,
-                    found: frame.data.len(),
-                });
-            }
+            check_raw_len(frame)?;
             (&frame.data, bpp)
         }
         None => {
@@ -99,6 +90,21 @@ pub fn prepare(frame: &ImageFrame, width: u32, height: u32) -> Result<Vec<f32>, 
         bilinear(&src, sh, dw, dh, &mut out);
     }
     Ok(out)
+}
+
+/// A raw frame's data must be exactly its size times its bytes per pixel.
+fn check_raw_len(frame: &ImageFrame) -> Result<(), ImageError> {
+    let expected = frame.expected_len().unwrap_or(usize::MAX);
+    if expected != frame.data.len() {
+        return Err(ImageError::SizeMismatch {
+            width: frame.width,
+            height: frame.height,
+            encoding: frame.encoding,
+            expected,
+            found: frame.data.len(),
+        });
+    }
+    Ok(())
 }
 
 /// Decodes a JPEG frame that declares `width` x `height`: its pixels (Mono8
@@ -137,16 +143,7 @@ pub fn encode_jpeg(frame: &ImageFrame, quality: u8) -> Result<ImageFrame, ImageE
     if frame.width == 0 || frame.height == 0 {
         return Err(ImageError::Empty { width: frame.width, height: frame.height });
     }
-    let expected = frame.expected_len().unwrap_or(usize::MAX);
-    if expected != frame.data.len() {
-        return Err(ImageError::SizeMismatch {
-            width: frame.width,
-            height: frame.height,
-            encoding: frame.encoding,
-            expected,
-            found: frame.data.len(),
-        });
-    }
+    check_raw_len(frame)?;
     let (Ok(w), Ok(h)) = (u16::try_from(frame.width), u16::try_from(frame.height)) else {
         return Err(ImageError::JpegInvalid);
     };

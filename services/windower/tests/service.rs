@@ -21,8 +21,18 @@ fn short_spec() -> WindowSpec {
     spec
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn dead_tactile_sensor_masks_tactile_and_malformed_input_is_counted() {
+/// A windowing service with `short_spec` connected to an in-process hub, and
+/// a subscriber of every window on the hub.
+struct Running {
+    hub: zenoh::Session,
+    windows: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    trigger: temu_runtime::ShutdownTrigger,
+    service: tokio::task::JoinHandle<anyhow::Result<temu_windower::WindowerSummary>>,
+    spec: WindowSpec,
+    _dir: tempfile::TempDir,
+}
+
+async fn start() -> Running {
     let dir = tempfile::tempdir().unwrap();
     let spec_path = dir.path().join("spec.json");
     let spec = short_spec();
@@ -43,6 +53,13 @@ async fn dead_tactile_sensor_masks_tactile_and_malformed_input_is_counted() {
         ctx.close().await.unwrap();
         r
     });
+
+    Running { hub, windows, trigger, service, spec, _dir: dir }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn dead_tactile_sensor_masks_tactile_and_malformed_input_is_counted() {
+    let Running { hub, windows, trigger, service, spec, _dir } = start().await;
 
     // One simulated episode of robot r3 with the tactile sensor unplugged.
     let robot = keys::RobotId::new("r3").unwrap();
@@ -119,27 +136,7 @@ fn bad_configs_are_refused() {
 /// service goes on.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn jpeg_frames_are_decoded_and_a_corrupt_one_is_counted_and_masked() {
-    let dir = tempfile::tempdir().unwrap();
-    let spec_path = dir.path().join("spec.json");
-    let spec = short_spec();
-    std::fs::write(&spec_path, spec.to_json()).unwrap();
-    let port = free_port().unwrap();
-    let hub = ZenohConfig::loopback(Some(port), &[]).open().await.unwrap();
-    let windows = hub
-        .declare_subscriber(keys::topic_selector(None, Topic::Window))
-        .with(zenoh::handlers::FifoChannel::new(4096))
-        .await
-        .unwrap();
-    let zenoh = ZenohConfig::loopback(None, &[port]);
-    let cfg = WindowerConfig { zenoh: zenoh.clone(), spec: Some(spec_path), ..Default::default() };
-    let (trigger, shutdown) = Shutdown::new();
-    let ctx = ServiceContext::start("window", Some("test"), &zenoh, shutdown).await.unwrap();
-    let service = tokio::spawn(async move {
-        let r = run(cfg, &ctx).await;
-        ctx.close().await.unwrap();
-        r
-    });
-
+    let Running { hub, windows, trigger, service, spec, _dir } = start().await;
     let robot = keys::RobotId::new("r4").unwrap();
     let mut msgs: Vec<Message> = temu_tests::simulate(&temu_tests::short_sim(), 2, 4, 1);
     for m in &mut msgs {
