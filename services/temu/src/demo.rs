@@ -48,6 +48,9 @@ pub struct DemoArgs {
     /// listener with the fleet's access control, every process joining with its own identity.
     #[arg(long)]
     pub secure: bool,
+    /// Publish (and record) the simulated frames as JPEG at this quality (1..=100).
+    #[arg(long, value_name = "QUALITY", value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub jpeg_quality: Option<u8>,
 }
 
 /// A child process of the demo or the benchmark (`temu_runtime::supervise`).
@@ -164,23 +167,23 @@ pub fn run(args: DemoArgs) -> Result<()> {
             wait_services(&session, &wanted, &mut procs, &logs, Duration::from_secs(60)).await?;
             let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
             println!("services up; simulating {} robots for {} s (rate ×{}) — slip alerts:", args.robots, args.duration, args.rate);
-            procs.push(spawn(
-                "ingest",
-                &logs,
-                &client("temu-ingest-demo", vec![
-                    s("ingest"),
-                    s("--robots"),
-                    args.robots.to_string(),
-                    s("--seed"),
-                    args.seed.to_string(),
-                    s("--episodes"),
-                    s("100000"),
-                    s("--rate"),
-                    args.rate.to_string(),
-                    s("--instance"),
-                    s("demo"),
-                ]),
-            )?);
+            let mut ingest = vec![
+                s("ingest"),
+                s("--robots"),
+                args.robots.to_string(),
+                s("--seed"),
+                args.seed.to_string(),
+                s("--episodes"),
+                s("100000"),
+                s("--rate"),
+                args.rate.to_string(),
+                s("--instance"),
+                s("demo"),
+            ];
+            if let Some(q) = args.jpeg_quality {
+                ingest.extend([s("--jpeg-quality"), q.to_string()]);
+            }
+            procs.push(spawn("ingest", &logs, &client("temu-ingest-demo", ingest))?);
             let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(args.duration);
             let mut n = 0u64;
             loop {

@@ -52,13 +52,14 @@ pub fn main(args: WindowArgs) -> Result<()> {
         (ctx, r)
     })?;
     println!(
-        "windowed {} samples of {} robots into {} windows; {} inputs dropped; {} clock resets, {} samples refused as ahead, {} robots evicted idle, {} puts failed; input dropped (lane full) {:?}",
+        "windowed {} samples of {} robots into {} windows; {} inputs dropped; {} clock resets, {} samples refused as ahead, {} samples after their window (after_emit), {} robots evicted idle, {} puts failed; input dropped (lane full) {:?}",
         summary.samples,
         summary.robots,
         summary.windows,
         summary.dropped,
         summary.clock_resets,
         summary.ahead,
+        summary.after_emit,
         summary.evicted,
         summary.put_failed,
         summary.input_dropped
