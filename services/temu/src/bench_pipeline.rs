@@ -147,14 +147,13 @@ async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[(&str, us
     Ok(floors)
 }
 
+/// CPU seconds (user + system) and resident memory (MB) of a process, read
+/// with `procfs` (the kernel's tick rate and page size, not assumed ones).
 fn proc_stat(pid: u32) -> Option<(f64, f64)> {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
-    let after = &stat[stat.rfind(')')? + 2..];
-    let f: Vec<&str> = after.split_whitespace().collect();
-    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let rss_kb = status.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse::<f64>().ok()?;
-    Some((ticks / 100.0, rss_kb / 1024.0))
+    let stat = procfs::process::Process::new(i32::try_from(pid).ok()?).ok()?.stat().ok()?;
+    let cpu_s = (stat.utime + stat.stime) as f64 / procfs::ticks_per_second() as f64;
+    let rss_mb = (stat.rss * procfs::page_size()) as f64 / (1024.0 * 1024.0);
+    Some((cpu_s, rss_mb))
 }
 
 fn parse_after(log: &str, prefix: &str, marker: &str) -> Option<u64> {
