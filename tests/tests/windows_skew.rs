@@ -116,7 +116,7 @@ async fn builder_equals_live(jpeg: Option<u8>) {
                 .filter(|m| m.stream() == s)
                 .map(|m| {
                     let mut m = m.clone();
-                    temu_ingest::encode_frame(&mut m, q);
+                    temu_window::image::encode_message(&mut m, q);
                     m
                 })
                 .collect();

@@ -389,23 +389,11 @@ fn generate(sim: &Arc<Simulator>, plan: EpisodePlan, jpeg: Option<u8>) -> JoinHa
         let mut episode = sim.generate(&plan);
         if let Some(q) = jpeg {
             for m in &mut episode.messages {
-                encode_frame(m, q);
+                temu_window::image::encode_message(m, q);
             }
         }
         episode
     })
-}
-
-/// Replaces a raw image frame by its JPEG at `quality` (a frame that cannot
-/// be encoded — empty, wrong length — is left as it is, for the windowing
-/// service to count).
-pub fn encode_frame(msg: &mut temu_schemas::Message, quality: u8) {
-    use temu_schemas::Message;
-    if let Message::Tactile(f) | Message::Rgb(f) | Message::SideCam(f) | Message::TopCam(f) = msg {
-        if let Ok(j) = temu_window::image::encode_jpeg(f, quality) {
-            *f = j;
-        }
-    }
 }
 
 impl RobotTask {

@@ -78,7 +78,7 @@ pub async fn run_ros2(
         conv.accept(&s.robot, &s.topic, s.ty, &s.routes, &payload, rx_ns, &mut out);
         for mut msg in out.drain(..) {
             if let Some(q) = jpeg {
-                crate::encode_frame(&mut msg, q);
+                temu_window::image::encode_message(&mut msg, q);
             }
             let publisher = &publishers[&(s.robot.clone(), msg.stream())];
             match put_message(&ctx.session, publisher, &msg, &mut buf, &drops).await? {

@@ -177,7 +177,7 @@ async fn jpeg_quality_publishes_every_frame_as_the_jpeg_of_the_offline_frame() {
             .filter(|m| m.stream() == s)
             .map(|m| {
                 let mut m = m.clone();
-                temu_ingest::encode_frame(&mut m, 90);
+                temu_window::image::encode_message(&mut m, 90);
                 m
             })
             .collect();

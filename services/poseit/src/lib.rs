@@ -643,11 +643,11 @@ fn decode(path: &Path, max_width: Option<u32>) -> std::result::Result<(u32, u32,
             let rgb = img.to_rgb8();
             let h = ((rgb.height() as u64 * mw as u64 + rgb.width() as u64 / 2) / rgb.width() as u64).max(1) as u32;
             let small = image::imageops::resize(&rgb, mw, h, image::imageops::FilterType::Triangle);
-            let mut out = Vec::new();
-            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, DOWNSCALE_JPEG_QUALITY)
-                .encode(small.as_raw(), small.width(), small.height(), image::ExtendedColorType::Rgb8)
-                .map_err(|e| e.to_string())?;
-            Ok((small.width(), small.height(), out))
+            let (width, height) = small.dimensions();
+            let raw = ImageFrame { header: Header::default(), width, height, encoding: ImageEncoding::Rgb8, data: small.into_raw() };
+            // The encoder `temu ingest --jpeg-quality` uses.
+            let jpeg = temu_window::image::encode_jpeg(&raw, DOWNSCALE_JPEG_QUALITY).map_err(|e| e.to_string())?;
+            Ok((width, height, jpeg.data))
         }
         _ => Ok((img.width(), img.height(), bytes)),
     }

@@ -89,30 +89,29 @@ impl Intake {
             self.reject(&format_args!("{key}: not a sensor stream key"));
             return None;
         };
-        match wire::check(payload) {
-            Ok((s, _)) if s == stream => Some((robot, stream)),
-            Ok((s, _)) => {
-                self.reject(&format_args!("{key}: carries a {s} message"));
-                None
-            }
-            Err(e) => {
-                self.reject(&format_args!("{key}: {e}"));
-                None
-            }
-        }
+        let found = wire::check(payload).map(|(s, _)| s);
+        self.is_of(key, stream, found.as_ref().copied()).then_some((robot, stream))
     }
 
     /// Decodes `payload` as a message of `stream`; `None` (counted) otherwise.
     pub fn decode(&self, key: &str, stream: Stream, payload: &[u8]) -> Option<Message> {
-        match wire::decode(payload) {
-            Ok(m) if m.stream() == stream => Some(m),
-            Ok(m) => {
-                self.reject(&format_args!("{key}: carries a {} message", m.stream()));
-                None
+        let msg = wire::decode(payload);
+        let ok = self.is_of(key, stream, msg.as_ref().map(Message::stream));
+        msg.ok().filter(|_| ok)
+    }
+
+    /// Whether a payload found to be of stream `found` (or not decodable)
+    /// belongs on `key`, a key of `stream`; counts it otherwise.
+    fn is_of(&self, key: &str, stream: Stream, found: Result<Stream, &wire::DecodeError>) -> bool {
+        match found {
+            Ok(s) if s == stream => true,
+            Ok(s) => {
+                self.reject(&format_args!("{key}: carries a {s} message"));
+                false
             }
             Err(e) => {
                 self.reject(&format_args!("{key}: {e}"));
-                None
+                false
             }
         }
     }

@@ -85,7 +85,7 @@ pub fn run(args: SimArgs) -> Result<()> {
                 .map(|p| {
                     let mut ep = sim.generate(p);
                     if let Some(q) = args.jpeg_quality {
-                        ep.messages.par_iter_mut().for_each(|m| temu_ingest::encode_frame(m, q));
+                        ep.messages.par_iter_mut().for_each(|m| temu_window::image::encode_message(m, q));
                     }
                     ep
                 })

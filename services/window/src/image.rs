@@ -41,7 +41,7 @@
 //! multiply-adds on its own), so the result is bit-identical across runs and
 //! machines.
 
-use temu_schemas::{ImageEncoding, ImageFrame};
+use temu_schemas::{ImageEncoding, ImageFrame, Message};
 
 /// Why a frame cannot become a tensor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
@@ -128,8 +128,8 @@ pub fn decode_jpeg(data: &[u8], width: u32, height: u32) -> Result<(Vec<u8>, usi
 
 /// A raw frame (rgb8 or mono8) as a baseline JPEG at `quality` (1..=100),
 /// with the same header and size; a JPEG frame is returned unchanged. The
-/// `jpeg-encoder` crate, scalar (no SIMD feature: the same bytes on every
-/// machine, so `temu sim --jpeg-quality` archives stay reproducible; 124
+/// `jpeg-encoder` crate, scalar (its optional AVX2 path is not enabled, so
+/// no code path is picked by the CPU at run time; 124
 /// against 68 frames/s of 640×480 for the `image` crate's encoder in
 /// `temu bench --quick` here). What
 /// `temu ingest --jpeg-quality` and the PoseIt importer's `--downscale`
@@ -153,6 +153,18 @@ pub fn encode_jpeg(frame: &ImageFrame, quality: u8) -> Result<ImageFrame, ImageE
     let mut out = Vec::with_capacity(frame.data.len() / 8);
     jpeg_encoder::Encoder::new(&mut out, quality).encode(&frame.data, w, h, color).map_err(|_| ImageError::JpegInvalid)?;
     Ok(ImageFrame { header: frame.header, width: frame.width, height: frame.height, encoding: ImageEncoding::Jpeg, data: out })
+}
+
+/// Replaces the raw image frame of `msg` by its JPEG at `quality` (other
+/// messages, and a frame that cannot be encoded — empty, wrong length — are
+/// left as they are, for the windowing core to count): what `temu ingest
+/// --jpeg-quality` and `temu sim --jpeg-quality` do to every message.
+pub fn encode_message(msg: &mut Message, quality: u8) {
+    if let Message::Tactile(f) | Message::Rgb(f) | Message::SideCam(f) | Message::TopCam(f) = msg {
+        if let Ok(j) = encode_jpeg(f, quality) {
+            *f = j;
+        }
+    }
 }
 
 struct Source<'a> {

@@ -57,6 +57,29 @@ async fn start() -> Running {
     Running { hub, windows, trigger, service, spec, _dir: dir }
 }
 
+/// Lossless publishers of every stream of `robot` on the hub, once the
+/// service's subscription to `first` matches.
+async fn publishers(
+    hub: &zenoh::Session,
+    robot: &keys::RobotId,
+    first: Stream,
+) -> std::collections::BTreeMap<Stream, zenoh::pubsub::Publisher<'static>> {
+    let mut pubs = std::collections::BTreeMap::new();
+    for s in Stream::ALL {
+        let p = temu_runtime::qos::declare_stream_publisher(hub, robot, s, temu_runtime::qos::QosProfile::Lossless)
+            .await
+            .unwrap();
+        pubs.insert(s, p);
+    }
+    for _ in 0..400 {
+        if pubs[&first].matching_status().await.unwrap().matching() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    pubs
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn dead_tactile_sensor_masks_tactile_and_malformed_input_is_counted() {
     let Running { hub, windows, trigger, service, spec, _dir } = start().await;
@@ -67,19 +90,7 @@ async fn dead_tactile_sensor_masks_tactile_and_malformed_input_is_counted() {
         .into_iter()
         .filter(|m| m.stream() != Stream::Tactile)
         .collect();
-    let mut pubs = std::collections::BTreeMap::new();
-    for s in Stream::ALL {
-        let p = temu_runtime::qos::declare_stream_publisher(&hub, &robot, s, temu_runtime::qos::QosProfile::Lossless)
-            .await
-            .unwrap();
-        pubs.insert(s, p);
-    }
-    for _ in 0..400 {
-        if pubs[&Stream::ForceTorque].matching_status().await.unwrap().matching() {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    let pubs = publishers(&hub, &robot, Stream::ForceTorque).await;
     // Garbage and a wrong-stream message on sensor keys first.
     pubs[&Stream::ForceTorque].put(vec![7u8; 11]).await.unwrap();
     let joint = msgs.iter().find(|m| m.stream() == Stream::Joints).unwrap();
@@ -140,9 +151,7 @@ async fn jpeg_frames_are_decoded_and_a_corrupt_one_is_counted_and_masked() {
     let robot = keys::RobotId::new("r4").unwrap();
     let mut msgs: Vec<Message> = temu_tests::simulate(&temu_tests::short_sim(), 2, 4, 1);
     for m in &mut msgs {
-        if let Message::Tactile(f) | Message::Rgb(f) | Message::SideCam(f) | Message::TopCam(f) = m {
-            *f = temu_window::image::encode_jpeg(f, 90).unwrap();
-        }
+        temu_window::image::encode_message(m, 90);
     }
     // The main camera's frame nearest the middle of the episode: its JPEG cut short.
     let mid = msgs.last().unwrap().header().stamp_ns / 2;
@@ -156,19 +165,7 @@ async fn jpeg_frames_are_decoded_and_a_corrupt_one_is_counted_and_masked() {
     if let Message::Rgb(f) = &mut msgs[bad] {
         f.data.truncate(f.data.len() / 3);
     }
-    let mut pubs = std::collections::BTreeMap::new();
-    for s in Stream::ALL {
-        let p = temu_runtime::qos::declare_stream_publisher(&hub, &robot, s, temu_runtime::qos::QosProfile::Lossless)
-            .await
-            .unwrap();
-        pubs.insert(s, p);
-    }
-    for _ in 0..400 {
-        if pubs[&Stream::Rgb].matching_status().await.unwrap().matching() {
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+    let pubs = publishers(&hub, &robot, Stream::Rgb).await;
     // Paced in real time, as a robot sends them (unpaced, Zenoh's priority queues would reorder the
     // streams by more than the lateness bound).
     let t0 = tokio::time::Instant::now();
