@@ -2,9 +2,14 @@
 
     python deploy/examples/alerts.py                                   # peer mode, multicast scouting
     python deploy/examples/alerts.py --connect tcp/ROUTER:7447 --robot r3
+    python deploy/examples/alerts.py --kind slipping                   # the slip-onset model's alerts only
 
-Each alert is JSON on `temu/v1/<robot>/alert/slip`; its layout is schemas/json/slip_alert.schema.json.
-Replace `on_alert` with what the robot should do (re-grip, slow the motion, stop).
+Two kinds of alert, each JSON on its own key:
+- `temu/v1/<robot>/alert/slip`: the predictive model foresees a slip during the shake
+  (schemas/json/slip_alert.schema.json);
+- `temu/v1/<robot>/alert/slipping`: the slip-onset model sees the object slipping now, at a tactile
+  frame (schemas/json/slipping_alert.schema.json) — the one to re-grip on.
+Replace `on_alert` / `on_slipping` with what the robot should do (re-grip, slow the motion, stop).
 """
 
 import argparse
@@ -14,6 +19,7 @@ import sys
 import zenoh
 
 FORMAT = "temu-slip-alert"
+SLIPPING_FORMAT = "temu-slipping-alert"
 NEWEST_VERSION = 1
 
 
@@ -23,6 +29,12 @@ def on_alert(alert: dict) -> None:
     print(f"SLIP ALERT robot {alert['robot']} episode {alert['episode']} t={alert['window_end_ns'] / 1e9:.2f} s "
           f"p_slip {alert['p_slip']:.3f} (>= {alert['threshold']:.2f} x {alert['consecutive']}) latency {latency}"
           f"{degraded}", flush=True)
+
+
+def on_slipping(alert: dict) -> None:
+    latency = "?" if alert["latency_ms"] is None else f"{alert['latency_ms']:.1f} ms"
+    print(f"SLIPPING robot {alert['robot']} episode {alert['episode']} t={alert['frame_stamp_ns'] / 1e9:.3f} s "
+          f"p_slipping {alert['p_slipping']:.3f} (>= {alert['threshold']:.2f}) latency {latency}", flush=True)
 
 
 def config(connect: str | None) -> zenoh.Config:
@@ -39,22 +51,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", help="a router endpoint, e.g. tcp/192.168.1.10:7447 (default: peer mode)")
     ap.add_argument("--robot", default="*", help="robot id (default: every robot)")
     ap.add_argument("--count", type=int, default=0, help="exit after this many alerts (default: run until Ctrl-C)")
+    ap.add_argument("--kind", choices=["both", "slip", "slipping"], default="both",
+                    help="which alerts: the predictive model's (slip), the slip-onset model's (slipping), or both")
     a = ap.parse_args(argv)
-    key = f"temu/v1/{a.robot}/alert/slip"
+    # `*` is one key chunk: `alert/*` is exactly alert/slip and alert/slipping.
+    key = f"temu/v1/{a.robot}/alert/" + ("*" if a.kind == "both" else a.kind)
+    handlers = {"slip": (FORMAT, on_alert), "slipping": (SLIPPING_FORMAT, on_slipping)}
     seen = 0
     with zenoh.open(config(a.connect)) as session:
         with session.declare_subscriber(key) as sub:
             print(f"listening on {key}", flush=True)
             for sample in sub:
+                kind = str(sample.key_expr).rsplit("/", 1)[-1]
+                if kind not in handlers:
+                    continue  # a newer kind of alert this example does not know
+                fmt, handle = handlers[kind]
                 try:
                     alert = json.loads(sample.payload.to_bytes())
                 except ValueError as e:
                     print(f"{sample.key_expr}: not JSON ({e}), skipped", file=sys.stderr)
                     continue
-                if alert.get("format") != FORMAT or alert.get("version", NEWEST_VERSION + 1) > NEWEST_VERSION:
-                    print(f"{sample.key_expr}: not a version-{NEWEST_VERSION} {FORMAT}, skipped", file=sys.stderr)
+                if alert.get("format") != fmt or alert.get("version", NEWEST_VERSION + 1) > NEWEST_VERSION:
+                    print(f"{sample.key_expr}: not a version-{NEWEST_VERSION} {fmt}, skipped", file=sys.stderr)
                     continue
-                on_alert(alert)
+                handle(alert)
                 seen += 1
                 if a.count and seen >= a.count:
                     break

@@ -7,6 +7,8 @@ reproduce the shipped default model.
     temu-models export   --dataset D --checkpoint RUN/checkpoint.pt --out model.onnx --name N --version V
     temu-models report   --dataset D --out models/reports/default [--iterations N]
     temu-models default  --dataset D --out models/default [--iterations N]
+    temu-models onset    --dataset D --out models/onset [--iterations N] [--split objects] [--config run.json]
+        (the slip-onset "slipping now" model on `--sliding` windows: `temu_models.onset`)
 """
 
 from __future__ import annotations
@@ -38,6 +40,40 @@ def default_run_config(iterations: int = 600) -> RunConfig:
     train = TrainConfig(split="objects", seed=0, iterations=iterations, batch_size=200, lr=0.01,
                         step_at=iterations // 2, drs=True, drs_start=(2 * iterations) // 3, drs_sigma=0.5)
     return RunConfig(model=model, train=train)
+
+
+def onset_run_config(iterations: int = 1000) -> RunConfig:
+    """The slip-onset model's built-in default (used when `<out>/run.json` is absent): the default model's
+    bottleneck transformer shrunk to the onset task's short windows — the two inputs `models/onset/spec.json`
+    has (tactile, one 16×16 frame per timestep, and F/T), one per-modality layer and one bottleneck layer at
+    width 32 (59k parameters) — so that a ~40k-window dataset trains in well under ten minutes on two free
+    CPU cores: a batch of 128 costs ~0.23 s of one core (the 15 tactile frames' CNN is most of it), a val pass
+    ~0.5 ms per window, so 1000 iterations (~6 epochs of 22k train windows) with a val pass every 100 take
+    ~4-5 min plus ~1-2 min of loading, evaluation and export (3-4x that while a cargo build shares the cores).
+    Positives (slipping now) are a few % of the windows: the loss is pos-weighted by
+    n_neg/n_pos as always, and deferred re-sampling (square-root, sigma 0.5) from half way raises their share
+    of a batch ~4× (4 % → 17 %). The leave-objects-out split, as the default model."""
+    model = ModelConfig(kind="bottleneck", modalities=["tactile", "ft"], embed_dim=32, mlp_hidden=32, dropout=0.1,
+                        d_model=32, heads=4, layers=1, ff_dim=64, bottleneck_tokens=4, bottleneck_layers=1,
+                        aux_weight=0.1)
+    train = TrainConfig(split="objects", seed=0, iterations=iterations, batch_size=128, lr=0.01,
+                        step_at=(2 * iterations) // 3, drs=True, drs_start=iterations // 2, drs_sigma=0.5,
+                        log_every=max(1, min(100, iterations // 10)))
+    return RunConfig(model=model, train=train)
+
+
+def with_iterations(cfg: RunConfig, iterations: int) -> RunConfig:
+    """`cfg` run for `iterations` instead, `step_at` and `drs_start` scaled by the same factor so that the
+    schedule keeps its shape (`log_every` capped at `iterations`)."""
+    t = cfg.train
+    if iterations < 1:
+        raise ConfigError("--iterations must be at least 1")
+    f = iterations / t.iterations
+    t.step_at = max(1, round(t.step_at * f))
+    t.drs_start = max(0, round(t.drs_start * f))
+    t.log_every = max(1, min(t.log_every, iterations))
+    t.iterations = iterations
+    return cfg
 
 
 def _load_checkpoint(path: Path, ds):
@@ -154,6 +190,17 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--dataset", required=True)
     d.add_argument("--out", default="models/default")
     d.add_argument("--iterations", type=int, default=600)
+    o = sub.add_parser("onset", help="train, evaluate, export the slip-onset model and write its card")
+    o.add_argument("--dataset", required=True, help="a `temu dataset build --sliding` folder with the onset spec")
+    o.add_argument("--out", default="models/onset")
+    o.add_argument("--config", default=None,
+                   help="run config JSON (default: OUT/run.json if it exists, else the built-in default)")
+    o.add_argument("--iterations", type=int, default=None,
+                   help="override train.iterations (step_at, drs_start scaled with it)")
+    o.add_argument("--split", choices=("random", "objects", "poses"), default=None, help="override train.split")
+    o.add_argument("--after-ms", type=float, default=1000.0,
+                   help="windows up to this long after the onset are positives; later ones are excluded")
+    o.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     try:
         return _run(a)
@@ -165,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
 def _run(a) -> int:
     from .train import train
 
+    if a.cmd == "onset":
+        return _onset(a)
     ds = data_mod.load(a.dataset)
     if a.cmd == "train":
         cfg = RunConfig.load(a.config)
@@ -228,6 +277,251 @@ def _run(a) -> int:
                          seconds=seconds, latency_ms=latency))
         return 0
     return 1
+
+
+# ----------------------------------------------------------------------------- the slip-onset model
+
+
+def _onset_counts(ds, rows) -> dict:
+    """Windows, positives and episodes (stable / unstable) of the `rows` (a boolean mask) of an onset dataset."""
+    from .onset import _episode_labels
+
+    ep_label = _episode_labels(ds)[rows]
+    key = [f"{r}\x00{e}" for r, e in zip(ds.meta["robot"][rows], ds.meta["episode"][rows])]
+    return {"windows": int(rows.sum()), "positives": int((ds.labels[rows] > 0.5).sum()),
+            "episodes_unstable": len({k for k, y in zip(key, ep_label) if y > 0.5}),
+            "episodes_stable": len({k for k, y in zip(key, ep_label) if y <= 0.5})}
+
+
+def _window_spacing_ms(ds) -> float | None:
+    """Median gap between consecutive windows of one episode (ms): the offline latency's resolution."""
+    import numpy as np
+
+    if len(ds) < 2:
+        return None
+    robot = np.unique(ds.meta["robot"].astype(str), return_inverse=True)[1]
+    ep = ds.meta["episode"].astype(np.int64)
+    end = ds.meta["end_ns"].astype(np.int64)
+    o = np.lexsort((end, ep, robot))
+    same = (robot[o][1:] == robot[o][:-1]) & (ep[o][1:] == ep[o][:-1])
+    gaps = np.diff(end[o])[same]
+    return float(np.median(gaps) / 1e6) if len(gaps) else None
+
+
+def _fmt(v, pct: bool = False, digits: int = 3) -> str:
+    if v is None:
+        return "—"
+    return f"{100 * v:.1f} %" if pct else f"{v:.{digits}f}"
+
+
+def onset_model_card(out: Path, *, cfg: RunConfig, ds, metrics: dict, command: str) -> str:
+    """`OUT/MODEL_CARD.md` of the slip-onset model."""
+    from .onset import HELD_PHASES
+
+    src = ds.info.get("archive_source", {})
+    m = metrics
+    after_ms = m["after_ns"] / 1e6
+    thr = m["threshold"]
+    lines = [
+        "# TEMU slip-onset model (\"slipping now\")",
+        "",
+        "Says, at each tactile frame, whether the held object is slipping **now**: from the window of the last",
+        f"{ds.spec['timesteps']} × {ds.spec['timestep_ns'] / 1e6:.1f} ms = {ds.spec['timesteps'] * ds.spec['timestep_ns'] / 1e9:.2f} s"
+        f" of {' and '.join(cfg.model.modalities)} ending at that frame, p = sigmoid(`slip_logit`). The service"
+        f" alerts when p ≥ `temu.alert_threshold` = **{thr['thr']:.6f}** (metadata `temu.task` = `onset`).",
+        "It is the second task beside the default predictive model (which foresees, once per episode at the start",
+        "of the shake, whether the grasp will fail); this one detects the failure as it happens.",
+        "",
+        "## Labels",
+        f"A window's last instant is t = `end_ns` − 1; o = the episode's simulated `slip_onset_ns` (start of gross",
+        f"slip in the stability phase of an unstable episode); A = {after_ms:.0f} ms.",
+        "",
+        "| window | label |",
+        "|---|---|",
+        "| o known, 0 ≤ t − o < A, phase `stability` | 1 (slipping now) |",
+        "| o known, t − o ≥ A (slipping for long, or dropped) | excluded |",
+        "| o known, 0 ≤ t − o < A, phase after `stability` (retract/release) | excluded |",
+        "| unstable episode without a known onset | excluded |",
+        "| stable episodes everywhere; unstable episodes before o | 0 |",
+        "",
+        "## Data",
+        f"- Simulator archive: seed {src.get('seed')}, {src.get('robots')} robot(s) × {src.get('episodes_per_robot')} episodes.",
+        f"- Dataset: `temu dataset build --sliding` with `models/onset/spec.json` (spec id `{ds.info.get('spec_id')}`),"
+        f" split seed {ds.info.get('seed')}; only `sliding` windows; dataset sha256 `{ds.hash}`.",
+        (f"- Windows are {_fmt(m['window_spacing_ms'], digits=1)} ms apart within an episode (`--stride {ds.info.get('stride')}`),"
+         f" and every frame within ±{int(ds.info.get('dense_near_onset_ns') or 0) // 1_000_000} ms of a slip onset"
+         " (`--dense-near-onset-ms`): the offline latency's resolution is one frame."
+         if ds.info.get("dense_near_onset_ns") else
+         f"- Windows are {_fmt(m['window_spacing_ms'], digits=1)} ms apart within an episode (the offline latency's resolution)."),
+        f"- Split: {cfg.train.split}.",
+        "",
+        "| part | windows | positives | stable episodes | unstable episodes |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for part in ("train", "val", "test"):
+        c = m["data"][part]
+        lines.append(f"| {part} | {c['windows']} | {c['positives']} | {c['episodes_stable']} | {c['episodes_unstable']} |")
+    lines += [
+        "",
+        f"Excluded windows (not trained or scored at window level): {m['data']['excluded']}.",
+        "",
+        "## Config",
+        "```json",
+        json.dumps(asdict(cfg), indent=2, sort_keys=True),
+        "```",
+        "",
+        "## Threshold",
+        f"{thr['thr']:.6f}, chosen on the val split: {thr['rule']}. Val at it: detection"
+        f" {_fmt(thr['val_detection_rate'], True)}, false alarms {_fmt(thr['val_false_alarm_rate'], True)}"
+        f" (bound met: {'yes' if thr['constraint_met'] else 'NO — fallback'}; val grid points tied:"
+        f" {thr['tied_range'][0]:.6f}–{thr['tied_range'][1]:.6f}).",
+        "",
+        "## Window-level metrics (at the threshold)",
+        "",
+        "| part | n | positives | AUROC | AP | accuracy | precision | recall | F1 | TP | FP | TN | FN |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for part in ("val", "test"):
+        r = m[part]["windows"]
+        lines.append(f"| {part} | {r['n']} | {r['positives']} | {_fmt(r['auroc'])} | {_fmt(r['average_precision'])} |"
+                     f" {100 * r['accuracy']:.2f} % | {r['precision']:.3f} | {r['recall']:.3f} | {r['f1']:.3f} |"
+                     f" {r['tp']} | {r['fp']} | {r['tn']} | {r['fn']} |")
+    lines += [
+        "",
+        "## Event metrics per episode (at the threshold)",
+        "",
+        f"Unstable episode: detected when a window with t in [o, o + {after_ms:.0f} ms) in `stability` has p ≥ thr;"
+        " latency = t of the first such window − o; early = an alarm before o while held. Stable episode: false alarm"
+        f" = an alarm in {' or '.join(f'`{h}`' for h in HELD_PHASES)} (the object held up).",
+        "",
+        "| part | unstable | detected | detection | latency p50 | p90 | p99 | mean | early alarms | stable | false alarms | false-alarm rate |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for part in ("val", "test"):
+        e = m[part]["events"]
+        la = e["latency_ms"]
+        lines.append(f"| {part} | {e['episodes']['unstable']} | {e['detected']} | {_fmt(e['detection_rate'], True)} |"
+                     f" {_fmt(la['p50'], digits=0)} ms | {_fmt(la['p90'], digits=0)} ms | {_fmt(la['p99'], digits=0)} ms |"
+                     f" {_fmt(la['mean'], digits=0)} ms | {e['early']} ({_fmt(e['early_alarm_rate'], True)}) |"
+                     f" {e['episodes']['stable']} | {e['false_alarms']} | {_fmt(e['false_alarm_rate'], True)} |")
+    lines += [
+        "",
+        f"ONNX Runtime vs PyTorch parity (batch 1 and 7): max |Δ| = {m['parity_max_abs']:.2e}.",
+        f"Inference: {m['inference_ms']:.2f} ms per window on one CPU thread (ONNX Runtime, batch 1, the training machine).",
+        f"Training took {m['train_seconds']:.0f} s on {cfg.train.device}.",
+        "",
+        "## Limitations",
+        "- Ground truth is the simulator's (`slip_onset_ns` from the hidden physics); nothing here is measured on a",
+        "  real robot, and the label rule's A and the phase gates are choices, not physics.",
+        "- The latency above is offline, in sensor time, quantised to the window spacing: the time from the",
+        "  simulated onset to the first window that ends after it and alarms. The live latency (transport,",
+        "  windowing lateness, batching, inference) is what the pipeline measures.",
+        "- The threshold is tuned for ≤ 5 % episode-level false alarms on the val split; the test rates above are",
+        "  what it gives on held-out data. Outside the held phases the model is not scored and may alarm.",
+        "",
+        "## Reproduce",
+        "```sh",
+        command,
+        "```",
+        "",
+    ]
+    text = "\n".join(lines)
+    (out / "MODEL_CARD.md").write_text(text)
+    return text
+
+
+def _onset(a) -> int:
+    """`temu-models onset`: onset labels on the `sliding` windows, train, threshold on val, metrics on test,
+    ONNX export (`temu.task` = onset, `temu.alert_threshold`), `run.json`, `metrics.json`, `MODEL_CARD.md`."""
+    from .export import export, format_threshold
+    from .metrics import predict
+    from .onset import choose_threshold, event_metrics, onset_dataset, onset_labels, sigmoid, window_metrics
+    from .train import train
+
+    out = Path(a.out)
+    after_ns = int(round(a.after_ms * 1e6))
+    if after_ns < 1:
+        raise ConfigError("--after-ms must be positive")
+    cfg_path = Path(a.config) if a.config else out / "run.json"
+    if a.config or cfg_path.is_file():
+        cfg = RunConfig.load(cfg_path)
+        source = str(cfg_path)
+        if a.iterations is not None:
+            cfg = with_iterations(cfg, a.iterations)
+    else:
+        cfg = onset_run_config(a.iterations if a.iterations is not None else 1000)
+        source = "built-in default (temu_models.cli.onset_run_config)"
+    if a.split:
+        cfg.train.split = a.split
+    cfg.train.validate()
+    cfg.model.validate()  # before the (large) dataset is read
+
+    full = data_mod.load(a.dataset, kinds=("sliding",))
+    _, keep = onset_labels(full, after_ns)
+    excluded = int((~keep).sum())
+    ds = onset_dataset(full, after_ns)
+    del full
+    rule = cfg.train.split
+    if rule not in ds.splits:
+        raise data_mod.DatasetError(f"{ds.root}: no split rule {rule!r}")
+    for p in ("train", "val", "test"):
+        if not (ds.splits[rule] == p).any():
+            raise data_mod.DatasetError(f"{ds.root}: split {rule!r} has no {p} windows for the onset task")
+    if not (ds.labels[ds.splits[rule] == "train"] > 0.5).any():
+        raise data_mod.DatasetError(f"{ds.root}: split {rule!r} has no positive (slipping) train windows")
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "run.json").write_text(json.dumps(asdict(cfg), indent=2, sort_keys=True) + "\n")
+    print(f"onset: {len(ds)} windows ({int((ds.labels > 0.5).sum())} positive, {excluded} excluded); config from {source}",
+          file=sys.stderr)
+    t0 = time.time()
+    res = train(ds, cfg, out / "run", progress=not a.no_progress)
+    seconds = time.time() - t0
+    model = res.model.eval()
+    # The parts are copies of the windows: made after training, which holds its own.
+    parts = {p: ds.split(rule, p) for p in ("val", "test")}
+    logits = {p: predict(model, parts[p])[0] for p in ("val", "test")}
+    prob = {p: sigmoid(logits[p]) for p in logits}
+    thr, choice = choose_threshold(parts["val"], prob["val"], after_ns)
+    thr = float(format_threshold(thr))  # exactly what the metadata says
+    metrics: dict = {
+        "task": "onset",
+        "after_ns": after_ns,
+        "threshold": choice,
+        "split": rule,
+        "data": {**{p: _onset_counts(ds, ds.splits[rule] == p) for p in ("train", "val", "test")}, "excluded": excluded},
+        "window_spacing_ms": _window_spacing_ms(ds),
+        "train_seconds": seconds,
+        "best_val_loss": res.best_val,
+        "config_source": source,
+    }
+    for p in ("val", "test"):
+        metrics[p] = {"windows": window_metrics(parts[p].labels, logits[p], thr),
+                      "events": event_metrics(parts[p], prob[p], thr, after_ns)}
+    onnx_path = out / "temu-onset.onnx"
+    info = export(model, ds, onnx_path, name="temu-onset-bottleneck", version="0.1.0",
+                  metrics={k: metrics[k] for k in ("task", "after_ns", "threshold", "val", "test")},
+                  run_config=asdict(cfg), task="onset", alert_threshold=thr)
+    metrics["parity_max_abs"] = info["parity_max_abs"]
+    metrics["inference_ms"] = _latency_ms(onnx_path, parts["test"], list(model.modalities))
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
+    stride = ds.info.get("stride")
+    dense_ms = int(ds.info.get("dense_near_onset_ns") or 0) // 1_000_000
+    src = ds.info.get("archive_source", {})
+    command = (
+        f"temu sim --episodes {src.get('episodes_per_robot', 'E')} --robots {src.get('robots', 1)} --seed "
+        f"{src.get('seed', 0)} --out ARCHIVE\n"
+        f"temu dataset build --archive ARCHIVE --spec models/onset/spec.json --out DATASET --sliding"
+        f"{f' --stride {stride}' if stride and stride > 1 else ''}"
+        f"{f' --dense-near-onset-ms {dense_ms}' if dense_ms else ''} --seed {ds.info.get('seed', 0)}\n"
+        f"temu-models onset --dataset DATASET --out {a.out}"
+        + (f" --iterations {a.iterations}" if a.iterations is not None else "")
+        + (f" --split {a.split}" if a.split else "")
+        + (f" --after-ms {a.after_ms:g}" if after_ns != 1_000_000_000 else "")
+    )
+    text = onset_model_card(out, cfg=cfg, ds=ds, metrics=metrics, command=command)
+    print(text)
+    return 0
 
 
 if __name__ == "__main__":

@@ -19,6 +19,12 @@ import pyarrow.parquet as pq
 from . import INPUT_ORDER
 
 
+# Window columns loaded into `Dataset.meta` only when the dataset has them (older builds lack `phase`):
+# `phase` utf8, the episode's phase at the window's last nanosecond (`none`, `grasping`, `pose`, `stability`,
+# `retract`, `release`); `time_to_onset_ns` int64 (null), `slip_onset_ns - end_ns`.
+OPTIONAL_META = ("phase", "time_to_onset_ns")
+
+
 class DatasetError(ValueError):
     """A dataset folder that cannot be used; the message names the file."""
 
@@ -32,7 +38,7 @@ class Dataset:
     masks: dict[str, np.ndarray]
     labels: np.ndarray
     splits: dict[str, np.ndarray]  # rule → array of "train" | "val" | "test"
-    meta: dict[str, np.ndarray] = field(default_factory=dict)  # robot, episode, object, pose, kind, oracle_p_unstable, …
+    meta: dict[str, np.ndarray] = field(default_factory=dict)  # robot, episode, object, pose, kind, oracle_p_unstable, phase?, …
     hash: str = ""
 
     @property
@@ -114,5 +120,9 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     meta = {}
     for c in ("robot", "episode", "end_ns", "kind", "object", "pose", "force_level_n", "oracle_p_unstable", "slip_onset_ns"):
         meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c in ("robot", "kind", "object") else None)
+    # Columns newer builders write (the onset task's): loaded when present, absent from `meta` otherwise.
+    for c in OPTIONAL_META:
+        if c in table.column_names:
+            meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c == "phase" else None)
     return Dataset(root=root, spec=spec, info=info, inputs=inputs, masks=masks, labels=labels, splits=splits, meta=meta,
                    hash=dataset_hash(root) if with_hash else "")

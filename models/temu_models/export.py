@@ -22,6 +22,10 @@ Metadata (`metadata_props`, all strings; JSON where structured):
 | `temu.test_metrics` | JSON metrics on the test split (and the split's oracle accuracy) |
 | `temu.run_config` | JSON run config (model + train) |
 | `temu.dataset_hash` | sha256 of the training dataset |
+| `temu.task` | only when exported with `task`: `onset` for the slip-onset model (`temu_models.onset`); absent = the default predictive task |
+| `temu.alert_threshold` | only when exported with `alert_threshold`: the probability (`sigmoid(slip_logit)`) at or above which the service alerts, a decimal string in (0, 1) (`"0.735000"`) |
+
+`extra_metadata` adds further string keys (not any of the keys above).
 """
 
 from __future__ import annotations
@@ -102,10 +106,18 @@ def export(
     version: str,
     metrics: dict | None = None,
     run_config: dict | None = None,
+    task: str | None = None,
+    alert_threshold: float | None = None,
+    extra_metadata: dict[str, str] | None = None,
 ) -> dict:
     """Exports `model` (trained on `ds`'s spec) to `path` with metadata and
-    checks parity. Returns {"parity_max_abs": …, "path": …}."""
+    checks parity. Returns {"parity_max_abs": …, "path": …}. `task`,
+    `alert_threshold` and `extra_metadata` add metadata keys only when given
+    (the default model's export is unchanged without them)."""
     import onnx
+
+    if alert_threshold is not None and not 0.0 < float(format_threshold(alert_threshold)) < 1.0:
+        raise ValueError(f"alert_threshold {alert_threshold} is not in (0, 1) at six decimals")
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -134,6 +146,14 @@ def export(
         "temu.run_config": json.dumps(run_config or {}, sort_keys=True),
         "temu.dataset_hash": ds.hash,
     }
+    if task is not None:
+        meta["temu.task"] = str(task)
+    if alert_threshold is not None:
+        meta["temu.alert_threshold"] = format_threshold(alert_threshold)
+    for k, v in (extra_metadata or {}).items():
+        if k in meta or k in ("temu.task", "temu.alert_threshold"):
+            raise ValueError(f"extra_metadata: {k!r} is a key export() writes itself (pass task / alert_threshold)")
+        meta[str(k)] = str(v)
     del proto.metadata_props[:]
     for k, v in meta.items():
         p = proto.metadata_props.add()
@@ -142,6 +162,11 @@ def export(
     worst = parity(model, tmp, ds)
     tmp.replace(path)
     return {"parity_max_abs": worst, "path": str(path)}
+
+
+def format_threshold(thr: float) -> str:
+    """The decimal string `temu.alert_threshold` carries: six decimals, no exponent (`0.735000`)."""
+    return f"{float(thr):.6f}"
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:

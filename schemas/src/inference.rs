@@ -12,7 +12,16 @@
 //! by [`SLIP_ALERT_JSON_SCHEMA`] (`schemas/json/slip_alert.schema.json`).
 //! Published with congestion control `Block` at `InteractiveHigh`.
 //!
-//! Both carry `format` and `version`; a consumer refuses a message whose
+//! # Slipping alerts: `temu/v1/<robot>/alert/slipping`
+//!
+//! The slip-onset model's alerts ([`SlippingAlert`], JSON, described by
+//! [`SLIPPING_ALERT_JSON_SCHEMA`], `schemas/json/slipping_alert.schema.json`):
+//! the object is slipping now, at a tactile frame. Their own key and format,
+//! so consumers of `alert/slip` see nothing new; the onset model's
+//! predictions go on `temu/v1/<robot>/prediction/onset` as [`Prediction`]s
+//! (`p_slip` = P(slipping now)).
+//!
+//! All carry `format` and `version`; a consumer refuses a message whose
 //! format differs or whose version is newer than it knows
 //! ([`Prediction::from_json`], [`SlipAlert::from_json`]). Unknown fields are
 //! refused too: a new field is a new version.
@@ -42,13 +51,17 @@ use crate::messages::Phase;
 pub const PREDICTION_FORMAT: &str = "temu-prediction";
 /// `format` of a [`SlipAlert`].
 pub const SLIP_ALERT_FORMAT: &str = "temu-slip-alert";
-/// Current version of both.
+/// `format` of a [`SlippingAlert`].
+pub const SLIPPING_ALERT_FORMAT: &str = "temu-slipping-alert";
+/// Current version of all three.
 pub const INFERENCE_MESSAGE_VERSION: u32 = 1;
 
 /// JSON Schema (draft 2020-12) of a prediction.
 pub const PREDICTION_JSON_SCHEMA: &str = include_str!("../json/prediction.schema.json");
 /// JSON Schema (draft 2020-12) of a slip alert.
 pub const SLIP_ALERT_JSON_SCHEMA: &str = include_str!("../json/slip_alert.schema.json");
+/// JSON Schema (draft 2020-12) of a slipping alert.
+pub const SLIPPING_ALERT_JSON_SCHEMA: &str = include_str!("../json/slipping_alert.schema.json");
 
 /// Wall-clock stage times of one window through the pipeline (Unix ns).
 #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -128,6 +141,49 @@ pub struct SlipAlert {
     pub timing: Timing,
     /// Wall clock when the alert was published.
     pub published_unix_ns: i64,
+}
+
+/// A "slipping now" alert of the slip-onset model ([`crate::keys::Task::Onset`]):
+/// the robot's onset policy fired on the window ending at a tactile frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlippingAlert {
+    pub format: String,
+    pub version: u32,
+    pub robot: String,
+    pub episode: Option<u64>,
+    /// The phase at the frame, when the robot publishes episode events.
+    pub phase: Option<Phase>,
+    /// Sensor time of the tactile frame that showed the slip, ns (the
+    /// window ends at it, inclusive: `window_end_ns - 1`).
+    pub frame_stamp_ns: i64,
+    /// Sensor time of the end (exclusive) of the window that fired, ns.
+    pub window_end_ns: i64,
+    /// P(slipping now).
+    pub p_slipping: f32,
+    /// The policy's threshold.
+    pub threshold: f32,
+    pub model: String,
+    /// Modalities imputed in the window that fired (degraded mode).
+    pub degraded: Vec<String>,
+    /// Last sample at the windower → alert published, ms (wall clock);
+    /// `None` when the window carried no timing.
+    pub latency_ms: Option<f64>,
+    pub timing: Timing,
+    /// Wall clock when the alert was published.
+    pub published_unix_ns: i64,
+}
+
+impl SlippingAlert {
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("an alert always serialises")
+    }
+
+    pub fn from_json(bytes: &[u8]) -> Result<SlippingAlert, MessageError> {
+        let a: SlippingAlert = serde_json::from_slice(bytes).map_err(|e| MessageError::Json(e.to_string()))?;
+        check_header(&a.format, a.version, SLIPPING_ALERT_FORMAT)?;
+        Ok(a)
+    }
 }
 
 /// Why a prediction or alert was refused.

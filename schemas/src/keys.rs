@@ -24,7 +24,10 @@
 //! temu/v1/<robot>/episode/events         Stream::Events
 //! temu/v1/<robot>/window                 feature windows
 //! temu/v1/<robot>/prediction             slip predictions
-//! temu/v1/<robot>/alert/slip             slip alerts
+//! temu/v1/<robot>/alert/slip             slip alerts (the predictive model, Task::Predictive)
+//! temu/v1/<robot>/window/onset           the slip-onset model's windows (Task::Onset)
+//! temu/v1/<robot>/prediction/onset       its predictions
+//! temu/v1/<robot>/alert/slipping         its "slipping now" alerts
 //! temu/v1/@service/<service>/<instance>  liveliness token of a running service
 //! ```
 //!
@@ -199,11 +202,84 @@ pub enum Topic {
     SlipAlert,
     /// The windowing service's queryable answering with its window spec.
     WindowSpec,
+    /// Feature windows of the slip-onset model ([`Task::Onset`]).
+    OnsetWindow,
+    /// The spec queryable of a windowing service making onset windows.
+    OnsetWindowSpec,
+    /// Predictions of the slip-onset model.
+    OnsetPrediction,
+    /// "Slipping now" alerts of the slip-onset model.
+    SlippingAlert,
+}
+
+/// What a model predicts, and so which keys its windows, predictions and
+/// alerts use. Today's keys belong to [`Task::Predictive`]; the slip-onset
+/// model's go beside them, so consumers of `alert/slip` see nothing new.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Task {
+    /// Instability foreseen from the window ending where the shake starts
+    /// (the seeds' task): `window`, `prediction`, `alert/slip`.
+    #[default]
+    Predictive,
+    /// Slipping now, at each tactile frame: `window/onset`,
+    /// `prediction/onset`, `alert/slipping`.
+    Onset,
+}
+
+impl Task {
+    pub const ALL: [Task; 2] = [Task::Predictive, Task::Onset];
+
+    /// The task's name (`predictive`, `onset`), as in model metadata.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Task::Predictive => "predictive",
+            Task::Onset => "onset",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Task> {
+        Task::ALL.into_iter().find(|t| t.name() == name)
+    }
+
+    pub const fn window_topic(self) -> Topic {
+        match self {
+            Task::Predictive => Topic::Window,
+            Task::Onset => Topic::OnsetWindow,
+        }
+    }
+
+    pub const fn spec_topic(self) -> Topic {
+        match self {
+            Task::Predictive => Topic::WindowSpec,
+            Task::Onset => Topic::OnsetWindowSpec,
+        }
+    }
+
+    pub const fn prediction_topic(self) -> Topic {
+        match self {
+            Task::Predictive => Topic::Prediction,
+            Task::Onset => Topic::OnsetPrediction,
+        }
+    }
+
+    pub const fn alert_topic(self) -> Topic {
+        match self {
+            Task::Predictive => Topic::SlipAlert,
+            Task::Onset => Topic::SlippingAlert,
+        }
+    }
+}
+
+impl fmt::Display for Task {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 impl Topic {
     /// Every topic: the streams in tag order, then window, prediction, alert.
-    pub const ALL: [Topic; 12] = [
+    pub const ALL: [Topic; 16] = [
         Topic::Stream(Stream::Tactile),
         Topic::Stream(Stream::Rgb),
         Topic::Stream(Stream::SideCam),
@@ -216,6 +292,10 @@ impl Topic {
         Topic::Prediction,
         Topic::SlipAlert,
         Topic::WindowSpec,
+        Topic::OnsetWindow,
+        Topic::OnsetWindowSpec,
+        Topic::OnsetPrediction,
+        Topic::SlippingAlert,
     ];
 
     /// The chunks after the robot id, joined by `/`.
@@ -233,6 +313,10 @@ impl Topic {
             Topic::Prediction => "prediction",
             Topic::SlipAlert => "alert/slip",
             Topic::WindowSpec => "window/spec",
+            Topic::OnsetWindow => "window/onset",
+            Topic::OnsetWindowSpec => "window/onset/spec",
+            Topic::OnsetPrediction => "prediction/onset",
+            Topic::SlippingAlert => "alert/slipping",
         }
     }
 }
@@ -287,18 +371,46 @@ pub fn parse(key: &str) -> Result<(RobotId, Topic), KeyError> {
                 return Err(KeyError::UnexpectedChunk { position: 4, found: found.to_owned(), expected: "events" })
             }
         },
-        "alert" => match next("slip")? {
+        "alert" => match next("slip or slipping")? {
             "slip" => Topic::SlipAlert,
-            found => return Err(KeyError::UnexpectedChunk { position: 4, found: found.to_owned(), expected: "slip" }),
+            "slipping" => Topic::SlippingAlert,
+            found => {
+                return Err(KeyError::UnexpectedChunk {
+                    position: 4,
+                    found: found.to_owned(),
+                    expected: "slip or slipping",
+                })
+            }
         },
         "window" => match chunks.next() {
             None => return Ok((robot, Topic::Window)),
             Some("spec") => Topic::WindowSpec,
+            Some("onset") => match chunks.next() {
+                None => return Ok((robot, Topic::OnsetWindow)),
+                Some("spec") => Topic::OnsetWindowSpec,
+                Some(found) => {
+                    return Err(KeyError::UnexpectedChunk {
+                        position: 5,
+                        found: found.to_owned(),
+                        expected: "spec or nothing",
+                    })
+                }
+            },
             Some(found) => {
-                return Err(KeyError::UnexpectedChunk { position: 4, found: found.to_owned(), expected: "spec or nothing" })
+                return Err(KeyError::UnexpectedChunk {
+                    position: 4,
+                    found: found.to_owned(),
+                    expected: "spec, onset or nothing",
+                })
             }
         },
-        "prediction" => Topic::Prediction,
+        "prediction" => match chunks.next() {
+            None => return Ok((robot, Topic::Prediction)),
+            Some("onset") => Topic::OnsetPrediction,
+            Some(found) => {
+                return Err(KeyError::UnexpectedChunk { position: 4, found: found.to_owned(), expected: "onset or nothing" })
+            }
+        },
         found => {
             return Err(KeyError::UnexpectedChunk { position: 3, found: found.to_owned(), expected: expected_topic })
         }

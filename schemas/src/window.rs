@@ -208,6 +208,39 @@ impl ContactRule {
     }
 }
 
+/// Where a streaming window ends ([`WindowSpec::ends`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(tag = "rule", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Ends {
+    /// On the hop grid `k * hop_ns`.
+    #[default]
+    Grid,
+    /// At each accepted frame of `stream` (an image input of the spec):
+    /// the window ends at the frame's stamp + 1 ns, so it is *end-inclusive*
+    /// of that frame, and it is final on the frame's arrival as soon as the
+    /// spec's other streams have reached their final points (a stream
+    /// faster than the frame rate delays it by under one of its periods; a
+    /// slower stream by up to one of its periods, so onset specs leave slow
+    /// streams out). `hop_ns` is then the least spacing of two window ends:
+    /// a frame stamped less than `hop_ns` after the last window's frame ends
+    /// no window (`hop_ns` = 1: every frame).
+    Frames { stream: Stream },
+}
+
+impl Ends {
+    pub fn is_grid(&self) -> bool {
+        matches!(self, Ends::Grid)
+    }
+
+    /// The stream whose frames end windows, for [`Ends::Frames`].
+    pub fn frame_stream(&self) -> Option<Stream> {
+        match self {
+            Ends::Grid => None,
+            Ends::Frames { stream } => Some(*stream),
+        }
+    }
+}
+
 /// Standardisation constants, computed on a training split by the dataset
 /// builder: `(v - mean) / std`, per channel.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -231,7 +264,8 @@ pub struct WindowSpec {
     pub timestep_ns: i64,
     /// Timesteps per window (seeds: 9, the last 9 s of grasp + pose).
     pub timesteps: u32,
-    /// Streaming hop between window ends, ns (window ends lie on `k * hop_ns`).
+    /// Streaming hop between window ends, ns (window ends lie on `k * hop_ns`;
+    /// with [`Ends::Frames`], the least spacing of two ends).
     pub hop_ns: i64,
     /// How late (in sensor time, behind the newest sample seen) a sample may
     /// arrive and still count, ns — and the emission deadline: a window is
@@ -248,6 +282,11 @@ pub struct WindowSpec {
     /// Zenoh delivers it. At most `lateness_ns`.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub skew_ns: i64,
+    /// Where windows end when streaming: on the hop grid (the default, left
+    /// out of the JSON, so existing specs keep their id) or at each frame of
+    /// one image stream (the slip-onset model's windows).
+    #[serde(default, skip_serializing_if = "Ends::is_grid")]
+    pub ends: Ends,
     /// How far back gripper and tactile history is kept for the pre-contact
     /// reference, ns (>= the window span).
     pub history_ns: i64,
@@ -283,6 +322,7 @@ impl WindowSpec {
             hop_ns: 250_000_000,
             lateness_ns: 200_000_000,
             skew_ns: 0,
+            ends: Ends::Grid,
             history_ns: 30_000_000_000,
             images,
             ft: Some(FtInput { readings: 10 }),
@@ -352,6 +392,14 @@ impl WindowSpec {
                 "skew_ns",
                 format!("must be >= 0 and at most lateness_ns ({} ns), got {}", self.lateness_ns, self.skew_ns),
             ));
+        }
+        if let Ends::Frames { stream } = self.ends {
+            if !self.images.contains_key(stream.name()) {
+                return Err(invalid(
+                    "ends.stream",
+                    format!("{:?} is not an image input of the spec (windows end at its frames)", stream.name()),
+                ));
+            }
         }
         if !(span..=MAX_DURATION_NS).contains(&self.history_ns) {
             return Err(invalid(
@@ -563,6 +611,14 @@ pub const WINDOW_SPEC_JSON_SCHEMA: &str = r##"{
     "hop_ns": { "type": "integer", "minimum": 1, "maximum": 86400000000000, "description": "streaming hop; window ends lie on k * hop_ns" },
     "lateness_ns": { "type": "integer", "minimum": 0, "description": "how late a sample may arrive and still count, and the emission deadline (a window is emitted at the latest once any stream is this far past its end); less than the span" },
     "skew_ns": { "type": "integer", "minimum": 0, "description": "how far a stream's own samples may arrive out of stamp order; at most lateness_ns; absent means 0" },
+    "ends": {
+      "description": "where streaming windows end; absent = grid (on k * hop_ns)",
+      "oneOf": [
+        { "type": "object", "additionalProperties": false, "required": ["rule"], "properties": { "rule": { "const": "grid" } } },
+        { "type": "object", "additionalProperties": false, "required": ["rule", "stream"],
+          "properties": { "rule": { "const": "frames" }, "stream": { "enum": ["tactile", "rgb", "side_cam", "top_cam"], "description": "an image input of the spec; each accepted frame ends a window at its stamp + 1 ns (hop_ns: least spacing of two ends)" } } }
+      ]
+    },
     "history_ns": { "type": "integer", "minimum": 1, "maximum": 86400000000000, "description": "gripper/tactile history kept for the pre-contact reference; at least the span" },
     "images": {
       "type": "object",
@@ -920,6 +976,23 @@ mod tests {
         assert_eq!(s.input_shape("ft"), Some(vec![9, 10, 6]));
         assert_eq!(s.input_shape("proprio"), Some(vec![9, 15]));
         assert_eq!(s.input_shape("top_cam"), None);
+    }
+
+    #[test]
+    fn frame_ends_round_trip_and_name_an_image_input() {
+        let grid = WindowSpec::seeds_default();
+        assert!(!grid.canonical_json().contains("\"ends\""), "grid ends are left out, so ids stay");
+        let mut s = grid.clone();
+        s.ends = Ends::Frames { stream: Stream::Tactile };
+        s.validate().unwrap();
+        assert!(s.canonical_json().contains(r#""ends":{"rule":"frames","stream":"tactile"}"#));
+        assert_eq!(WindowSpec::from_json(&s.to_json()).unwrap(), s);
+        assert_ne!(s.id(), grid.id());
+        s.ends = Ends::Frames { stream: Stream::TopCam };
+        let e = s.validate().unwrap_err();
+        assert!(e.to_string().contains("ends.stream"), "{e}");
+        let bad = grid.to_json().replacen("\"history_ns\"", "\"ends\": {\"rule\": \"frames\", \"stream\": \"ft\"},\n  \"history_ns\"", 1);
+        assert!(matches!(WindowSpec::from_json(&bad), Err(SpecError::Invalid { .. }) | Err(SpecError::Json(_))));
     }
 
     #[test]

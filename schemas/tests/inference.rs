@@ -58,6 +58,25 @@ fn alert() -> SlipAlert {
     }
 }
 
+fn slipping() -> SlippingAlert {
+    SlippingAlert {
+        format: SLIPPING_ALERT_FORMAT.into(),
+        version: 1,
+        robot: "r0".into(),
+        episode: Some(3),
+        phase: Some(Phase::Stability),
+        frame_stamp_ns: 14_033_333_332,
+        window_end_ns: 14_033_333_333,
+        p_slipping: 0.91,
+        threshold: 0.5,
+        model: "temu-onset@0.1.0#0123456789abcdef".into(),
+        degraded: vec![],
+        latency_ms: Some(2.1),
+        timing: timing(),
+        published_unix_ns: 1_700_000_000_001_300_000,
+    }
+}
+
 fn type_ok(t: &str, v: &Value) -> bool {
     match t {
         "object" => v.is_object(),
@@ -163,6 +182,26 @@ fn messages_validate_against_their_schemas() {
     bad.as_object_mut().unwrap().remove("robot");
     let errs = validate(&als, &bad, "alert");
     assert_eq!(errs.len(), 3, "{errs:?}");
+}
+
+#[test]
+fn slipping_alerts_have_their_own_schema_and_format() {
+    let ss: Value = serde_json::from_str(SLIPPING_ALERT_JSON_SCHEMA).unwrap();
+    let als: Value = serde_json::from_str(SLIP_ALERT_JSON_SCHEMA).unwrap();
+    let a = slipping();
+    let v: Value = serde_json::from_str(&a.to_json()).unwrap();
+    assert_eq!(validate(&ss, &v, "slipping"), Vec::<String>::new());
+    let mut req: Vec<&str> = ss["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    let mut keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+    req.sort();
+    keys.sort();
+    assert_eq!(req, keys);
+    assert_eq!(SlippingAlert::from_json(a.to_json().as_bytes()).unwrap(), a);
+    // Neither kind passes for the other: a consumer of `alert/slip` written against today's schema refuses
+    // a slipping alert, and the other way round.
+    assert!(!validate(&als, &v, "slipping as slip").is_empty());
+    assert!(SlipAlert::from_json(a.to_json().as_bytes()).is_err());
+    assert!(SlippingAlert::from_json(alert().to_json().as_bytes()).is_err());
 }
 
 #[test]

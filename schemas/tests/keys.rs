@@ -57,6 +57,10 @@ fn every_topic_has_its_documented_key() {
         "temu/v1/ur5-01/prediction",
         "temu/v1/ur5-01/alert/slip",
         "temu/v1/ur5-01/window/spec",
+        "temu/v1/ur5-01/window/onset",
+        "temu/v1/ur5-01/window/onset/spec",
+        "temu/v1/ur5-01/prediction/onset",
+        "temu/v1/ur5-01/alert/slipping",
     ];
     let got: Vec<String> = Topic::ALL.iter().map(|&t| keys::key(&r, t)).collect();
     assert_eq!(got, want);
@@ -138,11 +142,15 @@ fn malformed_keys_are_rejected() {
         ("temu/v1/r/sensor/FT", UnknownStream { found: "FT".into() }),
         ("temu/v1/r/episode", MissingChunk { position: 4, expected: "events" }),
         ("temu/v1/r/episode/start", UnexpectedChunk { position: 4, found: "start".into(), expected: "events" }),
-        ("temu/v1/r/alert/drop", UnexpectedChunk { position: 4, found: "drop".into(), expected: "slip" }),
-        ("temu/v1/r/window/extra", UnexpectedChunk { position: 4, found: "extra".into(), expected: "spec or nothing" }),
+        ("temu/v1/r/alert/drop", UnexpectedChunk { position: 4, found: "drop".into(), expected: "slip or slipping" }),
+        ("temu/v1/r/window/extra", UnexpectedChunk { position: 4, found: "extra".into(), expected: "spec, onset or nothing" }),
         ("temu/v1/r/window/spec/x", TrailingChunks { position: 5, extra: "x".into() }),
-        ("temu/v1/r/window/", UnexpectedChunk { position: 4, found: "".into(), expected: "spec or nothing" }),
-        ("temu/v1/r/prediction/a/b", TrailingChunks { position: 4, extra: "a/b".into() }),
+        ("temu/v1/r/window/", UnexpectedChunk { position: 4, found: "".into(), expected: "spec, onset or nothing" }),
+        ("temu/v1/r/window/onset/x", UnexpectedChunk { position: 5, found: "x".into(), expected: "spec or nothing" }),
+        ("temu/v1/r/window/onset/spec/x", TrailingChunks { position: 6, extra: "x".into() }),
+        ("temu/v1/r/prediction/a/b", UnexpectedChunk { position: 4, found: "a".into(), expected: "onset or nothing" }),
+        ("temu/v1/r/prediction/onset/b", TrailingChunks { position: 5, extra: "b".into() }),
+        ("temu/v1/r/alert/slipping/1", TrailingChunks { position: 5, extra: "1".into() }),
         ("temu/v1/r/sensor/ft/x", TrailingChunks { position: 5, extra: "x".into() }),
         ("temu/v1/r/episode/events/**", TrailingChunks { position: 5, extra: "**".into() }),
         ("temu/v1/r/alert/slip/1", TrailingChunks { position: 5, extra: "1".into() }),
@@ -278,6 +286,27 @@ fn topic_selectors_select_exactly_their_topic() {
         assert_eq!(selected(&[one]), robot_keys(&["r1"], &[t]));
     }
     assert_eq!(keys::topic_selector(None, Topic::Prediction), "temu/v1/*/prediction");
+    // A consumer of today's predictive keys sees none of the onset model's.
+    assert_eq!(selected(&[keys::topic_selector(None, Topic::SlipAlert)]), robot_keys(&["r1", "r2", "sensor", "episode"], &[Topic::SlipAlert]));
+}
+
+#[test]
+fn each_task_has_its_own_keys() {
+    use temu_schemas::keys::Task;
+    let r = robot("r1");
+    let k = |t: Topic| keys::key(&r, t);
+    assert_eq!(k(Task::Predictive.window_topic()), "temu/v1/r1/window");
+    assert_eq!(k(Task::Predictive.alert_topic()), "temu/v1/r1/alert/slip");
+    assert_eq!(k(Task::Onset.window_topic()), "temu/v1/r1/window/onset");
+    assert_eq!(k(Task::Onset.spec_topic()), "temu/v1/r1/window/onset/spec");
+    assert_eq!(k(Task::Onset.prediction_topic()), "temu/v1/r1/prediction/onset");
+    assert_eq!(k(Task::Onset.alert_topic()), "temu/v1/r1/alert/slipping");
+    for t in Task::ALL {
+        assert_eq!(Task::from_name(t.name()), Some(t));
+    }
+    assert!(keys::parse("temu/v1/r1/window/onset/other").is_err());
+    assert!(keys::parse("temu/v1/r1/alert/sliding").is_err());
+    assert!(keys::parse("temu/v1/r1/prediction/x").is_err());
 }
 
 #[test]

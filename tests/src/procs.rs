@@ -26,6 +26,11 @@ pub fn default_model() -> PathBuf {
     repo_root().join("models/default/temu-default.onnx")
 }
 
+/// The shipped slip-onset model.
+pub fn onset_model() -> PathBuf {
+    repo_root().join("models/onset/temu-onset.onnx")
+}
+
 /// Runs `temu args…` to completion; panics with its stderr on failure.
 pub fn temu_ok(args: &[&str]) -> std::process::Output {
     let o = Command::new(temu_bin()).args(args).current_dir(repo_root()).env("RUST_LOG", "warn").output().unwrap();

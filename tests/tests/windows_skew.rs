@@ -10,7 +10,7 @@ use std::time::Duration;
 use arrow::array::AsArray;
 use arrow::datatypes::{Float32Type, Int64Type, UInt8Type};
 use temu_runtime::{free_port, Mode, ZenohConfig};
-use temu_schemas::keys::{self, RobotId, Topic};
+use temu_schemas::keys::{self, RobotId};
 use temu_schemas::window::{decode_window, Window, WindowSpec};
 
 use temu_tests::procs::temu_bin;
@@ -80,7 +80,16 @@ fn bits(w: &Window) -> (BTreeMap<String, (Vec<u32>, Vec<u8>)>, bool) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn offline_builder_and_live_windowing_agree_bit_for_bit() {
-    builder_equals_live(None).await;
+    builder_equals_live(None, false).await;
+}
+
+/// The slip-onset model's windows (one per tactile frame, `ends: frames`,
+/// the tactile contact rule): the builder finds the same frames as the live
+/// service (`temu window --task onset`, on `window/onset`) and makes the
+/// same windows.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn offline_builder_and_live_windowing_agree_bit_for_bit_on_frame_ended_windows() {
+    builder_equals_live(None, true).await;
 }
 
 /// The same with every frame stored and published as JPEG: the archive holds
@@ -88,12 +97,25 @@ async fn offline_builder_and_live_windowing_agree_bit_for_bit() {
 /// to the same windows.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn offline_builder_and_live_windowing_agree_bit_for_bit_on_jpeg_frames() {
-    builder_equals_live(Some(90)).await;
+    builder_equals_live(Some(90), false).await;
 }
 
-async fn builder_equals_live(jpeg: Option<u8>) {
+/// The shipped onset spec, as `models/onset/spec.json` has it.
+fn onset_spec(dir: &Path) -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
+    let text = std::fs::read_to_string(root.join("models/onset/spec.json")).unwrap();
+    let mut spec = WindowSpec::from_json(&text).unwrap();
+    spec.history_ns = 4_000_000_000;
+    let path = dir.join("onset-spec.json");
+    std::fs::write(&path, spec.to_json()).unwrap();
+    path
+}
+
+async fn builder_equals_live(jpeg: Option<u8>, onset: bool) {
     let tmp = tempfile::tempdir().unwrap();
     let (sim_cfg, spec0) = write_configs(tmp.path());
+    let spec0 = if onset { onset_spec(tmp.path()) } else { spec0 };
+    let task = if onset { temu_schemas::keys::Task::Onset } else { temu_schemas::keys::Task::Predictive };
     let archive = tmp.path().join("archive");
     let dataset = tmp.path().join("dataset");
     let mut args = vec!["sim", "--episodes", "3", "--robots", "2", "--seed", "11", "--config", sim_cfg.to_str().unwrap(), "--out", archive.to_str().unwrap()];
@@ -136,11 +158,11 @@ async fn builder_equals_live(jpeg: Option<u8>) {
     // A router hub in this process; the services connect to it as clients.
     let port = free_port().unwrap();
     let hub = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router).open().await.unwrap();
-    let sub = hub.declare_subscriber(keys::topic_selector(None, Topic::Window)).with(zenoh::handlers::FifoChannel::new(1 << 14)).await.unwrap();
+    let sub = hub.declare_subscriber(keys::topic_selector(None, task.window_topic())).with(zenoh::handlers::FifoChannel::new(1 << 16)).await.unwrap();
     let connect = format!("tcp/127.0.0.1:{port}");
     let client = ["--mode", "client", "--connect", connect.as_str(), "--no-multicast"];
     let mut windower = Command::new(temu_bin())
-        .args(["window", "--spec", spec_path.to_str().unwrap()])
+        .args(["window", "--spec", spec_path.to_str().unwrap(), "--task", task.name()])
         .args(client)
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
@@ -150,7 +172,7 @@ async fn builder_equals_live(jpeg: Option<u8>) {
     let r0 = RobotId::new("r0").unwrap();
     let mut served = None;
     for _ in 0..100 {
-        if let Ok(s) = temu_windower::query_spec(&hub, &r0, Duration::from_millis(200)).await {
+        if let Ok(s) = temu_windower::query_spec(&hub, &r0, task, Duration::from_millis(200)).await {
             served = Some(s);
             break;
         }
@@ -173,7 +195,7 @@ async fn builder_equals_live(jpeg: Option<u8>) {
     let mut live = BTreeMap::new();
     while let Ok(Some(s)) = sub.try_recv() {
         let (robot, topic) = keys::parse(s.key_expr().as_str()).unwrap();
-        assert_eq!(topic, Topic::Window);
+        assert_eq!(topic, task.window_topic());
         let w = decode_window(&s.payload().to_bytes()).unwrap();
         assert_eq!(w.spec_id, spec.id());
         live.insert((robot.to_string(), w.end_ns), bits(&w));
@@ -193,5 +215,18 @@ async fn builder_equals_live(jpeg: Option<u8>) {
         }
     }
     assert!(compared * 10 >= offline.len() * 9, "compared {compared} of {} offline windows; missing {missing:?}", offline.len());
+    if onset {
+        // One window per tactile frame in the episodes (30 Hz), each ending just after its frame.
+        let a = temu_archive::Archive::open(&archive).unwrap();
+        let frames: std::collections::BTreeSet<i64> = a
+            .read_stream(&r0, temu_schemas::Stream::Tactile)
+            .unwrap()
+            .iter()
+            .map(|m| m.header().stamp_ns + 1)
+            .collect();
+        let ends: Vec<i64> = offline.keys().filter(|(r, _)| r == "r0").map(|(_, e)| *e).collect();
+        assert!(ends.len() > 150, "{} onset windows of r0", ends.len());
+        assert!(ends.iter().all(|e| frames.contains(e)), "every onset window ends at a frame");
+    }
     hub.close().await.unwrap();
 }

@@ -31,7 +31,9 @@
 //! Columns: `robot` utf8, `episode` uint64, `end_ns` int64, `kind` utf8
 //! (`decision` | `sliding`), `label` uint8 (1 = unstable), `object` utf8,
 //! `pose` uint8, `force_level_n` float32, `slip_onset_ns` int64 (null),
-//! `time_to_onset_ns` int64 (null), `oracle_p_unstable` float32 (null),
+//! `time_to_onset_ns` int64 (null: `slip_onset_ns - end_ns`), `phase` utf8
+//! (the phase the episode is in at the window's last nanosecond, `none`
+//! before the first), `oracle_p_unstable` float32 (null),
 //! `split_random`, `split_objects`, `split_poses` utf8 (`train` | `val` |
 //! `test`), `reference_found` bool, `dropped_non_finite` uint32, and per
 //! input `<name>` fixed_size_list<float32>[prod(shape)] (row-major, shape in
@@ -53,12 +55,12 @@ use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use serde::Serialize;
 use temu_archive::{Archive, MergedReader};
-use temu_schemas::episodes::EpisodeRecord;
+use temu_schemas::episodes::{EpisodeRecord, TIMED_PHASES};
 use temu_schemas::keys::RobotId;
-use temu_schemas::window::{Normalization, Window, WindowSpec, FT_DIM, PROPRIO_DIM};
+use temu_schemas::window::{Ends, Normalization, Window, WindowSpec, FT_DIM, PROPRIO_DIM};
 use temu_schemas::{Phase, Stream};
 use temu_sim::rng::Rng;
-use temu_window::Assembler;
+use temu_window::{Assembler, Push};
 
 /// What to build.
 #[derive(Debug, Clone)]
@@ -68,8 +70,16 @@ pub struct BuildOptions {
     pub out: PathBuf,
     /// Seed of the split assignments.
     pub seed: u64,
-    /// Add sliding windows on the hop grid over whole episodes.
+    /// Add sliding windows on the hop grid over whole episodes (at the
+    /// frames, for a spec with frame ends).
     pub sliding: bool,
+    /// Keep one sliding window in `stride` (per robot, in end order; 1: all).
+    pub stride: u32,
+    /// With a stride: keep every sliding window whose last instant lies
+    /// within this many ns of its episode's ground-truth slip onset (before
+    /// or after), so a training set thinned away from the onsets keeps every
+    /// frame around them. 0: none.
+    pub dense_near_onset_ns: i64,
 }
 
 /// What was built.
@@ -193,34 +203,77 @@ fn plan(archive: &Archive, seed: u64) -> Result<Plan> {
 }
 
 /// Runs the assembler over one robot's streams and calls `each` with every
-/// anchored window, in anchor order, exactly when the live service would
-/// take it (once the assembler is ready for its end, or at the end of the data).
+/// anchored window, in end order, exactly when the live service would take it
+/// (once the assembler is ready for its end, or at the end of the data).
+///
+/// With frame ends ([`temu_schemas::window::Ends::Frames`]) and `sliding`,
+/// the sliding anchors are the frames themselves, found as the live
+/// [`temu_window::Streamer`] finds them: each accepted frame of that stream
+/// stamped at least `hop_ns` after the last one taken ends a window at its
+/// stamp + 1, kept when it lies in an episode (as on the grid).
 fn windows_of_robot(
     archive: &Archive,
     robot: &RobotId,
     spec: &WindowSpec,
-    anchors: &[Anchor],
+    eps: &[EpisodeRecord],
+    anchors: Vec<Anchor>,
+    sliding: bool,
+    stride: u32,
+    dense_near_onset_ns: i64,
     mut each: impl FnMut(&Anchor, Window) -> Result<()>,
 ) -> Result<()> {
+    let mut frame_count = 0u64;
     let mut asm = Assembler::new(spec.clone()).context("window spec")?;
-    let mut next = 0;
+    // Ties (two episodes can't share a time on one robot) keep decision first.
+    let mut pending: BTreeMap<(i64, bool), Anchor> = anchors.into_iter().map(|a| ((a.end_ns, !a.decision), a)).collect();
+    let frames = spec.ends.frame_stream().filter(|_| sliding);
+    let mut last_frame_end: Option<i64> = None;
     // Exactly the streams the assembler uses (the live service's too), so that its emission rule waits
     // for the same streams and the reference sees the same gripper history.
     let streams: Vec<Stream> = asm.used_streams().collect();
     for msg in MergedReader::new(archive, robot, &streams)? {
         let msg = msg?;
-        asm.push(&msg);
-        while next < anchors.len() && asm.ready(anchors[next].end_ns) {
-            let a = &anchors[next];
-            each(a, asm.window(a.end_ns))?;
-            next += 1;
-            if let Some(n) = anchors.get(next) {
-                asm.evict(n.end_ns);
+        let verdict = asm.push(&msg);
+        if let Some(fs) = frames {
+            if verdict == Push::Accepted && msg.stream() == fs {
+                if let Some(end) = asm.adjusted_stamp(&msg).and_then(|s| s.checked_add(1)) {
+                    if last_frame_end.is_none_or(|l| i128::from(end) - i128::from(l) >= i128::from(spec.hop_ns)) {
+                        last_frame_end = Some(end);
+                        if let Some(i) = eps.iter().position(|e| {
+                            e.start_ns + spec.span_ns() <= end && end <= e.end_ns && e.phase_start(Phase::Stability) != Some(end)
+                        }) {
+                            frame_count += 1;
+                            if (frame_count - 1) % u64::from(stride.max(1)) == 0 || near_onset(&eps[i], end, dense_near_onset_ns) {
+                                pending.entry((end, true)).or_insert(Anchor { end_ns: end, episode: i, decision: false });
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let mut took = false;
+        while let Some(entry) = pending.first_entry() {
+            if !asm.ready(entry.key().0) {
+                break;
+            }
+            let a = entry.remove();
+            each(&a, asm.window(a.end_ns))?;
+            took = true;
+        }
+        if took {
+            // The earliest end still to come: the first pending one, and with frame ends the next frame's.
+            let next_frame = frames.and(last_frame_end).map(|l| l.saturating_add(spec.hop_ns));
+            let next = match (pending.keys().next().map(|k| k.0), next_frame) {
+                (Some(a), Some(b)) => Some(a.min(b)),
+                (a, b) => a.or(b),
+            };
+            if let Some(n) = next {
+                asm.evict(n);
             }
         }
     }
-    for a in &anchors[next..] {
-        each(a, asm.window(a.end_ns))?;
+    for a in pending.into_values() {
+        each(&a, asm.window(a.end_ns))?;
     }
     Ok(())
 }
@@ -230,7 +283,7 @@ fn anchors_for(spec: &WindowSpec, eps: &[EpisodeRecord], sliding: bool) -> Vec<A
     for (i, e) in eps.iter().enumerate() {
         let decision = e.phase_start(Phase::Stability).expect("labelled episodes have a stability start");
         v.push(Anchor { end_ns: decision, episode: i, decision: true });
-        if sliding {
+        if sliding && spec.ends.is_grid() {
             let first = e.start_ns + spec.span_ns();
             for end in temu_window::hop_ends(first, e.end_ns, spec.hop_ns) {
                 if end != decision {
@@ -239,9 +292,29 @@ fn anchors_for(spec: &WindowSpec, eps: &[EpisodeRecord], sliding: bool) -> Vec<A
             }
         }
     }
-    // Ties (two episodes can't share a time on one robot) keep decision first.
-    v.sort_by_key(|a| (a.end_ns, !a.decision));
     v
+}
+
+/// Whether a window ending at `end_ns` has its last instant within `within_ns` of the episode's slip onset.
+fn near_onset(e: &EpisodeRecord, end_ns: i64, within_ns: i64) -> bool {
+    within_ns > 0 && e.slip_onset_ns.is_some_and(|o| (i128::from(end_ns) - 1 - i128::from(o)).abs() <= i128::from(within_ns))
+}
+
+/// Keeps one sliding anchor in `stride`, counted over the robot in end order, and every one near its
+/// episode's slip onset (decision anchors all stay).
+fn strided(mut anchors: Vec<Anchor>, stride: u32, eps: &[EpisodeRecord], dense_near_onset_ns: i64) -> Vec<Anchor> {
+    if stride > 1 {
+        anchors.sort_by_key(|a| (a.end_ns, !a.decision));
+        let mut n = 0u64;
+        anchors.retain(|a| {
+            if a.decision {
+                return true;
+            }
+            n += 1;
+            (n - 1) % u64::from(stride) == 0 || near_onset(&eps[a.episode], a.end_ns, dense_near_onset_ns)
+        });
+    }
+    anchors
 }
 
 /// Per-channel running sums for the normalisation pass (f64, fixed order).
@@ -293,13 +366,14 @@ impl Moments {
 fn normalization(archive: &Archive, spec: &WindowSpec, plan: &Plan) -> Result<Normalization> {
     let mut stats_spec = spec.clone();
     stats_spec.images.clear();
+    stats_spec.ends = Ends::Grid;
     stats_spec.normalization = None;
     let mut ft = Moments::new(FT_DIM);
     let mut pr = Moments::new(PROPRIO_DIM);
     for (robot, eps, splits) in &plan.robots {
         let anchors: Vec<Anchor> =
             anchors_for(&stats_spec, eps, false).into_iter().filter(|a| splits[a.episode].random == Split::Train).collect();
-        windows_of_robot(archive, robot, &stats_spec, &anchors, |_, w| {
+        windows_of_robot(archive, robot, &stats_spec, eps, anchors, false, 1, 0, |_, w| {
             for input in &w.inputs {
                 match input.name.as_str() {
                     "ft" => ft.add(&input.data, &input.mask, FT_DIM),
@@ -329,6 +403,7 @@ struct Rows {
     force: Float32Builder,
     onset: Int64Builder,
     to_onset: Int64Builder,
+    phase: StringBuilder,
     oracle: Float32Builder,
     splits: [StringBuilder; 3],
     reference: BooleanBuilder,
@@ -350,6 +425,7 @@ fn table_schema(spec: &WindowSpec) -> SchemaRef {
         Field::new("force_level_n", DataType::Float32, false),
         Field::new("slip_onset_ns", DataType::Int64, true),
         Field::new("time_to_onset_ns", DataType::Int64, true),
+        Field::new("phase", DataType::Utf8, false),
         Field::new("oracle_p_unstable", DataType::Float32, true),
         Field::new("split_random", DataType::Utf8, false),
         Field::new("split_objects", DataType::Utf8, false),
@@ -406,6 +482,7 @@ impl Rows {
             force: Float32Builder::new(),
             onset: Int64Builder::new(),
             to_onset: Int64Builder::new(),
+            phase: StringBuilder::new(),
             oracle: Float32Builder::new(),
             splits: [StringBuilder::new(), StringBuilder::new(), StringBuilder::new()],
             reference: BooleanBuilder::new(),
@@ -427,6 +504,7 @@ impl Rows {
         self.force.append_value(e.force_level_n);
         self.onset.append_option(e.slip_onset_ns);
         self.to_onset.append_option(e.slip_onset_ns.map(|o| o - w.end_ns));
+        self.phase.append_value(phase_at(e, w.end_ns - 1));
         self.oracle.append_option(e.oracle_p_unstable);
         for (b, split) in self.splits.iter_mut().zip([s.random, s.objects, s.poses]) {
             b.append_value(split.name());
@@ -456,6 +534,7 @@ impl Rows {
             Arc::new(self.force.finish()),
             Arc::new(self.onset.finish()),
             Arc::new(self.to_onset.finish()),
+            Arc::new(self.phase.finish()),
             Arc::new(self.oracle.finish()),
         ];
         for b in &mut self.splits {
@@ -472,6 +551,17 @@ impl Rows {
     }
 }
 
+/// The phase the episode is in at `t`: the latest of [`TIMED_PHASES`]
+/// started at or before it, `none` before the first.
+fn phase_at(e: &EpisodeRecord, t: i64) -> &'static str {
+    TIMED_PHASES
+        .iter()
+        .zip(e.phase_start_ns)
+        .filter(|(_, s)| s.is_some_and(|s| s <= t))
+        .max_by_key(|(_, s)| *s)
+        .map_or("none", |(p, _)| p.name())
+}
+
 /// `dataset.json`.
 #[derive(Debug, Serialize)]
 struct DatasetInfo<'a> {
@@ -480,6 +570,9 @@ struct DatasetInfo<'a> {
     archive: String,
     archive_source: &'a serde_json::Value,
     seed: u64,
+    /// The build's thinning of sliding windows (`--stride`, `--dense-near-onset-ms`).
+    stride: u32,
+    dense_near_onset_ns: i64,
     spec_id: String,
     inputs: BTreeMap<&'static str, Vec<u32>>,
     summary: &'a BuildSummary,
@@ -498,6 +591,9 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// Builds the dataset. `progress(done, total)` is called per episode.
 pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<BuildSummary> {
     opts.spec.validate().context("window spec")?;
+    if opts.stride == 0 {
+        bail!("stride must be at least 1");
+    }
     if opts.out.exists() && std::fs::read_dir(&opts.out)?.next().is_some() {
         bail!("{}: output directory exists and is not empty; choose a new directory (nothing was overwritten)", opts.out.display());
     }
@@ -522,9 +618,9 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
     let mut split_counts: BTreeMap<String, BTreeMap<&'static str, u64>> = BTreeMap::new();
     let mut done = 0u64;
     for (robot, eps, splits) in &plan.robots {
-        let anchors = anchors_for(&spec, eps, opts.sliding);
+        let anchors = strided(anchors_for(&spec, eps, opts.sliding), opts.stride, eps, opts.dense_near_onset_ns);
         let mut last_episode = None;
-        windows_of_robot(&archive, robot, &spec, &anchors, |a, w| {
+        windows_of_robot(&archive, robot, &spec, eps, anchors, opts.sliding, opts.stride, opts.dense_near_onset_ns, |a, w| {
             let e = &eps[a.episode];
             let s = &splits[a.episode];
             rows.push(robot, e, s, a, &w)?;
@@ -564,6 +660,8 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
         archive: opts.archive.display().to_string(),
         archive_source: &archive.manifest().source,
         seed: opts.seed,
+        stride: opts.stride,
+        dense_near_onset_ns: opts.dense_near_onset_ns,
         spec_id: spec.id(),
         inputs: spec.input_names().into_iter().map(|n| (n, spec.input_shape(n).expect("named by the spec"))).collect(),
         summary: &summary,

@@ -1,5 +1,6 @@
 //! The slip-alert policy: threshold, k consecutive windows, hysteresis,
-//! cooldown, arming — per robot.
+//! cooldown, arming — per robot; and the slip-onset model's
+//! ([`SlippingSettings`]): the same machine with one window, no cooldown.
 //!
 //! A robot's policy sees its predictions in window order and fires when
 //!
@@ -72,6 +73,66 @@ impl PolicySettings {
         }
         if !(0.0..self.threshold).contains(&self.hysteresis) {
             bail!("{what}: `hysteresis` must be in [0, threshold), got {}", self.hysteresis);
+        }
+        Ok(())
+    }
+}
+
+/// The slip-onset model's policy (`[slipping]` in the config): one window
+/// over the threshold is enough (no streak), no cooldown, armed whenever the
+/// object is held — with episode events, in `arm_phases` (default pose,
+/// stability and retract: from the lift to the put-down); without, once
+/// the window found the pre-contact reference (a grasp is established).
+/// After firing it is latched until `p < threshold − hysteresis`: one alert
+/// per slip excursion, and the next excursion alerts at once.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SlippingSettings {
+    /// `None`: the threshold chosen with the model (its
+    /// `temu.alert_threshold`), else 0.5.
+    pub threshold: Option<f32>,
+    pub hysteresis: f32,
+    pub arm_phases: Vec<Phase>,
+    pub arm_without_events: bool,
+    pub restart_back_ms: u64,
+}
+
+impl Default for SlippingSettings {
+    fn default() -> Self {
+        SlippingSettings {
+            threshold: None,
+            hysteresis: 0.1,
+            arm_phases: vec![Phase::Pose, Phase::Stability, Phase::Retract],
+            arm_without_events: true,
+            restart_back_ms: 2_000,
+        }
+    }
+}
+
+impl SlippingSettings {
+    /// The policy settings for a model whose chosen threshold is `model_threshold`.
+    pub fn settings(&self, model_threshold: Option<f32>) -> PolicySettings {
+        let threshold = self.threshold.or(model_threshold).unwrap_or(0.5);
+        PolicySettings {
+            threshold,
+            consecutive: 1,
+            // Below the threshold, whatever it is, so the latch can open.
+            hysteresis: self.hysteresis.min(threshold / 2.0),
+            cooldown_ms: 0,
+            arm_phases: self.arm_phases.clone(),
+            arm_without_events: self.arm_without_events,
+            restart_back_ms: self.restart_back_ms,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        if let Some(t) = self.threshold {
+            if !(t > 0.0 && t < 1.0) {
+                bail!("slipping: `threshold` must be in (0, 1), got {t}");
+            }
+        }
+        if !(self.hysteresis >= 0.0 && self.hysteresis < 1.0) {
+            bail!("slipping: `hysteresis` must be in [0, 1), got {}", self.hysteresis);
         }
         Ok(())
     }
@@ -275,6 +336,32 @@ mod tests {
         let got: Vec<Decision> = (1..=3).map(|i| st.update(&s, &obs(i, 0.9))).collect();
         assert_eq!(got, vec![Decision::Quiet, Decision::Quiet, Decision::Fire { consecutive: 3 }]);
         assert_eq!(st.restarts(), 1);
+    }
+
+    #[test]
+    fn the_slipping_policy_fires_on_one_window_without_cooldown() {
+        let s = SlippingSettings::default().settings(Some(0.6));
+        assert_eq!((s.threshold, s.consecutive, s.cooldown_ms), (0.6, 1, 0));
+        // Every excursion over the threshold alerts at its first window, however close together.
+        assert_eq!(run(&s, &[0.1, 0.7, 0.8, 0.2, 0.65, 0.1, 0.1, 0.9]), vec![1, 4, 7]);
+        // Within the hysteresis it stays latched: one alert per excursion.
+        assert_eq!(run(&s, &[0.7, 0.55, 0.7, 0.55]), vec![0]);
+        // Armed whenever the object is held: retract too, but not before the grasp or after release.
+        let mut st = AlertState::default();
+        for (i, (phase, fire)) in
+            [(Phase::Grasping, false), (Phase::Retract, true), (Phase::Release, false)].into_iter().enumerate()
+        {
+            let mut o = obs(2 * i as i64 + 1, 0.9);
+            o.phase = Some(phase);
+            assert_eq!(matches!(st.update(&s, &o), Decision::Fire { .. }), fire, "{phase:?}");
+            st.update(&s, &obs(2 * i as i64 + 2, 0.0));
+        }
+        // The configured threshold wins over the model's; without either, 0.5.
+        let own = SlippingSettings { threshold: Some(0.9), ..Default::default() };
+        assert_eq!(own.settings(Some(0.6)).threshold, 0.9);
+        assert_eq!(SlippingSettings::default().settings(None).threshold, 0.5);
+        assert!(SlippingSettings::default().settings(Some(0.1)).validate("slipping").is_ok(), "hysteresis below a low threshold");
+        assert!(SlippingSettings { threshold: Some(1.5), ..Default::default() }.validate().is_err());
     }
 
     #[test]

@@ -7,7 +7,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use temu_runtime::cli::{run_service, ConfigArg, ZenohArgs};
 use temu_runtime::config::load_or_default;
 use temu_runtime::{zerr, ServiceContext, Shutdown};
-use temu_schemas::inference::SlipAlert;
+use temu_schemas::inference::{SlipAlert, SlippingAlert};
 use temu_schemas::keys::{self, RobotId, Topic};
 
 use crate::{InferConfig, ReloadReply};
@@ -25,7 +25,7 @@ pub struct InferArgs {
     /// Robot to serve (repeatable; default: every robot).
     #[arg(long = "robot", value_name = "ID")]
     pub robots: Vec<RobotId>,
-    /// Alert threshold on p_slip (every robot).
+    /// Alert threshold on p_slip (every robot; for a slip-onset model, of its `slipping` alerts).
     #[arg(long)]
     pub threshold: Option<f32>,
     /// Consecutive windows at or above the threshold before an alert.
@@ -62,6 +62,7 @@ impl InferArgs {
         }
         if let Some(t) = self.threshold {
             cfg.alert.threshold = t;
+            cfg.slipping.threshold = Some(t);
         }
         if let Some(k) = self.consecutive {
             cfg.alert.consecutive = k;
@@ -104,7 +105,8 @@ pub fn main(args: InferArgs) -> Result<()> {
     Ok(())
 }
 
-/// `temu alerts`: prints slip alerts live.
+/// `temu alerts`: prints slip alerts and the slip-onset model's slipping
+/// alerts live (`alert/slip` and `alert/slipping`).
 #[derive(Debug, clap::Args)]
 pub struct AlertsArgs {
     /// Robot to watch (repeatable; default: every robot).
@@ -123,7 +125,8 @@ pub struct AlertsArgs {
 pub fn alerts_main(args: AlertsArgs) -> Result<()> {
     let mut zenoh = temu_runtime::ZenohConfig::default();
     zenoh.apply(&args.zenoh.overrides());
-    let selectors = keys::topic_selectors(&args.robots, Topic::SlipAlert);
+    let mut selectors = keys::topic_selectors(&args.robots, Topic::SlipAlert);
+    selectors.extend(keys::topic_selectors(&args.robots, Topic::SlippingAlert));
     run_service("alerts", &zenoh, args.zenoh.instance.as_deref(), |ctx| async move {
         let r = print_alerts(&ctx, &selectors, args.json, args.count).await;
         (ctx, r)
@@ -140,8 +143,14 @@ async fn print_alerts(ctx: &ServiceContext, selectors: &[String], json: bool, co
             _ = shutdown.wait() => break,
             m = rx.recv() => match m { Some(m) => m, None => break },
         };
+        let slipping = keys::parse(&key).is_ok_and(|(_, t)| t == Topic::SlippingAlert);
         let line = if json {
             String::from_utf8_lossy(&payload).into_owned()
+        } else if slipping {
+            match SlippingAlert::from_json(&payload) {
+                Ok(a) => format_slipping(&a),
+                Err(e) => format!("{key}: unreadable slipping alert: {e}"),
+            }
         } else {
             match SlipAlert::from_json(&payload) {
                 Ok(a) => format_alert(&a),
@@ -173,6 +182,21 @@ pub fn format_alert(a: &SlipAlert) -> String {
         a.p_slip,
         a.threshold,
         a.consecutive
+    )
+}
+
+/// One line per slipping alert (the slip-onset model), as `temu alerts` and the demo print it.
+pub fn format_slipping(a: &SlippingAlert) -> String {
+    let episode = a.episode.map_or("-".to_string(), |e| e.to_string());
+    let degraded = if a.degraded.is_empty() { String::new() } else { format!("  DEGRADED: {}", a.degraded.join(",")) };
+    let latency = a.latency_ms.map_or("?".to_string(), |l| format!("{l:.1} ms"));
+    format!(
+        "SLIPPING    robot {:<6} episode {:<5} t={:>8.3} s  p_slipping {:.3} (≥ {:.2}, frame)  latency {latency}{degraded}",
+        a.robot,
+        episode,
+        a.frame_stamp_ns as f64 / 1e9,
+        a.p_slipping,
+        a.threshold,
     )
 }
 

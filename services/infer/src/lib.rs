@@ -4,6 +4,16 @@
 //! window on `temu/v1/<robot>/prediction`, and a [`SlipAlert`] on
 //! `temu/v1/<robot>/alert/slip` whenever the robot's [`alert`] policy fires.
 //!
+//! A slip-onset model (metadata `temu.task = onset`) is served the same way
+//! on its own keys: windows from `temu/v1/<robot>/window/onset` (a windowing
+//! service started with `--task onset` and the model's spec), predictions on
+//! `prediction/onset`, and a [`SlippingAlert`] on `alert/slipping` under its
+//! own policy ([`alert::SlippingSettings`]: one window over the threshold, no
+//! cooldown). Both models at once = one inference service per model (each
+//! with its own windowing service): one model per process keeps hot reload,
+//! spec checks and batching exactly as they are, and a slow predictive batch
+//! never delays an onset alert.
+//!
 //! # Flow
 //!
 //! - At start: loads ONNX Runtime ([`ortlib`]) and the model ([`model`];
@@ -54,14 +64,14 @@ use temu_runtime::telemetry::DropCounter;
 use temu_runtime::qos::{declare_output_publisher, Output};
 use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{
-    decode_window_timing, unix_now_ns, Prediction, SlipAlert, Timing, INFERENCE_MESSAGE_VERSION, PREDICTION_FORMAT,
-    SLIP_ALERT_FORMAT,
+    decode_window_timing, unix_now_ns, Prediction, SlipAlert, SlippingAlert, Timing, INFERENCE_MESSAGE_VERSION,
+    PREDICTION_FORMAT, SLIPPING_ALERT_FORMAT, SLIP_ALERT_FORMAT,
 };
-use temu_schemas::keys::{self, RobotId, Topic};
+use temu_schemas::keys::{self, RobotId, Task, Topic};
 use temu_schemas::window::{decode_window, WindowSpec};
 use temu_schemas::Message;
 
-use crate::alert::{AlertPolicy, AlertState, Decision, Observation, PolicySettings};
+use crate::alert::{AlertPolicy, AlertState, Decision, Observation, PolicySettings, SlippingSettings};
 use crate::episodes::EpisodeTracker;
 use crate::model::Model;
 
@@ -104,6 +114,9 @@ pub const SERVICE: &str = "infer";
 /// The shipped default model, relative to the repository root.
 pub const DEFAULT_MODEL: &str = "models/default/temu-default.onnx";
 
+/// The shipped slip-onset model, relative to the repository root.
+pub const ONSET_MODEL: &str = "models/onset/temu-onset.onnx";
+
 /// `temu infer` settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -141,8 +154,10 @@ pub struct InferConfig {
     pub watch_interval_ms: u64,
     /// The alert policy of every robot …
     pub alert: PolicySettings,
-    /// … and whole-block overrides per robot id.
+    /// … and whole-block overrides per robot id (predictive models).
     pub alert_robots: BTreeMap<String, PolicySettings>,
+    /// The policy of a slip-onset model's `slipping` alerts (every robot).
+    pub slipping: SlippingSettings,
     /// Also publish each slip alert as a ROS 2 `std_msgs/msg/String` (the alert JSON).
     pub ros2_alerts: temu_ros2::alerts::Ros2AlertsConfig,
 }
@@ -167,6 +182,7 @@ impl Default for InferConfig {
             watch_interval_ms: 1_000,
             alert: PolicySettings::default(),
             alert_robots: BTreeMap::new(),
+            slipping: SlippingSettings::default(),
             ros2_alerts: temu_ros2::alerts::Ros2AlertsConfig::default(),
         }
     }
@@ -189,6 +205,7 @@ impl InferConfig {
         if self.ros2_alerts.enabled {
             self.ros2_alerts.validate().map_err(|e| anyhow!("invalid infer config: {e}"))?;
         }
+        self.slipping.validate()?;
         self.policy().validate()
     }
 
@@ -200,8 +217,19 @@ impl InferConfig {
         })
     }
 
+    /// The predictive model's policy (`[alert]`, `[alert_robots.*]`).
     pub fn policy(&self) -> AlertPolicy {
         AlertPolicy { default: self.alert.clone(), robots: self.alert_robots.clone() }
+    }
+
+    /// The policy for the model being served: [`InferConfig::policy`] for a
+    /// predictive model, `[slipping]` (with the model's threshold) for a
+    /// slip-onset one.
+    pub fn policy_for(&self, info: &model::ModelInfo) -> AlertPolicy {
+        match info.task {
+            Task::Predictive => self.policy(),
+            Task::Onset => AlertPolicy { default: self.slipping.settings(info.alert_threshold), robots: BTreeMap::new() },
+        }
     }
 }
 
@@ -371,11 +399,12 @@ pub struct ReloadReply {
 enum Out {
     Prediction(Prediction),
     Alert(SlipAlert),
+    Slipping(SlippingAlert),
 }
 
 /// Asks the windowing service(s) for their spec and checks it against the model's.
-async fn check_served_spec(session: &zenoh::Session, cfg: &InferConfig, model_spec_id: &str) -> Result<()> {
-    let selectors = keys::topic_selectors(&cfg.robots, Topic::WindowSpec);
+async fn check_served_spec(session: &zenoh::Session, cfg: &InferConfig, task: Task, model_spec_id: &str) -> Result<()> {
+    let selectors = keys::topic_selectors(&cfg.robots, task.spec_topic());
     let deadline = tokio::time::Instant::now() + Duration::from_millis(cfg.spec_timeout_ms);
     for sel in selectors {
         let mut answered = false;
@@ -390,9 +419,10 @@ async fn check_served_spec(session: &zenoh::Session, cfg: &InferConfig, model_sp
                 if spec.id() != model_spec_id {
                     bail!(
                         "the windowing service on {} uses window spec {}, the model was trained on {model_spec_id}; \
-                         start it with the model's spec (`temu model spec MODEL > spec.json && temu window --spec spec.json`)",
+                         start it with the model's spec (`temu model spec MODEL > spec.json && temu window --spec spec.json{}`)",
                         sample.key_expr(),
-                        spec.id()
+                        spec.id(),
+                        if task == Task::Onset { " --task onset" } else { "" }
                     );
                 }
                 tracing::info!(key = %sample.key_expr(), spec = %model_spec_id, "the windowing service's spec matches the model");
@@ -405,8 +435,9 @@ async fn check_served_spec(session: &zenoh::Session, cfg: &InferConfig, model_sp
         if !answered {
             if cfg.require_spec {
                 bail!(
-                    "no windowing service answered on {sel} within {} ms (start `temu window`, or set require_spec = false)",
-                    cfg.spec_timeout_ms
+                    "no windowing service answered on {sel} within {} ms (start `temu window{}` with the model's spec, or set require_spec = false)",
+                    cfg.spec_timeout_ms,
+                    if task == Task::Onset { " --task onset" } else { "" }
                 );
             }
             tracing::warn!(selector = %sel, "no windowing service answered; windows are checked one by one");
@@ -438,8 +469,9 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     }
     let (model, threads) = (cfg.model.clone(), cfg.threads);
     let model = tokio::task::spawn_blocking(move || Model::load(&model, threads)).await??;
-    tracing::info!(model = %model.info.id, spec = %model.info.spec_id, modalities = ?model.info.modalities, ort = ?ortlib::loaded_path(), "model loaded");
-    check_served_spec(&ctx.session, &cfg, &model.info.spec_id).await?;
+    let task = model.info.task;
+    tracing::info!(model = %model.info.id, %task, spec = %model.info.spec_id, modalities = ?model.info.modalities, ort = ?ortlib::loaded_path(), "model loaded");
+    check_served_spec(&ctx.session, &cfg, task, &model.info.spec_id).await?;
 
     let counters = Arc::new(Counters { summary: Mutex::new(InferSummary { model: model.info.id.clone(), ..Default::default() }) });
     let queue = Arc::new(WindowQueue::new(cfg.queue, cfg.queue_bytes));
@@ -448,14 +480,14 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
 
     // Events first: once a window key has a match, the episode events of that robot are heard too.
     let mut subscribers = subscribe_events(ctx, &cfg, &tracker).await?;
-    subscribers.extend(subscribe_windows(ctx, &cfg, &queue, &counters, &refused).await?);
+    subscribers.extend(subscribe_windows(ctx, &cfg, task, &queue, &counters, &refused).await?);
     let (reload_tx, reload_rx) = std::sync::mpsc::channel::<Reload>();
     let mut tasks = Vec::new();
     if cfg.watch_model {
         tasks.push(watch_model_file(&cfg, reload_tx.clone(), ctx.shutdown.clone()));
     }
     tasks.push(serve_reload_queryable(ctx, &cfg, reload_tx).await?);
-    tracing::info!(windows = ?keys::topic_selectors(&cfg.robots, Topic::Window), "serving");
+    tracing::info!(windows = ?keys::topic_selectors(&cfg.robots, task.window_topic()), "serving");
 
     // The inference thread: windows from the queue, batches, reloads between batches.
     let (out_tx, out_rx) = tokio::sync::mpsc::channel::<Out>(1024);
@@ -468,7 +500,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
             .context("starting the inference thread")?
     };
 
-    let published = publish_outputs(ctx, &cfg, out_rx, &queue, &counters).await;
+    let published = publish_outputs(ctx, &cfg, task, out_rx, &queue, &counters).await;
     queue.close();
     drop(subscribers);
     for t in &tasks {
@@ -488,19 +520,21 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
 async fn subscribe_windows(
     ctx: &ServiceContext,
     cfg: &InferConfig,
+    task: Task,
     queue: &Arc<WindowQueue>,
     counters: &Arc<Counters>,
     refused: &Arc<Intake>,
 ) -> Result<Vec<zenoh::pubsub::Subscriber<()>>> {
     let queue_drops = Arc::new(DropCounter::new("window dropped (the robot's inference queue lane is full, oldest first)"));
     let mut subscribers = Vec::new();
-    for sel in keys::topic_selectors(&cfg.robots, Topic::Window) {
+    let topic = task.window_topic();
+    for sel in keys::topic_selectors(&cfg.robots, topic) {
         let (q, c, d, r) = (queue.clone(), counters.clone(), queue_drops.clone(), refused.clone());
         let sub = ctx
             .session
             .declare_subscriber(sel.clone())
             .callback(move |sample| {
-                let Some(robot) = r.topic(sample.key_expr().as_str(), Topic::Window) else {
+                let Some(robot) = r.topic(sample.key_expr().as_str(), topic) else {
                     c.add(|s| s.refused += 1);
                     return;
                 };
@@ -627,11 +661,14 @@ async fn serve_reload_queryable(
 async fn publish_outputs(
     ctx: &ServiceContext,
     cfg: &InferConfig,
+    task: Task,
     mut out_rx: tokio::sync::mpsc::Receiver<Out>,
     queue: &Arc<WindowQueue>,
     counters: &Arc<Counters>,
 ) -> Result<()> {
     let mut pubs: BTreeMap<(String, bool), zenoh::pubsub::Publisher<'static>> = BTreeMap::new();
+    // One model, one task: its predictions and its kind of alert.
+    let (prediction_topic, alert_topic) = (task.prediction_topic(), task.alert_topic());
     let put_failed = DropCounter::new("output put failed");
     let mut ros2 = cfg.ros2_alerts.enabled.then(|| Ros2Alerts::new(cfg.ros2_alerts.clone(), &ctx.session));
     let mut shutdown = ctx.shutdown.clone();
@@ -649,11 +686,12 @@ async fn publish_outputs(
         let (robot, is_alert) = match &out {
             Out::Prediction(p) => (p.robot.clone(), false),
             Out::Alert(a) => (a.robot.clone(), true),
+            Out::Slipping(a) => (a.robot.clone(), true),
         };
         if !pubs.contains_key(&(robot.clone(), is_alert)) {
             let rid = RobotId::new(robot.clone()).map_err(|e| anyhow!("{e}"))?;
             let (key, output) =
-                if is_alert { (keys::key(&rid, Topic::SlipAlert), Output::SlipAlert) } else { (keys::key(&rid, Topic::Prediction), Output::Prediction) };
+                if is_alert { (keys::key(&rid, alert_topic), Output::SlipAlert) } else { (keys::key(&rid, prediction_topic), Output::Prediction) };
             let p = declare_output_publisher(&ctx.session, key, output).await?;
             pubs.insert((robot.clone(), is_alert), p);
         }
@@ -677,6 +715,12 @@ async fn publish_outputs(
                 }
                 json
             }
+            Out::Slipping(mut a) => {
+                a.published_unix_ns = unix_now_ns();
+                a.latency_ms = a.timing.sample_rx_unix_ns.map(|t| (a.published_unix_ns - t) as f64 / 1e6);
+                tracing::info!(robot = %a.robot, episode = ?a.episode, frame_stamp_ns = a.frame_stamp_ns, p_slipping = a.p_slipping, "slipping alert");
+                a.to_json()
+            }
         };
         if let Err(e) = publisher.put(json).await {
             counters.add(|s| s.put_failed += 1);
@@ -697,7 +741,7 @@ fn inference_loop(
     tracker: Arc<Mutex<EpisodeTracker>>,
     refused: Arc<Intake>,
 ) -> Result<()> {
-    let policy = cfg.policy();
+    let policy = cfg.policy_for(&model.info);
     let mut states: BTreeMap<String, (AlertState, std::time::Instant)> = BTreeMap::new();
     let wait = Duration::from_micros(cfg.batch_wait_us);
     let tick = Duration::from_millis(100);
@@ -830,6 +874,28 @@ fn inference_loop(
                 return Ok(());
             }
             match decision {
+                Decision::Fire { .. } if model.info.task == Task::Onset => {
+                    counters.add(|s| s.alerts += 1);
+                    let alert = SlippingAlert {
+                        format: SLIPPING_ALERT_FORMAT.into(),
+                        version: INFERENCE_MESSAGE_VERSION,
+                        robot,
+                        episode,
+                        phase,
+                        frame_stamp_ns: w.end_ns.saturating_sub(1),
+                        window_end_ns: w.end_ns,
+                        p_slipping: o.p_slip,
+                        threshold: settings.threshold,
+                        model: model.info.id.clone(),
+                        degraded,
+                        latency_ms: None,
+                        timing,
+                        published_unix_ns: 0,
+                    };
+                    if out.blocking_send(Out::Slipping(alert)).is_err() {
+                        return Ok(());
+                    }
+                }
                 Decision::Fire { consecutive } => {
                     counters.add(|s| s.alerts += 1);
                     let alert = SlipAlert {
@@ -877,6 +943,16 @@ pub fn confine(path: &std::path::Path, dir: &std::path::Path) -> std::result::Re
 
 fn reload(model: &mut Model, path: &std::path::Path, threads: usize) -> ReloadReply {
     match Model::load(path, threads) {
+        Ok(new) if new.info.task != model.info.task => {
+            let error = format!(
+                "rejected {}: it is a {} model, the service serves a {} one (its keys and alerts differ; start another service for it)",
+                path.display(),
+                new.info.task,
+                model.info.task
+            );
+            tracing::error!("{error}; still serving {}", model.info.id);
+            ReloadReply { ok: false, model: model.info.id.clone(), error: Some(error) }
+        }
         Ok(new) if new.info.spec_id != model.info.spec_id => {
             let error = format!(
                 "rejected {}: its window spec {} differs from the serving model's {} (restart the windowing service with the new spec first)",

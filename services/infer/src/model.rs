@@ -5,7 +5,8 @@
 //! `temu.spec_id`, `temu.modalities` (model input order), `temu.input_shapes`
 //! (per input, without the batch dimension), `temu.dataset_means` (per input,
 //! one timestep's mean, for degraded mode), `temu.outputs`, `temu.model_name`
-//! and `temu.model_version`. Inputs are `<m>` (`[B, T, …]`, f32) and
+//! and `temu.model_version`; optionally `temu.task` (`predictive`, the
+//! default, or `onset`) and `temu.alert_threshold`. Inputs are `<m>` (`[B, T, …]`, f32) and
 //! `<m>_mask` (`[B, T]`, f32, 1 = present); outputs `slip_logit` (`[B]`) and
 //! `probe_logits` (`[B, M]`, modality order).
 //!
@@ -22,6 +23,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail, Context, Result};
 use ort::session::Session;
 use ort::value::{Tensor, ValueType};
+use temu_schemas::keys::Task;
 use temu_schemas::window::{fnv1a64, WindowSpec};
 
 /// What the metadata says.
@@ -40,6 +42,12 @@ pub struct ModelInfo {
     pub input_shapes: BTreeMap<String, Vec<usize>>,
     /// Per modality: the dataset mean of one timestep (`shape[1..]`, flat).
     pub means: BTreeMap<String, Vec<f32>>,
+    /// What the model predicts (`temu.task`; absent: predictive), which
+    /// fixes the keys it is served on.
+    pub task: Task,
+    /// The alert threshold chosen with the model (`temu.alert_threshold`),
+    /// the onset policy's default.
+    pub alert_threshold: Option<f32>,
 }
 
 impl ModelInfo {
@@ -190,7 +198,30 @@ impl Model {
         let name = md.get("temu.model_name").cloned().unwrap_or_else(|| "unnamed".into());
         let version = md.get("temu.model_version").cloned().unwrap_or_else(|| "0".into());
         let id = format!("{name}@{version}#{:016x}", fnv1a64(&bytes));
-        let info = ModelInfo { path: path.to_path_buf(), name, version, id, spec, spec_id, modalities, input_shapes, means };
+        let task = match md.get("temu.task") {
+            None => Task::Predictive,
+            Some(t) => Task::from_name(t).ok_or_else(|| anyhow!("metadata `temu.task` is {t:?}, expected predictive or onset"))?,
+        };
+        let alert_threshold = match md.get("temu.alert_threshold") {
+            None => None,
+            Some(t) => match t.trim().parse::<f32>() {
+                Ok(v) if v > 0.0 && v < 1.0 => Some(v),
+                _ => bail!("metadata `temu.alert_threshold` is {t:?}, expected a number in (0, 1)"),
+            },
+        };
+        let info = ModelInfo {
+            path: path.to_path_buf(),
+            name,
+            version,
+            id,
+            spec,
+            spec_id,
+            modalities,
+            input_shapes,
+            means,
+            task,
+            alert_threshold,
+        };
         let mut model = Model { info, session };
         // A dry run on the model's own means.
         let probe = model.mean_input();

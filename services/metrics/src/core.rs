@@ -20,6 +20,16 @@
 //! - **lead time**: for unstable episodes with a slip onset, onset − the
 //!   first alert's window end (sensor time; positive = the alert came before
 //!   the slip);
+//! - **slip onset** (the slip-onset model's `slipping` alerts,
+//!   [`OnsetScores`]): per unstable episode with a ground-truth onset, the
+//!   first slipping alert at a frame stamped in `[onset, end of stability)`
+//!   detects it; its latency is onset → alert at this subscriber: the sensor
+//!   time from the onset to the sample that completed the alerting window,
+//!   plus the wall-clock pipeline part from that sample's arrival at the
+//!   windower to the alert's arrival here (with a replay at `--rate r` the
+//!   two clocks differ, and the first part is sensor time); alerts at frames
+//!   before the onset are early; every slipping alert of a stable episode is
+//!   a false alarm;
 //! - **ρ per modality** (R3 eq. 1–2) from the probe outputs at the decision
 //!   point: s^u = mean probability of the true class, ρ^u = s^u / mean of the
 //!   other modalities' s.
@@ -32,7 +42,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 use temu_schemas::episodes::EpisodeRecord;
-use temu_schemas::inference::{Prediction, SlipAlert};
+use temu_schemas::inference::{Prediction, SlipAlert, SlippingAlert};
 use temu_runtime::histogram::Histogram;
 use temu_schemas::messages::{EpisodeEvent, EventKind, Phase};
 
@@ -85,7 +95,35 @@ pub use temu_runtime::histogram::Summary as Stats;
 /// `sensor_wait` is in sensor time: the completing sample's stamp − the
 /// window's end (until the window's last stream passes its final point, at
 /// most the lateness bound); the others are wall clock.
-pub const STAGES: [&str; 8] = ["sensor_wait", "window", "transport", "queue", "inference", "publish", "prediction_e2e", "alert_e2e"];
+pub const STAGES: [&str; 9] =
+    ["sensor_wait", "window", "transport", "queue", "inference", "publish", "prediction_e2e", "alert_e2e", "slipping_e2e"];
+
+/// How the slip-onset model's `slipping` alerts did (see the module docs).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct OnsetScores {
+    /// Labelled unstable episodes with a ground-truth slip onset.
+    pub unstable_episodes: u64,
+    /// … of them with a slipping alert during the slip (onset to the end of
+    /// the stability phase).
+    pub detected: u64,
+    pub detection_rate: Option<f64>,
+    /// Slipping alerts at frames before the onset of an unstable episode.
+    pub before_onset: u64,
+    pub stable_episodes: u64,
+    /// Slipping alerts in stable episodes …
+    pub false_alarms: u64,
+    /// … per stable episode …
+    pub false_alarms_per_stable_episode: Option<f64>,
+    /// … and the share of stable episodes with at least one.
+    pub stable_episodes_alerted: Option<f64>,
+    #[serde(skip)]
+    stable_episodes_alerted_n: u64,
+    /// Onset → first slipping alert at this subscriber, ms (sensor time to
+    /// the completing sample, then wall clock; detected episodes).
+    pub onset_to_alert_ms: Stats,
+    /// Of that, the sensor-time part (onset → the completing sample), ms.
+    pub onset_to_sample_ms: Stats,
+}
 
 /// What the metrics service reports.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -110,6 +148,11 @@ pub struct Summary {
     /// scored episodes, when the source reports it.
     pub oracle_accuracy: Option<f64>,
     pub lead_time_s: Stats,
+    /// Slipping alerts received (the slip-onset model).
+    pub slipping_alerts: u64,
+    /// The slip-onset scores; present once a slipping alert has arrived (a
+    /// fleet without the onset model has nothing to score).
+    pub onset: Option<OnsetScores>,
     pub confidence: BTreeMap<String, f64>,
     pub rho: BTreeMap<String, f64>,
     pub latency_ms: BTreeMap<String, Stats>,
@@ -134,6 +177,8 @@ struct EpisodeState {
     /// (window_end_ns, p_slip, probes, phase)
     preds: Vec<(i64, f32, BTreeMap<String, f32>, Option<Phase>)>,
     alerts: Vec<i64>,
+    /// Slipping alerts: (frame stamp, completing sample's stamp, ms from that sample at the windower to here).
+    slipping: Vec<(i64, Option<i64>, Option<f64>)>,
 }
 
 /// Finalised episodes remembered (to ignore their late messages) per scorer;
@@ -155,6 +200,8 @@ pub struct Scorer {
     summary: Summary,
     oracle: Scores,
     lead: std::collections::VecDeque<f64>,
+    onset: OnsetScores,
+    onset_latency: std::collections::VecDeque<(f64, f64)>,
     conf_sum: BTreeMap<String, f64>,
     conf_n: u64,
     /// Per stage, fixed memory (HDR histograms), so nothing grows or sorts on long runs.
@@ -329,6 +376,24 @@ impl Scorer {
         }
     }
 
+    /// A slipping alert of the slip-onset model; `rx_unix_ns` is when it arrived here.
+    pub fn slipping(&mut self, a: &SlippingAlert, rx_unix_ns: i64) {
+        self.tick(rx_unix_ns);
+        self.heard(&a.robot);
+        self.summary.slipping_alerts += 1;
+        let pipeline = ms(a.timing.sample_rx_unix_ns, Some(rx_unix_ns));
+        self.latency("slipping_e2e", pipeline);
+        if let Some(ep) = a.episode {
+            let key = (a.robot.clone(), ep);
+            if !self.finalised.contains(&key) {
+                let now = self.now_ns;
+                let st = self.episodes.entry(key).or_default();
+                st.last_rx_ns = now;
+                st.slipping.push((a.frame_stamp_ns, a.timing.sample_stamp_ns, pipeline));
+            }
+        }
+    }
+
     fn finalise_ready(&mut self, robot: &str) -> Vec<FinalisedEpisode> {
         let Some(&(newest_ep, newest_end)) = self.newest_pred.get(robot) else { return Vec::new() };
         let ready: Vec<(String, u64)> = self
@@ -362,7 +427,7 @@ impl Scorer {
         }
         self.summary.episodes_finalised += 1;
         let rec = EpisodeRecord::from_events(&st.events).ok()?;
-        let (preds, alerts) = (st.preds, st.alerts);
+        let (preds, alerts, slipping) = (st.preds, st.alerts, st.slipping);
         let mut out = FinalisedEpisode {
             robot: key.0.clone(),
             episode: key.1,
@@ -371,6 +436,7 @@ impl Scorer {
             decision_p: None,
             alerted: !alerts.is_empty(),
             lead_time_s: None,
+            onset_to_alert_ms: None,
         };
         let Some(unstable) = rec.unstable else { return Some(out) };
         self.summary.episodes_labelled += 1;
@@ -408,7 +474,35 @@ impl Scorer {
             }
             out.lead_time_s = Some(lead);
         }
+        self.score_onset(&rec, unstable, &slipping, &mut out);
         Some(out)
+    }
+
+    fn score_onset(&mut self, rec: &EpisodeRecord, unstable: bool, slipping: &[(i64, Option<i64>, Option<f64>)], out: &mut FinalisedEpisode) {
+        let o = &mut self.onset;
+        if !unstable {
+            o.stable_episodes += 1;
+            o.false_alarms += slipping.len() as u64;
+            o.stable_episodes_alerted_n += u64::from(!slipping.is_empty());
+            return;
+        }
+        let Some(onset) = rec.slip_onset_ns else { return };
+        o.unstable_episodes += 1;
+        let until = rec.phase_start(Phase::Retract).unwrap_or(rec.end_ns);
+        o.before_onset += slipping.iter().filter(|a| a.0 < onset).count() as u64;
+        let first = slipping.iter().filter(|a| a.0 >= onset && a.0 < until).min_by_key(|a| a.0);
+        if let Some((frame, sample, pipeline)) = first {
+            o.detected += 1;
+            // The sensor part ends at the sample that completed the window (at least the frame itself).
+            let sensor = (sample.unwrap_or(*frame).max(*frame) - onset) as f64 / 1e6;
+            if let Some(p) = pipeline {
+                self.onset_latency.push_back((sensor + p, sensor));
+                if self.onset_latency.len() > MAX_LEAD_TIMES {
+                    self.onset_latency.pop_front();
+                }
+                out.onset_to_alert_ms = Some(sensor + p);
+            }
+        }
     }
 
     pub fn summary(&self) -> Summary {
@@ -417,6 +511,16 @@ impl Scorer {
         s.decision_threshold = self.decision_threshold;
         s.oracle_accuracy = self.oracle.accuracy;
         s.lead_time_s = Stats::exact(&self.lead.iter().copied().collect::<Vec<f64>>());
+        if s.slipping_alerts > 0 {
+            let mut o = self.onset.clone();
+            let r = |a: u64, b: u64| (b > 0).then(|| a as f64 / b as f64);
+            o.detection_rate = r(o.detected, o.unstable_episodes);
+            o.false_alarms_per_stable_episode = r(o.false_alarms, o.stable_episodes);
+            o.stable_episodes_alerted = r(o.stable_episodes_alerted_n, o.stable_episodes);
+            o.onset_to_alert_ms = Stats::exact(&self.onset_latency.iter().map(|l| l.0).collect::<Vec<f64>>());
+            o.onset_to_sample_ms = Stats::exact(&self.onset_latency.iter().map(|l| l.1).collect::<Vec<f64>>());
+            s.onset = Some(o);
+        }
         if self.conf_n > 0 {
             s.confidence = self.conf_sum.iter().map(|(m, v)| (m.clone(), v / self.conf_n as f64)).collect();
             if s.confidence.len() > 1 {
@@ -448,6 +552,8 @@ pub struct FinalisedEpisode {
     pub decision_p: Option<f32>,
     pub alerted: bool,
     pub lead_time_s: Option<f64>,
+    /// Onset → first slipping alert during the slip, ms (unstable episodes the onset model detected).
+    pub onset_to_alert_ms: Option<f64>,
 }
 
 #[cfg(test)]
@@ -539,6 +645,65 @@ mod tests {
         assert!(sc.finish().is_empty());
         let s2 = sc.summary();
         assert_eq!((s2.episodes_seen, s2.decision, s2.sliding), (3, s.decision, s.sliding));
+    }
+
+    fn slipping(robot: &str, ep: u64, frame: i64, sample: i64) -> SlippingAlert {
+        SlippingAlert {
+            format: temu_schemas::inference::SLIPPING_ALERT_FORMAT.into(),
+            version: 1,
+            robot: robot.into(),
+            episode: Some(ep),
+            phase: Some(Phase::Stability),
+            frame_stamp_ns: frame,
+            window_end_ns: frame + 1,
+            p_slipping: 0.9,
+            threshold: 0.5,
+            model: "onset".into(),
+            degraded: vec![],
+            latency_ms: None,
+            timing: Timing {
+                sample_stamp_ns: Some(sample),
+                sample_rx_unix_ns: Some(1_000_000_000),
+                window_tx_unix_ns: Some(1_001_000_000),
+                window_rx_unix_ns: 1_002_000_000,
+                infer_start_unix_ns: 1_002_000_000,
+                infer_end_unix_ns: 1_003_000_000,
+                batch_size: 1,
+            },
+            published_unix_ns: 1_003_500_000,
+        }
+    }
+
+    #[test]
+    fn slip_onset_detection_latency_and_false_alarms() {
+        let mut sc = Scorer::new(0.5);
+        episode(&mut sc, "r0", 0, 0, Some(true), Some(12 * S));
+        episode(&mut sc, "r0", 1, 22 * S, Some(false), None);
+        episode(&mut sc, "r0", 2, 44 * S, Some(true), Some(50 * S));
+        assert_eq!(sc.summary().onset, None, "no slipping alert yet: nothing to score");
+        // Episode 0: one early alert, then the first at the frame 20 ms after the onset, completed by a sample
+        // 3 ms later, reaching us 4 ms after that sample reached the windower; a later one is not the first.
+        let ms = 1_000_000;
+        sc.slipping(&slipping("r0", 0, 11 * S, 11 * S), 2_000_000_000);
+        sc.slipping(&slipping("r0", 0, 12 * S + 40 * ms, 12 * S + 40 * ms), 1_004_000_000);
+        sc.slipping(&slipping("r0", 0, 12 * S + 20 * ms, 12 * S + 23 * ms), 1_004_000_000);
+        // Episode 1 (stable): two false alarms. Episode 2: alerted only after the stability phase (retract at 63 s).
+        sc.slipping(&slipping("r0", 1, 30 * S, 30 * S), 1_004_000_000);
+        sc.slipping(&slipping("r0", 1, 31 * S, 31 * S), 1_004_000_000);
+        sc.slipping(&slipping("r0", 2, 64 * S, 64 * S), 1_004_000_000);
+        let fin = sc.finish();
+        let ep0 = fin.iter().find(|f| f.episode == 0).unwrap();
+        assert!((ep0.onset_to_alert_ms.unwrap() - 27.0).abs() < 1e-6, "{:?}", ep0.onset_to_alert_ms);
+        let s = sc.summary();
+        assert_eq!(s.slipping_alerts, 6);
+        let on = s.onset.unwrap();
+        assert_eq!((on.unstable_episodes, on.detected, on.before_onset), (2, 1, 1));
+        assert_eq!(on.detection_rate, Some(0.5));
+        assert_eq!((on.stable_episodes, on.false_alarms), (1, 2));
+        assert_eq!((on.false_alarms_per_stable_episode, on.stable_episodes_alerted), (Some(2.0), Some(1.0)));
+        assert_eq!((on.onset_to_alert_ms.n, on.onset_to_sample_ms.max), (1, Some(23.0)));
+        assert_eq!(s.latency_ms["slipping_e2e"].n, 6);
+        assert!(s.alerts == 0 && s.alert_episodes.tp == 0, "slipping alerts are not predictive alerts");
     }
 
     #[test]

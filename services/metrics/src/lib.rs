@@ -32,11 +32,11 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use temu_runtime::{Inbound, Intake, ServiceContext, ZenohConfig};
-use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
+use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert, SlippingAlert};
 use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::{Message, Stream};
 
-use crate::core::{Scorer, Summary};
+use crate::core::{OnsetScores, Scorer, Summary};
 
 /// The service name (liveliness `temu/v1/@service/metrics/<instance>`).
 pub const SERVICE: &str = "metrics";
@@ -120,7 +120,7 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
         None => None,
     };
     let mut sel = Vec::new();
-    for t in [Topic::Prediction, Topic::SlipAlert, Topic::Stream(Stream::Events)] {
+    for t in [Topic::Prediction, Topic::SlipAlert, Topic::SlippingAlert, Topic::Stream(Stream::Events)] {
         sel.extend(keys::topic_selectors(&cfg.robots, t));
     }
     if cfg.image_every_ms > 0 && viz.enabled() {
@@ -163,6 +163,21 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
                     viz.alert(&a);
                     scorer.alert(&a, rx_ns);
                     true
+                }
+                Err(e) => {
+                    intake.reject(&format_args!("{key}: {e}"));
+                    false
+                }
+            },
+            Some(Inbound::Other { robot, topic: Topic::SlippingAlert }) => match SlippingAlert::from_json(&payload) {
+                Ok(a) if a.robot == robot.as_str() => {
+                    viz.slipping(&a);
+                    scorer.slipping(&a, rx_ns);
+                    true
+                }
+                Ok(a) => {
+                    intake.reject(&format_args!("{key}: slipping alert names robot {}", a.robot));
+                    false
                 }
                 Err(e) => {
                     intake.reject(&format_args!("{key}: {e}"));
@@ -212,6 +227,35 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
         std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(summary)
+}
+
+/// The slip-onset table: detection during the slip, false alarms, onset → alert latency.
+pub fn format_onset(on: &OnsetScores, alerts: u64) -> String {
+    let l = &on.onset_to_alert_ms;
+    let sensor = &on.onset_to_sample_ms;
+    format!(
+        "slip onset (slipping alerts: {alerts}): detected during the slip {} of {} unstable episodes ({} %), {} alerts before the onset; \
+         false alarms {} in {} stable episodes ({} per episode, {} % of them alerted)\n\
+         | onset → slipping alert, ms | n | p50 | p99 | max |\n|---|---|---|---|---|\n\
+         | at the subscriber (sensor time to the completing sample + pipeline wall clock) | {} | {} | {} | {} |\n\
+         | of it, sensor time (onset → completing sample) | {} | {} | {} | {} |",
+        on.detected,
+        on.unstable_episodes,
+        pct(on.detection_rate).trim(),
+        on.before_onset,
+        on.false_alarms,
+        on.stable_episodes,
+        num(on.false_alarms_per_stable_episode),
+        pct(on.stable_episodes_alerted).trim(),
+        l.n,
+        num(l.p50),
+        num(l.p99),
+        num(l.max),
+        sensor.n,
+        num(sensor.p50),
+        num(sensor.p99),
+        num(sensor.max),
+    )
 }
 
 fn pct(v: Option<f64>) -> String {
@@ -264,6 +308,9 @@ pub fn format_summary(s: &Summary) -> String {
     if !s.rho.is_empty() {
         let parts: Vec<String> = s.rho.iter().map(|(m, r)| format!("{m} {r:.2} (s {:.2})", s.confidence[m])).collect();
         let _ = writeln!(o, "ρ per modality at the decision point: {}", parts.join(", "));
+    }
+    if let Some(on) = &s.onset {
+        let _ = writeln!(o, "\n{}", format_onset(on, s.slipping_alerts));
     }
     let _ = writeln!(o, "\n| latency, ms | n | p50 | p99 | max |\n|---|---|---|---|---|");
     for stage in core::STAGES {

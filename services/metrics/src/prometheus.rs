@@ -25,6 +25,7 @@ pub fn render(s: &Summary) -> String {
     gauge("temu_predictions_total", "Predictions received.", "counter", s.predictions as f64, "");
     gauge("temu_degraded_predictions_total", "Predictions with an imputed modality.", "counter", s.degraded_predictions as f64, "");
     gauge("temu_alerts_total", "Slip alerts received.", "counter", s.alerts as f64, "");
+    gauge("temu_slipping_alerts_total", "Slipping alerts (slip-onset model) received.", "counter", s.slipping_alerts as f64, "");
     gauge("temu_episodes_total", "Episodes seen in events.", "counter", s.episodes_seen as f64, "");
     gauge("temu_episodes_labelled_total", "Finalised episodes with a label.", "counter", s.episodes_labelled as f64, "");
     gauge("temu_malformed_messages_total", "Messages that could not be read.", "counter", s.malformed as f64, "");
@@ -48,6 +49,18 @@ pub fn render(s: &Summary) -> String {
             }
         }
         gauge("temu_latency_ms_count", "Samples per stage.", "counter", st.n as f64, &format!("{{stage=\"{stage}\"}}"));
+    }
+    if let Some(on) = &s.onset {
+        for (m, v) in [
+            ("detection_rate", on.detection_rate),
+            ("false_alarms_per_stable_episode", on.false_alarms_per_stable_episode),
+            ("onset_to_alert_ms_p50", on.onset_to_alert_ms.p50),
+            ("onset_to_alert_ms_p99", on.onset_to_alert_ms.p99),
+        ] {
+            if let Some(v) = v {
+                gauge("temu_onset", "Slip-onset model: detection during the slip, false alarms, onset to alert.", "gauge", v, &format!("{{metric=\"{m}\"}}"));
+            }
+        }
     }
     if let Some(v) = s.lead_time_s.mean {
         gauge("temu_lead_time_seconds_mean", "Mean slip onset − first alert, sensor seconds.", "gauge", v, "");

@@ -13,7 +13,7 @@
 use std::collections::BTreeMap;
 
 use anyhow::{anyhow, Result};
-use temu_schemas::inference::{Prediction, SlipAlert};
+use temu_schemas::inference::{Prediction, SlipAlert, SlippingAlert};
 use temu_schemas::messages::{ImageEncoding, ImageFrame};
 
 use crate::core::{FinalisedEpisode, Summary};
@@ -85,6 +85,24 @@ impl Viz {
                 a.p_slip,
                 a.threshold,
                 a.consecutive,
+                if a.degraded.is_empty() { String::new() } else { format!(" degraded {}", a.degraded.join(",")) }
+            );
+            rec.log(format!("{base}/alerts"), &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::WARN))
+        });
+    }
+
+    /// A slipping alert of the slip-onset model: a marker on its own series and a line in the alert log.
+    pub fn slipping(&mut self, a: &SlippingAlert) {
+        let base = format!("robots/{}", a.robot);
+        self.with(|rec| {
+            rec.set_duration_secs("sensor_time", a.frame_stamp_ns as f64 / 1e9);
+            rec.log(format!("{base}/slipping"), &rerun::Scalars::single(1.0))?;
+            let text = format!(
+                "SLIPPING episode {} p_slipping {:.3} ≥ {:.2} at frame t={:.3} s{}",
+                a.episode.map_or("-".to_string(), |e| e.to_string()),
+                a.p_slipping,
+                a.threshold,
+                a.frame_stamp_ns as f64 / 1e9,
                 if a.degraded.is_empty() { String::new() } else { format!(" degraded {}", a.degraded.join(",")) }
             );
             rec.log(format!("{base}/alerts"), &rerun::TextLog::new(text).with_level(rerun::TextLogLevel::WARN))

@@ -266,9 +266,11 @@ fn strs(v: &[&str]) -> Vec<String> {
 ///   `temu/v1/<robot>/episode/events` of its robots only (and subscribe to
 ///   the fleet's `ros2_keys`);
 /// - window: subscribe to sensors and events, put windows, declare and answer
-///   `temu/v1/*/window/spec`;
+///   `temu/v1/*/window/spec` (and the onset model's `window/onset`,
+///   `window/onset/spec`);
 /// - infer: subscribe to windows and episode events (not sensor data), query the window spec, put
-///   predictions and alerts (and `ros2_alert_keys`), declare and answer its
+///   predictions and alerts (both models': `prediction[/onset]`,
+///   `alert/slip`, `alert/slipping`; and `ros2_alert_keys`), declare and answer its
 ///   reload queryable `temu/v1/@control/infer/*/reload`;
 /// - recorder: subscribe to sensors and events; metrics: sensors, events,
 ///   predictions, alerts; alerts consumers: predictions and alerts;
@@ -278,9 +280,10 @@ fn strs(v: &[&str]) -> Vec<String> {
 pub fn access_control(fleet: &Fleet) -> serde_json::Value {
     let sensors = strs(&["temu/v1/*/sensor/*", "temu/v1/*/episode/events"]);
     let events = strs(&["temu/v1/*/episode/events"]);
-    let windows = strs(&["temu/v1/*/window"]);
-    let spec = strs(&["temu/v1/*/window/spec"]);
-    let outputs = strs(&["temu/v1/*/prediction", "temu/v1/*/alert/slip"]);
+    // Both models' keys: the predictive one's and the slip-onset one's (`window/onset`, `alert/slipping`).
+    let windows = strs(&["temu/v1/*/window", "temu/v1/*/window/onset"]);
+    let spec = strs(&["temu/v1/*/window/spec", "temu/v1/*/window/onset/spec"]);
+    let outputs = strs(&["temu/v1/*/prediction", "temu/v1/*/alert/slip", "temu/v1/*/prediction/onset", "temu/v1/*/alert/slipping"]);
     let reload = strs(&["temu/v1/@control/infer/*/reload"]);
     let sub = ["declare_subscriber"];
     let put = ["put"];

@@ -385,7 +385,7 @@ fn jpeg_costs(frames: usize) -> Result<JpegCosts> {
 fn window_costs(archive: &std::path::Path, out: &std::path::Path) -> Result<(f64, f64, f64)> {
     use temu_schemas::window::WindowSpec;
     let spec = WindowSpec::seeds_default();
-    let opts = temu_dataset::BuildOptions { archive: archive.to_path_buf(), spec: spec.clone(), out: out.to_path_buf(), seed: 0, sliding: true };
+    let opts = temu_dataset::BuildOptions { archive: archive.to_path_buf(), spec: spec.clone(), out: out.to_path_buf(), seed: 0, sliding: true, stride: 1, dense_near_onset_ns: 0 };
     let t = Instant::now();
     let summary = temu_dataset::build(&opts, |_, _| {})?;
     let windows_per_s = summary.windows as f64 / t.elapsed().as_secs_f64();

@@ -93,6 +93,26 @@ pub struct PipelineBench {
     pub steps: Vec<Step>,
     /// The latency run (first capacity step) under the secure profile: mTLS over QUIC and the fleet's ACL.
     pub secure_step: Option<Step>,
+    /// The slip-onset model's run (its own windowing and inference services), when the model is shipped.
+    pub onset: Option<OnsetBench>,
+}
+
+/// The slip-onset model through its own pipeline (`temu window --task onset`, `temu infer` with the onset
+/// model), simulated robots in real time: onset → `slipping` alert at a subscriber, scored by the metrics
+/// service's own scorer on the episodes' ground truth, and the pipeline part against its floors.
+#[derive(Debug, Clone, Serialize)]
+pub struct OnsetBench {
+    pub step: Step,
+    /// Bare ONNX Runtime, onset model, one window, batch 1, one thread, µs.
+    pub ort_us: Dist,
+    pub window_bytes: usize,
+    /// Raw Zenoh half round trip at the onset window's size and at the prediction's, µs (same run).
+    pub window_floor_us: Dist,
+    pub prediction_floor_us: Dist,
+    /// Last sample at the windower → slipping alert here, ms.
+    pub alert_e2e_ms: Dist,
+    pub scores: temu_metrics::core::OnsetScores,
+    pub slipping_alerts: u64,
 }
 
 fn client(port: u16) -> ZenohConfig {
@@ -215,6 +235,16 @@ fn run_client(port: u16, secure: Option<&Secure>, cn: &str) -> ZenohConfig {
 }
 
 async fn start_pipeline(dir: &Path, spec: &Path, model: &Path, secure: Option<&Secure>) -> Result<Pipeline> {
+    start_pipeline_for(dir, spec, model, secure, temu_schemas::keys::Task::Predictive).await
+}
+
+async fn start_pipeline_for(
+    dir: &Path,
+    spec: &Path,
+    model: &Path,
+    secure: Option<&Secure>,
+    task: temu_schemas::keys::Task,
+) -> Result<Pipeline> {
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs)?;
     let port = free_port()?;
@@ -235,7 +265,7 @@ async fn start_pipeline(dir: &Path, spec: &Path, model: &Path, secure: Option<&S
     if secure.is_none() {
         crate::demo::wait_port(port, Duration::from_secs(10))?;
     }
-    let window = crate::demo::spawn("window", &logs, &c("temu-window", &["window", "--spec", &spec.display().to_string()]))?;
+    let window = crate::demo::spawn("window", &logs, &c("temu-window", &["window", "--spec", &spec.display().to_string(), "--task", task.name()]))?;
     let infer = crate::demo::spawn("infer", &logs, &c("temu-infer", &["infer", "--model", &model.display().to_string()]))?;
     Ok(Pipeline { port, logs, router, window, infer })
 }
@@ -353,6 +383,127 @@ async fn step(
         load,
     };
     Ok((st, got_preds, got_alerts, rx_ns))
+}
+
+/// The slip-onset run: `robots` simulated robots in real time for `seconds` through the onset model's own
+/// windowing and inference services; slipping alerts and episode events scored as the metrics service does.
+async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds: f64) -> Result<(Step, Dist, temu_metrics::core::Summary)> {
+    let task = temu_schemas::keys::Task::Onset;
+    let mut p = start_pipeline_for(dir, spec, model, None, task).await?;
+    let session = open_retrying(&run_client(p.port, None, "temu-operator"), Duration::from_secs(20)).await?;
+    let fifo = || zenoh::handlers::FifoChannel::new(1 << 16);
+    let preds = session.declare_subscriber(keys::topic_selector(None, task.prediction_topic())).with(fifo()).await.map_err(zerr)?;
+    let alerts = session.declare_subscriber(keys::topic_selector(None, task.alert_topic())).with(fifo()).await.map_err(zerr)?;
+    let events = session.declare_subscriber(keys::topic_selector(None, Topic::Stream(temu_schemas::Stream::Events))).with(fifo()).await.map_err(zerr)?;
+    crate::demo::wait_services(&session, &["window", "infer"], &mut [], &p.logs, Duration::from_secs(60)).await?;
+    let ep = endpoint(p.port, None);
+    let ingest_args: Vec<String> = ["ingest", "--robots", &robots.to_string(), "--seed", "5", "--mode", "client", "--connect", &ep, "--no-multicast"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let mut ingest = crate::demo::spawn("ingest", &p.logs, &ingest_args)?;
+    let pids = [("ingest", ingest.pid()), ("window", p.window.pid()), ("infer", p.infer.pid()), ("router", p.router.pid())];
+    let start_stats: Vec<Option<(f64, f64)>> = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
+    let mut peak_rss = vec![0f64; pids.len()];
+    let mut scorer = temu_metrics::core::Scorer::new(0.5);
+    let (mut n_preds, mut batch_sum) = (0u64, 0f64);
+    let (mut e2e, mut alert_e2e) = (Vec::new(), Vec::new());
+    let t0 = Instant::now();
+    let end = t0 + Duration::from_secs_f64(seconds);
+    let mut next_sample = Instant::now();
+    let mut cpu_end: Vec<Option<(f64, f64)>> = vec![None; pids.len()];
+    let mut stopped = false;
+    let mut drain_until = None;
+    loop {
+        let now = Instant::now();
+        if now >= next_sample {
+            for (i, (_, pid)) in pids.iter().enumerate() {
+                if let Some((_, rss)) = proc_stat(*pid) {
+                    peak_rss[i] = peak_rss[i].max(rss);
+                }
+            }
+            next_sample = now + Duration::from_millis(500);
+        }
+        if now >= end && !stopped {
+            cpu_end = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
+            ingest.interrupt();
+            ingest.wait(Duration::from_secs(30))?;
+            stopped = true;
+            drain_until = Some(Instant::now() + Duration::from_secs(2));
+        }
+        if drain_until.is_some_and(|d| Instant::now() >= d) {
+            break;
+        }
+        tokio::select! {
+            s = preds.recv_async() => {
+                let s = s.map_err(|e| anyhow!("{e}"))?;
+                let rx = unix_now_ns();
+                let pr = Prediction::from_json(&s.payload().to_bytes())?;
+                n_preds += 1;
+                batch_sum += f64::from(pr.timing.batch_size);
+                if let Some(t) = pr.timing.sample_rx_unix_ns {
+                    e2e.push((rx - t) as f64 / 1e6);
+                }
+            }
+            s = alerts.recv_async() => {
+                let s = s.map_err(|e| anyhow!("{e}"))?;
+                let rx = unix_now_ns();
+                let a = temu_schemas::inference::SlippingAlert::from_json(&s.payload().to_bytes())?;
+                if let Some(t) = a.timing.sample_rx_unix_ns {
+                    alert_e2e.push((rx - t) as f64 / 1e6);
+                }
+                scorer.slipping(&a, rx);
+            }
+            s = events.recv_async() => {
+                let s = s.map_err(|e| anyhow!("{e}"))?;
+                scorer.tick(unix_now_ns());
+                let key = s.key_expr().as_str().to_owned();
+                if let (Ok((robot, _)), Ok(temu_schemas::Message::Event(ev))) = (keys::parse(&key), temu_schemas::wire::decode(&s.payload().to_bytes())) {
+                    scorer.event(robot.as_str(), &ev);
+                }
+            }
+            _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+        }
+    }
+    let elapsed = seconds;
+    drop((preds, alerts, events));
+    session.close().await.map_err(zerr)?;
+    p.infer.interrupt();
+    p.infer.wait(Duration::from_secs(30))?;
+    p.window.interrupt();
+    p.window.wait(Duration::from_secs(30))?;
+    p.router.interrupt();
+    let _ = p.router.wait(Duration::from_secs(10));
+    let wlog = std::fs::read_to_string(p.logs.join("window.log")).unwrap_or_default();
+    let ilog = std::fs::read_to_string(p.logs.join("infer.log")).unwrap_or_default();
+    let windows = parse_after(&wlog, "windowed", " windows;").context("the onset windowing service's summary line")?;
+    let window_input_dropped = parse_after(&wlog, "windowed", " inputs dropped").context("the onset windowing service's summary line")?;
+    let queue_dropped = parse_after(&ilog, "inferred", " dropped by the full queue").context("the onset inference service's summary line")?;
+    let load = pids
+        .iter()
+        .enumerate()
+        .map(|(i, (name, _))| {
+            let cpu = match (start_stats[i], cpu_end[i]) {
+                (Some(a), Some(b)) => 100.0 * (b.0 - a.0) / elapsed,
+                _ => f64::NAN,
+            };
+            ServiceLoad { service: name.to_string(), cpu_pct: cpu, rss_mb: peak_rss[i] }
+        })
+        .collect();
+    scorer.finish();
+    let st = Step {
+        robots,
+        seconds: elapsed,
+        windows,
+        predictions: n_preds,
+        windows_lost: windows.saturating_sub(n_preds),
+        queue_dropped,
+        window_input_dropped,
+        e2e_ms: Dist::of(e2e),
+        mean_batch: if n_preds == 0 { 0.0 } else { batch_sum / n_preds as f64 },
+        load,
+    };
+    Ok((st, Dist::of(alert_e2e), scorer.summary()))
 }
 
 /// Opens a session, retrying until the router accepts it (a QUIC listener has no TCP port to probe).
@@ -521,8 +672,10 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
             break; // past the knee
         }
     }
+    let onset = onset_part(dir, quick).await?;
     Ok(PipelineBench {
         floors,
+        onset,
         ort_us: Dist::of(ort),
         window_bytes: wbytes.len(),
         stages_ms,
@@ -532,6 +685,62 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         steps,
         secure_step,
     })
+}
+
+/// The slip-onset model's part: its floors (bare ORT, raw Zenoh at its window's and prediction's sizes) and
+/// its pipeline run. `None` when the model is not shipped.
+async fn onset_part(dir: &Path, quick: bool) -> Result<Option<OnsetBench>> {
+    let model_path = PathBuf::from(temu_infer::ONSET_MODEL);
+    if !model_path.is_file() {
+        eprintln!("{} not found: no slip-onset rows", model_path.display());
+        return Ok(None);
+    }
+    let mut model = temu_infer::model::Model::load(&model_path, 1)?;
+    let spec = dir.join("onset-spec.json");
+    std::fs::write(&spec, model.info.spec.to_json())?;
+    let window = {
+        let sim = temu_sim::Simulator::new(temu_sim::SimConfig::default(), 0, 0)?;
+        let plan = sim.plans().next().expect("plans");
+        let ep = sim.generate(&plan);
+        let mut st = temu_window::Streamer::new(model.info.spec.clone()).map_err(|e| anyhow!("{e}"))?;
+        let mut out = Vec::new();
+        for m in &ep.messages {
+            st.push(m, &mut out);
+        }
+        out.into_iter().nth(400).context("the episode made onset windows")?
+    };
+    let wbytes = temu_schemas::window::encode_window(&window).len();
+    let (prepared, _) = temu_infer::prepare::prepare(&model.info, &window).map_err(|e| anyhow!("{e}"))?;
+    let mut ort = Vec::new();
+    for i in 0..if quick { 100 } else { 500 } {
+        let t = Instant::now();
+        std::hint::black_box(model.run(&[&prepared])?);
+        if i >= 10 {
+            ort.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    drop(model);
+    let port = free_port()?;
+    let router = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router).open().await?;
+    let sizes = [("onset window", wbytes), ("onset prediction (JSON)", 700)];
+    let floors = zenoh_floors(&client(port), &client(port), &sizes, if quick { 50 } else { 300 }).await?;
+    router.close().await.map_err(zerr)?;
+    let (robots, secs) = if quick { (4, 30.0) } else { (16, 60.0) };
+    let (step, alert_e2e, summary) = onset_step(&dir.join(format!("onset-{robots}")), &spec, &model_path, robots, secs).await?;
+    eprintln!(
+        "onset: {robots} robots: {} windows, {} predictions, {} lost, {} slipping alerts",
+        step.windows, step.predictions, step.windows_lost, summary.slipping_alerts
+    );
+    Ok(Some(OnsetBench {
+        step,
+        ort_us: Dist::of(ort),
+        window_bytes: wbytes,
+        window_floor_us: floors[0].half_rtt_us,
+        prediction_floor_us: floors[1].half_rtt_us,
+        alert_e2e_ms: alert_e2e,
+        scores: summary.onset.unwrap_or_default(),
+        slipping_alerts: summary.slipping_alerts,
+    }))
 }
 
 /// Markdown for the pipeline part.
@@ -587,6 +796,58 @@ pub fn markdown(b: &PipelineBench) -> String {
             a.p99,
             100.0 * (c.p50 / a.p50 - 1.0),
             100.0 * (c.p99 / a.p99 - 1.0)
+        );
+    }
+    if let Some(on) = &b.onset {
+        let sc = &on.scores;
+        let l = &sc.onset_to_alert_ms;
+        let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
+        let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.1} %", 100.0 * v));
+        let floor99 = (on.window_floor_us.p99 + on.prediction_floor_us.p99 + on.ort_us.p99) / 1e3;
+        let floor50 = (on.window_floor_us.p50 + on.prediction_floor_us.p50 + on.ort_us.p50) / 1e3;
+        let s = &on.step;
+        let _ = writeln!(
+            o,
+            "\n### Slip onset → slipping alert (the slip-onset model, its own services, {} robots, real time, {:.0} s)\n\n\
+             | figure | value |\n|---|---|\n\
+             | slip episodes detected during the slip | {} of {} ({}) |\n\
+             | stable episodes with a slipping alert | {} ({} false alarms in {} stable episodes, {} per episode) |\n\
+             | alerts before the onset (unstable episodes) | {} |\n\
+             | onset → alert at the subscriber, ms (n {}) | p50 {} · p99 {} · max {} |\n\
+             | of it, sensor time onset → completing sample, ms | p50 {} · p99 {} · max {} |\n\
+             | pipeline part: last sample at the windower → slipping alert here, ms (n {}) | p50 {:.2} · p99 {:.2} · max {:.2} |\n\
+             | its floor: raw Zenoh window hop ({} B) + prediction hop + bare ORT (onset model), ms | p50 {floor50:.2} · p99 {floor99:.2} → ratio at p99 {:.2} |\n\
+             | onset windows / predictions / lost / queue dropped / windower input drops | {} / {} / {} / {} / {} |\n\
+             | CPU % (ingest / window / infer / router) | {} |",
+            s.robots,
+            s.seconds,
+            sc.detected,
+            sc.unstable_episodes,
+            pct(sc.detection_rate),
+            pct(sc.stable_episodes_alerted),
+            sc.false_alarms,
+            sc.stable_episodes,
+            f(sc.false_alarms_per_stable_episode),
+            sc.before_onset,
+            l.n,
+            f(l.p50),
+            f(l.p99),
+            f(l.max),
+            f(sc.onset_to_sample_ms.p50),
+            f(sc.onset_to_sample_ms.p99),
+            f(sc.onset_to_sample_ms.max),
+            on.alert_e2e_ms.n,
+            on.alert_e2e_ms.p50,
+            on.alert_e2e_ms.p99,
+            on.alert_e2e_ms.max,
+            on.window_bytes,
+            on.alert_e2e_ms.p99 / floor99,
+            s.windows,
+            s.predictions,
+            s.windows_lost,
+            s.queue_dropped,
+            s.window_input_dropped,
+            s.load.iter().map(|l| format!("{:.0}", l.cpu_pct)).collect::<Vec<_>>().join(" / "),
         );
     }
     let _ = writeln!(

@@ -27,9 +27,19 @@ pub enum DatasetCommand {
         /// Seed of the split assignments.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Also sliding windows on the hop grid over whole episodes.
+        /// Also sliding windows on the hop grid over whole episodes (for a
+        /// spec with `ends: frames`, at the frames).
         #[arg(long)]
         sliding: bool,
+        /// Keep one sliding window in N (each robot's, in end order): a
+        /// smaller training set from a one-frame hop without changing the
+        /// spec the model is served with.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+        stride: u32,
+        /// With --stride: keep every sliding window whose last instant is
+        /// within this many ms of its episode's slip onset (ground truth).
+        #[arg(long, value_name = "MS", default_value_t = 0)]
+        dense_near_onset_ms: u32,
     },
     /// Print the default (seeds') window spec as JSON.
     DefaultSpec,
@@ -41,7 +51,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             println!("{}", WindowSpec::seeds_default().to_json());
             Ok(())
         }
-        DatasetCommand::Build { archive, spec, out, seed, sliding } => {
+        DatasetCommand::Build { archive, spec, out, seed, sliding, stride, dense_near_onset_ms } => {
             let spec = match spec {
                 Some(p) => load_spec(&p)?,
                 None => WindowSpec::seeds_default(),
@@ -52,7 +62,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     .progress_chars("=> "),
             );
             let t = Instant::now();
-            let opts = BuildOptions { archive, spec, out: out.clone(), seed, sliding };
+            let opts = BuildOptions { archive, spec, out: out.clone(), seed, sliding, stride, dense_near_onset_ns: i64::from(dense_near_onset_ms) * 1_000_000 };
             let s = build(&opts, |done, total| {
                 bar.set_length(total);
                 bar.set_position(done);

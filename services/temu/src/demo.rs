@@ -1,7 +1,8 @@
 //! `temu demo`: the whole pipeline on the simulator, as independent processes
 //! over Zenoh on this machine.
 //!
-//! router → `temu window` (the model's spec), `temu infer` (the model),
+//! router → `temu window` (the model's spec), `temu infer` (the model), the
+//! same pair for the slip-onset model (`--task onset`, unless `--no-onset`),
 //! `temu metrics` (Rerun file, Prometheus, summary), `temu record` (archive)
 //! → once every service is up (liveliness), `temu ingest` (simulated
 //! robots, real time). Alerts print live; after `--duration` seconds the
@@ -35,6 +36,14 @@ pub struct DemoArgs {
     /// Model (default: the shipped one).
     #[arg(long, default_value = temu_infer::DEFAULT_MODEL)]
     pub model: PathBuf,
+    /// The slip-onset model, served beside the predictive one by its own
+    /// windowing and inference services (`--task onset`); its `slipping`
+    /// alerts print live and the onset → alert table at the end.
+    #[arg(long, default_value = temu_infer::ONSET_MODEL)]
+    pub onset_model: PathBuf,
+    /// Serve the predictive model alone.
+    #[arg(long)]
+    pub no_onset: bool,
     /// Output folder (default out/demo-<unix time>).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -96,6 +105,21 @@ pub fn run(args: DemoArgs) -> Result<()> {
     std::fs::write(&spec_path, model.info.spec.to_json())?;
     println!("model {} (spec {}), output in {}", model.info.id, model.info.spec_id, out.display());
     drop(model);
+    let onset_spec = if args.no_onset {
+        None
+    } else {
+        if !args.onset_model.is_file() {
+            bail!("slip-onset model {} not found (pass --onset-model, or --no-onset)", args.onset_model.display());
+        }
+        let m = temu_infer::model::Model::load(&args.onset_model, 1)?;
+        if m.info.task != temu_schemas::keys::Task::Onset {
+            bail!("{} is a {} model, not a slip-onset one", args.onset_model.display(), m.info.task);
+        }
+        let path = out.join("onset-spec.json");
+        std::fs::write(&path, m.info.spec.to_json())?;
+        println!("slip-onset model {} (spec {})", m.info.id, m.info.spec_id);
+        Some(path)
+    };
 
     let port = free_port()?;
     let fleet = out.join("fleet");
@@ -147,6 +171,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
             wait_port(port, Duration::from_secs(10))?;
         }
         procs.push(spawn("window", &logs, &client("temu-window", vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")]))?);
+        if let Some(spec) = &onset_spec {
+            let args = vec![s("window"), s("--spec"), p(spec), s("--task"), s("onset"), s("--instance"), s("demo-onset")];
+            procs.push(spawn("window-onset", &logs, &client("temu-window", args))?);
+        }
         let mut metrics = vec![s("metrics"), s("--summary"), p(&out.join("summary.json")), s("--prometheus"), s("127.0.0.1:0"), s("--instance"), s("demo")];
         match &args.rerun_connect {
             Some(url) => metrics.extend([s("--rerun-connect"), url.clone()]),
@@ -157,6 +185,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
             procs.push(spawn("record", &logs, &client("temu-recorder", vec![s("record"), s("--out"), p(&out.join("archive")), s("--instance"), s("demo")]))?);
         }
         procs.push(spawn("infer", &logs, &client("temu-infer", vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")]))?);
+        if onset_spec.is_some() {
+            let a = vec![s("infer"), s("--model"), p(&args.onset_model), s("--instance"), s("demo-onset")];
+            procs.push(spawn("infer-onset", &logs, &client("temu-infer", a))?);
+        }
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         rt.block_on(async {
             let session = open_when_listening(&observer, Duration::from_secs(20)).await?;
@@ -164,9 +196,21 @@ pub fn run(args: DemoArgs) -> Result<()> {
             if !args.no_record {
                 wanted.push("recorder");
             }
+            if onset_spec.is_some() {
+                wanted.extend(["window", "infer"]);
+            }
             wait_services(&session, &wanted, &mut procs, &logs, Duration::from_secs(60)).await?;
-            let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
-            println!("services up; simulating {} robots for {} s (rate ×{}) — slip alerts:", args.robots, args.duration, args.rate);
+            let alerts = session
+                .declare_subscriber(keys::topic_selector(None, Topic::SlipAlert))
+                .with(zenoh::handlers::FifoChannel::new(4096))
+                .await
+                .map_err(zerr)?;
+            let slipping = session
+                .declare_subscriber(keys::topic_selector(None, Topic::SlippingAlert))
+                .with(zenoh::handlers::FifoChannel::new(4096))
+                .await
+                .map_err(zerr)?;
+            println!("services up; simulating {} robots for {} s (rate ×{}) — slip and slipping alerts:", args.robots, args.duration, args.rate);
             let mut ingest = vec![
                 s("ingest"),
                 s("--robots"),
@@ -185,7 +229,11 @@ pub fn run(args: DemoArgs) -> Result<()> {
             }
             procs.push(spawn("ingest", &logs, &client("temu-ingest-demo", ingest))?);
             let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(args.duration);
-            let mut n = 0u64;
+            let (mut n, mut n_slipping) = (0u64, 0u64);
+            let print_slipping = |bytes: &[u8], key: &str| match temu_schemas::inference::SlippingAlert::from_json(bytes) {
+                Ok(a) => println!("{}", temu_infer::cli::format_slipping(&a)),
+                Err(e) => println!("unreadable slipping alert on {key}: {e}"),
+            };
             loop {
                 tokio::select! {
                     _ = tokio::time::sleep_until(deadline) => break,
@@ -197,6 +245,12 @@ pub fn run(args: DemoArgs) -> Result<()> {
                             Ok(a) => println!("{}", temu_infer::cli::format_alert(&a)),
                             Err(e) => println!("unreadable alert on {}: {e}", sample.key_expr()),
                         }
+                        let _ = std::io::stdout().flush();
+                    }
+                    s = slipping.recv_async() => {
+                        let Ok(sample) = s else { break };
+                        n_slipping += 1;
+                        print_slipping(&sample.payload().to_bytes(), sample.key_expr().as_str());
                         let _ = std::io::stdout().flush();
                     }
                     _ = tokio::time::sleep(Duration::from_millis(500)) => {
@@ -211,14 +265,26 @@ pub fn run(args: DemoArgs) -> Result<()> {
             ingest.interrupt();
             ingest.wait(Duration::from_secs(20))?;
             let drain = tokio::time::Instant::now() + Duration::from_secs(2);
-            while let Ok(Ok(sample)) = tokio::time::timeout_at(drain, alerts.recv_async()).await {
-                n += 1;
-                if let Ok(a) = SlipAlert::from_json(&sample.payload().to_bytes()) {
-                    println!("{}", temu_infer::cli::format_alert(&a));
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep_until(drain) => break,
+                    s = alerts.recv_async() => {
+                        let Ok(sample) = s else { break };
+                        n += 1;
+                        if let Ok(a) = SlipAlert::from_json(&sample.payload().to_bytes()) {
+                            println!("{}", temu_infer::cli::format_alert(&a));
+                        }
+                    }
+                    s = slipping.recv_async() => {
+                        let Ok(sample) = s else { break };
+                        n_slipping += 1;
+                        print_slipping(&sample.payload().to_bytes(), sample.key_expr().as_str());
+                    }
                 }
             }
-            println!("{n} alerts");
+            println!("{n} slip alerts, {n_slipping} slipping alerts");
             drop(alerts);
+            drop(slipping);
             session.close().await.map_err(zerr)?;
             anyhow::Ok(())
         })
@@ -282,7 +348,8 @@ pub(crate) async fn wait_services(session: &zenoh::Session, wanted: &[&str], pro
                 }
             }
         }
-        if wanted.iter().all(|w| up.iter().any(|u| u == w)) {
+        // A name wanted twice (two windowing services, one per model) needs two tokens.
+        if wanted.iter().all(|w| up.iter().filter(|u| u == w).count() >= wanted.iter().filter(|x| *x == w).count()) {
             return Ok(());
         }
         for pr in procs.iter_mut() {

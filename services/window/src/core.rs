@@ -309,7 +309,10 @@ impl Assembler {
             .into_iter()
             .filter_map(|s| spec.image(s).map(|i| ImageSlot { stream: s, input: *i, frames: Buffer::default() }))
             .collect();
-        let use_gripper = spec.proprio || spec.image(Stream::Tactile).is_some();
+        // The reference's force and width rules read the gripper; the tactile rule reads tactile only.
+        let use_gripper = spec.proprio
+            || (spec.image(Stream::Tactile).is_some()
+                && matches!(spec.reference.contact, ContactRule::Force | ContactRule::Width { .. }));
         Ok(Assembler {
             spec_id: spec.id(),
             span: spec.span_ns(),

@@ -1,6 +1,8 @@
 //! The hop grid and the streaming driver shared by the live service and the
 //! offline builder.
 
+use std::collections::VecDeque;
+
 use serde::{Deserialize, Serialize};
 use temu_schemas::window::{SpecError, Window, WindowSpec};
 use temu_schemas::{Message, Stream};
@@ -111,6 +113,13 @@ pub struct ClockCounters {
 /// - ends whose window holds no accepted sample are skipped (a silent stretch
 ///   or a clock jump emits nothing rather than a flood of empty windows).
 ///
+/// With frame ends ([`Ends::Frames`](temu_schemas::window::Ends::Frames), the
+/// slip-onset model's windows) the grid is replaced by the frames: each
+/// accepted frame of that stream stamped at least `hop_ns` after the last one
+/// taken ends a window at its stamp + 1, emitted in order once final — on
+/// the frame's own arrival when the other streams are already past their
+/// final points, else on the arrival that takes the last of them there.
+///
 /// # Clock rules ([`ClockPolicy`])
 ///
 /// A robot's clock can restart (its driver or `temu ingest` restarted, a bag
@@ -138,7 +147,14 @@ pub struct ClockCounters {
 #[derive(Debug, Clone)]
 pub struct Streamer {
     asm: Assembler,
+    /// Grid ends: the next end on the grid. Frame ends: unused (`pending`).
     next_end: Option<i64>,
+    /// [`Ends::Frames`](temu_schemas::window::Ends::Frames): the stream whose frames end windows.
+    frame_stream: Option<Stream>,
+    /// Frame ends not yet emitted, ascending.
+    pending: VecDeque<i64>,
+    /// The newest frame end taken (the hop spacing counts from it).
+    last_frame_end: Option<i64>,
     /// The grid ran past i64; nothing more is emitted.
     exhausted: bool,
     clock: ClockPolicy,
@@ -161,9 +177,13 @@ impl Streamer {
     /// A streamer with its own clock rules (`clock` is assumed valid: see
     /// [`ClockPolicy::validate`]).
     pub fn with_clock(spec: WindowSpec, clock: ClockPolicy) -> Result<Streamer, SpecError> {
+        let frame_stream = spec.ends.frame_stream();
         Ok(Streamer {
             asm: Assembler::new(spec)?,
             next_end: None,
+            frame_stream,
+            pending: VecDeque::new(),
+            last_frame_end: None,
             exhausted: false,
             clock,
             candidates: Vec::new(),
@@ -181,7 +201,10 @@ impl Streamer {
 
     /// The end of the next window to be emitted, once known.
     pub fn next_end(&self) -> Option<i64> {
-        self.next_end
+        match self.frame_stream {
+            None => self.next_end,
+            Some(_) => self.pending.front().copied(),
+        }
     }
 
     pub fn clock_counters(&self) -> &ClockCounters {
@@ -232,7 +255,18 @@ impl Streamer {
             self.candidates.clear();
             self.candidate_jump = None;
             self.accepted_since_reset += 1;
-            if self.next_end.is_none() && !self.exhausted {
+            if let Some(fs) = self.frame_stream {
+                if msg.stream() == fs {
+                    if let Some(end) = self.asm.adjusted_stamp(msg).and_then(|s| s.checked_add(1)) {
+                        let hop = i128::from(self.asm.spec().hop_ns);
+                        // A frame behind the last end (out of order within the skew) ends no window.
+                        if self.last_frame_end.is_none_or(|l| i128::from(end) - i128::from(l) >= hop) {
+                            self.pending.push_back(end);
+                            self.last_frame_end = Some(end);
+                        }
+                    }
+                }
+            } else if self.next_end.is_none() && !self.exhausted {
                 // The first accepted sample set the watermark to its stamp.
                 self.next_end = self
                     .asm
@@ -272,6 +306,8 @@ impl Streamer {
         self.candidate_jump = None;
         self.asm.reset();
         self.next_end = None;
+        self.pending.clear();
+        self.last_frame_end = None;
         self.exhausted = false;
         self.accepted_since_reset = 0;
         self.emitted_end = None;
@@ -295,6 +331,9 @@ impl Streamer {
     }
 
     fn drain(&mut self, out: &mut Vec<Window>, flushing: bool) {
+        if self.frame_stream.is_some() {
+            return self.drain_frames(out, flushing);
+        }
         let hop = self.asm.spec().hop_ns;
         let span = self.asm.spec().span_ns();
         let start = self.next_end;
@@ -330,6 +369,33 @@ impl Streamer {
         if let Some(e) = self.next_end {
             if self.next_end != start {
                 self.asm.evict(e);
+            }
+        }
+    }
+}
+
+impl Streamer {
+    /// [`Ends::Frames`](temu_schemas::window::Ends::Frames): each pending frame end, in order, once final (or
+    /// when flushing). A frame end's window always holds its frame.
+    fn drain_frames(&mut self, out: &mut Vec<Window>, flushing: bool) {
+        let mut emitted = false;
+        while let Some(&e) = self.pending.front() {
+            if !flushing && !self.asm.ready(e) {
+                break;
+            }
+            out.push(self.asm.window(e));
+            self.emitted_end = Some(e);
+            self.pending.pop_front();
+            emitted = true;
+        }
+        if emitted {
+            // The earliest end still to come: the oldest pending one, else the next frame's (at least a hop
+            // after the last).
+            let next = self.pending.front().copied().or_else(|| {
+                self.last_frame_end.map(|l| l.saturating_add(self.asm.spec().hop_ns))
+            });
+            if let Some(n) = next {
+                self.asm.evict(n);
             }
         }
     }

@@ -233,3 +233,96 @@ fn a_stream_that_sends_only_bad_values_still_counts_as_having_got_there() {
         assert!(w.dropped_non_finite > 0 || w.input("ft").unwrap().mask.iter().all(|m| *m == 0));
     }
 }
+
+/// The slip-onset model's windows: 15 timesteps of one tactile frame period,
+/// tactile (16x16, reference by the tactile rule) and F/T only.
+fn onset_spec() -> WindowSpec {
+    let mut images = BTreeMap::new();
+    images.insert("tactile".to_string(), temu_schemas::window::ImageInput { frames: 1, width: 16, height: 16 });
+    WindowSpec {
+        timestep_ns: 33_333_333,
+        timesteps: 15,
+        hop_ns: 1,
+        lateness_ns: 100 * MS,
+        ends: temu_schemas::window::Ends::Frames { stream: Stream::Tactile },
+        images,
+        ft: Some(temu_schemas::window::FtInput { readings: 3 }),
+        proprio: false,
+        reference: temu_schemas::window::ReferenceRule {
+            contact_force_n: 1.0,
+            subtract: true,
+            contact: temu_schemas::window::ContactRule::Tactile { change: 0.02 },
+        },
+        ..test_spec()
+    }
+}
+
+#[test]
+fn frame_ends_close_a_window_at_every_tactile_frame_on_its_arrival() {
+    let spec = onset_spec();
+    let asm = Assembler::new(spec.clone()).unwrap();
+    assert_eq!(asm.used_streams().collect::<Vec<_>>(), vec![Stream::Tactile, Stream::ForceTorque], "the tactile rule reads no gripper");
+    let frames: Vec<i64> = messages().iter().filter(|m| m.stream() == Stream::Tactile).map(|m| m.header().stamp_ns).collect();
+    let (mut st, got) = stream(&spec, messages());
+    // One window per frame, ending just after it (end-inclusive), in order; the last frame's at the end of
+    // input (nothing after it took F/T past its last slot).
+    let mut flushed = Vec::new();
+    st.flush(&mut flushed);
+    let all: Vec<i64> = got.iter().map(|(_, w)| w.end_ns - 1).chain(flushed.iter().map(|w| w.end_ns - 1)).collect();
+    assert_eq!(all, frames);
+    assert!(flushed.len() <= 1, "{} windows left for the flush", flushed.len());
+    let full = assembled(&spec, messages());
+    let mut seen = Seen::default();
+    let mut emitted = got.iter().peekable();
+    let (mut on_frame, mut waits) = (0, Vec::new());
+    for (i, m) in messages().iter().enumerate() {
+        let before = seen.clone();
+        seen.add(&spec, m);
+        while let Some((at, w)) = emitted.next_if(|(at, _)| *at == i) {
+            let e = w.end_ns;
+            assert!(all_final(&asm, &seen, e) && !all_final(&asm, &before, e), "window {e} emitted at message {at}, not when final");
+            assert_same(w, &full.window(e), "a frame-ended window");
+            assert!(w.input("tactile").unwrap().mask[14] == 1, "the window holds its frame in its last timestep");
+            on_frame += usize::from(m.stream() == Stream::Tactile);
+            waits.push(adjusted(&spec, m) - (e - 1));
+        }
+    }
+    assert!(emitted.next().is_none());
+    // Emitted on the frame itself when F/T (100 Hz) is already past the last slot's target, else on the next
+    // F/T reading: never more than one F/T period after the frame.
+    let max = *waits.iter().max().unwrap();
+    assert!(max <= 10 * MS, "max wait after the frame {} ms", max as f64 / 1e6);
+    assert!(on_frame > 0 && on_frame < got.len(), "{on_frame} of {} on the frame's own arrival", got.len());
+    eprintln!("frame → window over {} frames: {on_frame} on the frame's arrival, max wait {:.1} ms", got.len(), max as f64 / 1e6);
+}
+
+#[test]
+fn frame_ends_keep_the_hop_as_their_least_spacing_and_survive_a_dead_ft_sensor() {
+    let mut spec = onset_spec();
+    spec.hop_ns = 60 * MS;
+    let frames: Vec<i64> = messages().iter().filter(|m| m.stream() == Stream::Tactile).map(|m| m.header().stamp_ns).collect();
+    let (mut st, got) = stream(&spec, messages());
+    let mut flushed = Vec::new();
+    st.flush(&mut flushed);
+    let ends: Vec<i64> = got.iter().map(|(_, w)| w.end_ns).chain(flushed.iter().map(|w| w.end_ns)).collect();
+    let mut want = Vec::new();
+    for f in &frames {
+        if want.last().is_none_or(|l: &i64| f + 1 - l >= spec.hop_ns) {
+            want.push(f + 1);
+        }
+    }
+    assert_eq!(ends, want);
+    assert!(ends.windows(2).all(|p| p[1] - p[0] >= 60 * MS) && ends.len() * 2 >= frames.len() - 1);
+    // F/T dies at 3 s: later windows go out at the deadline (newest stamp 100 ms past their end), F/T masked.
+    let spec = onset_spec();
+    let kept: Vec<Message> =
+        messages().iter().filter(|m| !(m.stream() == Stream::ForceTorque && m.header().stamp_ns >= 3 * S)).cloned().collect();
+    let offline = assembled(&spec, &kept);
+    let (_, got) = stream(&spec, &kept);
+    let late: Vec<&Window> = got.iter().map(|(_, w)| w).filter(|w| w.end_ns > 3 * S + spec.span_ns()).collect();
+    assert!(late.len() > 20, "{}", late.len());
+    for w in late {
+        assert_same(w, &offline.window(w.end_ns), "with a dead F/T sensor");
+        assert!(w.input("ft").unwrap().mask.iter().all(|m| *m == 0));
+    }
+}

@@ -5,7 +5,11 @@ use std::path::PathBuf;
 use anyhow::Result;
 use temu_runtime::cli::{run_service, ConfigArg, ZenohArgs};
 use temu_runtime::config::load_or_default;
-use temu_schemas::keys::RobotId;
+use temu_schemas::keys::{RobotId, Task};
+
+fn parse_task(s: &str) -> Result<Task, String> {
+    Task::from_name(s).ok_or_else(|| format!("{s:?} is not a task: predictive or onset"))
+}
 
 use crate::WindowerConfig;
 
@@ -22,6 +26,10 @@ pub struct WindowArgs {
     /// Evict a robot after this many seconds without a sample (default 300).
     #[arg(long, value_name = "SECONDS")]
     pub idle_evict_s: Option<f64>,
+    /// The model task the windows are for (`predictive`: `window`; `onset`:
+    /// `window/onset`, for a slip-onset model's spec).
+    #[arg(long, value_parser = parse_task)]
+    pub task: Option<Task>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -38,6 +46,9 @@ impl WindowArgs {
         }
         if let Some(s) = self.idle_evict_s {
             cfg.idle_evict_s = s;
+        }
+        if let Some(t) = self.task {
+            cfg.task = t;
         }
         cfg.validate()?;
         cfg.load_spec()?;

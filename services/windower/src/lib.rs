@@ -4,7 +4,9 @@
 //! (`temu/v1/<robot|*>/sensor/*`), keeps one [`temu_window::Streamer`] per
 //! robot — the same core and emit policy the offline dataset builder uses —
 //! and publishes every final window on `temu/v1/<robot>/window`
-//! ([`temu_schemas::window::encode_window`]) on the spec's hop grid, with a
+//! ([`temu_schemas::window::encode_window`]; `window/onset` with
+//! `task = "onset"`, the slip-onset model's windows) as the spec's emission
+//! rule makes it final, with a
 //! [`temu_schemas::inference::WindowTiming`] attachment (when the sample that
 //! completed it arrived, when it was put) for downstream latency figures.
 //! A queryable on `temu/v1/<robot>/window/spec` answers with the spec's JSON,
@@ -39,7 +41,7 @@ use serde::{Deserialize, Serialize};
 use temu_runtime::qos::{declare_output_publisher, Output};
 use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{encode_window_timing, unix_now_ns, WindowTiming};
-use temu_schemas::keys::{self, RobotId, Topic};
+use temu_schemas::keys::{self, RobotId, Task};
 use temu_schemas::window::{encode_window, Window, WindowSpec};
 use temu_runtime::telemetry::DropCounter;
 use temu_window::{ClockPolicy, Push, Streamer};
@@ -71,6 +73,11 @@ pub struct WindowerConfig {
     pub idle_evict_s: f64,
     /// Clock-jump and wild-stamp rules.
     pub clock: ClockPolicy,
+    /// The model task the windows are for, which fixes their keys:
+    /// `predictive` (`window`, spec on `window/spec`) or `onset`
+    /// (`window/onset`, spec on `window/onset/spec`). Run one windowing
+    /// service per model (each with its model's spec).
+    pub task: Task,
 }
 
 impl Default for WindowerConfig {
@@ -85,6 +92,7 @@ impl Default for WindowerConfig {
             queue_total_bytes: 1 << 30,
             idle_evict_s: 300.0,
             clock: ClockPolicy::default(),
+            task: Task::Predictive,
         }
     }
 }
@@ -181,9 +189,9 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     };
     // The spec queryable: one per served robot, or one for all.
     let spec_keys: Vec<String> = if cfg.robots.is_empty() {
-        vec![keys::topic_selector(None, Topic::WindowSpec)]
+        vec![keys::topic_selector(None, cfg.task.spec_topic())]
     } else {
-        cfg.robots.iter().map(|r| keys::key(r, Topic::WindowSpec)).collect()
+        cfg.robots.iter().map(|r| keys::key(r, cfg.task.spec_topic())).collect()
     };
     let mut queryables = Vec::new();
     for k in &spec_keys {
@@ -209,7 +217,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         total_bytes: cfg.queue_total_bytes,
     };
     let (mut rx, subscriptions) = temu_runtime::subscribe_fair(&ctx.session, &selectors, bounds, "window input dropped (the robot's lane is full)").await?;
-    tracing::info!(spec = %spec_id, selectors = ?selectors, "windowing");
+    tracing::info!(spec = %spec_id, task = %cfg.task, selectors = ?selectors, "windowing");
     let mut robots: BTreeMap<RobotId, RobotState> = BTreeMap::new();
     let mut seen: std::collections::BTreeSet<RobotId> = std::collections::BTreeSet::new();
     let mut summary = WindowerSummary::default();
@@ -247,7 +255,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
                 intake.reject(&format_args!("{robot}: more than max_robots = {} robots", cfg.max_robots));
                 continue;
             }
-            let publisher = declare_output_publisher(&ctx.session, keys::key(&robot, Topic::Window), Output::Window).await?;
+            let publisher = declare_output_publisher(&ctx.session, keys::key(&robot, cfg.task.window_topic()), Output::Window).await?;
             let streamer = Streamer::with_clock(spec.clone(), cfg.clock).map_err(|e| anyhow::anyhow!("window spec: {e}"))?;
             tracing::info!(%robot, "new robot");
             seen.insert(robot.clone());
@@ -298,10 +306,10 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     Ok(summary)
 }
 
-/// Asks the windowing service for its spec of `robot` (waits up to `timeout`).
-pub async fn query_spec(session: &zenoh::Session, robot: &RobotId, timeout: std::time::Duration) -> Result<WindowSpec> {
+/// Asks the windowing service of `task` for its spec of `robot` (waits up to `timeout`).
+pub async fn query_spec(session: &zenoh::Session, robot: &RobotId, task: Task, timeout: std::time::Duration) -> Result<WindowSpec> {
     let replies = session
-        .get(keys::key(robot, Topic::WindowSpec))
+        .get(keys::key(robot, task.spec_topic()))
         .timeout(timeout)
         .await
         .map_err(zerr)?;
