@@ -32,6 +32,14 @@ fn serving_configs_load_and_validate() {
     i.validate().unwrap();
     assert_eq!(i.policy().for_robot("r7").threshold, 0.8);
     assert_eq!(i.policy().for_robot("r0"), &temu_infer::alert::PolicySettings::default());
+    // The slip-onset model's pair: its windows on window/onset, its own policy.
+    let wo: temu_windower::WindowerConfig = temu_runtime::load_toml(&deploy("config/window-onset.toml")).unwrap();
+    wo.validate().unwrap();
+    assert_eq!(wo.task, temu_schemas::keys::Task::Onset);
+    let io: temu_infer::InferConfig = temu_runtime::load_toml(&deploy("config/infer-onset.toml")).unwrap();
+    io.validate().unwrap();
+    assert_eq!(io.slipping.threshold, None, "the model's own threshold");
+    assert_eq!(io.slipping.settings(Some(0.9)).consecutive, 1);
     let m: temu_metrics::MetricsConfig = temu_runtime::load_toml(&deploy("config/metrics.toml")).unwrap();
     m.validate().unwrap();
     // A typo is refused, naming the key.

@@ -40,6 +40,11 @@ fn missing_or_wrong_onnx_runtime_library_is_a_clear_error() {
     // The found library works.
     let (ok, out) = temu(&["model", "info", m]);
     assert!(ok && out.contains("temu-default-bottleneck@") && out.contains("libonnxruntime.so.1.31"), "{out}");
+    assert!(out.contains("task       predictive (windows on window, alerts on alert/slip)"), "{out}");
+    // The slip-onset model says its task and its threshold.
+    let onset = temu_tests::procs::onset_model();
+    let (ok, out) = temu(&["model", "info", onset.to_str().unwrap()]);
+    assert!(ok && out.contains("task       onset (windows on window/onset, alerts on alert/slipping)") && out.contains("threshold  0."), "{out}");
 }
 
 #[test]

@@ -237,6 +237,10 @@ pub fn model_main(cmd: ModelCommand) -> Result<()> {
             println!("model      {}", i.id);
             println!("file       {}", i.path.display());
             println!("spec       {}", i.spec_id);
+            println!("task       {} (windows on {}, alerts on {})", i.task, i.task.window_topic(), i.task.alert_topic());
+            if let Some(t) = i.alert_threshold {
+                println!("threshold  {t}");
+            }
             println!("modalities {}", i.modalities.join(", "));
             for (k, s) in &i.input_shapes {
                 println!("input      {k} {s:?}");
