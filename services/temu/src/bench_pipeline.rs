@@ -817,6 +817,7 @@ pub fn markdown(b: &PipelineBench) -> String {
              | of it, sensor time onset → completing sample, ms | p50 {} · p99 {} · max {} |\n\
              | pipeline part: last sample at the windower → slipping alert here, ms (n {}) | p50 {:.2} · p99 {:.2} · max {:.2} |\n\
              | its floor: raw Zenoh window hop ({} B) + prediction hop + bare ORT (onset model), ms | p50 {floor50:.2} · p99 {floor99:.2} → ratio at p99 {:.2} |\n\
+             | every onset window: last sample at the windower → prediction here, ms (n {}) | p50 {:.2} · p99 {:.2} · max {:.2} → ratio to the floor at p99 {:.2} |\n\
              | onset windows / predictions / lost / queue dropped / windower input drops | {} / {} / {} / {} / {} |\n\
              | CPU % (ingest / window / infer / router) | {} |",
             s.robots,
@@ -842,6 +843,11 @@ pub fn markdown(b: &PipelineBench) -> String {
             on.alert_e2e_ms.max,
             on.window_bytes,
             on.alert_e2e_ms.p99 / floor99,
+            s.e2e_ms.n,
+            s.e2e_ms.p50,
+            s.e2e_ms.p99,
+            s.e2e_ms.max,
+            s.e2e_ms.p99 / floor99,
             s.windows,
             s.predictions,
             s.windows_lost,
