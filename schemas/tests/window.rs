@@ -65,6 +65,7 @@ fn full_spec() -> WindowSpec {
         Some(Normalization { ft_mean: [0.0; 6], ft_std: [1.0; 6], proprio_mean: [0.5; 15], proprio_std: [2.0; 15] });
     s.clock_offsets_ns.insert("ft".into(), -5);
     s.skew_ns = 10_000_000;
+    s.ends = temu_schemas::window::Ends::Frames { stream: temu_schemas::Stream::Tactile };
     s
 }
 
@@ -73,9 +74,10 @@ fn default_spec_json_has_exactly_the_schema_properties() {
     let schema = schema();
     assert_eq!(schema["$schema"], "https://json-schema.org/draft/2020-12/schema");
     let doc: Value = serde_json::from_str(&WindowSpec::seeds_default().to_json()).unwrap();
-    // The default leaves out only `skew_ns` (written when set, so old ids stand).
+    // The default leaves out only `skew_ns` and `ends` (written when set, so old ids stand).
     let mut with_skew = keys(&doc);
     with_skew.insert("skew_ns".to_string());
+    with_skew.insert("ends".to_string());
     assert_eq!(with_skew, keys(&schema["properties"]));
     assert_matches_schema(&schema, &schema, &doc, "spec");
     let doc: Value = serde_json::from_str(&full_spec().to_json()).unwrap();
@@ -85,7 +87,7 @@ fn default_spec_json_has_exactly_the_schema_properties() {
     let required: BTreeSet<String> =
         schema["required"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect();
     let optional: BTreeSet<String> = keys(&doc).difference(&required).cloned().collect();
-    assert_eq!(optional, ["ft", "normalization", "skew_ns"].map(String::from).into());
+    assert_eq!(optional, ["ends", "ft", "normalization", "skew_ns"].map(String::from).into());
     // The schema's constants are this build's.
     assert_eq!(schema["properties"]["format"]["const"], WINDOW_SPEC_FORMAT);
     assert_eq!(schema["properties"]["version"]["const"], WINDOW_SPEC_VERSION);

@@ -719,7 +719,15 @@ async fn publish_outputs(
                 a.published_unix_ns = unix_now_ns();
                 a.latency_ms = a.timing.sample_rx_unix_ns.map(|t| (a.published_unix_ns - t) as f64 / 1e6);
                 tracing::info!(robot = %a.robot, episode = ?a.episode, frame_stamp_ns = a.frame_stamp_ns, p_slipping = a.p_slipping, "slipping alert");
-                a.to_json()
+                let json = a.to_json();
+                // This service's ROS 2 alert topic carries its model's alerts (the JSON's `format` says which).
+                if let Some(r) = &mut ros2 {
+                    if let Err(e) = r.publish(&ctx.session, &a.robot, &json).await {
+                        counters.add(|s| s.put_failed += 1);
+                        put_failed.record(&format_args!("{}: ROS 2 slipping alert not published: {e:#}", a.robot));
+                    }
+                }
+                json
             }
         };
         if let Err(e) = publisher.put(json).await {
