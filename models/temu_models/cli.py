@@ -128,12 +128,13 @@ def model_card(out: Path, *, cfg: RunConfig, ds, metrics: dict, val: dict, expor
         f"Latency: {latency_ms:.2f} ms per window on one CPU thread (ONNX Runtime 1.31, batch 1, this machine).",
         f"Training took {seconds:.0f} s on CPU.",
         "",
-        "## Reproduce",
-        "```sh",
-        command,
-        "```",
-        "",
     ]
+    return _write_card(out, lines, command)
+
+
+def _write_card(out: Path, lines: list[str], command: str) -> str:
+    """Appends the reproduce block to a model card's lines and writes `out/MODEL_CARD.md`."""
+    lines = lines + ["## Reproduce", "```sh", command, "```", ""]
     text = "\n".join(lines)
     (out / "MODEL_CARD.md").write_text(text)
     return text
@@ -414,20 +415,13 @@ def onset_model_card(out: Path, *, cfg: RunConfig, ds, metrics: dict, command: s
         "- Ground truth is the simulator's (`slip_onset_ns` from the hidden physics); nothing here is measured on a",
         "  real robot, and the label rule's A and the phase gates are choices, not physics.",
         "- The latency above is offline, in sensor time, quantised to the window spacing: the time from the",
-        "  simulated onset to the first window that ends after it and alarms. The live latency (transport,",
-        "  windowing lateness, batching, inference) is what the pipeline measures.",
+        "  simulated onset to the first window that ends after it and alarms. The live latency (the wait for",
+        "  the window's last F/T reading, transport, batching, inference) is what the pipeline measures.",
         "- The threshold is tuned for ≤ 5 % episode-level false alarms on the val split; the test rates above are",
         "  what it gives on held-out data. Outside the held phases the model is not scored and may alarm.",
         "",
-        "## Reproduce",
-        "```sh",
-        command,
-        "```",
-        "",
     ]
-    text = "\n".join(lines)
-    (out / "MODEL_CARD.md").write_text(text)
-    return text
+    return _write_card(out, lines, command)
 
 
 def _onset(a) -> int:

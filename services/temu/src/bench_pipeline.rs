@@ -342,28 +342,11 @@ async fn step(
     drop(preds);
     drop(alerts);
     session.close().await.map_err(zerr)?;
-    p.infer.interrupt();
-    p.infer.wait(Duration::from_secs(30))?;
-    p.window.interrupt();
-    p.window.wait(Duration::from_secs(30))?;
-    p.router.interrupt();
-    let _ = p.router.wait(Duration::from_secs(10));
-    let wlog = std::fs::read_to_string(p.logs.join("window.log")).unwrap_or_default();
-    let ilog = std::fs::read_to_string(p.logs.join("infer.log")).unwrap_or_default();
+    let (wlog, ilog) = stop_pipeline(&mut p)?;
     let windows = parse_after(&wlog, "windowed", " windows;").unwrap_or(0);
     let window_input_dropped = parse_after(&wlog, "windowed", " inputs dropped").unwrap_or(0);
     let queue_dropped = parse_after(&ilog, "inferred", " dropped by the full queue").unwrap_or(0);
-    let load = pids
-        .iter()
-        .enumerate()
-        .map(|(i, (name, _))| {
-            let cpu = match (start_stats[i], cpu_end[i]) {
-                (Some(a), Some(b)) => 100.0 * (b.0 - a.0) / elapsed,
-                _ => f64::NAN,
-            };
-            ServiceLoad { service: name.to_string(), cpu_pct: cpu, rss_mb: peak_rss[i] }
-        })
-        .collect();
+    let load = service_load(&pids, &start_stats, &cpu_end, &peak_rss, elapsed);
     let e2e: Vec<f64> = got_preds
         .iter()
         .zip(&rx_ns)
@@ -468,28 +451,11 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
     let elapsed = seconds;
     drop((preds, alerts, events));
     session.close().await.map_err(zerr)?;
-    p.infer.interrupt();
-    p.infer.wait(Duration::from_secs(30))?;
-    p.window.interrupt();
-    p.window.wait(Duration::from_secs(30))?;
-    p.router.interrupt();
-    let _ = p.router.wait(Duration::from_secs(10));
-    let wlog = std::fs::read_to_string(p.logs.join("window.log")).unwrap_or_default();
-    let ilog = std::fs::read_to_string(p.logs.join("infer.log")).unwrap_or_default();
+    let (wlog, ilog) = stop_pipeline(&mut p)?;
     let windows = parse_after(&wlog, "windowed", " windows;").context("the onset windowing service's summary line")?;
     let window_input_dropped = parse_after(&wlog, "windowed", " inputs dropped").context("the onset windowing service's summary line")?;
     let queue_dropped = parse_after(&ilog, "inferred", " dropped by the full queue").context("the onset inference service's summary line")?;
-    let load = pids
-        .iter()
-        .enumerate()
-        .map(|(i, (name, _))| {
-            let cpu = match (start_stats[i], cpu_end[i]) {
-                (Some(a), Some(b)) => 100.0 * (b.0 - a.0) / elapsed,
-                _ => f64::NAN,
-            };
-            ServiceLoad { service: name.to_string(), cpu_pct: cpu, rss_mb: peak_rss[i] }
-        })
-        .collect();
+    let load = service_load(&pids, &start_stats, &cpu_end, &peak_rss, elapsed);
     scorer.finish();
     let st = Step {
         robots,
@@ -504,6 +470,64 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
         load,
     };
     Ok((st, Dist::of(alert_e2e), scorer.summary()))
+}
+
+/// A window of `spec` from one simulated episode (the `nth` it emits), for payload sizes and in-process costs.
+fn sample_window(spec: &temu_schemas::window::WindowSpec, nth: usize) -> Result<temu_schemas::window::Window> {
+    let sim = temu_sim::Simulator::new(temu_sim::SimConfig::default(), 0, 0)?;
+    let plan = sim.plans().next().expect("plans");
+    let ep = sim.generate(&plan);
+    let mut st = temu_window::Streamer::new(spec.clone()).map_err(|e| anyhow!("{e}"))?;
+    let mut out = Vec::new();
+    for m in &ep.messages {
+        st.push(m, &mut out);
+    }
+    out.into_iter().nth(nth).context("the episode made too few windows")
+}
+
+/// Bare ONNX Runtime on one prepared window, batch 1 (the first 10 runs are warm-up), µs.
+fn bare_ort_us(model: &mut temu_infer::model::Model, prepared: &temu_infer::model::Prepared, quick: bool) -> Result<Dist> {
+    let mut ort = Vec::new();
+    for i in 0..if quick { 100 } else { 500 } {
+        let t = Instant::now();
+        std::hint::black_box(model.run(&[prepared])?);
+        if i >= 10 {
+            ort.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    Ok(Dist::of(ort))
+}
+
+/// Mean CPU over the step (from the processes' CPU times at its start and end) and peak RSS per process.
+fn service_load(
+    pids: &[(&str, u32)],
+    start: &[Option<(f64, f64)>],
+    end: &[Option<(f64, f64)>],
+    peak_rss: &[f64],
+    elapsed: f64,
+) -> Vec<ServiceLoad> {
+    pids.iter()
+        .enumerate()
+        .map(|(i, (name, _))| {
+            let cpu = match (start[i], end[i]) {
+                (Some(a), Some(b)) => 100.0 * (b.0 - a.0) / elapsed,
+                _ => f64::NAN,
+            };
+            ServiceLoad { service: name.to_string(), cpu_pct: cpu, rss_mb: peak_rss[i] }
+        })
+        .collect()
+}
+
+/// Stops the pipeline's services in order (inference, windowing, router); their logs (window, infer).
+fn stop_pipeline(p: &mut Pipeline) -> Result<(String, String)> {
+    p.infer.interrupt();
+    p.infer.wait(Duration::from_secs(30))?;
+    p.window.interrupt();
+    p.window.wait(Duration::from_secs(30))?;
+    p.router.interrupt();
+    let _ = p.router.wait(Duration::from_secs(10));
+    let read = |f: &str| std::fs::read_to_string(p.logs.join(f)).unwrap_or_default();
+    Ok((read("window.log"), read("infer.log")))
 }
 
 /// Opens a session, retrying until the router accepts it (a QUIC listener has no TCP port to probe).
@@ -529,17 +553,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     std::fs::write(&spec, model.info.spec.to_json())?;
 
     // A real window of the model's spec, for the payload size and the decode cost.
-    let window = {
-        let sim = temu_sim::Simulator::new(temu_sim::SimConfig::default(), 0, 0)?;
-        let plan = sim.plans().next().expect("plans");
-        let ep = sim.generate(&plan);
-        let mut st = temu_window::Streamer::new(model.info.spec.clone()).map_err(|e| anyhow!("{e}"))?;
-        let mut out = Vec::new();
-        for m in &ep.messages {
-            st.push(m, &mut out);
-        }
-        out.into_iter().nth(40).context("the episode made windows")?
-    };
+    let window = sample_window(&model.info.spec, 40)?;
     let wbytes = temu_schemas::window::encode_window(&window);
     let mut dec = Vec::new();
     for _ in 0..if quick { 50 } else { 300 } {
@@ -548,14 +562,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         dec.push(t.elapsed().as_secs_f64() * 1e6);
     }
     let (prepared, _) = temu_infer::prepare::prepare(&model.info, &window).map_err(|e| anyhow!("{e}"))?;
-    let mut ort = Vec::new();
-    for i in 0..if quick { 100 } else { 500 } {
-        let t = Instant::now();
-        std::hint::black_box(model.run(&[&prepared])?);
-        if i >= 10 {
-            ort.push(t.elapsed().as_secs_f64() * 1e6);
-        }
-    }
+    let ort = bare_ort_us(&mut model, &prepared, quick)?;
     // A prediction as the service publishes it, for the prediction hop's payload size.
     let out = model.run(&[&prepared])?.remove(0);
     let prediction = Prediction {
@@ -676,7 +683,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     Ok(PipelineBench {
         floors,
         onset,
-        ort_us: Dist::of(ort),
+        ort_us: ort,
         window_bytes: wbytes.len(),
         stages_ms,
         decode_window_us: Dist::of(dec),
@@ -698,27 +705,10 @@ async fn onset_part(dir: &Path, quick: bool) -> Result<Option<OnsetBench>> {
     let mut model = temu_infer::model::Model::load(&model_path, 1)?;
     let spec = dir.join("onset-spec.json");
     std::fs::write(&spec, model.info.spec.to_json())?;
-    let window = {
-        let sim = temu_sim::Simulator::new(temu_sim::SimConfig::default(), 0, 0)?;
-        let plan = sim.plans().next().expect("plans");
-        let ep = sim.generate(&plan);
-        let mut st = temu_window::Streamer::new(model.info.spec.clone()).map_err(|e| anyhow!("{e}"))?;
-        let mut out = Vec::new();
-        for m in &ep.messages {
-            st.push(m, &mut out);
-        }
-        out.into_iter().nth(400).context("the episode made onset windows")?
-    };
+    let window = sample_window(&model.info.spec, 400)?;
     let wbytes = temu_schemas::window::encode_window(&window).len();
     let (prepared, _) = temu_infer::prepare::prepare(&model.info, &window).map_err(|e| anyhow!("{e}"))?;
-    let mut ort = Vec::new();
-    for i in 0..if quick { 100 } else { 500 } {
-        let t = Instant::now();
-        std::hint::black_box(model.run(&[&prepared])?);
-        if i >= 10 {
-            ort.push(t.elapsed().as_secs_f64() * 1e6);
-        }
-    }
+    let ort = bare_ort_us(&mut model, &prepared, quick)?;
     drop(model);
     let port = free_port()?;
     let router = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router).open().await?;
@@ -733,7 +723,7 @@ async fn onset_part(dir: &Path, quick: bool) -> Result<Option<OnsetBench>> {
     );
     Ok(Some(OnsetBench {
         step,
-        ort_us: Dist::of(ort),
+        ort_us: ort,
         window_bytes: wbytes,
         window_floor_us: floors[0].half_rtt_us,
         prediction_floor_us: floors[1].half_rtt_us,
