@@ -60,7 +60,7 @@ use temu_schemas::keys::RobotId;
 use temu_schemas::window::{Ends, Normalization, Window, WindowSpec, FT_DIM, PROPRIO_DIM};
 use temu_schemas::{Phase, Stream};
 use temu_sim::rng::Rng;
-use temu_window::{Assembler, Push};
+use temu_window::{Assembler, FrameEnds};
 
 /// What to build.
 #[derive(Debug, Clone)]
@@ -222,32 +222,26 @@ fn windows_of_robot(
     dense_near_onset_ns: i64,
     mut each: impl FnMut(&Anchor, Window) -> Result<()>,
 ) -> Result<()> {
-    let mut frame_count = 0u64;
     let mut asm = Assembler::new(spec.clone()).context("window spec")?;
     // Ties (two episodes can't share a time on one robot) keep decision first.
     let mut pending: BTreeMap<(i64, bool), Anchor> = anchors.into_iter().map(|a| ((a.end_ns, !a.decision), a)).collect();
-    let frames = spec.ends.frame_stream().filter(|_| sliding);
-    let mut last_frame_end: Option<i64> = None;
+    let mut frames = if sliding { FrameEnds::new(spec) } else { FrameEnds::off() };
+    let mut thin = Thinning::new(stride, dense_near_onset_ns);
+    // Episodes by start (they do not overlap on one robot): the one a frame end lies in, by bisection.
+    let mut by_start: Vec<usize> = (0..eps.len()).collect();
+    by_start.sort_by_key(|&i| eps[i].start_ns);
     // Exactly the streams the assembler uses (the live service's too), so that its emission rule waits
     // for the same streams and the reference sees the same gripper history.
     let streams: Vec<Stream> = asm.used_streams().collect();
     for msg in MergedReader::new(archive, robot, &streams)? {
         let msg = msg?;
         let verdict = asm.push(&msg);
-        if let Some(fs) = frames {
-            if verdict == Push::Accepted && msg.stream() == fs {
-                if let Some(end) = asm.adjusted_stamp(&msg).and_then(|s| s.checked_add(1)) {
-                    if last_frame_end.is_none_or(|l| i128::from(end) - i128::from(l) >= i128::from(spec.hop_ns)) {
-                        last_frame_end = Some(end);
-                        if let Some(i) = eps.iter().position(|e| {
-                            e.start_ns + spec.span_ns() <= end && end <= e.end_ns && e.phase_start(Phase::Stability) != Some(end)
-                        }) {
-                            frame_count += 1;
-                            if (frame_count - 1) % u64::from(stride.max(1)) == 0 || near_onset(&eps[i], end, dense_near_onset_ns) {
-                                pending.entry((end, true)).or_insert(Anchor { end_ns: end, episode: i, decision: false });
-                            }
-                        }
-                    }
+        if let Some(end) = frames.offer(&asm, &msg, &verdict) {
+            let k = by_start.partition_point(|&i| eps[i].start_ns + spec.span_ns() <= end);
+            if let Some(&i) = k.checked_sub(1).and_then(|k| by_start.get(k)) {
+                let e = &eps[i];
+                if end <= e.end_ns && e.phase_start(Phase::Stability) != Some(end) && thin.keep(e, end) {
+                    pending.entry((end, true)).or_insert(Anchor { end_ns: end, episode: i, decision: false });
                 }
             }
         }
@@ -262,7 +256,7 @@ fn windows_of_robot(
         }
         if took {
             // The earliest end still to come: the first pending one, and with frame ends the next frame's.
-            let next_frame = frames.and(last_frame_end).map(|l| l.saturating_add(spec.hop_ns));
+            let next_frame = frames.next_possible();
             let next = match (pending.keys().next().map(|k| k.0), next_frame) {
                 (Some(a), Some(b)) => Some(a.min(b)),
                 (a, b) => a.or(b),
@@ -300,20 +294,31 @@ fn near_onset(e: &EpisodeRecord, end_ns: i64, within_ns: i64) -> bool {
     within_ns > 0 && e.slip_onset_ns.is_some_and(|o| (i128::from(end_ns) - 1 - i128::from(o)).abs() <= i128::from(within_ns))
 }
 
-/// Keeps one sliding anchor in `stride`, counted over the robot in end order, and every one near its
-/// episode's slip onset (decision anchors all stay).
-fn strided(mut anchors: Vec<Anchor>, stride: u32, eps: &[EpisodeRecord], dense_near_onset_ns: i64) -> Vec<Anchor> {
-    if stride > 1 {
-        anchors.sort_by_key(|a| (a.end_ns, !a.decision));
-        let mut n = 0u64;
-        anchors.retain(|a| {
-            if a.decision {
-                return true;
-            }
-            n += 1;
-            (n - 1) % u64::from(stride) == 0 || near_onset(&eps[a.episode], a.end_ns, dense_near_onset_ns)
-        });
+/// `--stride` and `--dense-near-onset-ms`: of a robot's sliding windows, in end order, keeps one in
+/// `stride` and every one near its episode's slip onset.
+struct Thinning {
+    stride: u64,
+    dense_near_onset_ns: i64,
+    seen: u64,
+}
+
+impl Thinning {
+    fn new(stride: u32, dense_near_onset_ns: i64) -> Thinning {
+        Thinning { stride: u64::from(stride.max(1)), dense_near_onset_ns, seen: 0 }
     }
+
+    /// Whether the next sliding window (of episode `e`, ending at `end_ns`) is kept.
+    fn keep(&mut self, e: &EpisodeRecord, end_ns: i64) -> bool {
+        self.seen += 1;
+        (self.seen - 1) % self.stride == 0 || near_onset(e, end_ns, self.dense_near_onset_ns)
+    }
+}
+
+/// Keeps the grid's sliding anchors [`Thinning`] keeps (decision anchors all stay).
+fn strided(mut anchors: Vec<Anchor>, stride: u32, eps: &[EpisodeRecord], dense_near_onset_ns: i64) -> Vec<Anchor> {
+    let mut thin = Thinning::new(stride, dense_near_onset_ns);
+    anchors.sort_by_key(|a| (a.end_ns, !a.decision));
+    anchors.retain(|a| a.decision || thin.keep(&eps[a.episode], a.end_ns));
     anchors
 }
 

@@ -706,30 +706,22 @@ async fn publish_outputs(
                 a.published_unix_ns = unix_now_ns();
                 a.latency_ms = a.timing.sample_rx_unix_ns.map(|t| (a.published_unix_ns - t) as f64 / 1e6);
                 tracing::info!(robot = %a.robot, episode = ?a.episode, p_slip = a.p_slip, degraded = ?a.degraded, "slip alert");
-                let json = a.to_json();
-                if let Some(r) = &mut ros2 {
-                    if let Err(e) = r.publish(&ctx.session, &a.robot, &json).await {
-                        counters.add(|s| s.put_failed += 1);
-                        put_failed.record(&format_args!("{}: ROS 2 alert not published: {e:#}", a.robot));
-                    }
-                }
-                json
+                a.to_json()
             }
             Out::Slipping(mut a) => {
                 a.published_unix_ns = unix_now_ns();
                 a.latency_ms = a.timing.sample_rx_unix_ns.map(|t| (a.published_unix_ns - t) as f64 / 1e6);
                 tracing::info!(robot = %a.robot, episode = ?a.episode, frame_stamp_ns = a.frame_stamp_ns, p_slipping = a.p_slipping, "slipping alert");
-                let json = a.to_json();
-                // This service's ROS 2 alert topic carries its model's alerts (the JSON's `format` says which).
-                if let Some(r) = &mut ros2 {
-                    if let Err(e) = r.publish(&ctx.session, &a.robot, &json).await {
-                        counters.add(|s| s.put_failed += 1);
-                        put_failed.record(&format_args!("{}: ROS 2 slipping alert not published: {e:#}", a.robot));
-                    }
-                }
-                json
+                a.to_json()
             }
         };
+        // This service's ROS 2 alert topic carries its model's alerts (the JSON's `format` says which kind).
+        if let (true, Some(r)) = (is_alert, &mut ros2) {
+            if let Err(e) = r.publish(&ctx.session, &out_robot, &json).await {
+                counters.add(|s| s.put_failed += 1);
+                put_failed.record(&format_args!("{out_robot}: ROS 2 alert not published: {e:#}"));
+            }
+        }
         if let Err(e) = publisher.put(json).await {
             counters.add(|s| s.put_failed += 1);
             put_failed.record(&format_args!("{} {}: not published: {e}", out_robot, if is_alert { "alert" } else { "prediction" }));

@@ -114,10 +114,10 @@ pub struct OnsetScores {
     pub false_alarms: u64,
     /// … per stable episode …
     pub false_alarms_per_stable_episode: Option<f64>,
-    /// … and the share of stable episodes with at least one.
+    /// Stable episodes with at least one …
+    pub stable_episodes_with_alarm: u64,
+    /// … and their share.
     pub stable_episodes_alerted: Option<f64>,
-    #[serde(skip)]
-    stable_episodes_alerted_n: u64,
     /// Onset → first slipping alert at this subscriber, ms (sensor time to
     /// the completing sample, then wall clock; detected episodes).
     pub onset_to_alert_ms: Stats,
@@ -483,7 +483,7 @@ impl Scorer {
         if !unstable {
             o.stable_episodes += 1;
             o.false_alarms += slipping.len() as u64;
-            o.stable_episodes_alerted_n += u64::from(!slipping.is_empty());
+            o.stable_episodes_with_alarm += u64::from(!slipping.is_empty());
             return;
         }
         let Some(onset) = rec.slip_onset_ns else { return };
@@ -516,7 +516,7 @@ impl Scorer {
             let r = |a: u64, b: u64| (b > 0).then(|| a as f64 / b as f64);
             o.detection_rate = r(o.detected, o.unstable_episodes);
             o.false_alarms_per_stable_episode = r(o.false_alarms, o.stable_episodes);
-            o.stable_episodes_alerted = r(o.stable_episodes_alerted_n, o.stable_episodes);
+            o.stable_episodes_alerted = r(o.stable_episodes_with_alarm, o.stable_episodes);
             o.onset_to_alert_ms = Stats::exact(&self.onset_latency.iter().map(|l| l.0).collect::<Vec<f64>>());
             o.onset_to_sample_ms = Stats::exact(&self.onset_latency.iter().map(|l| l.1).collect::<Vec<f64>>());
             s.onset = Some(o);

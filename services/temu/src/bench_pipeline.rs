@@ -389,6 +389,7 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
     let start_stats: Vec<Option<(f64, f64)>> = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
     let mut peak_rss = vec![0f64; pids.len()];
     let mut scorer = temu_metrics::core::Scorer::new(0.5);
+    let intake = temu_runtime::Intake::new("bench: episode event dropped");
     let (mut n_preds, mut batch_sum) = (0u64, 0f64);
     let (mut e2e, mut alert_e2e) = (Vec::new(), Vec::new());
     let t0 = Instant::now();
@@ -440,8 +441,7 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
             s = events.recv_async() => {
                 let s = s.map_err(|e| anyhow!("{e}"))?;
                 scorer.tick(unix_now_ns());
-                let key = s.key_expr().as_str().to_owned();
-                if let (Ok((robot, _)), Ok(temu_schemas::Message::Event(ev))) = (keys::parse(&key), temu_schemas::wire::decode(&s.payload().to_bytes())) {
+                if let Some((robot, temu_schemas::Message::Event(ev))) = intake.sensor(s.key_expr().as_str(), &s.payload().to_bytes()) {
                     scorer.event(robot.as_str(), &ev);
                 }
             }

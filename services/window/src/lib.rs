@@ -120,5 +120,5 @@ pub mod stream;
 
 pub use crate::core::{Assembler, Counters, Push, Reference, StreamCounters, Undecodable};
 pub use crate::image::ImageError;
-pub use crate::stream::{grid_ceil, hop_ends, windows_at, ClockCounters, ClockPolicy, HopEnds, Jump, Streamer};
+pub use crate::stream::{grid_ceil, hop_ends, windows_at, ClockCounters, ClockPolicy, FrameEnds, HopEnds, Jump, Streamer};
 pub use temu_schemas::window::{SpecError, Window, WindowInput, WindowSpec};

@@ -44,6 +44,55 @@ impl Iterator for HopEnds {
     }
 }
 
+/// Where windows end with [`Ends::Frames`](temu_schemas::window::Ends::Frames): each frame of that
+/// stream the assembler accepted, stamped at least `hop_ns` after the last one taken, ends a window at its
+/// stamp + 1 (end-inclusive). One rule for the live [`Streamer`] and the offline dataset builder, so both
+/// find the same frames. Off (never an end) for grid specs.
+#[derive(Debug, Clone)]
+pub struct FrameEnds {
+    stream: Option<Stream>,
+    hop_ns: i64,
+    last: Option<i64>,
+}
+
+impl FrameEnds {
+    pub fn new(spec: &WindowSpec) -> FrameEnds {
+        FrameEnds { stream: spec.ends.frame_stream(), hop_ns: spec.hop_ns, last: None }
+    }
+
+    /// Never an end (a grid spec, or the builder without sliding windows).
+    pub fn off() -> FrameEnds {
+        FrameEnds { stream: None, hop_ns: 1, last: None }
+    }
+
+    pub fn is_on(&self) -> bool {
+        self.stream.is_some()
+    }
+
+    /// The end `msg` starts, given the assembler's verdict on it, if any. A frame behind the last end (out
+    /// of order within the skew) or closer to it than the hop ends none.
+    pub fn offer(&mut self, asm: &Assembler, msg: &Message, verdict: &Push) -> Option<i64> {
+        if *verdict != Push::Accepted || Some(msg.stream()) != self.stream {
+            return None;
+        }
+        let end = asm.adjusted_stamp(msg)?.checked_add(1)?;
+        if self.last.is_some_and(|l| i128::from(end) - i128::from(l) < i128::from(self.hop_ns)) {
+            return None;
+        }
+        self.last = Some(end);
+        Some(end)
+    }
+
+    /// The earliest end a later frame can start (a hop after the last), once one was taken.
+    pub fn next_possible(&self) -> Option<i64> {
+        self.last.map(|l| l.saturating_add(self.hop_ns))
+    }
+
+    pub fn reset(&mut self) {
+        self.last = None;
+    }
+}
+
 /// How a [`Streamer`] treats a robot's clock: what is implausibly far ahead,
 /// and how many refused samples make a clock jump (a stream restart).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -149,12 +198,10 @@ pub struct Streamer {
     asm: Assembler,
     /// Grid ends: the next end on the grid. Frame ends: unused (`pending`).
     next_end: Option<i64>,
-    /// [`Ends::Frames`](temu_schemas::window::Ends::Frames): the stream whose frames end windows.
-    frame_stream: Option<Stream>,
+    /// [`Ends::Frames`](temu_schemas::window::Ends::Frames): which frames end windows.
+    frames: FrameEnds,
     /// Frame ends not yet emitted, ascending.
     pending: VecDeque<i64>,
-    /// The newest frame end taken (the hop spacing counts from it).
-    last_frame_end: Option<i64>,
     /// The grid ran past i64; nothing more is emitted.
     exhausted: bool,
     clock: ClockPolicy,
@@ -177,13 +224,12 @@ impl Streamer {
     /// A streamer with its own clock rules (`clock` is assumed valid: see
     /// [`ClockPolicy::validate`]).
     pub fn with_clock(spec: WindowSpec, clock: ClockPolicy) -> Result<Streamer, SpecError> {
-        let frame_stream = spec.ends.frame_stream();
+        let frames = FrameEnds::new(&spec);
         Ok(Streamer {
             asm: Assembler::new(spec)?,
             next_end: None,
-            frame_stream,
+            frames,
             pending: VecDeque::new(),
-            last_frame_end: None,
             exhausted: false,
             clock,
             candidates: Vec::new(),
@@ -201,9 +247,10 @@ impl Streamer {
 
     /// The end of the next window to be emitted, once known.
     pub fn next_end(&self) -> Option<i64> {
-        match self.frame_stream {
-            None => self.next_end,
-            Some(_) => self.pending.front().copied(),
+        if self.frames.is_on() {
+            self.pending.front().copied()
+        } else {
+            self.next_end
         }
     }
 
@@ -255,17 +302,8 @@ impl Streamer {
             self.candidates.clear();
             self.candidate_jump = None;
             self.accepted_since_reset += 1;
-            if let Some(fs) = self.frame_stream {
-                if msg.stream() == fs {
-                    if let Some(end) = self.asm.adjusted_stamp(msg).and_then(|s| s.checked_add(1)) {
-                        let hop = i128::from(self.asm.spec().hop_ns);
-                        // A frame behind the last end (out of order within the skew) ends no window.
-                        if self.last_frame_end.is_none_or(|l| i128::from(end) - i128::from(l) >= hop) {
-                            self.pending.push_back(end);
-                            self.last_frame_end = Some(end);
-                        }
-                    }
-                }
+            if self.frames.is_on() {
+                self.pending.extend(self.frames.offer(&self.asm, msg, &p));
             } else if self.next_end.is_none() && !self.exhausted {
                 // The first accepted sample set the watermark to its stamp.
                 self.next_end = self
@@ -307,7 +345,7 @@ impl Streamer {
         self.asm.reset();
         self.next_end = None;
         self.pending.clear();
-        self.last_frame_end = None;
+        self.frames.reset();
         self.exhausted = false;
         self.accepted_since_reset = 0;
         self.emitted_end = None;
@@ -331,7 +369,7 @@ impl Streamer {
     }
 
     fn drain(&mut self, out: &mut Vec<Window>, flushing: bool) {
-        if self.frame_stream.is_some() {
+        if self.frames.is_on() {
             return self.drain_frames(out, flushing);
         }
         let hop = self.asm.spec().hop_ns;
@@ -389,12 +427,8 @@ impl Streamer {
             emitted = true;
         }
         if emitted {
-            // The earliest end still to come: the oldest pending one, else the next frame's (at least a hop
-            // after the last).
-            let next = self.pending.front().copied().or_else(|| {
-                self.last_frame_end.map(|l| l.saturating_add(self.asm.spec().hop_ns))
-            });
-            if let Some(n) = next {
+            // The earliest end still to come: the oldest pending one, else the next frame's.
+            if let Some(n) = self.pending.front().copied().or(self.frames.next_possible()) {
                 self.asm.evict(n);
             }
         }
