@@ -17,13 +17,23 @@
 //! [`Window::inputs`] holds one [`WindowInput`] per input of the spec, in this
 //! fixed order ([`INPUT_ORDER`]), skipping inputs the spec does not have:
 //! `tactile`, `rgb`, `side_cam`, `top_cam`, `ft`, `proprio`. Every `data` is a
-//! row-major (C order) `float32` tensor of `shape`; `mask[t]` is 1 when
-//! timestep `t` has data for that input, 0 otherwise. **Masked timesteps hold
-//! zeros.**
+//! row-major (C order) tensor of `shape`; `mask[t]` is 1 when timestep `t`
+//! has data for that input, 0 otherwise. **Masked timesteps hold zeros.**
 //!
-//! | input | shape | content |
+//! Images travel as `u8` pixels ([`Tensor::U8`], a quarter of the bytes of
+//! `f32`), F/T and proprio as `f32`. What a model reads is always `f32`:
+//! [`WindowInput::values`] (the inference service's preparation step, the
+//! dataset builder's columns) scales the pixels by `1/255` and, for `tactile`
+//! with `reference.subtract` and a reference found, subtracts the raw
+//! reference frame the window carries with the input
+//! ([`WindowInput::reference`], `[3, H, W]` `u8`) from each frame of each
+//! present timestep. [`Window::to_f32`] is the same window as `f32` tensors
+//! (what version 1 of the encoding carried; in version 2 it is a valid window
+//! too, with `dtype` f32 images, and it serves the same predictions).
+//!
+//! | input | shape | content (model values) |
 //! |---|---|---|
-//! | image (`tactile` `rgb` `side_cam` `top_cam`) | `[T, 3*F1, H, W]` | F1 frames per timestep stacked on channels in time order: channels `3j..3j+3` are R, G, B of frame `j`. Values `pixel/255` in `[0, 1]`; for `tactile` with `reference.subtract` and a reference found, minus the reference frame `/255`, so in `[-1, 1]`. Mono8 sources give R = G = B. |
+//! | image (`tactile` `rgb` `side_cam` `top_cam`) | `[T, 3*F1, H, W]` | F1 frames per timestep stacked on channels in time order: channels `3j..3j+3` are R, G, B of frame `j`. On the wire `u8` pixels of the resized frame (rounded to nearest, see `temu-window`); values `pixel/255` in `[0, 1]`; for `tactile` with `reference.subtract` and a reference found, `pixel/255 - reference/255`, so in `[-1, 1]`. Mono8 sources give R = G = B. |
 //! | `ft` | `[T, F2, 6]` | F2 readings per timestep: Fx Fy Fz (N), Tx Ty Tz (N·m), standardised `(v - ft_mean) / ft_std` when `normalization` is set |
 //! | `proprio` | `[T, 15]` | joint positions 0..6 (rad), joint velocities 0..6 (rad/s), gripper width (m), gripper force (N), command force (N); standardised with `proprio_mean/std` when `normalization` is set |
 //!
@@ -70,9 +80,17 @@
 //!   name length      u8      <= MAX_INPUT_NAME_LEN, then the UTF-8 bytes
 //!   rank             u8      1..=MAX_RANK
 //!   shape            rank x u32; product <= MAX_WINDOW_FLOATS
-//!   data             product(shape) x f32
+//!   dtype            u8      0 = f32 | 1 = u8
+//!   data             product(shape) x (f32 | u8)
 //!   mask             shape[0] x u8, each 0 | 1
+//!   reference        u8      0 | 1 (u8 inputs of shape [T, 3*F, H, W] only), then
+//!     frame          3 * H * W x u8, planar like one frame of data
 //! ```
+//!
+//! Version 2 added `dtype` and `reference`; version 1 (every input `f32`, no
+//! reference) is refused with [`WindowDecodeError::UnsupportedVersion`]:
+//! windows are never stored in this encoding (the dataset builder writes
+//! Arrow), so only a mixed deployment meets one, and it is told so.
 //!
 //! Decoding is strict and total, as in [`crate::wire`]: it never panics, never
 //! allocates more than the input's length (every declared size is checked
@@ -112,7 +130,7 @@ pub const MAX_TIMESTEPS: u32 = 4096;
 pub const MAX_SAMPLES_PER_TIMESTEP: u32 = 4096;
 /// Largest image width or height of an input, pixels.
 pub const MAX_INPUT_SIDE: u32 = 1024;
-/// Most `f32` values in one input of one window (and in its encoding): 64 Mi.
+/// Most values (of either element type) in one input of one window: 64 Mi.
 pub const MAX_WINDOW_FLOATS: u64 = 1 << 26;
 
 /// Why a spec cannot be used. Names the field.
@@ -578,6 +596,25 @@ impl WindowSpec {
             image => self.images.get(image).map(|i| vec![t, 3 * i.frames, i.height, i.width]),
         }
     }
+
+    /// Bytes of the encoding of a window of this spec as the windowing core
+    /// makes it (images `u8`, the rest `f32`), with the tactile reference
+    /// frame when the spec subtracts one: the largest window it makes (one
+    /// without a reference found is `3 * H * W` bytes shorter).
+    pub fn encoded_window_len(&self) -> usize {
+        let mut n = 2 + 2 + 1 + 8 + 1 + 4 + 1 + self.id().len() + 1;
+        for name in self.input_names() {
+            let shape = self.input_shape(name).unwrap_or_default();
+            let elems: usize = shape.iter().map(|&d| d as usize).product();
+            let image = self.images.contains_key(name);
+            n += 1 + name.len() + 1 + 4 * shape.len() + 1;
+            n += elems * if image { 1 } else { 4 } + shape.first().copied().unwrap_or(0) as usize + 1;
+            if image && name == "tactile" && self.reference.subtract {
+                n += 3 * shape[2] as usize * shape[3] as usize;
+            }
+        }
+        n
+    }
 }
 
 fn is_zero(v: &i64) -> bool {
@@ -695,6 +732,80 @@ pub const WINDOW_SPEC_JSON_SCHEMA: &str = r##"{
 // ---------------------------------------------------------------------------
 // The Window message
 
+/// Element type of a window input on the wire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DType {
+    F32,
+    U8,
+}
+
+impl DType {
+    /// Its tag in the window encoding.
+    pub fn tag(self) -> u8 {
+        match self {
+            DType::F32 => 0,
+            DType::U8 => 1,
+        }
+    }
+
+    /// Bytes per element.
+    pub fn size(self) -> usize {
+        match self {
+            DType::F32 => 4,
+            DType::U8 => 1,
+        }
+    }
+}
+
+/// The values of a window input as they travel: `f32` (F/T, proprio, and
+/// images of a window converted with [`Window::to_f32`]) or `u8` pixels
+/// (images as the windowing core makes them). [`WindowInput::values`] gives
+/// the `f32` tensor a model reads either way.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Tensor {
+    F32(Vec<f32>),
+    U8(Vec<u8>),
+}
+
+impl Tensor {
+    pub fn dtype(&self) -> DType {
+        match self {
+            Tensor::F32(_) => DType::F32,
+            Tensor::U8(_) => DType::U8,
+        }
+    }
+
+    /// Number of elements.
+    pub fn len(&self) -> usize {
+        match self {
+            Tensor::F32(v) => v.len(),
+            Tensor::U8(v) => v.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The `f32` values, if that is the element type.
+    pub fn as_f32(&self) -> Option<&[f32]> {
+        match self {
+            Tensor::F32(v) => Some(v),
+            Tensor::U8(_) => None,
+        }
+    }
+
+    /// The `u8` values, if that is the element type.
+    pub fn as_u8(&self) -> Option<&[u8]> {
+        match self {
+            Tensor::U8(v) => Some(v),
+            Tensor::F32(_) => None,
+        }
+    }
+}
+
 /// One input of a window. See the module docs for the layout.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct WindowInput {
@@ -703,9 +814,50 @@ pub struct WindowInput {
     /// Tensor shape; `shape[0]` is the number of timesteps.
     pub shape: Vec<u32>,
     /// Row-major values, `product(shape)` of them.
-    pub data: Vec<f32>,
+    pub data: Tensor,
     /// Per timestep: 1 = the timestep has data, 0 = masked (data zeros).
     pub mask: Vec<u8>,
+    /// `u8` image inputs only: a planar `[3, H, W]` frame subtracted from
+    /// every frame of every present timestep when the values are read
+    /// ([`WindowInput::values`]) — the pre-contact reference of `tactile`
+    /// when the spec subtracts it and one was found.
+    pub reference: Option<Vec<u8>>,
+}
+
+impl WindowInput {
+    /// The `f32` tensor a model reads (see the module docs): `f32` data as
+    /// they are; `u8` pixels as `p as f32 / 255.0`, or with a reference
+    /// `p as f32 / 255.0 - r as f32 / 255.0` at present timesteps (masked
+    /// timesteps stay 0) — the arithmetic the windowing core used when it
+    /// carried `f32` images, so the values are bit-identical to it.
+    pub fn values(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.data.len());
+        self.extend_values(&mut out);
+        out
+    }
+
+    /// [`WindowInput::values`], appended to `out`.
+    pub fn extend_values(&self, out: &mut Vec<f32>) {
+        match &self.data {
+            Tensor::F32(v) => out.extend_from_slice(v),
+            Tensor::U8(px) => match &self.reference {
+                None => out.extend(px.iter().map(|&p| f32::from(p) / 255.0)),
+                Some(r) if !r.is_empty() && !self.mask.is_empty() => {
+                    let per_t = px.len() / self.mask.len();
+                    for (t, chunk) in px.chunks(per_t.max(1)).enumerate() {
+                        if self.mask.get(t).copied().unwrap_or(0) == 0 {
+                            out.extend(std::iter::repeat_n(0.0f32, chunk.len()));
+                            continue;
+                        }
+                        for frame in chunk.chunks(r.len()) {
+                            out.extend(frame.iter().zip(r).map(|(&p, &q)| f32::from(p) / 255.0 - f32::from(q) / 255.0));
+                        }
+                    }
+                }
+                Some(_) => out.extend(px.iter().map(|&p| f32::from(p) / 255.0)),
+            },
+        }
+    }
 }
 
 /// A feature window: model inputs for the time range `[end_ns - span, end_ns)`.
@@ -730,12 +882,36 @@ impl Window {
     pub fn input(&self, name: &str) -> Option<&WindowInput> {
         self.inputs.iter().find(|i| i.name == name)
     }
+
+    /// The same window with every input as the `f32` values a model reads
+    /// ([`WindowInput::values`]) and no reference: what the `u8` encoding
+    /// replaces, 4x its image bytes. Both serve the same predictions.
+    pub fn to_f32(&self) -> Window {
+        let inputs = self
+            .inputs
+            .iter()
+            .map(|i| WindowInput {
+                name: i.name.clone(),
+                shape: i.shape.clone(),
+                data: Tensor::F32(i.values()),
+                mask: i.mask.clone(),
+                reference: None,
+            })
+            .collect();
+        Window {
+            end_ns: self.end_ns,
+            spec_id: self.spec_id.clone(),
+            inputs,
+            reference_found: self.reference_found,
+            dropped_non_finite: self.dropped_non_finite,
+        }
+    }
 }
 
 /// First two bytes of every window encoding.
 pub const WINDOW_MAGIC: [u8; 2] = *b"TW";
 /// Version of the window wire layout; bump on any change.
-pub const WINDOW_WIRE_VERSION: u16 = 1;
+pub const WINDOW_WIRE_VERSION: u16 = 2;
 /// Flags byte [`encode_window`] writes for a window [`validate_window`] rejects.
 pub const WINDOW_INVALID_FLAGS: u8 = 0xFF;
 /// Longest spec id, bytes.
@@ -772,6 +948,8 @@ pub enum WindowDecodeError {
     InvalidUtf8 { field: &'static str },
     #[error("{0} trailing bytes after the window")]
     TrailingBytes(usize),
+    #[error("input {name}: a reference frame needs a u8 input of shape [T, 3*F, H, W] and 3*H*W bytes")]
+    BadReference { name: String },
 }
 
 /// Number of elements of a shape, if it is within [`MAX_WINDOW_FLOATS`].
@@ -785,6 +963,18 @@ fn shape_len(shape: &[u32]) -> Result<u64, WindowDecodeError> {
         }
     }
     Ok(n)
+}
+
+/// Length of the reference frame a `u8` input of rank 4 whose channels are
+/// frames of 3 (`[T, 3*F, H, W]`) may carry: `3 * H * W`; `None` for any
+/// other input.
+fn reference_len(i: &WindowInput) -> Option<usize> {
+    match (&i.data, i.shape.as_slice()) {
+        (Tensor::U8(_), &[_, c, h, w]) if c > 0 && c % 3 == 0 => {
+            usize::try_from(u64::from(h) * u64::from(w) * 3).ok().filter(|&n| n > 0)
+        }
+        _ => None,
+    }
 }
 
 /// Checks that `w` has a valid encoding: the limits [`decode_window`]
@@ -816,6 +1006,12 @@ pub fn validate_window(w: &Window) -> Result<(), WindowDecodeError> {
             return Err(WindowDecodeError::BadRank(i.shape.len()));
         }
         let n = shape_len(&i.shape)?;
+        if let Some(r) = &i.reference {
+            let frame = reference_len(i);
+            if frame != Some(r.len()) {
+                return Err(WindowDecodeError::BadReference { name: i.name.clone() });
+            }
+        }
         if n != i.data.len() as u64 {
             return Err(WindowDecodeError::LengthMismatch {
                 field: "input.data",
@@ -841,7 +1037,9 @@ pub fn validate_window(w: &Window) -> Result<(), WindowDecodeError> {
 pub fn encoded_window_len(w: &Window) -> usize {
     let mut n = 2 + 2 + 1 + 8 + 1 + 4 + 1 + w.spec_id.len() + 1;
     for i in &w.inputs {
-        n += 1 + i.name.len() + 1 + 4 * i.shape.len() + 4 * i.data.len() + i.mask.len();
+        n += 1 + i.name.len() + 1 + 4 * i.shape.len() + 1;
+        n += i.data.dtype().size() * i.data.len() + i.mask.len();
+        n += 1 + i.reference.as_ref().map_or(0, Vec::len);
     }
     n
 }
@@ -849,32 +1047,92 @@ pub fn encoded_window_len(w: &Window) -> usize {
 /// Encodes a window. Never fails; an invalid window is written with the flags
 /// byte [`WINDOW_INVALID_FLAGS`], so decoding it fails (as in [`crate::wire`]).
 pub fn encode_window(w: &Window) -> Vec<u8> {
-    let mut out = Vec::with_capacity(encoded_window_len(w));
+    let mut out = vec![0u8; encoded_window_len(w)];
+    let written = write_window(w, &mut out);
+    debug_assert_eq!(written, out.len());
+    out
+}
+
+/// Encodes a window into `out`, which must be exactly
+/// [`encoded_window_len`] bytes (a buffer allocated for it: the windowing
+/// service encodes into shared memory this way, without a copy). The same
+/// bytes as [`encode_window`]; `Err` (and `out` untouched) when the length
+/// differs.
+pub fn encode_window_into(w: &Window, out: &mut [u8]) -> Result<(), WindowDecodeError> {
+    let len = encoded_window_len(w);
+    if out.len() != len {
+        return Err(WindowDecodeError::LengthMismatch { field: "output buffer", expected: len as u64, found: out.len() as u64 });
+    }
+    write_window(w, out);
+    Ok(())
+}
+
+/// A cursor over a buffer sized by [`encoded_window_len`].
+struct Sink<'a> {
+    buf: &'a mut [u8],
+    pos: usize,
+}
+
+impl Sink<'_> {
+    #[inline]
+    fn put(&mut self, bytes: &[u8]) {
+        // Sized by encoded_window_len, which counts every byte written below.
+        let end = (self.pos + bytes.len()).min(self.buf.len());
+        let n = end - self.pos;
+        self.buf[self.pos..end].copy_from_slice(&bytes[..n]);
+        self.pos = end;
+    }
+
+    /// `n` bytes to fill in place.
+    #[inline]
+    fn space(&mut self, n: usize) -> &mut [u8] {
+        let end = (self.pos + n).min(self.buf.len());
+        let s = &mut self.buf[self.pos..end];
+        self.pos = end;
+        s
+    }
+}
+
+fn write_window(w: &Window, buf: &mut [u8]) -> usize {
+    let mut out = Sink { buf, pos: 0 };
     let flags = if validate_window(w).is_ok() { 0 } else { WINDOW_INVALID_FLAGS };
-    out.extend_from_slice(&WINDOW_MAGIC);
-    out.extend_from_slice(&WINDOW_WIRE_VERSION.to_le_bytes());
-    out.push(flags);
-    out.extend_from_slice(&w.end_ns.to_le_bytes());
-    out.push(u8::from(w.reference_found));
-    out.extend_from_slice(&w.dropped_non_finite.to_le_bytes());
+    out.put(&WINDOW_MAGIC);
+    out.put(&WINDOW_WIRE_VERSION.to_le_bytes());
+    out.put(&[flags]);
+    out.put(&w.end_ns.to_le_bytes());
+    out.put(&[u8::from(w.reference_found)]);
+    out.put(&w.dropped_non_finite.to_le_bytes());
     // Saturating lengths: an over-long field makes the window invalid, and the
     // flags byte already says so.
-    out.push(u8::try_from(w.spec_id.len()).unwrap_or(u8::MAX));
-    out.extend_from_slice(w.spec_id.as_bytes());
-    out.push(u8::try_from(w.inputs.len()).unwrap_or(u8::MAX));
+    out.put(&[u8::try_from(w.spec_id.len()).unwrap_or(u8::MAX)]);
+    out.put(w.spec_id.as_bytes());
+    out.put(&[u8::try_from(w.inputs.len()).unwrap_or(u8::MAX)]);
     for i in &w.inputs {
-        out.push(u8::try_from(i.name.len()).unwrap_or(u8::MAX));
-        out.extend_from_slice(i.name.as_bytes());
-        out.push(u8::try_from(i.shape.len()).unwrap_or(u8::MAX));
+        out.put(&[u8::try_from(i.name.len()).unwrap_or(u8::MAX)]);
+        out.put(i.name.as_bytes());
+        out.put(&[u8::try_from(i.shape.len()).unwrap_or(u8::MAX)]);
         for d in &i.shape {
-            out.extend_from_slice(&d.to_le_bytes());
+            out.put(&d.to_le_bytes());
         }
-        for v in &i.data {
-            out.extend_from_slice(&v.to_bits().to_le_bytes());
+        out.put(&[i.data.dtype().tag()]);
+        match &i.data {
+            Tensor::F32(v) => {
+                for (dst, x) in out.space(4 * v.len()).chunks_exact_mut(4).zip(v) {
+                    dst.copy_from_slice(&x.to_bits().to_le_bytes());
+                }
+            }
+            Tensor::U8(v) => out.put(v),
         }
-        out.extend_from_slice(&i.mask);
+        out.put(&i.mask);
+        match &i.reference {
+            None => out.put(&[0]),
+            Some(r) => {
+                out.put(&[1]);
+                out.put(r);
+            }
+        }
     }
-    out
+    out.pos
 }
 
 /// The bounds-checked cursor of [`crate::wire`], raising [`WindowDecodeError`].
@@ -944,13 +1202,28 @@ pub fn decode_window(bytes: &[u8]) -> Result<Window, WindowDecodeError> {
         // n <= MAX_WINDOW_FLOATS, so n * 4 fits usize on every supported
         // target; `take` checks it against the remaining input before the
         // allocation below, which is therefore bounded by the input's length.
-        let raw = r.take(n as usize * 4, "input.data")?;
-        let data = raw.chunks_exact(4).map(|c| f32::from_bits(u32::from_le_bytes([c[0], c[1], c[2], c[3]]))).collect();
+        let data = match r.u8("input.dtype")? {
+            0 => {
+                let raw = r.take(n as usize * 4, "input.data")?;
+                Tensor::F32(raw.chunks_exact(4).map(|c| f32::from_bits(u32::from_le_bytes([c[0], c[1], c[2], c[3]]))).collect())
+            }
+            1 => Tensor::U8(r.take(n as usize, "input.data")?.to_vec()),
+            value => return Err(WindowDecodeError::InvalidEnum { field: "input.dtype", value }),
+        };
         let mask = r.take(shape[0] as usize, "input.mask")?;
         if let Some(&value) = mask.iter().find(|&&m| m > 1) {
             return Err(WindowDecodeError::InvalidEnum { field: "input.mask", value });
         }
-        inputs.push(WindowInput { name, shape, data, mask: mask.to_vec() });
+        let mut input = WindowInput { name, shape, data, mask: mask.to_vec(), reference: None };
+        match r.u8("input.reference")? {
+            0 => {}
+            1 => {
+                let len = reference_len(&input).ok_or_else(|| WindowDecodeError::BadReference { name: input.name.clone() })?;
+                input.reference = Some(r.take(len, "input.reference_frame")?.to_vec());
+            }
+            value => return Err(WindowDecodeError::InvalidEnum { field: "input.reference", value }),
+        }
+        inputs.push(input);
     }
     if !r.rest.is_empty() {
         return Err(WindowDecodeError::TrailingBytes(r.rest.len()));

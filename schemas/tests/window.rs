@@ -265,8 +265,9 @@ fn sample_window() -> Window {
         inputs: vec![WindowInput {
             name: "ft".into(),
             shape: vec![2, 1],
-            data: vec![1.0, f32::from_bits(0x7FC0_0001)],
+            data: Tensor::F32(vec![1.0, f32::from_bits(0x7FC0_0001)]),
             mask: vec![1, 0],
+            reference: None,
         }],
         reference_found: true,
         dropped_non_finite: 3,
@@ -276,7 +277,7 @@ fn sample_window() -> Window {
 #[test]
 fn layout_is_as_documented() {
     let mut want = b"TW".to_vec();
-    want.extend_from_slice(&1u16.to_le_bytes());
+    want.extend_from_slice(&2u16.to_le_bytes());
     want.push(0);
     want.extend_from_slice(&(-2i64).to_le_bytes());
     want.push(1);
@@ -284,21 +285,119 @@ fn layout_is_as_documented() {
     want.extend_from_slice(&[2, b'a', b'b', 1, 2, b'f', b't', 2]);
     want.extend_from_slice(&2u32.to_le_bytes());
     want.extend_from_slice(&1u32.to_le_bytes());
+    want.push(0); // dtype f32
     want.extend_from_slice(&0x3F80_0000u32.to_le_bytes());
     want.extend_from_slice(&0x7FC0_0001u32.to_le_bytes());
     want.extend_from_slice(&[1, 0]);
+    want.push(0); // no reference
     let w = sample_window();
     assert_eq!(encode_window(&w), want);
     assert_eq!(encoded_window_len(&w), want.len());
     let back = decode_window(&want).unwrap();
-    assert_eq!(back.inputs[0].data[1].to_bits(), 0x7FC0_0001);
+    assert_eq!(back.inputs[0].data.as_f32().unwrap()[1].to_bits(), 0x7FC0_0001);
+    let mut into = vec![0u8; want.len()];
+    encode_window_into(&w, &mut into).unwrap();
+    assert_eq!(into, want);
+    assert!(encode_window_into(&w, &mut vec![0u8; want.len() + 1]).is_err(), "a buffer of another length");
+    // Version 1 (f32 only) is refused by name.
+    let mut v1 = want.clone();
+    v1[2] = 1;
+    assert_eq!(decode_window(&v1), Err(WindowDecodeError::UnsupportedVersion(1)));
+}
+
+/// A u8 image input of 2 timesteps x 1 frame of 1x2 pixels, with a reference.
+fn u8_image_window() -> Window {
+    Window {
+        end_ns: 5,
+        spec_id: "cd".into(),
+        inputs: vec![WindowInput {
+            name: "tactile".into(),
+            shape: vec![2, 3, 1, 2],
+            data: Tensor::U8(vec![10, 20, 30, 40, 50, 60, 0, 0, 0, 0, 0, 0]),
+            mask: vec![1, 0],
+            reference: Some(vec![5, 25, 30, 0, 255, 1]),
+        }],
+        reference_found: true,
+        dropped_non_finite: 0,
+    }
+}
+
+#[test]
+fn u8_layout_and_model_values_are_as_documented() {
+    let w = u8_image_window();
+    let bytes = encode_window(&w);
+    let mut want = b"TW".to_vec();
+    want.extend_from_slice(&2u16.to_le_bytes());
+    want.push(0);
+    want.extend_from_slice(&5i64.to_le_bytes());
+    want.push(1);
+    want.extend_from_slice(&0u32.to_le_bytes());
+    want.extend_from_slice(&[2, b'c', b'd', 1, 7]);
+    want.extend_from_slice(b"tactile");
+    want.push(4);
+    for d in [2u32, 3, 1, 2] {
+        want.extend_from_slice(&d.to_le_bytes());
+    }
+    want.push(1); // dtype u8
+    want.extend_from_slice(&[10, 20, 30, 40, 50, 60, 0, 0, 0, 0, 0, 0]);
+    want.extend_from_slice(&[1, 0]);
+    want.push(1);
+    want.extend_from_slice(&[5, 25, 30, 0, 255, 1]);
+    assert_eq!(bytes, want);
+    assert_eq!(decode_window(&bytes).unwrap(), w);
+    // Model values: p/255 - r/255 at the present timestep, zeros at the masked one.
+    let v = w.inputs[0].values();
+    let px = [10u8, 20, 30, 40, 50, 60];
+    let r = [5u8, 25, 30, 0, 255, 1];
+    for k in 0..6 {
+        assert_eq!(v[k].to_bits(), (f32::from(px[k]) / 255.0 - f32::from(r[k]) / 255.0).to_bits());
+    }
+    assert!(v[6..].iter().all(|x| x.to_bits() == 0));
+    // Without a reference: p/255.
+    let mut plain = w.clone();
+    plain.inputs[0].reference = None;
+    assert_eq!(plain.inputs[0].values()[..6], px.map(|p| f32::from(p) / 255.0));
+    // to_f32 carries the same values as f32, without the reference; 4x the pixel bytes.
+    let f = w.to_f32();
+    assert_eq!(f.inputs[0].data.as_f32().unwrap(), v.as_slice());
+    assert_eq!(f.inputs[0].reference, None);
+    assert_eq!(decode_window(&encode_window(&f)).unwrap().inputs[0].values(), v);
+    assert_eq!(encoded_window_len(&f) - encoded_window_len(&w), 12 * 3 - 6);
+}
+
+#[test]
+fn a_reference_needs_a_u8_image_of_frames_of_three() {
+    type Edit = fn(&mut Window);
+    let edits: Vec<Edit> = vec![
+        |w| w.inputs[0].reference.as_mut().unwrap().push(0),
+        |w| w.inputs[0].shape = vec![2, 2, 1, 3],
+        |w| w.inputs[0].shape = vec![2, 6],
+        |w| {
+            let i = &mut w.inputs[0];
+            i.data = Tensor::F32(i.values());
+        },
+    ];
+    for edit in edits {
+        let mut w = u8_image_window();
+        edit(&mut w);
+        assert!(matches!(validate_window(&w), Err(WindowDecodeError::BadReference { .. })), "{w:?}");
+        assert_eq!(decode_window(&encode_window(&w)), Err(WindowDecodeError::NonZeroFlags(WINDOW_INVALID_FLAGS)));
+    }
+    // A reference flag on an input that cannot carry one is refused when decoding.
+    let mut w = sample_window();
+    w.inputs[0].reference = None;
+    let mut b = encode_window(&w);
+    let n = b.len();
+    b[n - 1] = 1;
+    b.extend_from_slice(&[0; 8]);
+    assert!(matches!(decode_window(&b), Err(WindowDecodeError::BadReference { .. })));
 }
 
 #[test]
 fn invalid_windows_do_not_decode() {
     type Edit = fn(&mut Window);
     let edits: Vec<Edit> = vec![
-        |w| w.inputs[0].data.pop().map(drop).unwrap_or(()),
+        |w| w.inputs[0].data = Tensor::F32(vec![1.0]),
         |w| w.inputs[0].mask.push(1),
         |w| w.inputs[0].mask[0] = 2,
         |w| w.inputs[0].shape.clear(),
@@ -348,8 +447,18 @@ fn window_input() -> impl Strategy<Value = WindowInput> {
         |(name, shape)| {
             let n: usize = shape.iter().map(|&d| d as usize).product();
             let t = shape[0] as usize;
-            (prop::collection::vec(any_f32(), n), prop::collection::vec(0u8..=1, t))
-                .prop_map(move |(data, mask)| WindowInput { name: name.to_string(), shape: shape.clone(), data, mask })
+            let image = shape.len() == 4 && shape[1] > 0 && shape[1] % 3 == 0 && shape[2] * shape[3] > 0;
+            let frame = if image { 3 * (shape[2] * shape[3]) as usize } else { 0 };
+            let data = prop_oneof![
+                prop::collection::vec(any_f32(), n).prop_map(Tensor::F32),
+                prop::collection::vec(any::<u8>(), n).prop_map(Tensor::U8),
+            ];
+            let reference = prop::option::of(prop::collection::vec(any::<u8>(), frame));
+            (data, prop::collection::vec(0u8..=1, t), reference).prop_map(move |(data, mask, reference)| {
+                // A reference only where one is valid: a u8 image.
+                let reference = reference.filter(|_| image && matches!(data, Tensor::U8(_)));
+                WindowInput { name: name.to_string(), shape: shape.clone(), data, mask, reference }
+            })
         },
     )
 }
@@ -376,7 +485,12 @@ fn same(a: &Window, b: &Window) -> bool {
             x.name == y.name
                 && x.shape == y.shape
                 && x.mask == y.mask
-                && x.data.iter().map(|v| v.to_bits()).eq(y.data.iter().map(|v| v.to_bits()))
+                && x.reference == y.reference
+                && match (&x.data, &y.data) {
+                    (Tensor::F32(a), Tensor::F32(b)) => a.iter().map(|v| v.to_bits()).eq(b.iter().map(|v| v.to_bits())),
+                    (Tensor::U8(a), Tensor::U8(b)) => a == b,
+                    _ => false,
+                }
         })
 }
 
@@ -395,7 +509,7 @@ proptest! {
     #[test]
     fn random_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..256)) {
         let _ = decode_window(&bytes);
-        let mut framed = b"TW\x01\x00\x00".to_vec();
+        let mut framed = b"TW\x02\x00\x00".to_vec();
         framed.extend_from_slice(&bytes);
         if let Ok(w) = decode_window(&framed) {
             prop_assert_eq!(encode_window(&w), framed);

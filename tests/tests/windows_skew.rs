@@ -74,7 +74,7 @@ fn builder_windows(dataset: &Path, names: &[&str]) -> Table {
 }
 
 fn bits(w: &Window) -> (BTreeMap<String, (Vec<u32>, Vec<u8>)>, bool) {
-    let inputs = w.inputs.iter().map(|i| (i.name.clone(), (i.data.iter().map(|v| v.to_bits()).collect(), i.mask.clone()))).collect();
+    let inputs = w.inputs.iter().map(|i| (i.name.clone(), (i.values().iter().map(|v| v.to_bits()).collect(), i.mask.clone()))).collect();
     (inputs, w.reference_found)
 }
 

@@ -381,8 +381,8 @@ fn normalization(archive: &Archive, spec: &WindowSpec, plan: &Plan) -> Result<No
         windows_of_robot(archive, robot, &stats_spec, eps, anchors, false, 1, 0, |_, w| {
             for input in &w.inputs {
                 match input.name.as_str() {
-                    "ft" => ft.add(&input.data, &input.mask, FT_DIM),
-                    "proprio" => pr.add(&input.data, &input.mask, PROPRIO_DIM),
+                    "ft" => ft.add(&input.values(), &input.mask, FT_DIM),
+                    "proprio" => pr.add(&input.values(), &input.mask, PROPRIO_DIM),
                     _ => {}
                 }
             }
@@ -518,7 +518,11 @@ impl Rows {
         self.non_finite.append_value(w.dropped_non_finite);
         for (i, name) in self.names.iter().enumerate() {
             let input = w.input(name).with_context(|| format!("window lacks input `{name}`"))?;
-            self.inputs[i].values().append_slice(&input.data);
+            // The model's f32 values (images: pixel/255, tactile minus its reference).
+            match &input.data {
+                temu_schemas::window::Tensor::F32(v) if input.reference.is_none() => self.inputs[i].values().append_slice(v),
+                _ => self.inputs[i].values().append_slice(&input.values()),
+            }
             self.inputs[i].append(true);
             self.masks[i].values().append_slice(&input.mask);
             self.masks[i].append(true);

@@ -263,7 +263,9 @@ pub struct InferSummary {
 
 struct Queued {
     robot: RobotId,
-    payload: Vec<u8>,
+    /// The window as received: from shared memory when the windowing service
+    /// is on this host (decoded where it lies, no copy), else the bytes.
+    payload: zenoh::bytes::ZBytes,
     attachment: Option<Vec<u8>>,
     rx_unix_ns: i64,
 }
@@ -541,7 +543,7 @@ async fn subscribe_windows(
                 c.add(|s| s.windows += 1);
                 let item = Queued {
                     robot,
-                    payload: sample.payload().to_bytes().into_owned(),
+                    payload: sample.payload().clone(),
                     attachment: sample.attachment().map(|a| a.to_bytes().into_owned()),
                     rx_unix_ns: unix_now_ns(),
                 };
@@ -785,7 +787,7 @@ fn inference_loop(
         // Decode and prepare.
         let mut items = Vec::with_capacity(batch.len());
         for q in batch {
-            let w = match decode_window(&q.payload) {
+            let w = match decode_window(&q.payload.to_bytes()) {
                 Ok(w) => w,
                 Err(e) => {
                     refused.reject(&format_args!("{}: undecodable window: {e}", q.robot));
@@ -997,11 +999,11 @@ mod tests {
     }
 
     fn q(robot: &str, i: u8) -> Queued {
-        Queued { robot: RobotId::new(robot).unwrap(), payload: vec![i; 100], attachment: None, rx_unix_ns: 0 }
+        Queued { robot: RobotId::new(robot).unwrap(), payload: vec![i; 100].into(), attachment: None, rx_unix_ns: 0 }
     }
 
     fn taken(queue: &WindowQueue, max: usize) -> Vec<(String, u8)> {
-        queue.take(max, Duration::ZERO, Duration::from_millis(1)).unwrap().iter().map(|b| (b.robot.as_str().to_owned(), b.payload[0])).collect()
+        queue.take(max, Duration::ZERO, Duration::from_millis(1)).unwrap().iter().map(|b| (b.robot.as_str().to_owned(), b.payload.to_bytes()[0])).collect()
     }
 
     #[test]
@@ -1011,7 +1013,7 @@ mod tests {
             assert!(queue.push(q("r0", i)).is_empty());
         }
         let dropped = queue.push(q("r0", 3));
-        assert_eq!(dropped.iter().map(|d| d.payload[0]).collect::<Vec<_>>(), vec![0], "full: the oldest goes");
+        assert_eq!(dropped.iter().map(|d| d.payload.to_bytes()[0]).collect::<Vec<_>>(), vec![0], "full: the oldest goes");
         assert_eq!(taken(&queue, 2), vec![("r0".into(), 1), ("r0".into(), 2)], "at most max_batch, oldest first");
         assert_eq!(taken(&queue, 8).len(), 1);
         assert!(taken(&queue, 8).is_empty(), "empty after the tick");

@@ -1,5 +1,12 @@
 //! A window → the model's inputs, with degraded mode.
 //!
+//! Images arrive as `u8` pixels (window encoding version 2); this step makes
+//! the `f32` tensors the model reads — `pixel / 255`, and for `tactile` the
+//! raw pre-contact reference frame the window carries subtracted
+//! ([`temu_schemas::window::WindowInput::values`], the same values the dataset
+//! builder writes for training). A window of `f32` images
+//! ([`temu_schemas::window::Window::to_f32`]) is served the same.
+//!
 //! A modality is **degraded** in a window when its stream is not arriving
 //! while the robot's other streams are: its last timestep is masked while
 //! another modality's is present, or it has fewer than half as many present
@@ -70,7 +77,8 @@ pub fn prepare(info: &ModelInfo, w: &Window) -> Result<(Prepared, Vec<String>), 
             masks.push(vec![1.0; t]);
             degraded.push(m.clone());
         } else {
-            data.push(input.data.clone());
+            // u8 pixels scaled by 1/255, tactile minus its raw reference frame.
+            data.push(input.values());
             masks.push(input.mask.iter().map(|&m| if m != 0 { 1.0 } else { 0.0 }).collect());
         }
     }

@@ -77,6 +77,13 @@ pub struct ZenohConfig {
     pub user: Option<String>,
     /// File holding the password (first line); never the password itself.
     pub password_file: Option<PathBuf>,
+    /// Zenoh shared memory with processes of this host (default on, Zenoh's
+    /// own default): large payloads — windows, which the windowing service
+    /// writes into shared memory, and any message over 3 KB — cross to a
+    /// local peer or router as a reference instead of bytes on the socket.
+    /// Links to other hosts carry the bytes as always. Off: every payload
+    /// goes over the socket.
+    pub shared_memory: Option<bool>,
 }
 
 /// The files of one TLS identity (PEM): what `temu certs` writes per service.
@@ -137,6 +144,9 @@ impl ZenohConfig {
             (Some(b), _) => set(&mut c, "scouting/multicast/enabled", b.to_string())?,
             (None, false) => set(&mut c, "scouting/multicast/enabled", "true".into())?,
             (None, true) => {}
+        }
+        if let Some(b) = self.shared_memory {
+            set(&mut c, "transport/shared_memory/enabled", b.to_string())?;
         }
         if let Some(t) = &self.tls {
             for (what, p) in [("tls.ca", &t.ca), ("tls.cert", &t.cert), ("tls.key", &t.key)] {

@@ -121,9 +121,15 @@ fn client(port: u16) -> ZenohConfig {
     c
 }
 
+/// A floor's payload: its name, its size, and whether it is allocated in a
+/// shared-memory pool each round, as the windowing service sends windows
+/// (the others are heap payloads, as the other services send theirs; Zenoh
+/// itself may carry those over shared memory between local processes).
+type FloorSize<'a> = (&'a str, usize, bool);
+
 /// Raw Zenoh half round trips through the router at each payload size,
 /// between two clients opened with `ping` and `pong`.
-async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[(&str, usize)], rounds: usize) -> Result<Vec<Floor>> {
+async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[FloorSize<'_>], rounds: usize) -> Result<Vec<Floor>> {
     let ping = ping.open().await?;
     let pong = pong.open().await?;
     let echo_pub = pong.declare_publisher("temu/bench/pong").express(true).await.map_err(zerr)?;
@@ -148,18 +154,28 @@ async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[(&str, us
     }
     while tokio::time::timeout(Duration::from_millis(50), back.recv_async()).await.is_ok() {}
     let mut floors = Vec::new();
-    for (what, bytes) in sizes {
-        let payload = vec![0x5au8; *bytes];
+    let pool = match sizes.iter().filter(|s| s.2).map(|s| s.1).max() {
+        Some(max) => Some(temu_runtime::shm::ShmPool::new(max.saturating_mul(16))?),
+        None => None,
+    };
+    for &(what, bytes, shm) in sizes {
+        let payload = vec![0x5au8; bytes];
         let mut half = Vec::with_capacity(rounds);
         for i in 0..rounds + 5 {
             let t = Instant::now();
-            out_pub.put(payload.clone()).await.map_err(zerr)?;
+            let z = match (&pool, shm) {
+                // Allocated and written each round, as the windowing service does.
+                (Some(pool), true) => pool.payload(bytes, |b| b.copy_from_slice(&payload)).0,
+                _ => zenoh::bytes::ZBytes::from(payload.clone()),
+            };
+            out_pub.put(z).await.map_err(zerr)?;
             tokio::time::timeout(Duration::from_secs(5), back.recv_async()).await.context("pong lost")?.map_err(|e| anyhow!("{e}"))?;
             if i >= 5 {
                 half.push(t.elapsed().as_secs_f64() * 1e6 / 2.0);
             }
         }
-        floors.push(Floor { what: what.to_string(), bytes: *bytes, half_rtt_us: Dist::of(half) });
+        let what = if shm { format!("{what}, shared memory") } else { what.to_string() };
+        floors.push(Floor { what, bytes, half_rtt_us: Dist::of(half) });
     }
     echo_task.abort();
     ping.close().await.map_err(zerr)?;
@@ -603,7 +619,13 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     let ft_batch = 10 * encoded_len(&Message::ForceTorque(Default::default()));
     let frame = ImageFrame { header: Default::default(), width: 32, height: 32, encoding: ImageEncoding::Rgb8, data: vec![0; 32 * 32 * 3] };
     let tactile = encoded_len(&Message::Tactile(frame));
-    let sizes = [("small message", 64), ("F/T batch (10 readings)", ft_batch), ("tactile frame 32×32", tactile), ("window (default model)", wbytes.len()), ("prediction (JSON)", prediction)];
+    let sizes = [
+        ("small message", 64, false),
+        ("F/T batch (10 readings)", ft_batch, false),
+        ("tactile frame 32×32", tactile, false),
+        ("window (default model)", wbytes.len(), true),
+        ("prediction (JSON)", prediction, false),
+    ];
     let rounds = if quick { 50 } else { 300 };
     let mut floors = zenoh_floors(&client(port), &client(port), &sizes, rounds).await?;
     router.close().await.map_err(zerr)?;
@@ -712,7 +734,7 @@ async fn onset_part(dir: &Path, quick: bool) -> Result<Option<OnsetBench>> {
     drop(model);
     let port = free_port()?;
     let router = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router).open().await?;
-    let sizes = [("onset window", wbytes), ("onset prediction (JSON)", 700)];
+    let sizes = [("onset window", wbytes, true), ("onset prediction (JSON)", 700, false)];
     let floors = zenoh_floors(&client(port), &client(port), &sizes, if quick { 50 } else { 300 }).await?;
     router.close().await.map_err(zerr)?;
     let (robots, secs) = if quick { (4, 30.0) } else { (16, 60.0) };

@@ -6,7 +6,7 @@ use std::ops::Bound;
 
 use serde::Serialize;
 use temu_schemas::window::{
-    ContactRule, ImageInput, SpecError, Window, WindowInput, WindowSpec, FT_DIM, FT_INPUT, PROPRIO_DIM, PROPRIO_INPUT,
+    ContactRule, ImageInput, SpecError, Tensor, Window, WindowInput, WindowSpec, FT_DIM, FT_INPUT, PROPRIO_DIM, PROPRIO_INPUT,
 };
 use temu_schemas::{Message, Stream};
 
@@ -126,12 +126,15 @@ impl Counters {
     }
 }
 
-/// Mean absolute difference of two frames of one size (0 when empty).
-fn mean_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+/// Mean absolute difference of two frames of one size in model units
+/// (`pixel / 255`; 0 when empty). The `f32` arithmetic of the frames'
+/// model values, in order, so the contact rule decides as it did when the
+/// core kept `f32` frames.
+fn mean_abs_diff(a: &[u8], b: &[u8]) -> f32 {
     if a.is_empty() || a.len() != b.len() {
         return 0.0;
     }
-    let sum: f32 = a.iter().zip(b).map(|(x, y)| (x - y).abs()).sum();
+    let sum: f32 = a.iter().zip(b).map(|(&x, &y)| (f32::from(x) / 255.0 - f32::from(y) / 255.0).abs()).sum();
     sum / a.len() as f32
 }
 
@@ -272,12 +275,12 @@ fn bounds(lo: i128, hi: i128) -> Option<(Bound<i64>, Bound<i64>)> {
     Some((l, h))
 }
 
-/// An image input and its stream's prepared frames (planar `[3, H, W]`).
+/// An image input and its stream's prepared frames (planar `[3, H, W]` `u8`).
 #[derive(Debug, Clone)]
 struct ImageSlot {
     stream: Stream,
     input: ImageInput,
-    frames: Buffer<Vec<f32>>,
+    frames: Buffer<Vec<u8>>,
 }
 
 /// Turns pushed sensor messages into windows. Pure: no I/O, no clocks, no
@@ -571,7 +574,7 @@ impl Assembler {
         self.reference_frame(end_ns).map(|(r, _)| r)
     }
 
-    fn reference_frame(&self, end_ns: i64) -> Option<(Reference, &[f32])> {
+    fn reference_frame(&self, end_ns: i64) -> Option<(Reference, &[u8])> {
         let tactile = self.images.iter().find(|i| i.stream == Stream::Tactile)?;
         let hi = i128::from(end_ns);
         let lo = hi - i128::from(self.spec.history_ns);
@@ -613,7 +616,7 @@ impl Assembler {
                 // Forward over the history's frames: contact at the first frame whose mean absolute
                 // difference from the baseline (the first frame since the last release) reaches `change`;
                 // the reference is the frame before it.
-                let mut baseline: Option<&[f32]> = None;
+                let mut baseline: Option<&[u8]> = None;
                 let (mut touching, mut prev, mut found) = (false, None, None);
                 for (&stamp, e) in tactile.frames.range(lo, hi) {
                     let f = e.value.as_slice();
@@ -655,10 +658,12 @@ impl Assembler {
             let ImageInput { frames, width, height } = slot.input;
             let f = frames as usize;
             let plane = 3 * width as usize * height as usize;
-            let mut data = vec![0.0f32; t_count * f * plane];
+            let mut data = vec![0u8; t_count * f * plane];
             let mut mask = vec![0u8; t_count];
+            // The raw reference travels with the window; the model's
+            // preparation subtracts it (`WindowInput::values`).
             let subtract = match (&reference, slot.stream) {
-                (Some((_, r)), Stream::Tactile) if spec.reference.subtract => Some(*r),
+                (Some((_, r)), Stream::Tactile) if spec.reference.subtract => Some(r.to_vec()),
                 _ => None,
             };
             for (t, m) in mask.iter_mut().enumerate() {
@@ -666,22 +671,15 @@ impl Assembler {
                 for j in 0..f {
                     let Some(px) = slot.frames.nearest(lo, hi, target(lo, ts, j, f)) else { break };
                     *m = 1;
-                    let dst = &mut data[(t * f + j) * plane..(t * f + j + 1) * plane];
-                    match subtract {
-                        Some(r) => {
-                            for ((d, p), q) in dst.iter_mut().zip(px).zip(r) {
-                                *d = p - q;
-                            }
-                        }
-                        None => dst.copy_from_slice(px),
-                    }
+                    data[(t * f + j) * plane..(t * f + j + 1) * plane].copy_from_slice(px);
                 }
             }
             inputs.push(WindowInput {
                 name: slot.stream.name().to_string(),
                 shape: vec![spec.timesteps, 3 * frames, height, width],
-                data,
+                data: Tensor::U8(data),
                 mask,
+                reference: subtract,
             });
         }
 
@@ -702,8 +700,9 @@ impl Assembler {
             inputs.push(WindowInput {
                 name: FT_INPUT.to_string(),
                 shape: vec![spec.timesteps, ft.readings, FT_DIM as u32],
-                data,
+                data: Tensor::F32(data),
                 mask,
+                reference: None,
             });
         }
 
@@ -723,8 +722,9 @@ impl Assembler {
             inputs.push(WindowInput {
                 name: PROPRIO_INPUT.to_string(),
                 shape: vec![spec.timesteps, PROPRIO_DIM as u32],
-                data,
+                data: Tensor::F32(data),
                 mask,
+                reference: None,
             });
         }
 

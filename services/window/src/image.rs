@@ -1,7 +1,9 @@
-//! Image frames → planar `f32` tensors at an input's resolution.
+//! Image frames → planar `u8` frames at an input's resolution.
 //!
 //! A prepared frame is `[3, H, W]` (R plane, G plane, B plane; rows top
-//! first), values `pixel / 255`. Mono8 sources give three equal planes.
+//! first) of `u8` pixels, rounded to nearest after the resize; the model reads
+//! `pixel / 255` ([`temu_schemas::window::WindowInput::values`]). Mono8
+//! sources give three equal planes.
 //!
 //! # JPEG
 //!
@@ -24,18 +26,26 @@
 //!
 //! - **Area averaging** when both `sw % dw == 0` and `sh % dh == 0` (an integer
 //!   downscale factor `fx = sw/dw`, `fy = sh/dh` on both axes, 1 included, so an
-//!   unchanged size is an exact `pixel / 255`): the `fx * fy` block's `u8`
-//!   values are summed exactly in `u64`, then
-//!   `value = (sum as f32 / (fx*fy) as f32) / 255.0`.
-//!   Python: `F.avg_pool2d(x, (fy, fx)) / 255` up to float rounding.
+//!   unchanged size keeps every pixel): the `fx * fy` block's `u8` values are
+//!   summed exactly in `u64`, then `pixel = (sum + n/2) / n` in integers
+//!   (`n = fx*fy`: the mean rounded half up). Python:
+//!   `torch.floor(F.avg_pool2d(x.double(), (fy, fx)) + 0.5)` (exact: the block
+//!   sums are integers, so the double mean rounds the same).
 //! - **Bilinear** otherwise, pixel centres at `+0.5` (PyTorch
 //!   `interpolate(mode="bilinear", align_corners=False, antialias=False)`,
 //!   OpenCV `INTER_LINEAR`): with `scale = sw as f32 / dw as f32`,
 //!   `sx = max(0, (x as f32 + 0.5) * scale - 0.5)`, `x0 = min(floor(sx), sw-1)`,
 //!   `x1 = min(x0 + 1, sw-1)`, `wx = sx - x0`, the same on y, and
-//!   `value = ((1-wy) * ((1-wx)*p00 + wx*p01) + wy * ((1-wx)*p10 + wx*p11)) / 255.0`
-//!   evaluated in `f32` in exactly that order. No antialiasing: a non-integer
-//!   downscale by more than 2x aliases (choose integer factors for that).
+//!   `v = (1-wy) * ((1-wx)*p00 + wx*p01) + wy * ((1-wx)*p10 + wx*p11)`
+//!   evaluated in `f32` in exactly that order, then
+//!   `pixel = floor(v + 0.5)` clamped to `0..=255`. No antialiasing: a
+//!   non-integer downscale by more than 2x aliases (choose integer factors for
+//!   that).
+//!
+//! Rounding to `u8` loses at most half a grey level (`0.5/255`) against the
+//! `f32` resize this crate made before window encoding version 2, and nothing
+//! for an unchanged size (the simulator's 32×32 default and the shipped
+//! models' inputs): their windows are bit-identical to the `f32` ones.
 //!
 //! Everything is plain `f32` arithmetic in a fixed order (Rust never fuses
 //! multiply-adds on its own), so the result is bit-identical across runs and
@@ -62,9 +72,9 @@ pub enum ImageError {
     SizeMismatch { width: u32, height: u32, encoding: ImageEncoding, expected: usize, found: usize },
 }
 
-/// Decodes and resizes `frame` to planar `[3, height, width]`, values in
-/// `[0, 1]`. `width` and `height` must be at least 1 (a validated spec's are).
-pub fn prepare(frame: &ImageFrame, width: u32, height: u32) -> Result<Vec<f32>, ImageError> {
+/// Decodes and resizes `frame` to planar `[3, height, width]` `u8` pixels.
+/// `width` and `height` must be at least 1 (a validated spec's are).
+pub fn prepare(frame: &ImageFrame, width: u32, height: u32) -> Result<Vec<u8>, ImageError> {
     let (sw, sh) = (frame.width as usize, frame.height as usize);
     if sw == 0 || sh == 0 {
         return Err(ImageError::Empty { width: frame.width, height: frame.height });
@@ -82,7 +92,7 @@ pub fn prepare(frame: &ImageFrame, width: u32, height: u32) -> Result<Vec<f32>, 
         }
     };
     let (dw, dh) = (width.max(1) as usize, height.max(1) as usize);
-    let mut out = vec![0.0f32; 3 * dw * dh];
+    let mut out = vec![0u8; 3 * dw * dh];
     let src = Source { data: pixels, w: sw, bpp };
     if sw % dw == 0 && sh % dh == 0 {
         area(&src, sh, dw, dh, &mut out);
@@ -183,10 +193,10 @@ impl Source<'_> {
     }
 }
 
-fn area(src: &Source<'_>, sh: usize, dw: usize, dh: usize, out: &mut [f32]) {
+fn area(src: &Source<'_>, sh: usize, dw: usize, dh: usize, out: &mut [u8]) {
     let fx = src.w / dw;
     let fy = sh / dh;
-    let count = (fx * fy) as f32;
+    let count = (fx * fy) as u64;
     let plane = dw * dh;
     for c in 0..3 {
         for y in 0..dh {
@@ -197,7 +207,8 @@ fn area(src: &Source<'_>, sh: usize, dw: usize, dh: usize, out: &mut [f32]) {
                         sum += u64::from(src.px(xx, yy, c));
                     }
                 }
-                out[c * plane + y * dw + x] = (sum as f32 / count) / 255.0;
+                // The mean of u8 values, rounded half up: at most 255.
+                out[c * plane + y * dw + x] = u8::try_from((sum + count / 2) / count).unwrap_or(u8::MAX);
             }
         }
     }
@@ -217,7 +228,7 @@ fn axis(src_len: usize, dst_len: usize) -> Vec<(usize, usize, f32)> {
         .collect()
 }
 
-fn bilinear(src: &Source<'_>, sh: usize, dw: usize, dh: usize, out: &mut [f32]) {
+fn bilinear(src: &Source<'_>, sh: usize, dw: usize, dh: usize, out: &mut [u8]) {
     let xs = axis(src.w, dw);
     let ys = axis(sh, dh);
     let plane = dw * dh;
@@ -230,7 +241,9 @@ fn bilinear(src: &Source<'_>, sh: usize, dw: usize, dh: usize, out: &mut [f32]) 
                 let p11 = f32::from(src.px(x1, y1, c));
                 let top = (1.0 - wx) * p00 + wx * p01;
                 let bottom = (1.0 - wx) * p10 + wx * p11;
-                out[c * plane + y * dw + x] = ((1.0 - wy) * top + wy * bottom) / 255.0;
+                let v = (1.0 - wy) * top + wy * bottom;
+                // A convex combination of u8 values: in [0, 255] up to rounding; `as` saturates.
+                out[c * plane + y * dw + x] = (v + 0.5).floor().clamp(0.0, 255.0) as u8;
             }
         }
     }
@@ -254,14 +267,13 @@ mod tests {
     }
 
     #[test]
-    fn same_size_is_exact_pixel_over_255_planar() {
+    fn same_size_keeps_every_pixel_planar() {
         let f = rgb(3, 2, |x, y, c| (x * 50 + y * 7 + c * 3) as u8);
         let out = prepare(&f, 3, 2).unwrap();
         for c in 0..3 {
             for y in 0..2 {
                 for x in 0..3 {
-                    let want = (x * 50 + y * 7 + c * 3) as f32 / 255.0;
-                    assert_eq!(out[(c * 2 + y) as usize * 3 + x as usize].to_bits(), want.to_bits());
+                    assert_eq!(out[(c * 2 + y) as usize * 3 + x as usize], (x * 50 + y * 7 + c * 3) as u8);
                 }
             }
         }
@@ -272,12 +284,17 @@ mod tests {
         // 4x2 -> 2x1: blocks of 2x2.
         let f = rgb(4, 2, |x, y, c| if c == 0 { (x * 10 + y * 100) as u8 } else { 255 });
         let out = prepare(&f, 2, 1).unwrap();
-        // block 0: x 0,1 y 0,1 -> 0,10,100,110 -> sum 220
-        assert_eq!(out[0], (220.0f32 / 4.0) / 255.0);
-        // block 1: x 2,3 y 0,1 -> 20,30,120,130 -> sum 300
-        assert_eq!(out[1], (300.0f32 / 4.0) / 255.0);
-        assert_eq!(out[2], 1.0);
-        assert_eq!(out[5], 1.0);
+        // block 0: x 0,1 y 0,1 -> 0,10,100,110 -> sum 220 -> 55
+        assert_eq!(out[0], 55);
+        // block 1: x 2,3 y 0,1 -> 20,30,120,130 -> sum 300 -> 75
+        assert_eq!(out[1], 75);
+        assert_eq!(out[2], 255);
+        assert_eq!(out[5], 255);
+        // Halves round up: (1 + 2) / 2 = 1.5 -> 2; (1 + 1 + 1 + 2) / 4 = 1.25 -> 1.
+        let g = rgb(2, 1, |x, _, _| 1 + x as u8);
+        assert_eq!(prepare(&g, 1, 1).unwrap(), vec![2, 2, 2]);
+        let h = rgb(2, 2, |x, y, _| if x == 1 && y == 1 { 2 } else { 1 });
+        assert_eq!(prepare(&h, 1, 1).unwrap(), vec![1, 1, 1]);
     }
 
     #[test]
@@ -285,10 +302,10 @@ mod tests {
         // 2x1 -> 4x1: scale 0.5; sx = (x+0.5)*0.5-0.5 = -0.25, 0.25, 0.75, 1.25
         let f = rgb(2, 1, |x, _, _| if x == 0 { 0 } else { 200 });
         let out = prepare(&f, 4, 1).unwrap();
-        let want = [0.0f32, 0.25 * 200.0, 0.75 * 200.0, 200.0];
-        for (o, w) in out[..4].iter().zip(want) {
-            assert_eq!(*o, w / 255.0, "{out:?}");
-        }
+        assert_eq!(out[..4], [0, 50, 150, 200], "{out:?}");
+        // 2x1 -> 3x1: scale 2/3; sx = 0, 0.5, 1.1667 -> 0, 100 (half up), 200.
+        let three = prepare(&f, 3, 1).unwrap();
+        assert_eq!(three[..3], [0, 100, 200], "{three:?}");
     }
 
     #[test]
@@ -301,7 +318,7 @@ mod tests {
             data: vec![51, 102],
         };
         let out = prepare(&f, 2, 1).unwrap();
-        assert_eq!(out, vec![0.2, 0.4, 0.2, 0.4, 0.2, 0.4]);
+        assert_eq!(out, vec![51, 102, 51, 102, 51, 102]);
     }
 
     #[test]
@@ -330,7 +347,7 @@ mod tests {
         }
         // Close to the original pixels at quality 90 (a smooth gradient).
         let (a, b) = (prepare(&jpeg, 40, 30).unwrap(), prepare(&raw, 40, 30).unwrap());
-        let mean = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f32>() / a.len() as f32;
+        let mean = a.iter().zip(&b).map(|(&x, &y)| f32::from(x.abs_diff(y))).sum::<f32>() / a.len() as f32 / 255.0;
         assert!(mean < 0.05, "{mean}");
         // Grayscale JPEGs decode as Mono8: three equal planes.
         let mono = ImageFrame { encoding: ImageEncoding::Mono8, data: vec![128; 16 * 8], width: 16, height: 8, header: Header::default() };
@@ -363,10 +380,6 @@ mod tests {
         let f = rgb(17, 13, |x, y, c| ((x * 31 + y * 17 + c * 101) % 256) as u8);
         let a = prepare(&f, 5, 7).unwrap();
         let b = prepare(&f, 5, 7).unwrap();
-        assert_eq!(
-            a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            b.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-        );
-        assert!(a.iter().all(|v| (0.0..=1.0).contains(v)));
+        assert_eq!(a, b);
     }
 }

@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use common::*;
 use proptest::prelude::*;
 use temu_schemas::window::{
-    decode_window, encode_window, ContactRule, FtInput, ImageInput, Normalization, ReferenceRule, Window, WindowSpec, FT_DIM,
+    DType, decode_window, encode_window, ContactRule, FtInput, ImageInput, Normalization, ReferenceRule, Window, WindowSpec, FT_DIM,
     PROPRIO_DIM,
 };
 use temu_schemas::{ForceTorque, GripperState, Header, JointState, Message, Stream};
@@ -137,7 +137,7 @@ proptest! {
             prop_assert_eq!(got.reference_found, want.reference_found);
             for (g, w) in got.inputs.iter().zip(&want.inputs) {
                 if g.name != target {
-                    prop_assert!(bits(&g.data) == bits(&w.data) && g.mask == w.mask, "{} changed", g.name);
+                    prop_assert!(bits(&g.values()) == bits(&w.values()) && g.mask == w.mask, "{} changed", g.name);
                     continue;
                 }
                 let (gr, wr) = (rows(g), rows(w));
@@ -238,7 +238,7 @@ proptest! {
                 prop_assert_eq!(&i.shape, &shape);
                 prop_assert_eq!(i.data.len(), shape.iter().map(|&d| d as usize).product::<usize>());
                 prop_assert_eq!(i.mask.len(), spec.timesteps as usize);
-                prop_assert!(i.data.iter().all(|v| v.is_finite()));
+                prop_assert!(i.values().iter().all(|v| v.is_finite()));
                 for (m, row) in i.mask.iter().zip(rows(i)) {
                     prop_assert!(*m <= 1);
                     if *m == 0 {
@@ -247,11 +247,22 @@ proptest! {
                 }
                 let lo = if i.name == "tactile" && spec.reference.subtract && w.reference_found { -1.0 } else { 0.0 };
                 if spec.images.contains_key(&i.name) {
-                    prop_assert!(i.data.iter().all(|v| (lo..=1.0).contains(v)), "{} out of range", i.name);
+                    prop_assert!(i.values().iter().all(|v| (lo..=1.0).contains(v)), "{} out of range", i.name);
                 }
             }
-            let back = decode_window(&encode_window(&w)).unwrap();
+            let bytes = encode_window(&w);
+            let back = decode_window(&bytes).unwrap();
             assert_same(&back, &w, "wire round trip");
+            // Images travel as u8, with the raw reference where the spec subtracts one.
+            for i in &w.inputs {
+                prop_assert_eq!(i.data.dtype() == DType::U8, spec.images.contains_key(&i.name));
+                prop_assert_eq!(i.reference.is_some(), i.name == "tactile" && spec.reference.subtract && w.reference_found);
+            }
+            let no_ref = match spec.images.get("tactile") {
+                Some(t) if spec.reference.subtract && !w.reference_found => 3 * (t.width * t.height) as usize,
+                _ => 0,
+            };
+            prop_assert_eq!(bytes.len() + no_ref, spec.encoded_window_len());
         }
     }
 }
@@ -411,12 +422,12 @@ fn a_missing_modality_masks_only_that_modality() {
             for ((g, w), r) in got.inputs.iter().zip(&w.inputs).zip(&r.inputs) {
                 if g.name == target {
                     assert!(g.mask.iter().all(|&m| m == 0), "{dead} dead: {} not masked", g.name);
-                    assert!(g.data.iter().all(|v| v.to_bits() == 0), "{dead} dead: {} holds data", g.name);
+                    assert!(g.values().iter().all(|v| v.to_bits() == 0), "{dead} dead: {} holds data", g.name);
                 } else if dead == Stream::Gripper && g.name == "tactile" {
                     assert!(!got.reference_found);
-                    assert!(bits(&g.data) == bits(&r.data) && g.mask == r.mask, "tactile without reference");
+                    assert!(bits(&g.values()) == bits(&r.values()) && g.mask == r.mask, "tactile without reference");
                 } else {
-                    assert!(bits(&g.data) == bits(&w.data) && g.mask == w.mask, "{dead} dead: {} changed", g.name);
+                    assert!(bits(&g.values()) == bits(&w.values()) && g.mask == w.mask, "{dead} dead: {} changed", g.name);
                 }
             }
         }
@@ -489,7 +500,7 @@ fn reference_is_the_pre_contact_frame() {
         let row_end = end - spec.span_ns() + (i as i64 + 1) * ts;
         assert!(row_end <= closed);
         if t.mask[i] == 1 {
-            let (sub, raw) = (mean_abs(rows(t)[i]), mean_abs(rows(raw_t)[i]));
+            let (sub, raw) = (mean_abs(&rows(t)[i]), mean_abs(&rows(raw_t)[i]));
             assert!(sub < 0.03 && sub < raw / 10.0, "pre-contact timestep {i}: {sub} (raw {raw})");
         }
     }
@@ -503,7 +514,7 @@ fn reference_is_the_pre_contact_frame() {
     assert!(held.reference_found && raw_held.reference_found);
     let (h, rh) = (held.input("tactile").unwrap(), raw_held.input("tactile").unwrap());
     assert!(h.mask.iter().all(|&m| m == 1));
-    for (k, (x, y)) in h.data.iter().zip(&rh.data).enumerate() {
+    for (k, (x, y)) in h.values().iter().zip(&rh.values()).enumerate() {
         assert_eq!(x.to_bits(), (y - reference[k % plane]).to_bits());
     }
 }
@@ -593,7 +604,7 @@ proptest! {
                 "ft" => (&norm.ft_mean, &norm.ft_std, FT_DIM),
                 "proprio" => (&norm.proprio_mean, &norm.proprio_std, PROPRIO_DIM),
                 _ => {
-                    prop_assert!(bits(&g.data) == bits(&r.data));
+                    prop_assert!(bits(&g.values()) == bits(&r.values()));
                     continue;
                 }
             };

@@ -30,6 +30,12 @@ pub struct WindowArgs {
     /// `window/onset`, for a slip-onset model's spec).
     #[arg(long, value_parser = parse_task)]
     pub task: Option<Task>,
+    /// Send windows from the heap, not from Zenoh shared memory.
+    #[arg(long)]
+    pub no_shm: bool,
+    /// Shared-memory pool size, MiB (default 0: room for 256 windows of the spec).
+    #[arg(long, value_name = "MIB")]
+    pub shm_pool_mb: Option<u64>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -50,6 +56,12 @@ impl WindowArgs {
         if let Some(t) = self.task {
             cfg.task = t;
         }
+        if self.no_shm {
+            cfg.shm = false;
+        }
+        if let Some(mb) = self.shm_pool_mb {
+            cfg.shm_pool_mb = mb;
+        }
         cfg.validate()?;
         cfg.load_spec()?;
         Ok(cfg)
@@ -63,7 +75,7 @@ pub fn main(args: WindowArgs) -> Result<()> {
         (ctx, r)
     })?;
     println!(
-        "windowed {} samples of {} robots into {} windows; {} inputs dropped; {} clock resets, {} samples refused as ahead, {} samples after their window (after_emit), {} robots evicted idle, {} puts failed; input dropped (lane full) {:?}",
+        "windowed {} samples of {} robots into {} windows; {} inputs dropped; {} clock resets, {} samples refused as ahead, {} samples after their window (after_emit), {} robots evicted idle, {} puts failed; input dropped (lane full) {:?}; {} windows of {} bytes from shared memory, {} from the heap",
         summary.samples,
         summary.robots,
         summary.windows,
@@ -73,7 +85,10 @@ pub fn main(args: WindowArgs) -> Result<()> {
         summary.after_emit,
         summary.evicted,
         summary.put_failed,
-        summary.input_dropped
+        summary.input_dropped,
+        summary.shm_windows,
+        summary.window_bytes,
+        summary.shm_fallbacks
     );
     Ok(())
 }

@@ -42,7 +42,9 @@ use temu_runtime::qos::{declare_output_publisher, Output};
 use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{encode_window_timing, unix_now_ns, WindowTiming};
 use temu_schemas::keys::{self, RobotId, Task};
-use temu_schemas::window::{encode_window, Window, WindowSpec};
+use temu_runtime::shm::ShmPool;
+use temu_schemas::window::{encode_window, encode_window_into, encoded_window_len, Window, WindowSpec};
+use zenoh::bytes::ZBytes;
 use temu_runtime::telemetry::DropCounter;
 use temu_window::{ClockPolicy, Push, Streamer};
 
@@ -78,7 +80,18 @@ pub struct WindowerConfig {
     /// (`window/onset`, spec on `window/onset/spec`). Run one windowing
     /// service per model (each with its model's spec).
     pub task: Task,
+    /// Publish windows from Zenoh shared memory (subscribers on this host
+    /// read them in place; others get the bytes over the network).
+    pub shm: bool,
+    /// Size of the shared-memory pool, MiB; 0 = room for
+    /// [`SHM_AUTO_WINDOWS`] windows of the spec (32 robots × 8 in flight).
+    /// A window stays in the pool until every subscriber (the inference
+    /// service's queue) has dropped it.
+    pub shm_pool_mb: u64,
 }
+
+/// Windows the pool holds when `shm_pool_mb = 0`: 32 robots × 8 in flight.
+pub const SHM_AUTO_WINDOWS: usize = 32 * 8;
 
 impl Default for WindowerConfig {
     fn default() -> Self {
@@ -93,6 +106,8 @@ impl Default for WindowerConfig {
             idle_evict_s: 300.0,
             clock: ClockPolicy::default(),
             task: Task::Predictive,
+            shm: true,
+            shm_pool_mb: 0,
         }
     }
 }
@@ -113,6 +128,9 @@ impl WindowerConfig {
             bail!("invalid window config: `idle_evict_s` must be a positive number of seconds, got {}", self.idle_evict_s);
         }
         self.clock.validate().map_err(|e| anyhow::anyhow!("invalid window config: {e}"))?;
+        if self.shm_pool_mb > 64 * 1024 {
+            bail!("invalid window config: `shm_pool_mb` {} is more than 65536 (64 GiB)", self.shm_pool_mb);
+        }
         Ok(())
     }
 
@@ -153,6 +171,13 @@ pub struct WindowerSummary {
     pub put_failed: u64,
     /// Samples dropped because their robot's input lane was full, per key.
     pub input_dropped: BTreeMap<String, u64>,
+    /// Windows put from shared memory.
+    pub shm_windows: u64,
+    /// Windows put from the heap because the shared-memory pool was full
+    /// (or shared memory is off: then every window).
+    pub shm_fallbacks: u64,
+    /// Encoded bytes of the last window (the spec fixes the size).
+    pub window_bytes: u64,
 }
 
 struct RobotState {
@@ -161,11 +186,41 @@ struct RobotState {
     last_rx: std::time::Instant,
 }
 
+/// Where windows are encoded: a shared-memory pool, or the heap.
+struct Out {
+    pool: Option<ShmPool>,
+    full: DropCounter,
+}
+
+impl Out {
+    /// `w` encoded, in the pool when there is room.
+    fn encode(&self, w: &Window, summary: &mut WindowerSummary) -> ZBytes {
+        let len = encoded_window_len(w);
+        summary.window_bytes = len as u64;
+        let Some(pool) = &self.pool else {
+            summary.shm_fallbacks += 1;
+            return ZBytes::from(encode_window(w));
+        };
+        // The buffer is exactly encoded_window_len, so encoding into it cannot fail.
+        let (bytes, in_shm) = pool.payload(len, |buf| {
+            let _ = encode_window_into(w, buf);
+        });
+        if in_shm {
+            summary.shm_windows += 1;
+        } else {
+            summary.shm_fallbacks += 1;
+            self.full.record(&format_args!("window {} sent from the heap: the {}-byte shared-memory pool is full (raise shm_pool_mb)", w.end_ns, pool.size()));
+        }
+        bytes
+    }
+}
+
 /// Publishes a robot's windows; a failed put is logged and counted, never fatal.
-async fn publish(st: &RobotState, robot: &RobotId, windows: &mut Vec<Window>, timing: WindowTiming, summary: &mut WindowerSummary, failed: &DropCounter) {
+async fn publish(st: &RobotState, robot: &RobotId, windows: &mut Vec<Window>, timing: WindowTiming, out: &Out, summary: &mut WindowerSummary, failed: &DropCounter) {
     for w in windows.drain(..) {
+        let payload = out.encode(&w, summary);
         let t = WindowTiming { window_tx_unix_ns: unix_now_ns(), ..timing };
-        match st.publisher.put(encode_window(&w)).attachment(encode_window_timing(&t).to_vec()).await {
+        match st.publisher.put(payload).attachment(encode_window_timing(&t).to_vec()).await {
             Ok(()) => summary.windows += 1,
             Err(e) => {
                 summary.put_failed += 1;
@@ -182,6 +237,21 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     let spec_json = spec.to_json();
     let spec_id = spec.id();
     let intake = Intake::new("window input dropped");
+    let out = Out {
+        pool: if cfg.shm {
+            let window_len = spec.encoded_window_len();
+            let bytes = match cfg.shm_pool_mb {
+                0 => window_len.saturating_mul(SHM_AUTO_WINDOWS),
+                mb => usize::try_from(mb << 20).unwrap_or(usize::MAX),
+            };
+            let pool = ShmPool::new(bytes)?;
+            tracing::info!(pool_bytes = pool.size(), window_bytes = window_len, windows = pool.size() / window_len.max(1), "windows go out from shared memory");
+            Some(pool)
+        } else {
+            None
+        },
+        full: DropCounter::new("shared-memory pool full"),
+    };
     let selectors: Vec<String> = if cfg.robots.is_empty() {
         keys::all_streams(None)
     } else {
@@ -221,7 +291,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     let mut robots: BTreeMap<RobotId, RobotState> = BTreeMap::new();
     let mut seen: std::collections::BTreeSet<RobotId> = std::collections::BTreeSet::new();
     let mut summary = WindowerSummary::default();
-    let mut out: Vec<Window> = Vec::new();
+    let mut windows: Vec<Window> = Vec::new();
     let mut shutdown = ctx.shutdown.clone();
     let failed = DropCounter::new("window put failed");
     let idle_after = std::time::Duration::from_secs_f64(cfg.idle_evict_s);
@@ -236,9 +306,9 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
                 let idle: Vec<RobotId> = robots.iter().filter(|(_, st)| st.last_rx.elapsed() >= idle_after).map(|(r, _)| r.clone()).collect();
                 for robot in idle {
                     let mut st = robots.remove(&robot).expect("listed above");
-                    st.streamer.flush(&mut out);
+                    st.streamer.flush(&mut windows);
                     let timing = WindowTiming { sample_rx_unix_ns: unix_now_ns(), window_tx_unix_ns: 0, sample_stamp_ns: st.streamer.assembler().watermark().unwrap_or(0) };
-                    publish(&st, &robot, &mut out, timing, &mut summary, &failed).await;
+                    publish(&st, &robot, &mut windows, timing, &out, &mut summary, &failed).await;
                     summary.ahead += st.streamer.assembler().counters().total().ahead;
                     summary.after_emit += st.streamer.assembler().counters().total().after_emit;
                     summary.evicted += 1;
@@ -263,7 +333,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         }
         let st = robots.get_mut(&robot).expect("inserted above");
         st.last_rx = std::time::Instant::now();
-        match st.streamer.push(&msg, &mut out) {
+        match st.streamer.push(&msg, &mut windows) {
             // Events (subscribed with the sensor keys) and streams the spec does not use.
             Push::Accepted | Push::Unused => {}
             Push::Ahead => intake.reject(&format_args!(
@@ -280,7 +350,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         }
         let timing = WindowTiming { sample_rx_unix_ns: rx_unix_ns, window_tx_unix_ns: 0, sample_stamp_ns: msg.header().stamp_ns };
         let st = &robots[&robot];
-        publish(st, &robot, &mut out, timing, &mut summary, &failed).await;
+        publish(st, &robot, &mut windows, timing, &out, &mut summary, &failed).await;
     }
     subscriptions.stop();
     summary.input_dropped = rx.dropped();
@@ -301,6 +371,8 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         evicted = summary.evicted,
         put_failed = summary.put_failed,
         input_dropped = ?summary.input_dropped,
+        shm_windows = summary.shm_windows,
+        shm_fallbacks = summary.shm_fallbacks,
         "windowing stopped"
     );
     Ok(summary)

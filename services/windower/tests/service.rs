@@ -116,7 +116,7 @@ async fn dead_tactile_sensor_masks_tactile_and_malformed_input_is_counted() {
         assert_eq!(w.spec_id, spec.id());
         let tactile = w.input("tactile").unwrap();
         assert!(tactile.mask.iter().all(|m| *m == 0), "dead tactile sensor is masked");
-        assert!(tactile.data.iter().all(|v| *v == 0.0));
+        assert!(tactile.values().iter().all(|v| *v == 0.0));
         assert!(!w.reference_found || tactile.mask.iter().all(|m| *m == 0));
     }
     // The other modalities carry data once the window is inside the episode.
@@ -199,7 +199,7 @@ async fn jpeg_frames_are_decoded_and_a_corrupt_one_is_counted_and_masked() {
         around_bad += usize::from(g.end_ns > bad_stamp && g.end_ns - spec.span_ns() <= bad_stamp);
         // JPEG pixels reached the tensors.
         let rgb = g.input("rgb").unwrap();
-        assert!(rgb.mask.iter().any(|m| *m == 1) && rgb.data.iter().any(|v| *v > 0.0));
+        assert!(rgb.mask.iter().any(|m| *m == 1) && rgb.values().iter().any(|v| *v > 0.0));
     }
     assert!(around_bad >= 3, "{around_bad} windows span the corrupt frame");
     hub.close().await.unwrap();

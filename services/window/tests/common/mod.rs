@@ -100,15 +100,17 @@ pub fn assert_same(a: &Window, b: &Window, what: &str) {
         assert_eq!(x.name, y.name, "{what}");
         assert_eq!(x.shape, y.shape, "{what}: {} shape", x.name);
         assert_eq!(x.mask, y.mask, "{what}: {} mask at end {}", x.name, a.end_ns);
-        assert!(bits(&x.data) == bits(&y.data), "{what}: {} data differs at end {}", x.name, a.end_ns);
+        assert_eq!(x.data.dtype(), y.data.dtype(), "{what}: {} dtype", x.name);
+        assert_eq!(x.reference, y.reference, "{what}: {} reference at end {}", x.name, a.end_ns);
+        assert!(bits(&x.values()) == bits(&y.values()), "{what}: {} data differs at end {}", x.name, a.end_ns);
     }
 }
 
-/// The rows (timesteps) of an input: `data` split into `shape[0]` equal parts.
-pub fn rows(i: &temu_schemas::window::WindowInput) -> Vec<&[f32]> {
+/// The rows (timesteps) of an input's model values: split into `shape[0]` equal parts.
+pub fn rows(i: &temu_schemas::window::WindowInput) -> Vec<Vec<f32>> {
     let t = i.shape[0] as usize;
     let per = i.data.len() / t.max(1);
-    i.data.chunks(per.max(1)).collect()
+    i.values().chunks(per.max(1)).map(<[f32]>::to_vec).collect()
 }
 
 /// Which input a stream feeds (gripper also feeds the tactile reference).
