@@ -430,6 +430,7 @@ fn declared_sizes_are_checked_before_allocating() {
         for d in dims {
             b.extend_from_slice(&d.to_le_bytes());
         }
+        b.push(0); // dtype f32
         match decode_window(&b) {
             Err(WindowDecodeError::TooLarge { .. }) | Err(WindowDecodeError::Truncated { field: "input.data", .. }) => {
             }

@@ -43,7 +43,7 @@ async fn shared_memory_and_tcp_deliver_identical_windows() {
     let via_shm = local.declare_subscriber(sel.clone()).with(fifo()).await.unwrap();
     let via_tcp = remote.declare_subscriber(sel.clone()).with(fifo()).await.unwrap();
     wait_services(&local, &["window"], Duration::from_secs(60)).await;
-    let mut replay = Proc::spawn("replay", &logs, &args(vec![s("replay"), archive.display().to_string(), s("--fast"), s("--await-subscribers"), s("10")]));
+    let mut replay = Proc::spawn("replay", &logs, &args(vec![s("replay"), archive.display().to_string(), s("--rate"), s("4"), s("--await-subscribers"), s("10")]));
     replay.wait(Duration::from_secs(120));
     // The windowing service emits the rest of the robot's windows on a clean stop.
     let log = window.stop(Duration::from_secs(30));

@@ -7,8 +7,9 @@
 use temu_infer::model::Model;
 use temu_schemas::window::{decode_window, encode_window, DType, Window};
 
-/// Every 7th window the windowing core makes of an unstable episode (so
-/// that the tactile reference is found and subtracted in many of them).
+/// About `most` windows spread over all the windowing core makes of an
+/// unstable episode (so that the tactile reference is found and subtracted in
+/// many of them).
 fn windows(spec: &temu_schemas::window::WindowSpec, most: usize) -> Vec<Window> {
     let sim = temu_sim::Simulator::new(temu_sim::SimConfig::default(), 4, 0).unwrap();
     let ep = sim.plans().take(20).map(|p| sim.generate(&p)).find(|e| e.record.unstable == Some(true)).expect("an unstable episode in 20");
@@ -18,7 +19,8 @@ fn windows(spec: &temu_schemas::window::WindowSpec, most: usize) -> Vec<Window> 
         st.push(m, &mut out);
     }
     st.flush(&mut out);
-    out.into_iter().step_by(7).take(most).collect()
+    let step = (out.len() / most).max(1);
+    out.into_iter().step_by(step).take(most).collect()
 }
 
 fn check(model_path: &std::path::Path) {

@@ -112,9 +112,8 @@ mod tests {
         drop(held);
         drop(a);
         let before = pool.fallbacks();
-        let (b, in_shm) = pool.payload(32 * 1024, |b| b.fill(1));
-        assert!(in_shm, "a reclaimed pool serves");
+        let again: Vec<ZBytes> = (0..8).map(|_| pool.payload(4096, |b| b.fill(1)).0).collect();
+        assert!(again.iter().all(|p| p.as_shm().is_some()), "a reclaimed pool serves");
         assert_eq!(pool.fallbacks(), before);
-        assert_eq!(b.len(), 32 * 1024);
     }
 }

@@ -149,7 +149,7 @@ proptest! {
                     }
                     if hi <= ga || gb <= lo {
                         prop_assert_eq!(g.mask[t], w.mask[t]);
-                        prop_assert!(bits(gr[t]) == bits(wr[t]), "{} timestep {} outside the gap changed", g.name, t);
+                        prop_assert!(bits(&gr[t]) == bits(&wr[t]), "{} timestep {} outside the gap changed", g.name, t);
                     }
                     if g.mask[t] == 0 {
                         prop_assert!(gr[t].iter().all(|v| v.to_bits() == 0), "masked timestep holds data");
