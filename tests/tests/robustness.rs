@@ -87,7 +87,15 @@ impl Pipeline {
     async fn next(&self, timeout: Duration) -> Prediction {
         let sample = tokio::time::timeout(timeout, self.preds.recv_async())
             .await
-            .unwrap_or_else(|_| panic!("no prediction for {timeout:?}"))
+            .unwrap_or_else(|_| {
+                for e in std::fs::read_dir(&self.logs).unwrap() {
+                    let p = e.unwrap().path();
+                    let t = std::fs::read_to_string(&p).unwrap_or_default();
+                    let tail: Vec<&str> = t.lines().rev().take(25).collect();
+                    eprintln!("==== {}\n{}", p.display(), tail.into_iter().rev().collect::<Vec<_>>().join("\n"));
+                }
+                panic!("no prediction for {timeout:?}")
+            })
             .unwrap();
         Prediction::from_json(&sample.payload().to_bytes()).unwrap()
     }
