@@ -628,6 +628,12 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     ];
     let rounds = if quick { 50 } else { 300 };
     let mut floors = zenoh_floors(&client(port), &client(port), &sizes, rounds).await?;
+    // The window over the socket (both clients with shared memory off: what a subscriber on another host
+    // gets), as u8 and at its f32 size (window encoding version 1), for the same-run comparison.
+    let no_shm = || ZenohConfig { shared_memory: Some(false), ..client(port) };
+    let f32_len = temu_schemas::window::encode_window(&window.to_f32()).len();
+    let tcp = [("window (default model), shared memory off", wbytes.len(), false), ("window as f32 (encoding version 1), shared memory off", f32_len, false)];
+    floors.extend(zenoh_floors(&no_shm(), &no_shm(), &tcp, rounds).await?);
     router.close().await.map_err(zerr)?;
     // The same floors with mTLS over QUIC (the secure profile's links; no access control here).
     let secure = Secure::make(dir, 4)?;

@@ -108,9 +108,9 @@
 //! JPEG frames are decoded (the `image` crate) and resized once, on push; see
 //! [`image`].
 //!
-//! Memory: buffered image frames are stored already resized (`3*W*H` `f32`
-//! each); tactile frames are kept for `history_ns`, so a 30 Hz tactile input
-//! of 32x32 with 30 s of history holds ~11 MB.
+//! Memory: buffered image frames are stored already resized (`3*W*H` `u8`
+//! each, the window's own pixels); tactile frames are kept for `history_ns`,
+//! so a 30 Hz tactile input of 32x32 with 30 s of history holds ~2.8 MB.
 
 #![forbid(unsafe_code)]
 

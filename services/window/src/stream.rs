@@ -188,8 +188,12 @@ pub struct ClockCounters {
 ///   hop grid restarts, and the refused samples are offered again, in arrival
 ///   order, to the fresh state. Nothing of the new clock is lost.
 ///
-/// A late sample of one stream among accepted samples of the others (a
-/// lagging camera) is only ever too late: accepted samples break the streak.
+/// A too-late sample counts toward a backward jump only when it is stamped
+/// before what its own stream had already delivered (the stream went back on
+/// itself, as every stream of a restarted robot does). A stream that lags the
+/// others but keeps its own order — a camera behind the F/T, its frames
+/// delivered in a burst after the faster streams' samples, at start-up or
+/// under load — is only ever too late, and accepted samples break a streak.
 /// Input in stamp order within the lateness bound — everything the offline
 /// builder reads — never triggers either rule, so the equivalence with
 /// [`Assembler`] holds unchanged.
@@ -275,10 +279,16 @@ impl Streamer {
                 }
             }
         }
+        let own = self.asm.stream_watermark(stream);
         let p = self.offer(msg, out);
         if p == Push::TooLate {
             if let Some(s) = self.asm.adjusted_stamp(msg) {
-                return self.refused(msg, s, Jump::Backward, p, out);
+                // Only a stream that went back on itself can be restarting. One that lags the others but keeps
+                // its own order (frames delivered in a burst after the faster streams, at start-up or under
+                // load) is late, not a new clock.
+                if own.is_some_and(|o| s < o) {
+                    return self.refused(msg, s, Jump::Backward, p, out);
+                }
             }
         }
         p

@@ -130,6 +130,41 @@ fn a_lagging_camera_is_too_late_but_never_a_restart() {
 }
 
 #[test]
+fn lagging_image_streams_delivered_in_a_burst_are_too_late_but_never_a_restart() {
+    // What a loaded windowing service sees at a robot's start: the fast streams' samples first, then
+    // the two cameras' frames in one burst, each in its own stamp order but more than the lateness
+    // bound behind the others (both streams, well over 4 × confirm frames, no accepted sample between).
+    let all = messages();
+    let cut = all[all.len() / 3].header().stamp_ns;
+    let is_image = |m: &Message| matches!(m.stream(), Stream::Tactile | Stream::Rgb);
+    let early: Vec<Message> = all.iter().filter(|m| m.header().stamp_ns < cut).cloned().collect();
+    let (mut frames, rest): (Vec<Message>, Vec<Message>) = early.into_iter().partition(|m| is_image(m) && m.header().stamp_ns > cut - 2_000 * MS);
+    frames.sort_by_key(|m| (m.header().stamp_ns, m.stream().tag()));
+    let frames_n = frames.len();
+    assert!(frames_n > 4 * ClockPolicy::default().confirm as usize, "{frames_n} frames in the burst");
+    let mut s = Streamer::new(test_spec()).unwrap();
+    let mut out = Vec::new();
+    let mut too_late = 0;
+    for m in rest.iter().chain(all.iter().filter(|m| m.header().stamp_ns >= cut && !is_image(m)).take(2000)).chain(&frames) {
+        if s.push(m, &mut out) == Push::TooLate && is_image(m) {
+            too_late += 1;
+        }
+        assert_eq!(s.jumped(), None, "a lagging stream is not a clock jump");
+    }
+    assert!(too_late > 4 * ClockPolicy::default().confirm as usize, "{too_late} of {frames_n} frames too late");
+    assert_eq!(*s.clock_counters(), Default::default());
+    // The same frames stamped before what their own streams delivered (a restart) are a jump.
+    let mut r = Streamer::new(test_spec()).unwrap();
+    let mut out = Vec::new();
+    let mut jumps = Vec::new();
+    for m in all.iter().filter(|m| m.header().stamp_ns < cut).chain(all.iter().filter(|m| m.header().stamp_ns < cut)) {
+        r.push(m, &mut out);
+        jumps.extend(r.jumped());
+    }
+    assert_eq!(jumps, vec![Jump::Backward]);
+}
+
+#[test]
 fn clock_policies_are_validated() {
     assert!(ClockPolicy::default().validate().is_ok());
     assert!(ClockPolicy { confirm: 1, ..Default::default() }.validate().is_err());
