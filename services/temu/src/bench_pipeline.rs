@@ -82,6 +82,10 @@ pub struct PipelineBench {
     pub floors: Vec<Floor>,
     /// Bare ONNX Runtime, default model, one window, batch 1, one thread, µs.
     pub ort_us: Dist,
+    /// The same, one run every `ort_cadence_ms` with the thread idle in
+    /// between (the latency run's cadence: 4 robots' windows), µs.
+    pub ort_cadence_us: Dist,
+    pub ort_cadence_ms: f64,
     pub window_bytes: usize,
     /// Per-stage latency of the latency run, ms: window (assembly + encode +
     /// put), transport, queue (batching), inference, publish, prediction e2e, alert e2e.
@@ -514,6 +518,22 @@ fn bare_ort_us(model: &mut temu_infer::model::Model, prepared: &temu_infer::mode
     Ok(Dist::of(ort))
 }
 
+/// Bare ONNX Runtime on one prepared window, one run every `gap` with the
+/// thread asleep in between (as the inference service runs at a robot
+/// fleet's window rate), µs; the first 3 runs are warm-up.
+fn ort_at_cadence_us(model: &mut temu_infer::model::Model, prepared: &temu_infer::model::Prepared, gap: Duration, runs: usize) -> Result<Dist> {
+    let mut ort = Vec::new();
+    for i in 0..runs + 3 {
+        std::thread::sleep(gap);
+        let t = Instant::now();
+        std::hint::black_box(model.run(&[prepared])?);
+        if i >= 3 {
+            ort.push(t.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    Ok(Dist::of(ort))
+}
+
 /// Mean CPU over the step (from the processes' CPU times at its start and end) and peak RSS per process.
 fn service_load(
     pids: &[(&str, u32)],
@@ -579,6 +599,9 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     }
     let (prepared, _) = temu_infer::prepare::prepare(&model.info, &window).map_err(|e| anyhow!("{e}"))?;
     let ort = bare_ort_us(&mut model, &prepared, quick)?;
+    // The latency run's cadence: 4 robots, one window per hop each.
+    let cadence = Duration::from_nanos(u64::try_from(model.info.spec.hop_ns / 4).unwrap_or(62_500_000));
+    let ort_cadence = ort_at_cadence_us(&mut model, &prepared, cadence, if quick { 30 } else { 100 })?;
     // A prediction as the service publishes it, for the prediction hop's payload size.
     let out = model.run(&[&prepared])?.remove(0);
     let prediction = Prediction {
@@ -712,6 +735,8 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         floors,
         onset,
         ort_us: ort,
+        ort_cadence_us: ort_cadence,
+        ort_cadence_ms: cadence.as_secs_f64() * 1e3,
         window_bytes: wbytes.len(),
         stages_ms,
         decode_window_us: Dist::of(dec),
@@ -772,6 +797,12 @@ pub fn markdown(b: &PipelineBench) -> String {
     }
     let d = b.ort_us;
     let _ = writeln!(o, "| bare ONNX Runtime, default model, 1 window, 1 thread | {} | {:.0} µs | {:.0} µs | {:.0} µs |", b.window_bytes, d.p50, d.p99, d.max);
+    let d = b.ort_cadence_us;
+    let _ = writeln!(
+        o,
+        "| bare ONNX Runtime, the same, one run every {:.1} ms (the latency run's cadence), idle in between | {} | {:.0} µs | {:.0} µs | {:.0} µs |",
+        b.ort_cadence_ms, b.window_bytes, d.p50, d.p99, d.max
+    );
     let _ = writeln!(o, "\n### Pipeline latency per stage (4 robots, real time)\n\n| stage | n | p50 ms | p99 ms | max ms |\n|---|---:|---:|---:|---:|");
     for (name, d) in &b.stages_ms {
         let _ = writeln!(o, "| {name} | {} | {:.2} | {:.2} | {:.2} |", d.n, d.p50, d.p99, d.max);
@@ -795,6 +826,15 @@ pub fn markdown(b: &PipelineBench) -> String {
             100.0 * (e2e.p50 / f50 - 1.0),
             100.0 * (e2e.p99 / f99 - 1.0),
             b.alerts
+        );
+        let (c50, c99) = ((w.p50 + p.p50 + b.ort_cadence_us.p50) / 1e3, (w.p99 + p.p99 + b.ort_cadence_us.p99) / 1e3);
+        let _ = writeln!(
+            o,
+            "\nAgainst the floor with ORT at the service's cadence (one run every {:.1} ms, idle in between — what a single window costs ORT \
+             when it comes alone): p50 {c50:.2} ms, p99 {c99:.2} ms → the pipeline adds {:.0} % at p50, {:.0} % at p99.",
+            b.ort_cadence_ms,
+            100.0 * (e2e.p50 / c50 - 1.0),
+            100.0 * (e2e.p99 / c99 - 1.0)
         );
     }
     if let (Some(sec), Some(plain)) = (&b.secure_step, b.steps.first()) {
