@@ -61,20 +61,30 @@ def _subscribe(endpoint, ca, cert, key):
         conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
     conf.insert_json5("transport/link/tls/enable_mtls", "true")
 
+    import threading
+
+    # The two subscribers' callbacks run on Zenoh's threads, concurrently: `print` writes the text and the newline
+    # separately, so two lines could interleave ("prediction r0 …alert r0 …"). One locked write per line.
+    out = threading.Lock()
+
+    def line(text):
+        with out:
+            sys.stdout.write(text + "\n")
+            sys.stdout.flush()
+
     def printer(kind):
         def cb(s):
             try:
                 m = json.loads(bytes(s.payload.to_bytes()))
-                print(f"{kind} {m['robot']} {m['window_end_ns']}", flush=True)
+                line(f"{kind} {m['robot']} {m['window_end_ns']}")
             except Exception as e:  # noqa: BLE001 — a bad sample is reported, not fatal
-                print(f"bad {s.key_expr} {e}", flush=True)
+                line(f"bad {s.key_expr} {e}")
         return cb
 
-    import threading
     with zenoh.open(conf) as z:
         z.declare_subscriber("temu/v1/*/prediction", printer("prediction"))
         z.declare_subscriber("temu/v1/*/alert/slip", printer("alert"))
-        print("subscribed", flush=True)
+        line("subscribed")
         threading.Event().wait()
 
 
