@@ -363,9 +363,10 @@ async fn step(
     drop(alerts);
     session.close().await.map_err(zerr)?;
     let (wlog, ilog) = stop_pipeline(&mut p)?;
-    let windows = parse_after(&wlog, "windowed", " windows;").unwrap_or(0);
-    let window_input_dropped = parse_after(&wlog, "windowed", " inputs dropped").unwrap_or(0);
-    let queue_dropped = parse_after(&ilog, "inferred", " dropped by the full queue").unwrap_or(0);
+    // A figure the service did not report is an error, never 0 (a lost-window count that cannot fail).
+    let windows = parse_after(&wlog, "windowed", " windows;").context("the windowing service's summary line")?;
+    let window_input_dropped = parse_after(&wlog, "windowed", " inputs dropped").context("the windowing service's summary line")?;
+    let queue_dropped = parse_after(&ilog, "inferred", " dropped by the full queue").context("the inference service's summary line")?;
     let load = service_load(&pids, &start_stats, &cpu_end, &peak_rss, elapsed);
     let e2e: Vec<f64> = got_preds
         .iter()
