@@ -602,16 +602,16 @@ impl WindowSpec {
     /// frame when the spec subtracts one: the largest window it makes (one
     /// without a reference found is `3 * H * W` bytes shorter).
     pub fn encoded_window_len(&self) -> usize {
-        let mut n = 2 + 2 + 1 + 8 + 1 + 4 + 1 + self.id().len() + 1;
+        let mut n = window_header_len(self.id().len());
         for name in self.input_names() {
             let shape = self.input_shape(name).unwrap_or_default();
             let elems: usize = shape.iter().map(|&d| d as usize).product();
-            let image = self.images.contains_key(name);
-            n += 1 + name.len() + 1 + 4 * shape.len() + 1;
-            n += elems * if image { 1 } else { 4 } + shape.first().copied().unwrap_or(0) as usize + 1;
-            if image && name == "tactile" && self.reference.subtract {
-                n += 3 * shape[2] as usize * shape[3] as usize;
-            }
+            let (dtype, reference) = match self.images.get(name) {
+                Some(i) if name == "tactile" && self.reference.subtract => (DType::U8, 3 * i.width as usize * i.height as usize),
+                Some(_) => (DType::U8, 0),
+                None => (DType::F32, 0),
+            };
+            n += input_encoded_len(name.len(), shape.len(), shape.first().map_or(0, |&t| t as usize), elems, dtype, reference);
         }
         n
     }
@@ -794,14 +794,6 @@ impl Tensor {
         match self {
             Tensor::F32(v) => Some(v),
             Tensor::U8(_) => None,
-        }
-    }
-
-    /// The `u8` values, if that is the element type.
-    pub fn as_u8(&self) -> Option<&[u8]> {
-        match self {
-            Tensor::U8(v) => Some(v),
-            Tensor::F32(_) => None,
         }
     }
 }
@@ -1035,13 +1027,23 @@ pub fn validate_window(w: &Window) -> Result<(), WindowDecodeError> {
 
 /// The exact length of `encode_window(w)`.
 pub fn encoded_window_len(w: &Window) -> usize {
-    let mut n = 2 + 2 + 1 + 8 + 1 + 4 + 1 + w.spec_id.len() + 1;
+    let mut n = window_header_len(w.spec_id.len());
     for i in &w.inputs {
-        n += 1 + i.name.len() + 1 + 4 * i.shape.len() + 1;
-        n += i.data.dtype().size() * i.data.len() + i.mask.len();
-        n += 1 + i.reference.as_ref().map_or(0, Vec::len);
+        n += input_encoded_len(i.name.len(), i.shape.len(), i.mask.len(), i.data.len(), i.data.dtype(), i.reference.as_ref().map_or(0, Vec::len));
     }
     n
+}
+
+/// Bytes of the encoding before the inputs: magic, version, flags, `end_ns`,
+/// `reference_found`, `dropped_non_finite`, the spec id and the input count.
+fn window_header_len(spec_id_len: usize) -> usize {
+    2 + 2 + 1 + 8 + 1 + 4 + 1 + spec_id_len + 1
+}
+
+/// Bytes of one input's encoding: name, rank and `rank` dims, dtype,
+/// `elems` values, `mask_len` mask bytes, the reference flag and frame.
+fn input_encoded_len(name_len: usize, rank: usize, mask_len: usize, elems: usize, dtype: DType, reference_len: usize) -> usize {
+    1 + name_len + 1 + 4 * rank + 1 + elems * dtype.size() + mask_len + 1 + reference_len
 }
 
 /// Encodes a window. Never fails; an invalid window is written with the flags

@@ -205,11 +205,10 @@ async fn predictions_resume_after_the_router_restarts() {
     }
     // SIGKILL the router; start a new one on the same port.
     p._router.0.signal(Signal::SIGKILL).unwrap();
-    let dead = std::mem::replace(
-        &mut p._router,
-        Proc::spawn("router-again", &p.logs, &[s("router"), s("--listen"), format!("tcp/127.0.0.1:{}", p.port), s("--no-multicast")]),
-    );
-    drop(dead);
+    // Its port is free only once it is gone: reap it (a killed process's exit is an error here) before the
+    // new router binds the same endpoint, else the new one can find the port still in use and exit.
+    let _ = p._router.0.wait(Duration::from_secs(10));
+    p._router = Proc::spawn("router-again", &p.logs, &[s("router"), s("--listen"), format!("tcp/127.0.0.1:{}", p.port), s("--no-multicast")]);
     let restarted = Instant::now();
     // Drain what was in flight, then wait for predictions made after the restart.
     let mut fresh = 0;

@@ -3,6 +3,13 @@
 //! windows of a simulated episode (the windowing core, as the service makes
 //! them) go through the wire encoding in both forms, the inference service's
 //! preparation step and the model; the u8 form is the smaller.
+//!
+//! The f32 form is `Window::to_f32` of the u8 one, so equal model inputs are
+//! what the encoding promises, not an independent check of the pixels: what
+//! can fail here is the wire (u8 data, the reference frame, their decode), the
+//! preparation step's handling of either form, and the sizes. That the u8
+//! pixels are the frames the model was trained on is `windows_skew.rs`'s
+//! (builder = service) and the window crate's property tests'.
 
 use temu_infer::model::Model;
 use temu_schemas::window::{decode_window, encode_window, DType, Window};

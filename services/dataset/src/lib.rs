@@ -520,7 +520,7 @@ impl Rows {
             let input = w.input(name).with_context(|| format!("window lacks input `{name}`"))?;
             // The model's f32 values (images: pixel/255, tactile minus its reference).
             match &input.data {
-                temu_schemas::window::Tensor::F32(v) if input.reference.is_none() => self.inputs[i].values().append_slice(v),
+                temu_schemas::window::Tensor::F32(v) => self.inputs[i].values().append_slice(v),
                 _ => self.inputs[i].values().append_slice(&input.values()),
             }
             self.inputs[i].append(true);

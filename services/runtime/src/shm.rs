@@ -115,5 +115,6 @@ mod tests {
         let again: Vec<ZBytes> = (0..8).map(|_| pool.payload(4096, |b| b.fill(1)).0).collect();
         assert!(again.iter().all(|p| p.as_shm().is_some()), "a reclaimed pool serves");
         assert_eq!(pool.fallbacks(), before);
+        assert_eq!(pool.allocated() + pool.fallbacks(), 1 + 100 + 8, "every payload counted once");
     }
 }

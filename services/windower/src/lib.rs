@@ -198,20 +198,27 @@ impl Out {
         let len = encoded_window_len(w);
         summary.window_bytes = len as u64;
         let Some(pool) = &self.pool else {
-            summary.shm_fallbacks += 1;
             return ZBytes::from(encode_window(w));
         };
         // The buffer is exactly encoded_window_len, so encoding into it cannot fail.
         let (bytes, in_shm) = pool.payload(len, |buf| {
             let _ = encode_window_into(w, buf);
         });
-        if in_shm {
-            summary.shm_windows += 1;
-        } else {
-            summary.shm_fallbacks += 1;
+        if !in_shm {
             self.full.record(&format_args!("window {} sent from the heap: the {}-byte shared-memory pool is full (raise shm_pool_mb)", w.end_ns, pool.size()));
         }
         bytes
+    }
+
+    /// The pool's counts into the summary: windows from shared memory, and from the heap.
+    fn count(&self, summary: &mut WindowerSummary) {
+        if let Some(pool) = &self.pool {
+            summary.shm_windows = pool.allocated();
+            summary.shm_fallbacks = pool.fallbacks();
+        } else {
+            // Off: every window put (or tried) was encoded on the heap.
+            summary.shm_fallbacks = summary.windows + summary.put_failed;
+        }
     }
 }
 
@@ -361,6 +368,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     summary.ahead += robots.values().map(|st| st.streamer.assembler().counters().total().ahead).sum::<u64>();
     summary.after_emit += robots.values().map(|st| st.streamer.assembler().counters().total().after_emit).sum::<u64>();
     summary.dropped = intake.dropped();
+    out.count(&mut summary);
     tracing::info!(
         windows = summary.windows,
         robots = summary.robots,
