@@ -1,9 +1,11 @@
 """Reading a `temu dataset build` folder (layout: README "The dataset builder").
 
-Everything is loaded into memory as numpy arrays, one per input:
-`inputs[name]` float32 `[N, *shape]`, `masks[name]` float32 `[N, T]`,
-`labels` float32 `[N]`, plus the split columns and episode metadata. A
-PoseIt-sized dataset of decision windows is ~1 GB at the default spec.
+Both layouts the builder writes are read: `frames` (dataset version 2: each prepared frame once under
+`frames/<input>/`, windows as frame indices plus raw `ft` / `proprio`) and `rows` (version 1: every window as
+the model's float32 tensors). Either way everything is loaded into memory as numpy arrays, one per input:
+`inputs[name]` float32 `[N, *shape]` — the same values for both layouts, bit for bit —, `masks[name]` float32
+`[N, T]`, `labels` float32 `[N]`, plus the split columns and episode metadata. A PoseIt-sized dataset of
+decision windows is ~1 GB in memory at the default spec.
 """
 
 from __future__ import annotations
@@ -78,15 +80,71 @@ class Dataset:
 
 
 def dataset_hash(root: Path) -> str:
-    """sha256 over spec.json, dataset.json and the window files (names and bytes)."""
+    """sha256 over spec.json, dataset.json, the window files and (frames layout) the frame files (names and
+    bytes)."""
     h = hashlib.sha256()
     files = [root / "spec.json", root / "dataset.json"] + sorted((root / "windows").glob("part-*.parquet"))
+    files += sorted((root / "frames").glob("*/part-*.parquet"))
     for f in files:
-        h.update(f.name.encode())
+        h.update(f.relative_to(root).as_posix().encode() if f.parent.parent.name == "frames" else f.name.encode())
         with open(f, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 20), b""):
                 h.update(chunk)
     return h.hexdigest()
+
+
+def read_frames(root: Path, name: str) -> np.ndarray:
+    """The frames layout's `frames/<name>/` table as uint8 `[N, 3, H, W]` (row i is the frame a window's index
+    i names; rows count over the part files in name order)."""
+    parts = sorted((root / "frames" / name).glob("part-*.parquet"))
+    if not parts:
+        return np.zeros((0, 0, 0, 0), np.uint8)
+    t = pq.read_table(parts, columns=["pixels"])
+    shape = json.loads(t.schema.field("pixels").metadata[b"temu.shape"])
+    px = t["pixels"].combine_chunks()
+    plane = int(np.prod(shape))
+    if px.type.byte_width != plane:
+        raise DatasetError(f"{root / 'frames' / name}: pixels of {px.type.byte_width} bytes, shape {shape} needs {plane}")
+    data = np.frombuffer(px.buffers()[1], dtype=np.uint8, count=len(px) * plane, offset=px.offset * plane)
+    return data.reshape(len(px), *shape)
+
+
+def _image_values(root: Path, name: str, shape: list[int], table, mask: np.ndarray) -> np.ndarray:
+    """An image input `[N, T, 3F, H, W]` float32 from frame indices, exactly as the windowing core's
+    `WindowInput::values`: pixel/255 in float32, minus reference/255 at present timesteps where the window
+    has a reference, 0 at masked timesteps."""
+    T, C, H, W = shape
+    F = C // 3
+    idx = table[name + "_frames"].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, T, F)
+    ref = table[name + "_reference"].to_numpy()
+    frames = read_frames(root, name)
+    n = idx.shape[0]
+    if n and (idx.max(initial=-1) >= len(frames) or ref.max(initial=-1) >= len(frames)):
+        raise DatasetError(f"{root}: `{name}` names frame {max(idx.max(), ref.max())} of {len(frames)} stored")
+    x = np.zeros((n, T, F, 3, H, W), np.float32)
+    present = idx >= 0
+    x[present] = frames[idx[present]].astype(np.float32) / np.float32(255)
+    sub = (ref >= 0)[:, None] & (mask != 0)  # [N, T]: where the reference is subtracted
+    if sub.any():
+        r = np.zeros((n, 3, H, W), np.float32)
+        r[ref >= 0] = frames[ref[ref >= 0]].astype(np.float32) / np.float32(255)
+        rows, steps = np.nonzero(sub)
+        x[rows, steps] = x[rows, steps] - r[rows][:, None]
+    return x.reshape(n, T, C, H, W)
+
+
+def _standardised(name: str, raw: np.ndarray, mask: np.ndarray, spec: dict) -> np.ndarray:
+    """Raw `ft` / `proprio` values standardised with the spec's normalisation, `(v - mean) / std` in float32
+    at present timesteps (masked ones stay 0), as the windowing core computes them."""
+    x = raw.astype(np.float32, copy=True)
+    norm = spec.get("normalization")
+    if norm is None:
+        return x
+    mean = np.asarray(norm[f"{name}_mean"], np.float32)
+    std = np.asarray(norm[f"{name}_std"], np.float32)
+    present = mask != 0
+    x[present] = (x[present] - mean) / std
+    return x
 
 
 def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bool = True) -> Dataset:
@@ -109,12 +167,21 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     shapes = info["inputs"]
     inputs, masks = {}, {}
     T = int(spec["timesteps"])
+    layout = info.get("layout", "rows")
+    if layout not in ("rows", "frames"):
+        raise DatasetError(f"{root / 'dataset.json'}: unknown layout {layout!r} (this loader reads rows and frames)")
     for name in INPUT_ORDER:
         if name not in shapes:
             continue
         shape = [int(s) for s in shapes[name]]
-        inputs[name] = table[name].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, *shape).astype(np.float32, copy=False)
-        masks[name] = table[name + "_mask"].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, T).astype(np.float32)
+        mask = table[name + "_mask"].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, T)
+        if layout == "frames" and name + "_frames" in table.column_names:
+            inputs[name] = _image_values(root, name, shape, table, mask)
+        elif layout == "frames" and info.get("values", {}).get(name) == "raw":
+            inputs[name] = _standardised(name, table[name].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, *shape), mask, spec)
+        else:
+            inputs[name] = table[name].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, *shape).astype(np.float32, copy=False)
+        masks[name] = mask.astype(np.float32)
     labels = table["label"].to_numpy().astype(np.float32)
     splits = {r: np.asarray(table[f"split_{r}"].to_pylist()) for r in ("random", "objects", "poses")}
     meta = {}

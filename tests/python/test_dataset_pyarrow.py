@@ -13,13 +13,89 @@ import pytest
 TEMU = os.environ.get("TEMU_BIN", "temu")
 
 
+README = Path(__file__).resolve().parents[2] / "README.md"
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
+    """One archive; its dataset in the rows layout (version 1) and in the frames layout (version 2)."""
     root = tmp_path_factory.mktemp("ds")
     archive, out = root / "archive", root / "dataset"
     subprocess.run([TEMU, "sim", "--episodes", "6", "--seed", "4", "--out", str(archive)], check=True)
-    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(out), "--seed", "1"], check=True)
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(out), "--seed", "1", "--layout", "rows", "--sliding"], check=True)
     return archive, out
+
+
+@pytest.fixture(scope="module")
+def frames(built, tmp_path_factory):
+    """The same build in the frames layout: one chunk on one thread, and one chunk per episode on two."""
+    archive, _ = built
+    root = tmp_path_factory.mktemp("frames")
+    one, many = root / "one", root / "many"
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(one), "--seed", "1", "--sliding", "--threads", "1"], check=True)
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(many), "--seed", "1", "--sliding", "--threads", "2", "--chunk-episodes", "1"], check=True)
+    return one, many
+
+
+def readme_recipe() -> str:
+    """The frames-layout snippet of README "The dataset builder", as documented."""
+    text = README.read_text()
+    start = text.index('```python\nimport json, numpy as np, pyarrow.parquet as pq\nfrom pathlib import Path')
+    return text[start + len("```python\n"): text.index("```", start + 10)]
+
+
+def test_the_readme_recipe_reads_the_frames_layout_as_the_rows_layout_holds_it(built, frames):
+    _, rows = built
+    t = pq.read_table(rows / "windows")
+    info = json.loads((rows / "dataset.json").read_text())
+    for out in frames:
+        scope = {}
+        exec(readme_recipe().replace('Path("D")', f"Path({str(out)!r})"), scope)
+        tactile = t["tactile"].combine_chunks().values.to_numpy().reshape(-1, *info["inputs"]["tactile"])
+        ft = t["ft"].combine_chunks().values.to_numpy().reshape(-1, *info["inputs"]["ft"])
+        assert scope["tactile"].dtype == np.float32 and np.array_equal(scope["tactile"], tactile), out
+        assert np.array_equal(scope["ft"], ft), out
+        assert np.array_equal(scope["labels"], t["label"].to_numpy())
+
+
+def test_the_training_loader_reads_both_layouts_bit_for_bit(built, frames):
+    from temu_models import data
+
+    _, rows = built
+    a = data.load(rows, kinds=("decision", "sliding"))
+    info = json.loads((frames[0] / "dataset.json").read_text())
+    assert info["version"] == 2 and info["layout"] == "frames" and info["values"] == {"ft": "raw", "proprio": "raw"}
+    assert json.loads((rows / "dataset.json").read_text())["version"] == 1
+    for out in frames:
+        b = data.load(out, kinds=("decision", "sliding"))
+        assert len(b) == len(a) and len(a) > 6, "decision and sliding windows"
+        assert set(a.inputs) == set(b.inputs) == {"tactile", "rgb", "ft", "proprio"}
+        for name in a.inputs:
+            assert a.inputs[name].dtype == b.inputs[name].dtype == np.float32
+            assert np.array_equal(a.inputs[name], b.inputs[name]), (out, name)
+            assert np.array_equal(a.masks[name], b.masks[name]), (out, name)
+        assert np.array_equal(a.labels, b.labels)
+        for k in a.meta:
+            assert np.array_equal(a.meta[k].astype(str), b.meta[k].astype(str)), (out, k)
+        assert a.splits.keys() == b.splits.keys() and all(np.array_equal(a.splits[k], b.splits[k]) for k in a.splits)
+        assert json.loads((out / "spec.json").read_text()) == json.loads((rows / "spec.json").read_text()), "same normalisation"
+    # Frames are stored once: fewer frame rows than slots the windows name, and far fewer bytes than the rows layout.
+    size = lambda d: sum(f.stat().st_size for f in d.rglob("*.parquet"))
+    assert size(frames[0]) * 3 < size(rows)
+
+
+def test_a_frame_index_past_the_stored_frames_is_refused(frames, tmp_path):
+    import shutil
+
+    from temu_models import data
+
+    out = tmp_path / "cut"
+    shutil.copytree(frames[0], out)
+    for p in (out / "frames" / "tactile").glob("part-*.parquet"):
+        t = pq.read_table(p)
+        pq.write_table(t.slice(0, t.num_rows // 2), p)
+    with pytest.raises(data.DatasetError, match="names frame"):
+        data.load(out, kinds=("decision", "sliding"))
 
 
 def test_tensors_reshape_to_the_documented_layout(built):

@@ -20,3 +20,34 @@ fn merged_reader_yields_every_message_in_time_order() {
     want.sort_by_key(key);
     assert_eq!(merged, want);
 }
+
+#[test]
+fn a_time_slice_is_exactly_the_messages_stamped_in_it_and_skips_row_groups() {
+    let dir = tempfile::tempdir().unwrap();
+    // Small row groups so a slice can skip most of them.
+    let opts = WriterOptions { batch_rows: 16, row_group_rows: 16, max_segment_bytes: 256 * 1024, ..Default::default() };
+    let all = temu_tests::write_archive(&dir.path().join("a"), 1, 4, opts);
+    let archive = Archive::open(dir.path().join("a")).unwrap();
+    let robot = all.keys().next().unwrap();
+    let streams = [Stream::Tactile, Stream::ForceTorque, Stream::Gripper, Stream::Joints];
+    let key = |m: &temu_schemas::Message| (m.header().stamp_ns, m.stream().tag(), m.header().seq);
+    let full: Vec<_> = MergedReader::new(&archive, robot, &streams).unwrap().map(|m| m.unwrap()).collect();
+    let (first, last) = (full[0].header().stamp_ns, full[full.len() - 1].header().stamp_ns);
+    let third = (last - first) / 3;
+    for (from, to) in [(first + third, first + 2 * third), (i64::MIN, first + 1), (last, i64::MAX), (first + 7, first + 7), (last + 1, i64::MAX)] {
+        let slice: Vec<_> = MergedReader::between(&archive, robot, &streams, from, to).unwrap().map(|m| m.unwrap()).collect();
+        let want: Vec<_> = full.iter().filter(|m| (from..to).contains(&m.header().stamp_ns)).cloned().collect();
+        assert!(slice.windows(2).all(|w| key(&w[0]) <= key(&w[1])));
+        assert_eq!(slice, want, "slice [{from}, {to})");
+    }
+    // The middle third of a tactile stream decodes about a third of its rows (whole row groups), not all.
+    let scanned = |mut r: temu_archive::SegmentReader| -> u64 {
+        for b in r.by_ref() {
+            b.unwrap();
+        }
+        r.rows_scanned()
+    };
+    let whole = scanned(archive.stream_reader(robot, Stream::Tactile).unwrap());
+    let middle = scanned(archive.stream_reader_between(robot, Stream::Tactile, first + third, first + 2 * third).unwrap());
+    assert!(middle > 0 && middle < whole / 2, "a third of the stream decoded {middle} of {whole} rows");
+}

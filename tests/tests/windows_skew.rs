@@ -147,7 +147,7 @@ async fn builder_equals_live(jpeg: Option<u8>, onset: bool) {
             assert!(stored.iter().all(|m| matches!(m, temu_schemas::Message::Tactile(f) | temu_schemas::Message::Rgb(f) if f.encoding == temu_schemas::ImageEncoding::Jpeg)));
         }
     }
-    temu(&["dataset", "build", "--archive", archive.to_str().unwrap(), "--spec", spec0.to_str().unwrap(), "--out", dataset.to_str().unwrap(), "--sliding"]);
+    temu(&["dataset", "build", "--archive", archive.to_str().unwrap(), "--spec", spec0.to_str().unwrap(), "--out", dataset.to_str().unwrap(), "--sliding", "--layout", "rows"]);
     // The builder's spec (with the normalisation it computed) is what the service runs.
     let spec_path = dataset.join("spec.json");
     let spec = WindowSpec::from_json(&std::fs::read_to_string(&spec_path).unwrap()).unwrap();

@@ -19,9 +19,22 @@ pub struct MergedReader {
 
 impl MergedReader {
     pub fn new(archive: &Archive, robot: &RobotId, streams: &[Stream]) -> Result<MergedReader> {
+        let readers = streams.iter().map(|&s| archive.stream_reader(robot, s)).collect::<Result<Vec<_>>>()?;
+        MergedReader::of(streams, readers)
+    }
+
+    /// [`MergedReader::new`] over the messages stamped in `[from_ns, to_ns)`
+    /// only (see [`Archive::stream_reader_between`]).
+    pub fn between(archive: &Archive, robot: &RobotId, streams: &[Stream], from_ns: i64, to_ns: i64) -> Result<MergedReader> {
+        let readers =
+            streams.iter().map(|&s| archive.stream_reader_between(robot, s, from_ns, to_ns)).collect::<Result<Vec<_>>>()?;
+        MergedReader::of(streams, readers)
+    }
+
+    fn of(streams: &[Stream], readers: Vec<SegmentReader>) -> Result<MergedReader> {
         let mut m = MergedReader { readers: Vec::new(), heap: BinaryHeap::new(), heads: Vec::new() };
-        for &s in streams {
-            m.readers.push((s, archive.stream_reader(robot, s)?, Vec::new().into_iter()));
+        for (&s, r) in streams.iter().zip(readers) {
+            m.readers.push((s, r, Vec::new().into_iter()));
             m.heads.push(None);
         }
         for i in 0..m.readers.len() {

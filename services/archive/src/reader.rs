@@ -44,6 +44,35 @@ fn open_parquet(path: &Path, batch_size: usize) -> Result<ParquetRecordBatchRead
         .map_err(|cause| ArchiveError::Parquet { path: path.to_path_buf(), cause })
 }
 
+/// A stream segment opened to read only the row groups that can hold a
+/// stamp in `[from, to)` (by the `stamp_ns` column's statistics; a row group
+/// without them is read). `None`: no row group can.
+fn open_segment_between(path: &Path, batch_size: usize, from: i64, to: i64) -> Result<Option<ParquetRecordBatchReader>> {
+    use parquet::file::statistics::Statistics;
+    let file = File::open(path).map_err(io_err(path))?;
+    let err = |cause| ArchiveError::Parquet { path: path.to_path_buf(), cause };
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(err)?;
+    let stamp_col = builder.metadata().file_metadata().schema_descr().columns().iter().position(|c| c.name() == "stamp_ns");
+    let groups: Vec<usize> = builder
+        .metadata()
+        .row_groups()
+        .iter()
+        .enumerate()
+        .filter(|(_, rg)| match stamp_col.and_then(|c| rg.column(c).statistics()) {
+            Some(Statistics::Int64(st)) => match (st.min_opt(), st.max_opt()) {
+                (Some(&lo), Some(&hi)) => lo < to && hi >= from,
+                _ => true,
+            },
+            _ => true,
+        })
+        .map(|(i, _)| i)
+        .collect();
+    if groups.is_empty() {
+        return Ok(None);
+    }
+    builder.with_row_groups(groups).with_batch_size(batch_size).build().map(Some).map_err(err)
+}
+
 impl Archive {
     /// Opens an archive; it must have a manifest of a supported version.
     pub fn open(root: impl Into<PathBuf>) -> Result<Archive> {
@@ -117,7 +146,22 @@ impl Archive {
 
     /// Reads one (robot, stream) batch by batch.
     pub fn stream_reader(&self, robot: &RobotId, stream: Stream) -> Result<SegmentReader> {
-        Ok(SegmentReader { stream, segments: self.segments(robot, stream)?.into(), current: None, batch_rows: 1024 })
+        Ok(SegmentReader { stream, segments: self.segments(robot, stream)?.into(), current: None, batch_rows: 1024, between: None, scanned: 0 })
+    }
+
+    /// Reads the messages of one (robot, stream) stamped in `[from_ns,
+    /// to_ns)`, in archive order, batch by batch; row groups that cannot
+    /// hold such a stamp are not read (a slice of a long recording costs
+    /// about its share of it).
+    pub fn stream_reader_between(&self, robot: &RobotId, stream: Stream, from_ns: i64, to_ns: i64) -> Result<SegmentReader> {
+        Ok(SegmentReader {
+            stream,
+            segments: self.segments(robot, stream)?.into(),
+            current: None,
+            batch_rows: 256,
+            between: Some((from_ns, to_ns)),
+            scanned: 0,
+        })
     }
 
     /// Reads one (robot, stream) whole.
@@ -135,7 +179,7 @@ impl Archive {
 /// manifest needed: recovery reads archives that have none yet).
 pub(crate) fn read_stream_dir(dir: &Path, stream: Stream) -> Result<Vec<Message>> {
     let mut out = Vec::new();
-    let reader = SegmentReader { stream, segments: list_segments(dir)?.into(), current: None, batch_rows: 1024 };
+    let reader = SegmentReader { stream, segments: list_segments(dir)?.into(), current: None, batch_rows: 1024, between: None, scanned: 0 };
     for batch in reader {
         out.extend(batch?);
     }
@@ -164,6 +208,16 @@ pub struct SegmentReader {
     segments: std::collections::VecDeque<PathBuf>,
     current: Option<(PathBuf, ParquetRecordBatchReader)>,
     batch_rows: usize,
+    /// Only messages stamped in `[from, to)`.
+    between: Option<(i64, i64)>,
+    scanned: u64,
+}
+
+impl SegmentReader {
+    /// Rows decoded so far, before a time slice's filter: what reading cost.
+    pub fn rows_scanned(&self) -> u64 {
+        self.scanned
+    }
 }
 
 impl Iterator for SegmentReader {
@@ -174,18 +228,29 @@ impl Iterator for SegmentReader {
             if let Some((path, reader)) = &mut self.current {
                 match reader.next() {
                     Some(Ok(batch)) => {
-                        return Some(
-                            batches::from_record_batch(self.stream, &batch)
-                                .map_err(|cause| ArchiveError::Batch { path: path.clone(), cause }),
-                        )
+                        self.scanned += batch.num_rows() as u64;
+                        let msgs = batches::from_record_batch(self.stream, &batch)
+                            .map_err(|cause| ArchiveError::Batch { path: path.clone(), cause });
+                        return Some(match (msgs, self.between) {
+                            (Ok(mut m), Some((from, to))) => {
+                                m.retain(|m| (from..to).contains(&m.header().stamp_ns));
+                                Ok(m)
+                            }
+                            (r, _) => r,
+                        });
                     }
                     Some(Err(cause)) => return Some(Err(ArchiveError::Arrow { path: path.clone(), cause })),
                     None => self.current = None,
                 }
             }
             let path = self.segments.pop_front()?;
-            match open_parquet(&path, self.batch_rows) {
-                Ok(r) => self.current = Some((path, r)),
+            let opened = match self.between {
+                None => open_parquet(&path, self.batch_rows).map(Some),
+                Some((from, to)) => open_segment_between(&path, self.batch_rows, from, to),
+            };
+            match opened {
+                Ok(Some(r)) => self.current = Some((path, r)),
+                Ok(None) => {}
                 Err(e) => return Some(Err(e)),
             }
         }

@@ -20,12 +20,24 @@
 //! timesteps of the *training* windows of the random split, and the output
 //! spec (`D/spec.json`) carries them; the windows are then built with it.
 //!
-//! ## Output (readable with pyarrow alone)
+//! ## Parallel, in chunks
+//!
+//! Each robot's episodes are cut into chunks (at most [`CHUNKS_PER_ROBOT`],
+//! of at least [`CHUNK_EPISODES`]); worker threads build chunks, each from its
+//! own slice of the archive ([`MergedReader::between`]: the row groups that can
+//! hold the chunk's windows and their reference history), and the results are
+//! written in chunk order, so the output does not depend on the thread count.
+//! Normalisation statistics are summed in the one sequential order (robots,
+//! then training decision windows by end), so they are the same bits as a
+//! single pass's.
+//!
+//! ## Output (readable with pyarrow alone; README "The dataset builder")
 //!
 //! ```text
-//! D/spec.json                       the window spec the windows were built with (embed it in the model)
-//! D/dataset.json                    source archive, seed, counts, split membership, input shapes
-//! D/windows/part-000000.parquet     one row per window
+//! D/spec.json                          the window spec the windows were built with (embed it in the model)
+//! D/dataset.json                       source archive, seed, counts, split membership, input shapes, layout
+//! D/windows/part-000000.parquet        one row per window
+//! D/frames/<input>/part-<chunk>.parquet   (frames layout) each prepared frame once
 //! ```
 //!
 //! Columns: `robot` utf8, `episode` uint64, `end_ns` int64, `kind` utf8
@@ -35,11 +47,20 @@
 //! (the phase the episode is in at the window's last nanosecond, `none`
 //! before the first), `oracle_p_unstable` float32 (null),
 //! `split_random`, `split_objects`, `split_poses` utf8 (`train` | `val` |
-//! `test`), `reference_found` bool, `dropped_non_finite` uint32, and per
-//! input `<name>` fixed_size_list<float32>[prod(shape)] (row-major, shape in
-//! `dataset.json` and the field metadata `temu.shape`) with
-//! `<name>_mask` fixed_size_list<uint8>[T]. In numpy:
-//! `t["tactile"].combine_chunks().values.to_numpy().reshape(-1, *shape)`.
+//! `test`), `reference_found` bool, `dropped_non_finite` uint32, and per input:
+//!
+//! - [`Layout::Frames`] (dataset version 2, the default): image inputs as
+//!   `<name>_frames` `fixed_size_list<int64>[T·F]` (rows of `frames/<name>/`,
+//!   −1 where masked) and `<name>_reference` int64 (−1: none); `ft` and
+//!   `proprio` as `fixed_size_list<float32>` of **raw** values (standardise
+//!   with `spec.json` at present timesteps); frames tables `robot`,
+//!   `stamp_ns`, `pixels` `fixed_size_binary[3·H·W]` (planar u8).
+//! - [`Layout::Rows`] (version 1): `<name>` `fixed_size_list<float32>`
+//!   `[prod(shape)]` — the model's values, standardised (row-major, shape in
+//!   `dataset.json` and the field metadata `temu.shape`).
+//!
+//! Both with `<name>_mask` `fixed_size_list<uint8>[T]`. `temu_models.data.load`
+//! reads both layouts to the same arrays, bit for bit.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs::File;
@@ -53,14 +74,15 @@ use arrow::array::{
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
+use parquet::file::properties::WriterProperties;
 use serde::Serialize;
 use temu_archive::{Archive, MergedReader};
 use temu_schemas::episodes::{EpisodeRecord, TIMED_PHASES};
 use temu_schemas::keys::RobotId;
-use temu_schemas::window::{Ends, Normalization, Window, WindowSpec, FT_DIM, PROPRIO_DIM};
+use temu_schemas::window::{Ends, Normalization, Window, WindowSpec, FT_DIM, FT_INPUT, PROPRIO_DIM, PROPRIO_INPUT};
 use temu_schemas::{Phase, Stream};
 use temu_sim::rng::Rng;
-use temu_window::{Assembler, FrameEnds};
+use temu_window::{Assembler, FrameEnds, WindowRefs};
 
 /// What to build.
 #[derive(Debug, Clone)]
@@ -80,6 +102,32 @@ pub struct BuildOptions {
     /// or after), so a training set thinned away from the onsets keeps every
     /// frame around them. 0: none.
     pub dense_near_onset_ns: i64,
+    /// How the windows are stored.
+    pub layout: Layout,
+    /// Worker threads (0: one per core). The output does not depend on it.
+    pub threads: usize,
+    /// Episodes per unit of parallel work (0: [`CHUNK_EPISODES`]). The
+    /// windows do not depend on it; the frames layout stores a frame once per
+    /// chunk that uses it, so its bytes do.
+    pub chunk_episodes: usize,
+}
+
+impl BuildOptions {
+    /// The defaults: decision windows only, seed 0, the frames layout, every core.
+    pub fn new(archive: impl Into<PathBuf>, spec: WindowSpec, out: impl Into<PathBuf>) -> BuildOptions {
+        BuildOptions {
+            archive: archive.into(),
+            spec,
+            out: out.into(),
+            seed: 0,
+            sliding: false,
+            stride: 1,
+            dense_near_onset_ns: 0,
+            layout: Layout::Frames,
+            threads: 0,
+            chunk_episodes: 0,
+        }
+    }
 }
 
 /// What was built.
@@ -202,38 +250,94 @@ fn plan(archive: &Archive, seed: u64) -> Result<Plan> {
     Ok(Plan { robots, object_splits, pose_splits, excluded })
 }
 
-/// Runs the assembler over one robot's streams and calls `each` with every
-/// anchored window, in end order, exactly when the live service would take it
-/// (once the assembler is ready for its end, or at the end of the data).
+/// Which episodes of a robot one unit of parallel work covers, and the time
+/// slice of the archive it reads.
+#[derive(Debug, Clone)]
+struct Chunk {
+    robot: usize,
+    /// Indices into the robot's episodes, by start time.
+    members: Vec<usize>,
+    /// `[from, to)`: everything any of their windows can hold — the reference
+    /// history before the first episode's first window, up to the last end.
+    from_ns: i64,
+    to_ns: i64,
+}
+
+/// Splits each robot's episodes (by start) into chunks of `per` episodes;
+/// with frame ends and a hop or a stride that makes which frames end
+/// windows depend on the frames before (`hop_ns > 1`, `stride > 1`), a
+/// robot is one chunk, read whole, as live.
+fn chunks(plan: &Plan, spec: &WindowSpec, per: usize, sliding: bool, stride: u32) -> Vec<Chunk> {
+    let chained = sliding && !spec.ends.is_grid() && (spec.hop_ns > 1 || stride > 1);
+    let mut out = Vec::new();
+    for (r, (_, eps, _)) in plan.robots.iter().enumerate() {
+        let mut by_start: Vec<usize> = (0..eps.len()).collect();
+        by_start.sort_by_key(|&i| eps[i].start_ns);
+        // A robot is cut into at most `CHUNKS_PER_ROBOT` chunks (and chunks of at least `per` episodes):
+        // each chunk also reads the reference history before it and whole row groups at its edges, so
+        // fewer, longer chunks waste less; the count depends on the data only, never on the machine.
+        let per = if chained { by_start.len().max(1) } else { per.max(by_start.len().div_ceil(CHUNKS_PER_ROBOT)).max(1) };
+        for members in by_start.chunks(per) {
+            let first = members.iter().map(|&i| eps[i].start_ns).min().unwrap_or(0);
+            let last = members.iter().map(|&i| eps[i].end_ns).max().unwrap_or(0);
+            let back = spec.history_ns.max(spec.span_ns()).saturating_add(spec.span_ns());
+            out.push(Chunk { robot: r, members: members.to_vec(), from_ns: first.saturating_sub(back), to_ns: last.saturating_add(1) });
+        }
+    }
+    if chained {
+        // Read whole: nothing before or after the robot's episodes is left out.
+        for c in &mut out {
+            c.from_ns = i64::MIN;
+            c.to_ns = i64::MAX;
+        }
+    }
+    out
+}
+
+/// Runs the assembler over one chunk's slice of a robot's streams and calls
+/// `each` with every anchored window's end, in end order, exactly when the
+/// live service would take it (once the assembler is ready for its end, or
+/// at the end of the data), with the assembler holding what it needs.
+///
+/// A window is a pure function of the samples stamped in `[end - history,
+/// end)` (the assembler's contract), and the slice starts a history and a
+/// span before its first episode: a chunk's windows are the ones a run over
+/// the whole robot makes (`tests/python/test_dataset_pyarrow.py` checks it).
 ///
 /// With frame ends ([`temu_schemas::window::Ends::Frames`]) and `sliding`,
 /// the sliding anchors are the frames themselves, found as the live
 /// [`temu_window::Streamer`] finds them: each accepted frame of that stream
 /// stamped at least `hop_ns` after the last one taken ends a window at its
-/// stamp + 1, kept when it lies in an episode (as on the grid).
-fn windows_of_robot(
+/// stamp + 1, kept when it lies in one of the chunk's episodes (as on the grid).
+#[allow(clippy::too_many_arguments)]
+fn windows_of_chunk(
     archive: &Archive,
     robot: &RobotId,
     spec: &WindowSpec,
     eps: &[EpisodeRecord],
+    chunk: &Chunk,
     anchors: Vec<Anchor>,
     sliding: bool,
     stride: u32,
     dense_near_onset_ns: i64,
-    mut each: impl FnMut(&Anchor, Window) -> Result<()>,
+    mut each: impl FnMut(&Anchor, &Assembler) -> Result<()>,
 ) -> Result<()> {
     let mut asm = Assembler::new(spec.clone()).context("window spec")?;
     // Ties (two episodes can't share a time on one robot) keep decision first.
     let mut pending: BTreeMap<(i64, bool), Anchor> = anchors.into_iter().map(|a| ((a.end_ns, !a.decision), a)).collect();
     let mut frames = if sliding { FrameEnds::new(spec) } else { FrameEnds::off() };
     let mut thin = Thinning::new(stride, dense_near_onset_ns);
-    // Episodes by start (they do not overlap on one robot): the one a frame end lies in, by bisection.
-    let mut by_start: Vec<usize> = (0..eps.len()).collect();
-    by_start.sort_by_key(|&i| eps[i].start_ns);
+    // The chunk's episodes by start (they do not overlap on one robot): the one a frame end lies in, by bisection.
+    let by_start = &chunk.members;
     // Exactly the streams the assembler uses (the live service's too), so that its emission rule waits
     // for the same streams and the reference sees the same gripper history.
     let streams: Vec<Stream> = asm.used_streams().collect();
-    for msg in MergedReader::new(archive, robot, &streams)? {
+    let reader = if (chunk.from_ns, chunk.to_ns) == (i64::MIN, i64::MAX) {
+        MergedReader::new(archive, robot, &streams)?
+    } else {
+        MergedReader::between(archive, robot, &streams, chunk.from_ns, chunk.to_ns)?
+    };
+    for msg in reader {
         let msg = msg?;
         let verdict = asm.push(&msg);
         if let Some(end) = frames.offer(&asm, &msg, &verdict) {
@@ -251,7 +355,7 @@ fn windows_of_robot(
                 break;
             }
             let a = entry.remove();
-            each(&a, asm.window(a.end_ns))?;
+            each(&a, &asm)?;
             took = true;
         }
         if took {
@@ -267,7 +371,7 @@ fn windows_of_robot(
         }
     }
     for a in pending.into_values() {
-        each(&a, asm.window(a.end_ns))?;
+        each(&a, &asm)?;
     }
     Ok(())
 }
@@ -367,37 +471,325 @@ impl Moments {
     }
 }
 
-/// Normalisation constants from the training windows of the random split.
-fn normalization(archive: &Archive, spec: &WindowSpec, plan: &Plan) -> Result<Normalization> {
+/// Normalisation statistics accumulated in the one fixed order (robots in
+/// order, each robot's training decision windows of the random split in end
+/// order), whichever layout, chunking or thread count built them.
+struct Stats {
+    ft: Moments,
+    proprio: Moments,
+}
+
+impl Stats {
+    fn new() -> Stats {
+        Stats { ft: Moments::new(FT_DIM), proprio: Moments::new(PROPRIO_DIM) }
+    }
+
+    /// Adds a window's raw `ft` and `proprio` (each `(values, mask)`).
+    fn add(&mut self, ft: Option<(&[f32], &[u8])>, proprio: Option<(&[f32], &[u8])>) {
+        if let Some((v, m)) = ft {
+            self.ft.add(v, m, FT_DIM);
+        }
+        if let Some((v, m)) = proprio {
+            self.proprio.add(v, m, PROPRIO_DIM);
+        }
+    }
+
+    fn finish(&self) -> Normalization {
+        let (ft_mean, ft_std) = self.ft.mean_std::<FT_DIM>();
+        let (proprio_mean, proprio_std) = self.proprio.mean_std::<PROPRIO_DIM>();
+        Normalization { ft_mean, ft_std, proprio_mean, proprio_std }
+    }
+}
+
+/// Raw `ft` and `proprio` of a window's refs, as [`Stats::add`] takes them.
+fn raw_numeric(r: &WindowRefs) -> (Option<(&[f32], &[u8])>, Option<(&[f32], &[u8])>) {
+    (r.ft.as_ref().map(|(v, m)| (v.as_slice(), m.as_slice())), r.proprio.as_ref().map(|(v, m)| (v.as_slice(), m.as_slice())))
+}
+
+/// Runs `work` on every chunk on `threads` threads and hands the results to
+/// `merge` in chunk order (so that the output is the same for any thread
+/// count). At most `2 × threads` results wait to be merged; the first error
+/// stops the work.
+fn in_order<T: Send>(
+    threads: usize,
+    n: usize,
+    work: impl Fn(usize) -> Result<T> + Sync,
+    mut merge: impl FnMut(usize, T) -> Result<()>,
+) -> Result<()> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    use std::sync::{mpsc, Condvar, Mutex};
+    let threads = threads.clamp(1, n.max(1));
+    let window = 2 * threads;
+    let next = AtomicUsize::new(0);
+    let merged = (Mutex::new(0usize), Condvar::new());
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|scope| -> Result<()> {
+        let (tx, rx) = mpsc::channel::<(usize, Result<T>)>();
+        let mut handles = Vec::with_capacity(threads);
+        for _ in 0..threads {
+            let tx = tx.clone();
+            let (next, merged, stop, work) = (&next, &merged, &stop, &work);
+            handles.push(scope.spawn(move || loop {
+                let i = next.fetch_add(1, Ordering::SeqCst);
+                if i >= n || stop.load(Ordering::SeqCst) {
+                    return;
+                }
+                // Bounded memory: wait until chunk i is within `window` of the merge.
+                let mut m = merged.0.lock().unwrap_or_else(|e| e.into_inner());
+                while i >= *m + window && !stop.load(Ordering::SeqCst) {
+                    m = merged.1.wait(m).unwrap_or_else(|e| e.into_inner());
+                }
+                drop(m);
+                // A panic in the work (a library's) is this chunk's error: the merge stops at it and
+                // the other workers are released, instead of waiting for a chunk that never comes.
+                let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| work(i)))
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("dataset build: chunk {i} panicked (see the message above)")));
+                if tx.send((i, r)).is_err() {
+                    return;
+                }
+            }));
+        }
+        drop(tx);
+        let mut waiting = BTreeMap::new();
+        let mut expect = 0usize;
+        let result = (|| -> Result<()> {
+            for (i, r) in rx.iter() {
+                waiting.insert(i, r);
+                while let Some(r) = waiting.remove(&expect) {
+                    merge(expect, r?)?;
+                    expect += 1;
+                    *merged.0.lock().unwrap_or_else(|e| e.into_inner()) = expect;
+                    merged.1.notify_all();
+                }
+            }
+            Ok(())
+        })();
+        stop.store(true, Ordering::SeqCst);
+        merged.1.notify_all();
+        // Joined here, so that a worker's panic is this build's error rather than the caller's panic.
+        let panicked = handles.into_iter().map(|h| h.join()).filter(|j| j.is_err()).count();
+        result?;
+        if panicked > 0 {
+            bail!("dataset build: {panicked} worker thread(s) panicked (see the message above); nothing was completed");
+        }
+        if expect != n {
+            bail!("dataset build: a worker stopped before its chunk was done ({expect} of {n} merged)");
+        }
+        Ok(())
+    })
+}
+
+/// Normalisation constants from the training windows of the random split
+/// (a pass of its own, for the rows layout: its values are written standardised).
+fn normalization(archive: &Archive, spec: &WindowSpec, plan: &Plan, threads: usize, per: usize) -> Result<Normalization> {
     let mut stats_spec = spec.clone();
     stats_spec.images.clear();
     stats_spec.ends = Ends::Grid;
     stats_spec.normalization = None;
-    let mut ft = Moments::new(FT_DIM);
-    let mut pr = Moments::new(PROPRIO_DIM);
-    for (robot, eps, splits) in &plan.robots {
-        let anchors: Vec<Anchor> =
-            anchors_for(&stats_spec, eps, false).into_iter().filter(|a| splits[a.episode].random == Split::Train).collect();
-        windows_of_robot(archive, robot, &stats_spec, eps, anchors, false, 1, 0, |_, w| {
-            for input in &w.inputs {
-                match input.name.as_str() {
-                    "ft" => ft.add(&input.values(), &input.mask, FT_DIM),
-                    "proprio" => pr.add(&input.values(), &input.mask, PROPRIO_DIM),
-                    _ => {}
-                }
+    let work = chunks(plan, &stats_spec, per, false, 1);
+    let mut stats = Stats::new();
+    in_order(
+        threads,
+        work.len(),
+        |i| {
+            let c = &work[i];
+            let (robot, eps, splits) = &plan.robots[c.robot];
+            let anchors: Vec<Anchor> = anchors_for(&stats_spec, eps, false)
+                .into_iter()
+                .filter(|a| splits[a.episode].random == Split::Train && c.members.contains(&a.episode))
+                .collect();
+            let mut out = Vec::new();
+            windows_of_chunk(archive, robot, &stats_spec, eps, c, anchors, false, 1, 0, |a, asm| {
+                out.push(asm.refs(a.end_ns));
+                Ok(())
+            })?;
+            Ok(out)
+        },
+        |_, refs| {
+            for r in &refs {
+                let (ft, pr) = raw_numeric(r);
+                stats.add(ft, pr);
             }
             Ok(())
-        })?;
+        },
+    )?;
+    Ok(stats.finish())
+}
+
+/// How `temu dataset build` stores windows (README "The dataset builder").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Layout {
+    /// Each prepared frame once (`frames/<input>/`, planar u8), windows as
+    /// rows of frame indices plus raw `ft` / `proprio` (dataset version 2).
+    #[default]
+    Frames,
+    /// One row per window with every input as the model's f32 tensor
+    /// (dataset version 1, the layout before 2026-12-18).
+    Rows,
+}
+
+impl Layout {
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::Frames => "frames",
+            Layout::Rows => "rows",
+        }
     }
-    let (ft_mean, ft_std) = ft.mean_std::<FT_DIM>();
-    let (proprio_mean, proprio_std) = pr.mean_std::<PROPRIO_DIM>();
-    Ok(Normalization { ft_mean, ft_std, proprio_mean, proprio_std })
+
+    fn version(self) -> u32 {
+        match self {
+            Layout::Frames => 2,
+            Layout::Rows => 1,
+        }
+    }
+}
+
+impl std::str::FromStr for Layout {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Layout, String> {
+        match s {
+            "frames" => Ok(Layout::Frames),
+            "rows" => Ok(Layout::Rows),
+            other => Err(format!("unknown dataset layout {other:?} (frames | rows)")),
+        }
+    }
+}
+
+/// Episodes per unit of parallel work by default. Fixed (not derived from
+/// the thread count) so that a dataset's bytes do not depend on the machine.
+pub const CHUNK_EPISODES: usize = 32;
+/// … and at most this many chunks per robot (longer chunks for robots with many episodes).
+pub const CHUNKS_PER_ROBOT: usize = 16;
+
+/// One window of a chunk, ready to be written.
+enum Made {
+    /// Frames layout: per image input the chunk-local frame index of each
+    /// slot (−1: none) and of its reference (−1: none); `refs` keeps the
+    /// masks and the raw numeric inputs.
+    Refs { slots: Vec<Vec<i64>>, reference: Vec<i64>, refs: WindowRefs },
+    /// Rows layout: the window itself.
+    Window(Window),
+}
+
+/// What a chunk made: its windows in end order and (frames layout) how
+/// many frames of each image input it stored, in first-use order.
+struct ChunkOut {
+    robot: usize,
+    episodes: u64,
+    windows: Vec<(Anchor, Made)>,
+    frames: Vec<u64>,
+}
+
+/// The `frames/<input>/part-<chunk>.parquet` tables, one part per chunk
+/// that stores frames, written by the chunk's worker: `robot` utf8,
+/// `stamp_ns` int64 (the frame's stamp plus the spec's clock offset),
+/// `pixels` fixed_size_binary[3·H·W] (planar u8 at the spec's size; field
+/// metadata `temu.shape`). A window's index counts rows over the parts in
+/// name order (what `pyarrow.parquet.read_table(folder)` concatenates).
+fn frames_schema(plane: usize, shape: [u32; 3]) -> SchemaRef {
+    let meta = [("temu.shape".to_string(), serde_json::to_string(&shape).expect("ints"))].into_iter().collect();
+    Arc::new(Schema::new(vec![
+        Field::new("robot", DataType::Utf8, false),
+        Field::new("stamp_ns", DataType::Int64, false),
+        Field::new("pixels", DataType::FixedSizeBinary(plane as i32), false).with_metadata(meta),
+    ]))
+}
+
+/// One chunk's frames of one input, written as they are first used to
+/// `dir/part-<chunk>.parquet` in batches of [`FrameStore::BATCH`] frames
+/// (bounded memory; nothing is written for an input the chunk never uses).
+struct FrameStore {
+    dir: PathBuf,
+    chunk: usize,
+    robot: RobotId,
+    plane: usize,
+    schema: SchemaRef,
+    writer: Option<(ArrowWriter<File>, PathBuf)>,
+    stamps: Vec<i64>,
+    pixels: Vec<u8>,
+    rows: u64,
+}
+
+impl FrameStore {
+    const BATCH: usize = 1024;
+
+    fn new(dir: PathBuf, chunk: usize, robot: &RobotId, shape: [u32; 3]) -> FrameStore {
+        let plane = shape.iter().product::<u32>() as usize;
+        FrameStore {
+            dir,
+            chunk,
+            robot: robot.clone(),
+            plane,
+            schema: frames_schema(plane, shape),
+            writer: None,
+            stamps: Vec::new(),
+            pixels: Vec::new(),
+            rows: 0,
+        }
+    }
+
+    /// Stores a frame; returns its index in the chunk.
+    fn push(&mut self, stamp: i64, px: &[u8]) -> Result<i64> {
+        if self.pixels.capacity() == 0 {
+            self.pixels.reserve_exact(Self::BATCH * self.plane);
+        }
+        self.stamps.push(stamp);
+        self.pixels.extend_from_slice(px);
+        self.rows += 1;
+        if self.stamps.len() >= Self::BATCH {
+            self.flush()?;
+        }
+        Ok(self.rows as i64 - 1)
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        use arrow::array::FixedSizeBinaryArray;
+        if self.stamps.is_empty() {
+            return Ok(());
+        }
+        if self.writer.is_none() {
+            let temp = self.dir.join(format!(".part-{:06}.parquet.inprogress", self.chunk));
+            let file = File::create(&temp).with_context(|| format!("creating {}", temp.display()))?;
+            self.writer = Some((ArrowWriter::try_new(file, self.schema.clone(), Some(dataset_properties(Self::BATCH)?))?, temp));
+        }
+        let n = self.stamps.len();
+        // The pixels were gathered contiguously: the array takes that buffer as it is (no copy).
+        let pixels = std::mem::take(&mut self.pixels);
+        let pixels = FixedSizeBinaryArray::try_new(self.plane as i32, arrow::buffer::Buffer::from_vec(pixels), None)?;
+        let names = arrow::array::StringArray::from_iter_values(std::iter::repeat_n(self.robot.as_str(), n));
+        let stamps = arrow::array::Int64Array::from(std::mem::take(&mut self.stamps));
+        let batch = RecordBatch::try_new(self.schema.clone(), vec![Arc::new(names), Arc::new(stamps), Arc::new(pixels)])?;
+        self.writer.as_mut().expect("opened above").0.write(&batch)?;
+        Ok(())
+    }
+
+    /// Writes what is left and publishes the part; returns the rows stored.
+    fn finish(mut self) -> Result<u64> {
+        self.flush()?;
+        if let Some((w, temp)) = self.writer.take() {
+            let file = w.into_inner()?;
+            file.sync_all()?;
+            drop(file);
+            std::fs::rename(&temp, self.dir.join(format!("part-{:06}.parquet", self.chunk)))?;
+        }
+        Ok(self.rows)
+    }
+}
+
+/// A column of one image input's frame indices, or of `ft` / `proprio`.
+enum Tensor {
+    F32(FixedSizeListBuilder<Float32Builder>),
+    Index(FixedSizeListBuilder<Int64Builder>),
 }
 
 /// Row builders for the windows table.
 struct Rows {
     schema: SchemaRef,
+    layout: Layout,
     names: Vec<String>,
+    /// Per input: is it an image input (frames layout: indices), its position among the image inputs.
+    image_of: Vec<Option<usize>>,
     robot: StringBuilder,
     episode: UInt64Builder,
     end: Int64Builder,
@@ -413,12 +805,14 @@ struct Rows {
     splits: [StringBuilder; 3],
     reference: BooleanBuilder,
     non_finite: UInt32Builder,
-    inputs: Vec<FixedSizeListBuilder<Float32Builder>>,
+    inputs: Vec<Tensor>,
     masks: Vec<FixedSizeListBuilder<UInt8Builder>>,
+    /// Frames layout: per image input, the frame subtracted from it (−1: none).
+    references: Vec<Int64Builder>,
     len: usize,
 }
 
-fn table_schema(spec: &WindowSpec) -> SchemaRef {
+fn table_schema(spec: &WindowSpec, layout: Layout) -> SchemaRef {
     let mut fields = vec![
         Field::new("robot", DataType::Utf8, false),
         Field::new("episode", DataType::UInt64, false),
@@ -438,33 +832,62 @@ fn table_schema(spec: &WindowSpec) -> SchemaRef {
         Field::new("reference_found", DataType::Boolean, false),
         Field::new("dropped_non_finite", DataType::UInt32, false),
     ];
+    let image_names: Vec<&str> = Stream::IMAGES.iter().filter(|s| spec.image(**s).is_some()).map(|s| s.name()).collect();
     for name in spec.input_names() {
         let shape = spec.input_shape(name).expect("named by the spec");
         let len: u32 = shape.iter().product();
         let meta = [("temu.shape".to_string(), serde_json::to_string(&shape).expect("ints"))].into_iter().collect();
-        fields.push(
-            Field::new(name, DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), len as i32), false)
-                .with_metadata(meta),
-        );
+        let image = image_names.contains(&name);
+        match layout {
+            Layout::Frames if image => {
+                let slots = (shape[0] * shape[1] / 3) as i32;
+                fields.push(
+                    Field::new(
+                        format!("{name}_frames"),
+                        DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Int64, false)), slots),
+                        false,
+                    )
+                    .with_metadata(meta),
+                );
+                fields.push(Field::new(format!("{name}_reference"), DataType::Int64, false));
+            }
+            _ => fields.push(
+                Field::new(name, DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), len as i32), false)
+                    .with_metadata(meta),
+            ),
+        }
         fields.push(Field::new(
             format!("{name}_mask"),
             DataType::FixedSizeList(Arc::new(Field::new("item", DataType::UInt8, false)), spec.timesteps as i32),
             false,
         ));
     }
-    let meta = [("temu.window_spec".to_string(), spec.to_json())].into_iter().collect();
+    let meta = [("temu.window_spec".to_string(), spec.to_json()), ("temu.layout".to_string(), layout.name().to_string())]
+        .into_iter()
+        .collect();
     Arc::new(Schema::new(fields).with_metadata(meta))
 }
 
 impl Rows {
-    fn new(spec: &WindowSpec) -> Rows {
+    fn new(spec: &WindowSpec, layout: Layout) -> Rows {
         let names: Vec<String> = spec.input_names().into_iter().map(String::from).collect();
+        let images: Vec<&str> = Stream::IMAGES.iter().filter(|s| spec.image(**s).is_some()).map(|s| s.name()).collect();
+        let image_of: Vec<Option<usize>> = names.iter().map(|n| images.iter().position(|i| i == n)).collect();
         let inputs = names
             .iter()
-            .map(|n| {
-                let len: u32 = spec.input_shape(n).expect("named by the spec").iter().product();
-                FixedSizeListBuilder::new(Float32Builder::new(), len as i32)
-                    .with_field(Arc::new(Field::new("item", DataType::Float32, false)))
+            .zip(&image_of)
+            .map(|(n, img)| {
+                let shape = spec.input_shape(n).expect("named by the spec");
+                match (layout, img) {
+                    (Layout::Frames, Some(_)) => Tensor::Index(
+                        FixedSizeListBuilder::new(Int64Builder::new(), (shape[0] * shape[1] / 3) as i32)
+                            .with_field(Arc::new(Field::new("item", DataType::Int64, false))),
+                    ),
+                    _ => Tensor::F32(
+                        FixedSizeListBuilder::new(Float32Builder::new(), shape.iter().product::<u32>() as i32)
+                            .with_field(Arc::new(Field::new("item", DataType::Float32, false))),
+                    ),
+                }
             })
             .collect();
         let masks = names
@@ -475,8 +898,11 @@ impl Rows {
             })
             .collect();
         Rows {
-            schema: table_schema(spec),
+            schema: table_schema(spec, layout),
+            layout,
+            references: images.iter().map(|_| Int64Builder::new()).collect(),
             names,
+            image_of,
             robot: StringBuilder::new(),
             episode: UInt64Builder::new(),
             end: Int64Builder::new(),
@@ -498,33 +924,61 @@ impl Rows {
         }
     }
 
-    fn push(&mut self, robot: &RobotId, e: &EpisodeRecord, s: &Splits, a: &Anchor, w: &Window) -> Result<()> {
+    /// One window; `offsets` are the frame tables' index offsets of its chunk (frames layout).
+    fn push(&mut self, robot: &RobotId, e: &EpisodeRecord, s: &Splits, a: &Anchor, made: &Made, offsets: &[i64]) -> Result<()> {
+        let (end_ns, reference_found, dropped) = match made {
+            Made::Refs { refs, .. } => (refs.end_ns, refs.reference.is_some(), refs.dropped_non_finite),
+            Made::Window(w) => (w.end_ns, w.reference_found, w.dropped_non_finite),
+        };
         self.robot.append_value(robot.as_str());
         self.episode.append_value(e.episode);
-        self.end.append_value(w.end_ns);
+        self.end.append_value(end_ns);
         self.kind.append_value(if a.decision { "decision" } else { "sliding" });
         self.label.append_value(u8::from(e.unstable == Some(true)));
         self.object.append_value(&e.object);
         self.pose.append_value(e.pose);
         self.force.append_value(e.force_level_n);
         self.onset.append_option(e.slip_onset_ns);
-        self.to_onset.append_option(e.slip_onset_ns.map(|o| o - w.end_ns));
-        self.phase.append_value(phase_at(e, w.end_ns - 1));
+        self.to_onset.append_option(e.slip_onset_ns.map(|o| o - end_ns));
+        self.phase.append_value(phase_at(e, end_ns - 1));
         self.oracle.append_option(e.oracle_p_unstable);
         for (b, split) in self.splits.iter_mut().zip([s.random, s.objects, s.poses]) {
             b.append_value(split.name());
         }
-        self.reference.append_value(w.reference_found);
-        self.non_finite.append_value(w.dropped_non_finite);
-        for (i, name) in self.names.iter().enumerate() {
-            let input = w.input(name).with_context(|| format!("window lacks input `{name}`"))?;
-            // The model's f32 values (images: pixel/255, tactile minus its reference).
-            match &input.data {
-                temu_schemas::window::Tensor::F32(v) => self.inputs[i].values().append_slice(v),
-                _ => self.inputs[i].values().append_slice(&input.values()),
-            }
-            self.inputs[i].append(true);
-            self.masks[i].values().append_slice(&input.mask);
+        self.reference.append_value(reference_found);
+        self.non_finite.append_value(dropped);
+        for i in 0..self.names.len() {
+            let name = &self.names[i];
+            let (values, mask): (std::borrow::Cow<'_, [f32]>, &[u8]) = match (made, self.image_of[i]) {
+                (Made::Refs { slots, reference, refs }, Some(k)) => {
+                    let Tensor::Index(b) = &mut self.inputs[i] else { bail!("input `{name}`: an index column expected") };
+                    let global = |x: i64| if x < 0 { -1 } else { x + offsets[k] };
+                    b.values().extend(slots[k].iter().map(|&x| Some(global(x))));
+                    b.append(true);
+                    self.references[k].append_value(global(reference[k]));
+                    self.masks[i].values().append_slice(&refs.images[k].mask);
+                    self.masks[i].append(true);
+                    continue;
+                }
+                (Made::Refs { refs, .. }, None) => {
+                    let raw = if name == FT_INPUT { refs.ft.as_ref() } else { refs.proprio.as_ref() };
+                    let (v, m) = raw.with_context(|| format!("window lacks input `{name}`"))?;
+                    (std::borrow::Cow::Borrowed(v.as_slice()), m.as_slice())
+                }
+                (Made::Window(w), _) => {
+                    let input = w.input(name).with_context(|| format!("window lacks input `{name}`"))?;
+                    // The model's f32 values (images: pixel/255, tactile minus its reference).
+                    let v = match &input.data {
+                        temu_schemas::window::Tensor::F32(v) => std::borrow::Cow::Borrowed(v.as_slice()),
+                        _ => std::borrow::Cow::Owned(input.values()),
+                    };
+                    (v, input.mask.as_slice())
+                }
+            };
+            let Tensor::F32(b) = &mut self.inputs[i] else { bail!("input `{name}`: a value column expected") };
+            b.values().append_slice(&values);
+            b.append(true);
+            self.masks[i].values().append_slice(mask);
             self.masks[i].append(true);
         }
         self.len += 1;
@@ -552,10 +1006,18 @@ impl Rows {
         cols.push(Arc::new(self.reference.finish()));
         cols.push(Arc::new(self.non_finite.finish()));
         for i in 0..self.names.len() {
-            cols.push(Arc::new(self.inputs[i].finish()));
+            match &mut self.inputs[i] {
+                Tensor::F32(b) => cols.push(Arc::new(b.finish())),
+                Tensor::Index(b) => {
+                    cols.push(Arc::new(b.finish()));
+                    let k = self.image_of[i].expect("index columns are image inputs");
+                    cols.push(Arc::new(self.references[k].finish()));
+                }
+            }
             cols.push(Arc::new(self.masks[i].finish()));
         }
         self.len = 0;
+        let _ = self.layout;
         Ok(RecordBatch::try_new(self.schema.clone(), cols)?)
     }
 }
@@ -576,6 +1038,7 @@ fn phase_at(e: &EpisodeRecord, t: i64) -> &'static str {
 struct DatasetInfo<'a> {
     format: &'static str,
     version: u32,
+    layout: Layout,
     archive: String,
     archive_source: &'a serde_json::Value,
     seed: u64,
@@ -584,10 +1047,25 @@ struct DatasetInfo<'a> {
     dense_near_onset_ns: i64,
     spec_id: String,
     inputs: BTreeMap<&'static str, Vec<u32>>,
+    /// Frames layout: rows of each `frames/<input>/` table, and how `ft` /
+    /// `proprio` are stored (`raw`: standardise with `spec.json`'s
+    /// normalisation at present timesteps, as the windowing core does).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    frames: Option<BTreeMap<&'static str, FrameTableInfo>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    values: Option<BTreeMap<&'static str, &'static str>>,
+    /// Episodes per chunk of the parallel build (frames may repeat across chunks).
+    chunk_episodes: usize,
     summary: &'a BuildSummary,
     split_counts: BTreeMap<String, BTreeMap<&'static str, u64>>,
     objects: BTreeMap<String, Split>,
     poses: BTreeMap<u8, Split>,
+}
+
+#[derive(Debug, Serialize)]
+struct FrameTableInfo {
+    rows: u64,
+    shape: [u32; 3],
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
@@ -597,7 +1075,72 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
-/// Builds the dataset. `progress(done, total)` is called per episode.
+/// The Parquet settings of dataset files: zstd-1, no dictionaries (tensor
+/// values and frame indices rarely repeat; a dictionary only costs time).
+fn dataset_properties(row_group_rows: usize) -> Result<WriterProperties> {
+    Ok(WriterProperties::builder()
+        .set_compression(parquet::basic::Compression::ZSTD(parquet::basic::ZstdLevel::try_new(1)?))
+        .set_max_row_group_row_count(Some(row_group_rows))
+        .set_dictionary_enabled(false)
+        .set_created_by(format!("temu {}", env!("CARGO_PKG_VERSION")))
+        .build())
+}
+
+/// One chunk's windows (and, frames layout, the frames they use).
+fn make_chunk(
+    archive: &Archive,
+    plan: &Plan,
+    spec: &WindowSpec,
+    opts: &BuildOptions,
+    c: &Chunk,
+    chunk_index: usize,
+    anchors: Vec<Anchor>,
+) -> Result<ChunkOut> {
+    let (robot, eps, _) = &plan.robots[c.robot];
+    let images: Vec<Stream> = Stream::IMAGES.into_iter().filter(|s| spec.image(*s).is_some()).collect();
+    let mut out = ChunkOut { robot: c.robot, episodes: c.members.len() as u64, windows: Vec::new(), frames: Vec::new() };
+    let mut frames: Vec<FrameStore> = images
+        .iter()
+        .map(|s| {
+            let i = spec.image(*s).expect("an image input");
+            FrameStore::new(opts.out.join("frames").join(s.name()), chunk_index, robot, [3, i.height, i.width])
+        })
+        .collect();
+    let mut index: Vec<std::collections::HashMap<i64, i64>> = vec![Default::default(); images.len()];
+    windows_of_chunk(archive, robot, spec, eps, c, anchors, opts.sliding, opts.stride, opts.dense_near_onset_ns, |a, asm| {
+        let made = match opts.layout {
+            Layout::Rows => Made::Window(asm.window(a.end_ns)),
+            Layout::Frames => {
+                let refs = asm.refs(a.end_ns);
+                let mut slots = Vec::with_capacity(images.len());
+                let mut reference = Vec::with_capacity(images.len());
+                for (k, r) in refs.images.iter().enumerate() {
+                    let mut take = |stamp: Option<i64>| -> Result<i64> {
+                        let Some(stamp) = stamp else { return Ok(-1) };
+                        if let Some(&i) = index[k].get(&stamp) {
+                            return Ok(i);
+                        }
+                        let px = asm.frame(r.stream, stamp).with_context(|| format!("{} frame at {stamp} named but not buffered", r.stream))?;
+                        let i = frames[k].push(stamp, px)?;
+                        index[k].insert(stamp, i);
+                        Ok(i)
+                    };
+                    slots.push(r.slots.iter().map(|&s| take(s)).collect::<Result<Vec<i64>>>()?);
+                    reference.push(take(r.reference_ns)?);
+                }
+                Made::Refs { slots, reference, refs }
+            }
+        };
+        out.windows.push((a.clone(), made));
+        Ok(())
+    })?;
+    for store in frames {
+        out.frames.push(store.finish()?);
+    }
+    Ok(out)
+}
+
+/// Builds the dataset. `progress(done, total)` is called as episodes are done.
 pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<BuildSummary> {
     opts.spec.validate().context("window spec")?;
     if opts.stride == 0 {
@@ -612,60 +1155,136 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
     if total == 0 {
         bail!("{}: no episode with a stability label: nothing to build", opts.archive.display());
     }
+    let threads = if opts.threads == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { opts.threads };
+    let per = if opts.chunk_episodes == 0 { CHUNK_EPISODES } else { opts.chunk_episodes };
     let mut spec = opts.spec.clone();
-    if spec.normalization.is_none() {
-        spec.normalization = Some(normalization(&archive, &spec, &plan)?);
+    // Rows hold standardised values: the statistics come first. Frames hold raw values: the statistics are
+    // taken from the same pass, in the same order.
+    let stats_here = spec.normalization.is_none() && opts.layout == Layout::Frames;
+    if spec.normalization.is_none() && opts.layout == Layout::Rows {
+        spec.normalization = Some(normalization(&archive, &spec, &plan, threads, per)?);
     }
     let windows_dir = opts.out.join("windows");
     std::fs::create_dir_all(&windows_dir).with_context(|| format!("creating {}", windows_dir.display()))?;
     let part = windows_dir.join("part-000000.parquet");
     let temp = windows_dir.join(".part-000000.parquet.inprogress");
-    let props = temu_archive::writer_properties(1, 1024)?;
-    let mut rows = Rows::new(&spec);
+    let props = dataset_properties(1024)?;
+    let images: Vec<Stream> = Stream::IMAGES.into_iter().filter(|s| spec.image(*s).is_some()).collect();
+    // Frames layout: rows stored so far per image input (a chunk's indices are offset by them).
+    let mut frame_rows: Option<Vec<u64>> = None;
+    if opts.layout == Layout::Frames {
+        for s in &images {
+            let dir = opts.out.join("frames").join(s.name());
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        }
+        frame_rows = Some(vec![0; images.len()]);
+    }
+    let mut rows = Rows::new(&spec, opts.layout);
     let mut writer = ArrowWriter::try_new(File::create(&temp)?, rows.schema.clone(), Some(props))?;
     let mut summary = BuildSummary { spec_id: spec.id(), episodes_excluded: plan.excluded, ..Default::default() };
     let mut split_counts: BTreeMap<String, BTreeMap<&'static str, u64>> = BTreeMap::new();
+    let mut stats = Stats::new();
     let mut done = 0u64;
-    for (robot, eps, splits) in &plan.robots {
-        let anchors = strided(anchors_for(&spec, eps, opts.sliding), opts.stride, eps, opts.dense_near_onset_ns);
-        let mut last_episode = None;
-        windows_of_robot(&archive, robot, &spec, eps, anchors, opts.sliding, opts.stride, opts.dense_near_onset_ns, |a, w| {
-            let e = &eps[a.episode];
-            let s = &splits[a.episode];
-            rows.push(robot, e, s, a, &w)?;
-            summary.windows += 1;
-            if a.decision {
-                summary.decision_windows += 1;
-                summary.episodes_labelled += 1;
-                summary.unstable += u64::from(e.unstable == Some(true));
-                for (rule, split) in [("random", s.random), ("objects", s.objects), ("poses", s.poses)] {
-                    *split_counts.entry(rule.to_string()).or_default().entry(split.name()).or_default() += 1;
+
+    let work = chunks(&plan, &spec, per, opts.sliding, opts.stride);
+    // The grid's anchors, thinned per robot in end order before the robot is split into chunks.
+    let anchors: Vec<Vec<Anchor>> = plan
+        .robots
+        .iter()
+        .map(|(_, eps, _)| strided(anchors_for(&spec, eps, opts.sliding), opts.stride, eps, opts.dense_near_onset_ns))
+        .collect();
+    let member_of: Vec<Vec<usize>> = plan
+        .robots
+        .iter()
+        .enumerate()
+        .map(|(r, (_, eps, _))| {
+            let mut m = vec![usize::MAX; eps.len()];
+            for (ci, c) in work.iter().enumerate().filter(|(_, c)| c.robot == r) {
+                for &i in &c.members {
+                    m[i] = ci;
                 }
-            } else {
-                summary.sliding_windows += 1;
             }
-            if last_episode != Some(a.episode) && a.decision {
-                last_episode = Some(a.episode);
-                done += 1;
-                progress(done, total);
+            m
+        })
+        .collect();
+    let spec_ref = &spec;
+    in_order(
+        threads,
+        work.len(),
+        |ci| {
+            let c = &work[ci];
+            let mine = anchors[c.robot].iter().filter(|a| member_of[c.robot][a.episode] == ci).cloned().collect();
+            make_chunk(&archive, &plan, spec_ref, opts, c, ci, mine)
+        },
+        |_, chunk| {
+            let (robot, eps, splits) = &plan.robots[chunk.robot];
+            let offsets: Vec<i64> = match &mut frame_rows {
+                Some(rows) => {
+                    let o = rows.iter().map(|&r| r as i64).collect();
+                    for (r, n) in rows.iter_mut().zip(&chunk.frames) {
+                        *r += n;
+                    }
+                    o
+                }
+                None => Vec::new(),
+            };
+            for (a, made) in &chunk.windows {
+                let e = &eps[a.episode];
+                let s = &splits[a.episode];
+                rows.push(robot, e, s, a, made, &offsets)?;
+                summary.windows += 1;
+                if a.decision {
+                    summary.decision_windows += 1;
+                    summary.episodes_labelled += 1;
+                    summary.unstable += u64::from(e.unstable == Some(true));
+                    for (rule, split) in [("random", s.random), ("objects", s.objects), ("poses", s.poses)] {
+                        *split_counts.entry(rule.to_string()).or_default().entry(split.name()).or_default() += 1;
+                    }
+                    if stats_here && s.random == Split::Train {
+                        if let Made::Refs { refs, .. } = made {
+                            let (ft, pr) = raw_numeric(refs);
+                            stats.add(ft, pr);
+                        }
+                    }
+                } else {
+                    summary.sliding_windows += 1;
+                }
+                if rows.len >= 1024 {
+                    writer.write(&rows.finish()?)?;
+                }
             }
-            if rows.len >= 256 {
-                writer.write(&rows.finish()?)?;
-            }
+            done += chunk.episodes;
+            progress(done, total);
             Ok(())
-        })?;
-    }
+        },
+    )?;
     if rows.len > 0 {
         writer.write(&rows.finish()?)?;
     }
+    if stats_here {
+        spec.normalization = Some(stats.finish());
+        summary.spec_id = spec.id();
+    }
+    // The windows carry the spec they were built with (its id changes with the statistics).
     let file = writer.into_inner()?;
     file.sync_all()?;
     drop(file);
     std::fs::rename(&temp, &part)?;
+    let frames = frame_rows.map(|counts| {
+        images
+            .iter()
+            .zip(counts)
+            .map(|(s, rows)| {
+                let i = spec.image(*s).expect("an image input");
+                (s.name(), FrameTableInfo { rows, shape: [3, i.height, i.width] })
+            })
+            .collect()
+    });
     write_atomic(&opts.out.join("spec.json"), spec.to_json().as_bytes())?;
     let info = DatasetInfo {
         format: "temu-dataset",
-        version: 1,
+        version: opts.layout.version(),
+        layout: opts.layout,
         archive: opts.archive.display().to_string(),
         archive_source: &archive.manifest().source,
         seed: opts.seed,
@@ -673,6 +1292,10 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
         dense_near_onset_ns: opts.dense_near_onset_ns,
         spec_id: spec.id(),
         inputs: spec.input_names().into_iter().map(|n| (n, spec.input_shape(n).expect("named by the spec"))).collect(),
+        values: (opts.layout == Layout::Frames)
+            .then(|| [FT_INPUT, PROPRIO_INPUT].into_iter().filter(|n| spec.input_shape(n).is_some()).map(|n| (n, "raw")).collect()),
+        frames,
+        chunk_episodes: per,
         summary: &summary,
         split_counts,
         objects: plan.object_splits.clone(),

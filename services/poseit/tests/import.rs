@@ -256,7 +256,7 @@ fn imports_quirky_tree() {
     spec.ft = Some(FtInput { readings: 2 });
     let ds = tmp.path().join("ds");
     let summary = temu_dataset::build(
-        &temu_dataset::BuildOptions { archive: out.clone(), spec, out: ds.clone(), seed: 0, sliding: true, stride: 1, dense_near_onset_ns: 0 },
+        &temu_dataset::BuildOptions { sliding: true, ..temu_dataset::BuildOptions::new(out.clone(), spec, ds.clone()) },
         |_, _| {},
     )
     .unwrap();

@@ -398,7 +398,9 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
         summary.recovered_at_start = rep.messages_salvaged;
     }
 
-    let (mut rx, subscriptions) = temu_runtime::subscribe_all(&ctx.session, &cfg.selectors, cfg.queue).await?;
+    // Bounded in messages and in payload bytes (`queue`, `queue_bytes`): when full, Zenoh holds the senders back.
+    let bounds = temu_runtime::Bounds { messages: cfg.queue, bytes: cfg.queue_bytes };
+    let (mut rx, subscriptions) = temu_runtime::subscribe_bounded(&ctx.session, &cfg.selectors, bounds, temu_runtime::key_and_payload).await?;
     tracing::info!(out = %root.display(), selectors = ?cfg.selectors, "recording");
 
     let mut rec = Recording {

@@ -97,7 +97,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     std::hint::black_box(read);
 
     let (cdr_image_mbs, cdr_wrench_mbs, cdr_wrench_per_s) = ros2_decode_rates(if args.quick { 200 } else { 2_000 })?;
-    let (windows_per_s, emit_p50_us, emit_p99_us) = window_costs(&root, &dir.path().join("dataset"))?;
+    let (dataset, emit_p50_us, emit_p99_us) = window_costs(&root, &dir.path().join("dataset"))?;
     let jpeg = jpeg_costs(if args.quick { 20 } else { 100 })?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let rec_mbs = rt.block_on(recorder_throughput(&encoded_all, payload, &dir.path().join("recorded")))?;
@@ -116,7 +116,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("recorder over Zenoh loopback TCP (publish → segment)".into(), rec_mbs, "MB/s payload"),
         ("replay --fast over Zenoh loopback TCP (archive → subscriber)".into(), replay_x, "× real time"),
         ("replay --fast".into(), replay_mbs, "MB/s payload"),
-        ("dataset build (seeds' spec, decision + sliding windows)".into(), windows_per_s, "windows/s"),
+        (format!("dataset build, frames layout (seeds' spec, decision + sliding windows, {threads} threads)"), dataset.frames_per_s, "windows/s"),
+        ("dataset size, frames layout".into(), dataset.frames_kb, "kB per window"),
+        (format!("dataset build, rows layout (f32 tensors per window, {threads} threads)"), dataset.rows_per_s, "windows/s"),
+        ("dataset size, rows layout".into(), dataset.rows_kb, "kB per window"),
         ("window assembly at emit (Streamer, seeds' spec), p50".into(), emit_p50_us, "µs per window"),
         ("window assembly at emit (Streamer, seeds' spec), p99".into(), emit_p99_us, "µs per window"),
         ("ROS 2 CDR decode → TEMU frame, sensor_msgs/Image 640×480 rgb8 (GelSight-size)".into(), cdr_image_mbs, "MB/s CDR payload"),
@@ -382,13 +385,20 @@ fn jpeg_costs(frames: usize) -> Result<JpegCosts> {
 
 /// Dataset-build windows/s over the bench archive, and the time a streaming
 /// push takes when it completes a window (assembly of the window), p50/p99.
-fn window_costs(archive: &std::path::Path, out: &std::path::Path) -> Result<(f64, f64, f64)> {
+fn window_costs(archive: &std::path::Path, out: &std::path::Path) -> Result<(DatasetCosts, f64, f64)> {
     use temu_schemas::window::WindowSpec;
     let spec = WindowSpec::seeds_default();
-    let opts = temu_dataset::BuildOptions { archive: archive.to_path_buf(), spec: spec.clone(), out: out.to_path_buf(), seed: 0, sliding: true, stride: 1, dense_near_onset_ns: 0 };
-    let t = Instant::now();
-    let summary = temu_dataset::build(&opts, |_, _| {})?;
-    let windows_per_s = summary.windows as f64 / t.elapsed().as_secs_f64();
+    let rate = |layout: temu_dataset::Layout| -> Result<(f64, f64)> {
+        let dir = out.join(layout.name());
+        let opts = temu_dataset::BuildOptions { sliding: true, layout, ..temu_dataset::BuildOptions::new(archive, spec.clone(), &dir) };
+        let t = Instant::now();
+        let summary = temu_dataset::build(&opts, |_, _| {})?;
+        let per_s = summary.windows as f64 / t.elapsed().as_secs_f64();
+        Ok((per_s, walk_size(&dir) as f64 / summary.windows.max(1) as f64 / 1e3))
+    };
+    let (frames_per_s, frames_kb) = rate(temu_dataset::Layout::Frames)?;
+    let (rows_per_s, rows_kb) = rate(temu_dataset::Layout::Rows)?;
+    let costs = DatasetCosts { frames_per_s, frames_kb, rows_per_s, rows_kb };
 
     let a = Archive::open(archive)?;
     let robot = crate::sim_cmd::robot_id(0);
@@ -405,5 +415,13 @@ fn window_costs(archive: &std::path::Path, out: &std::path::Path) -> Result<(f64
         }
     }
     let d = crate::bench_pipeline::Dist::of(emit_us);
-    Ok((windows_per_s, d.p50, d.p99))
+    Ok((costs, d.p50, d.p99))
+}
+
+/// `temu dataset build --sliding` over the bench archive in both layouts: windows/s and kB on disk per window.
+struct DatasetCosts {
+    frames_per_s: f64,
+    frames_kb: f64,
+    rows_per_s: f64,
+    rows_kb: f64,
 }

@@ -40,6 +40,17 @@ pub enum DatasetCommand {
         /// within this many ms of its episode's slip onset (ground truth).
         #[arg(long, value_name = "MS", default_value_t = 0)]
         dense_near_onset_ms: u32,
+        /// How windows are stored: `frames` (each prepared frame once, windows
+        /// as frame indices; dataset version 2) or `rows` (every window as the
+        /// model's f32 tensors; version 1). README "The dataset builder".
+        #[arg(long, default_value = "frames")]
+        layout: temu_dataset::Layout,
+        /// Worker threads (0: one per core); the output does not depend on it.
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Episodes per unit of parallel work (0: 32).
+        #[arg(long, default_value_t = 0)]
+        chunk_episodes: usize,
     },
     /// Print the default (seeds') window spec as JSON.
     DefaultSpec,
@@ -51,7 +62,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             println!("{}", WindowSpec::seeds_default().to_json());
             Ok(())
         }
-        DatasetCommand::Build { archive, spec, out, seed, sliding, stride, dense_near_onset_ms } => {
+        DatasetCommand::Build { archive, spec, out, seed, sliding, stride, dense_near_onset_ms, layout, threads, chunk_episodes } => {
             let spec = match spec {
                 Some(p) => load_spec(&p)?,
                 None => WindowSpec::seeds_default(),
@@ -62,7 +73,16 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                     .progress_chars("=> "),
             );
             let t = Instant::now();
-            let opts = BuildOptions { archive, spec, out: out.clone(), seed, sliding, stride, dense_near_onset_ns: i64::from(dense_near_onset_ms) * 1_000_000 };
+            let opts = BuildOptions {
+                seed,
+                sliding,
+                stride,
+                dense_near_onset_ns: i64::from(dense_near_onset_ms) * 1_000_000,
+                layout,
+                threads,
+                chunk_episodes,
+                ..BuildOptions::new(archive, spec, out.clone())
+            };
             let s = build(&opts, |done, total| {
                 bar.set_length(total);
                 bar.set_position(done);

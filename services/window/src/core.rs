@@ -230,6 +230,18 @@ impl<T> Buffer<T> {
         }
     }
 
+    /// [`Buffer::nearest`]'s stamp.
+    fn nearest_stamp(&self, lo: i128, hi: i128, target: i128) -> Option<i64> {
+        let before = self.range(lo, target + 1).next_back();
+        let after = self.range(target + 1, hi).next();
+        match (before, after) {
+            (Some((&sb, _)), Some((&sa, _))) => Some(if i128::from(sa) - target < target - i128::from(sb) { sa } else { sb }),
+            (Some((&sb, _)), None) => Some(sb),
+            (None, Some((&sa, _))) => Some(sa),
+            (None, None) => None,
+        }
+    }
+
     /// The latest sample stamped in `[lo, hi)`.
     fn latest(&self, lo: i128, hi: i128) -> Option<&T> {
         self.range(lo, hi).next_back().map(|(_, e)| &e.value)
@@ -645,88 +657,73 @@ impl Assembler {
     /// The window ending at `end_ns`: a pure function of the accepted samples
     /// stamped in `[end_ns - span, end_ns)` plus, for the tactile reference,
     /// the gripper and tactile samples in `[end_ns - history_ns, end_ns)`.
+    /// [`Assembler::refs`] made concrete: the frames it names copied in,
+    /// `ft` and `proprio` standardised when the spec says so.
     pub fn window(&self, end_ns: i64) -> Window {
+        self.materialize(&self.refs(end_ns))
+    }
+
+    /// Which samples the window ending at `end_ns` is made of, without
+    /// copying a frame: per image slot the stamp of its frame, the tactile
+    /// reference frame's stamp, and `ft` / `proprio` as raw values (before
+    /// the spec's normalisation). The dataset builder stores this and the
+    /// frames once; [`Assembler::window`] is `materialize(refs(end))`, so the
+    /// two cannot disagree.
+    pub fn refs(&self, end_ns: i64) -> WindowRefs {
         let spec = &self.spec;
         let t_count = spec.timesteps as usize;
         let ts = i128::from(spec.timestep_ns);
         let start = i128::from(end_ns) - i128::from(self.span);
         let step = |t: usize| start + t as i128 * ts;
-        let reference = self.reference_frame(end_ns);
-        let mut inputs = Vec::with_capacity(6);
-
+        let reference = self.reference(end_ns);
+        let mut images = Vec::with_capacity(self.images.len());
         for slot in &self.images {
-            let ImageInput { frames, width, height } = slot.input;
-            let f = frames as usize;
-            let plane = 3 * width as usize * height as usize;
-            let mut data = vec![0u8; t_count * f * plane];
+            let f = slot.input.frames as usize;
+            let mut slots = vec![None; t_count * f];
             let mut mask = vec![0u8; t_count];
-            // The raw reference travels with the window; the model's
-            // preparation subtracts it (`WindowInput::values`).
-            let subtract = match (&reference, slot.stream) {
-                (Some((_, r)), Stream::Tactile) if spec.reference.subtract => Some(r.to_vec()),
-                _ => None,
-            };
             for (t, m) in mask.iter_mut().enumerate() {
                 let (lo, hi) = (step(t), step(t) + ts);
                 for j in 0..f {
-                    let Some(px) = slot.frames.nearest(lo, hi, target(lo, ts, j, f)) else { break };
+                    let Some(stamp) = slot.frames.nearest_stamp(lo, hi, target(lo, ts, j, f)) else { break };
                     *m = 1;
-                    data[(t * f + j) * plane..(t * f + j + 1) * plane].copy_from_slice(px);
+                    slots[t * f + j] = Some(stamp);
                 }
             }
-            inputs.push(WindowInput {
-                name: slot.stream.name().to_string(),
-                shape: vec![spec.timesteps, 3 * frames, height, width],
-                data: Tensor::U8(data),
-                mask,
-                reference: subtract,
-            });
+            let subtract = match (&reference, slot.stream) {
+                (Some(r), Stream::Tactile) if spec.reference.subtract => Some(r.frame_ns),
+                _ => None,
+            };
+            images.push(ImageRefs { stream: slot.stream, slots, mask, reference_ns: subtract });
         }
 
-        if let Some(ft) = spec.ft {
+        let ft = spec.ft.map(|ft| {
             let f = ft.readings as usize;
             let mut data = vec![0.0f32; t_count * f * FT_DIM];
             let mut mask = vec![0u8; t_count];
-            let norm = spec.normalization.as_ref().map(|n| (&n.ft_mean, &n.ft_std));
             for (t, m) in mask.iter_mut().enumerate() {
                 let (lo, hi) = (step(t), step(t) + ts);
                 for j in 0..f {
                     let Some(v) = self.ft.nearest(lo, hi, target(lo, ts, j, f)) else { break };
                     *m = 1;
-                    let dst = &mut data[(t * f + j) * FT_DIM..(t * f + j + 1) * FT_DIM];
-                    write_values(dst, v, norm);
+                    data[(t * f + j) * FT_DIM..(t * f + j + 1) * FT_DIM].copy_from_slice(v);
                 }
             }
-            inputs.push(WindowInput {
-                name: FT_INPUT.to_string(),
-                shape: vec![spec.timesteps, ft.readings, FT_DIM as u32],
-                data: Tensor::F32(data),
-                mask,
-                reference: None,
-            });
-        }
+            (data, mask)
+        });
 
-        if spec.proprio {
+        let proprio = spec.proprio.then(|| {
             let mut data = vec![0.0f32; t_count * PROPRIO_DIM];
             let mut mask = vec![0u8; t_count];
             for (t, m) in mask.iter_mut().enumerate() {
                 let (lo, hi) = (step(t), step(t) + ts);
                 let (Some(j), Some(g)) = (self.joints.latest(lo, hi), self.gripper.latest(lo, hi)) else { continue };
                 *m = 1;
-                let mut v = [0.0f32; PROPRIO_DIM];
-                v[..12].copy_from_slice(j);
-                v[12..].copy_from_slice(g);
-                let norm = spec.normalization.as_ref().map(|n| (&n.proprio_mean, &n.proprio_std));
-                write_values(&mut data[t * PROPRIO_DIM..(t + 1) * PROPRIO_DIM], &v, norm);
+                let dst = &mut data[t * PROPRIO_DIM..(t + 1) * PROPRIO_DIM];
+                dst[..12].copy_from_slice(j);
+                dst[12..].copy_from_slice(g);
             }
-            inputs.push(WindowInput {
-                name: PROPRIO_INPUT.to_string(),
-                shape: vec![spec.timesteps, PROPRIO_DIM as u32],
-                data: Tensor::F32(data),
-                mask,
-                reference: None,
-            });
-        }
+            (data, mask)
+        });
 
         let (lo, hi) = (start, i128::from(end_ns));
         let mut dropped = self.images.iter().map(|i| i.frames.non_finite_in(lo, hi)).sum::<usize>()
@@ -735,12 +732,122 @@ impl Assembler {
         if self.use_gripper {
             dropped += self.gripper.non_finite_in(lo, hi);
         }
-        Window {
+        WindowRefs {
             end_ns,
+            images,
+            ft,
+            proprio,
+            reference,
+            dropped_non_finite: u32::try_from(dropped).unwrap_or(u32::MAX),
+        }
+    }
+
+    /// The prepared frame (planar `[3, H, W]` `u8` at the spec's size) of an
+    /// image stream at an adjusted stamp, while it is buffered.
+    pub fn frame(&self, stream: Stream, stamp_ns: i64) -> Option<&[u8]> {
+        let slot = self.images.iter().find(|i| i.stream == stream)?;
+        slot.frames.samples.get(&stamp_ns).map(|e| e.value.as_slice())
+    }
+
+    /// The window `refs` describes, from the frames buffered now (`refs` must
+    /// come from this assembler's [`Assembler::refs`] with nothing evicted
+    /// since; a frame no longer buffered leaves its slot zero).
+    pub fn materialize(&self, refs: &WindowRefs) -> Window {
+        let spec = &self.spec;
+        let mut inputs = Vec::with_capacity(refs.images.len() + 2);
+        for (slot, r) in self.images.iter().zip(&refs.images) {
+            let ImageInput { frames, width, height } = slot.input;
+            let plane = 3 * width as usize * height as usize;
+            let mut data = vec![0u8; r.slots.len() * plane];
+            for (i, stamp) in r.slots.iter().enumerate() {
+                if let Some(px) = stamp.and_then(|s| slot.frames.samples.get(&s)) {
+                    data[i * plane..(i + 1) * plane].copy_from_slice(&px.value);
+                }
+            }
+            // The raw reference travels with the window; the model's
+            // preparation subtracts it (`WindowInput::values`).
+            let reference = r.reference_ns.and_then(|s| slot.frames.samples.get(&s)).map(|e| e.value.clone());
+            inputs.push(WindowInput {
+                name: slot.stream.name().to_string(),
+                shape: vec![spec.timesteps, 3 * frames, height, width],
+                data: Tensor::U8(data),
+                mask: r.mask.clone(),
+                reference,
+            });
+        }
+        if let (Some(ft), Some((data, mask))) = (spec.ft, &refs.ft) {
+            let mut data = data.clone();
+            if let Some(n) = &spec.normalization {
+                standardize(&mut data, mask, &n.ft_mean, &n.ft_std);
+            }
+            inputs.push(WindowInput {
+                name: FT_INPUT.to_string(),
+                shape: vec![spec.timesteps, ft.readings, FT_DIM as u32],
+                data: Tensor::F32(data),
+                mask: mask.clone(),
+                reference: None,
+            });
+        }
+        if let Some((data, mask)) = &refs.proprio {
+            let mut data = data.clone();
+            if let Some(n) = &spec.normalization {
+                standardize(&mut data, mask, &n.proprio_mean, &n.proprio_std);
+            }
+            inputs.push(WindowInput {
+                name: PROPRIO_INPUT.to_string(),
+                shape: vec![spec.timesteps, PROPRIO_DIM as u32],
+                data: Tensor::F32(data),
+                mask: mask.clone(),
+                reference: None,
+            });
+        }
+        Window {
+            end_ns: refs.end_ns,
             spec_id: self.spec_id.clone(),
             inputs,
-            reference_found: reference.is_some(),
-            dropped_non_finite: u32::try_from(dropped).unwrap_or(u32::MAX),
+            reference_found: refs.reference.is_some(),
+            dropped_non_finite: refs.dropped_non_finite,
+        }
+    }
+}
+
+/// What a window is made of, by reference ([`Assembler::refs`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindowRefs {
+    pub end_ns: i64,
+    /// Per image input, in the window's input order.
+    pub images: Vec<ImageRefs>,
+    /// `ft` `[T, readings, 6]` raw (before normalisation; masked timesteps 0) and its mask `[T]`.
+    pub ft: Option<(Vec<f32>, Vec<u8>)>,
+    /// `proprio` `[T, 15]` raw and its mask.
+    pub proprio: Option<(Vec<f32>, Vec<u8>)>,
+    /// The pre-contact reference found for this window (with a tactile input).
+    pub reference: Option<Reference>,
+    pub dropped_non_finite: u32,
+}
+
+/// An image input's frames, by adjusted stamp.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ImageRefs {
+    pub stream: Stream,
+    /// `[T * frames]`: the stamp of the frame in each slot (timestep-major), `None` where the timestep is
+    /// masked (a timestep has all its slots or none).
+    pub slots: Vec<Option<i64>>,
+    pub mask: Vec<u8>,
+    /// The frame subtracted from this input's frames at present timesteps (tactile with `subtract`).
+    pub reference_ns: Option<i64>,
+}
+
+/// `(v - mean) / std` per channel over the unmasked timesteps of `[T, …, N]` values, in f32 — the
+/// arithmetic every reader of raw values (the dataset loader) repeats.
+fn standardize<const N: usize>(data: &mut [f32], mask: &[u8], mean: &[f32; N], std: &[f32; N]) {
+    let per_t = data.len() / mask.len().max(1);
+    for (t, chunk) in data.chunks_mut(per_t.max(1)).enumerate() {
+        if mask.get(t).copied().unwrap_or(0) == 0 {
+            continue;
+        }
+        for (k, d) in chunk.iter_mut().enumerate() {
+            *d = (*d - mean[k % N]) / std[k % N];
         }
     }
 }
@@ -749,22 +856,6 @@ impl Assembler {
 /// `lo + floor((2j+1) * ts / (2f))`, strictly inside `[lo, lo + ts)`.
 fn target(lo: i128, ts: i128, j: usize, f: usize) -> i128 {
     lo + ((2 * j as i128 + 1) * ts).div_euclid(2 * f as i128)
-}
-
-/// Copies values, standardised as `(v - mean) / std` when `norm` is set.
-fn write_values<const N: usize>(dst: &mut [f32], v: &[f32; N], norm: Option<(&[f32; N], &[f32; N])>) {
-    match norm {
-        Some((mean, std)) => {
-            for (k, d) in dst.iter_mut().enumerate().take(N) {
-                *d = (v[k] - mean[k]) / std[k];
-            }
-        }
-        None => {
-            for (d, x) in dst.iter_mut().zip(v) {
-                *d = *x;
-            }
-        }
-    }
 }
 
 fn admit_values<const N: usize>(b: &mut Buffer<[f32; N]>, stamp: i64, seq: u64, v: [f32; N]) -> Push {

@@ -94,7 +94,9 @@ pub fn prepare(frame: &ImageFrame, width: u32, height: u32) -> Result<Vec<u8>, I
     let (dw, dh) = (width.max(1) as usize, height.max(1) as usize);
     let mut out = vec![0u8; 3 * dw * dh];
     let src = Source { data: pixels, w: sw, bpp };
-    if sw % dw == 0 && sh % dh == 0 {
+    if (sw, sh) == (dw, dh) {
+        planar(&src, dw * dh, &mut out);
+    } else if sw % dw == 0 && sh % dh == 0 {
         area(&src, sh, dw, dh, &mut out);
     } else {
         bilinear(&src, sh, dw, dh, &mut out);
@@ -193,22 +195,62 @@ impl Source<'_> {
     }
 }
 
+/// The same size: interleaved pixels to planar, nothing else (what the
+/// simulator's default frames take; the general loops below cost ~10× it).
+fn planar(src: &Source<'_>, plane: usize, out: &mut [u8]) {
+    let (r, rest) = out.split_at_mut(plane);
+    let (g, b) = rest.split_at_mut(plane);
+    // Zipped iterators: no index, so no bounds check in the loop.
+    if src.bpp == 3 {
+        for ((px, r), (g, b)) in src.data.chunks_exact(3).zip(r.iter_mut()).zip(g.iter_mut().zip(b.iter_mut())) {
+            *r = px[0];
+            *g = px[1];
+            *b = px[2];
+        }
+    } else {
+        for ((&v, r), (g, b)) in src.data.iter().zip(r.iter_mut()).zip(g.iter_mut().zip(b.iter_mut())) {
+            *r = v;
+            *g = v;
+            *b = v;
+        }
+    }
+}
+
+/// Integer downscale: each output pixel the mean of its `fx × fy` block,
+/// rounded half up. Rows are summed into per-output-column accumulators in
+/// one pass over the source (no per-pixel index arithmetic).
 fn area(src: &Source<'_>, sh: usize, dw: usize, dh: usize, out: &mut [u8]) {
     let fx = src.w / dw;
     let fy = sh / dh;
-    let count = (fx * fy) as u64;
+    let count = (fx * fy) as u32;
     let plane = dw * dh;
-    for c in 0..3 {
-        for y in 0..dh {
-            for x in 0..dw {
-                let mut sum: u64 = 0;
-                for yy in y * fy..(y + 1) * fy {
-                    for xx in x * fx..(x + 1) * fx {
-                        sum += u64::from(src.px(xx, yy, c));
+    let row_len = src.w * src.bpp;
+    // Sums of one output row, [x][c]; at most 4096² × 255 < 2³² per block.
+    let mut sums = vec![[0u32; 3]; dw];
+    for y in 0..dh {
+        sums.iter_mut().for_each(|s| *s = [0; 3]);
+        for yy in y * fy..(y + 1) * fy {
+            let row = src.data.get(yy * row_len..(yy + 1) * row_len).unwrap_or(&[]);
+            for (x, s) in sums.iter_mut().enumerate() {
+                let block = row.get(x * fx * src.bpp..(x + 1) * fx * src.bpp).unwrap_or(&[]);
+                if src.bpp == 3 {
+                    for px in block.chunks_exact(3) {
+                        s[0] += u32::from(px[0]);
+                        s[1] += u32::from(px[1]);
+                        s[2] += u32::from(px[2]);
                     }
+                } else {
+                    let v: u32 = block.iter().map(|&v| u32::from(v)).sum();
+                    s[0] += v;
+                    s[1] += v;
+                    s[2] += v;
                 }
+            }
+        }
+        for (x, s) in sums.iter().enumerate() {
+            for c in 0..3 {
                 // The mean of u8 values, rounded half up: at most 255.
-                out[c * plane + y * dw + x] = u8::try_from((sum + count / 2) / count).unwrap_or(u8::MAX);
+                out[c * plane + y * dw + x] = u8::try_from((s[c] + count / 2) / count).unwrap_or(u8::MAX);
             }
         }
     }
@@ -264,6 +306,47 @@ mod tests {
             }
         }
         ImageFrame { header: Header::default(), width, height, encoding: ImageEncoding::Rgb8, data }
+    }
+
+    /// The per-pixel definitions the fast paths must equal: block means rounded half up, same-size copy.
+    fn area_by_definition(f: &ImageFrame, dw: usize, dh: usize) -> Vec<u8> {
+        let bpp = if f.encoding == ImageEncoding::Mono8 { 1 } else { 3 };
+        let (w, h) = (f.width as usize, f.height as usize);
+        let (fx, fy) = (w / dw, h / dh);
+        let mut out = vec![0u8; 3 * dw * dh];
+        for c in 0..3 {
+            for y in 0..dh {
+                for x in 0..dw {
+                    let mut sum = 0u64;
+                    for yy in y * fy..(y + 1) * fy {
+                        for xx in x * fx..(x + 1) * fx {
+                            sum += u64::from(f.data[(yy * w + xx) * bpp + if bpp == 3 { c } else { 0 }]);
+                        }
+                    }
+                    let n = (fx * fy) as u64;
+                    out[(c * dh + y) * dw + x] = ((sum + n / 2) / n) as u8;
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn fast_paths_equal_the_per_pixel_definition() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 24) as u8
+        };
+        for (w, h, dw, dh) in [(32, 32, 32, 32), (7, 5, 7, 5), (640, 480, 32, 32), (640, 480, 16, 16), (64, 48, 32, 24), (9, 6, 3, 2), (5, 5, 1, 1)] {
+            let data: Vec<u8> = (0..w * h * 3).map(|_| next()).collect();
+            let f = ImageFrame { header: Header::default(), width: w, height: h, encoding: ImageEncoding::Rgb8, data };
+            assert_eq!(prepare(&f, dw, dh).unwrap(), area_by_definition(&f, dw as usize, dh as usize), "rgb8 {w}x{h} -> {dw}x{dh}");
+            let mono = ImageFrame { encoding: ImageEncoding::Mono8, data: f.data[..(w * h) as usize].to_vec(), ..f };
+            assert_eq!(prepare(&mono, dw, dh).unwrap(), area_by_definition(&mono, dw as usize, dh as usize), "mono8 {w}x{h} -> {dw}x{dh}");
+        }
     }
 
     #[test]

@@ -118,7 +118,7 @@ pub mod core;
 pub mod image;
 pub mod stream;
 
-pub use crate::core::{Assembler, Counters, Push, Reference, StreamCounters, Undecodable};
+pub use crate::core::{Assembler, Counters, ImageRefs, Push, Reference, StreamCounters, Undecodable, WindowRefs};
 pub use crate::image::ImageError;
 pub use crate::stream::{grid_ceil, hop_ends, windows_at, ClockCounters, ClockPolicy, FrameEnds, HopEnds, Jump, Streamer};
 pub use temu_schemas::window::{SpecError, Window, WindowInput, WindowSpec};
