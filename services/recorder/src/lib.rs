@@ -182,34 +182,47 @@ struct OpenLog {
 /// The open write-ahead logs, one per (robot, stream).
 struct OpenLogs {
     root: PathBuf,
-    logs: BTreeMap<(RobotId, Stream), OpenLog>,
+    /// Per robot, per stream (by tag): the open log.
+    logs: BTreeMap<RobotId, [Option<OpenLog>; 8]>,
     robots: BTreeSet<RobotId>,
     rotate_bytes: u64,
 }
 
 impl OpenLogs {
     /// Appends a payload; returns the log if it is now due for rotation by size.
-    fn append(&mut self, robot: RobotId, stream: Stream, payload: &[u8]) -> Result<Option<OpenLog>> {
-        let k = (robot, stream);
-        if !self.logs.contains_key(&k) {
-            let dir = archive::stream_dir(&self.root, &k.0, stream);
+    fn append(&mut self, robot: &RobotId, stream: Stream, payload: &[u8]) -> Result<Option<OpenLog>> {
+        let slot = stream.tag() as usize % 8;
+        // The common case — the robot's log of this stream is open — looks up without allocating.
+        if self.logs.get(robot).is_none_or(|l| l[slot].is_none()) {
+            let dir = archive::stream_dir(&self.root, robot, stream);
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
             let index = next_free_index(&dir)?;
-            let wal = WalWriter::create(dir.join(archive::wal_segment_name(index)), &k.0, stream)?;
-            self.robots.insert(k.0.clone());
-            self.logs.insert(k.clone(), OpenLog { wal, opened: Instant::now() });
+            let wal = WalWriter::create(dir.join(archive::wal_segment_name(index)), robot, stream)?;
+            self.robots.insert(robot.clone());
+            self.logs.entry(robot.clone()).or_default()[slot] = Some(OpenLog { wal, opened: Instant::now() });
         }
-        let log = self.logs.get_mut(&k).expect("inserted above");
+        let logs = self.logs.get_mut(robot).expect("inserted above");
+        let log = logs[slot].as_mut().expect("opened above");
         log.wal.append(payload)?;
-        Ok(if log.wal.bytes() >= self.rotate_bytes { self.logs.remove(&k) } else { None })
+        Ok(if log.wal.bytes() >= self.rotate_bytes { logs[slot].take() } else { None })
     }
 
     /// Removes the logs older than `age`.
     fn take_older_than(&mut self, age: Duration) -> Vec<OpenLog> {
         let now = Instant::now();
-        let due: Vec<_> =
-            self.logs.iter().filter(|(_, l)| now.duration_since(l.opened) >= age).map(|(k, _)| k.clone()).collect();
-        due.into_iter().filter_map(|k| self.logs.remove(&k)).collect()
+        let mut due = Vec::new();
+        for logs in self.logs.values_mut() {
+            for slot in logs.iter_mut() {
+                if slot.as_ref().is_some_and(|l| now.duration_since(l.opened) >= age) {
+                    due.extend(slot.take());
+                }
+            }
+        }
+        due
+    }
+
+    fn open(&mut self) -> impl Iterator<Item = &mut OpenLog> {
+        self.logs.values_mut().flat_map(|l| l.iter_mut().flatten())
     }
 }
 
@@ -227,9 +240,11 @@ struct Recording {
 
 impl Recording {
     /// Validates and appends one sample; rotates its log when full.
-    fn accept(&mut self, key: &str, payload: Vec<u8>) {
+    fn accept(&mut self, key: &str, payload: &zenoh::bytes::ZBytes) {
+        let payload = payload.to_bytes();
         let Some((robot, stream)) = self.intake.sensor_checked(key, &payload) else { return };
-        if let Err((robot, stream, payload, e)) = self.write(robot, stream, payload) {
+        if let Err(e) = self.write(&robot, stream, &payload) {
+            let payload = payload.into_owned();
             self.summary.write_errors += 1;
             tracing::error!(
                 "archive write failed: {e:#} — recording paused (is the disk full?); the message is kept and \
@@ -239,29 +254,24 @@ impl Recording {
         }
     }
 
-    /// Appends; on failure hands the message back, not taken.
-    #[allow(clippy::type_complexity)]
-    fn write(&mut self, robot: RobotId, stream: Stream, payload: Vec<u8>) -> std::result::Result<(), (RobotId, Stream, Vec<u8>, anyhow::Error)> {
-        match self.logs.append(robot.clone(), stream, &payload) {
-            Ok(full) => {
-                self.summary.messages += 1;
-                self.summary.payload_bytes += payload.len() as u64;
-                self.progress.fetch_add(1, Ordering::Relaxed);
-                if let Some(full) = full {
-                    self.close(full);
-                }
-                Ok(())
-            }
-            Err(e) => Err((robot, stream, payload, e)),
+    /// Appends; on failure nothing was taken (the caller keeps the message).
+    fn write(&mut self, robot: &RobotId, stream: Stream, payload: &[u8]) -> Result<()> {
+        let full = self.logs.append(robot, stream, payload)?;
+        self.summary.messages += 1;
+        self.summary.payload_bytes += payload.len() as u64;
+        self.progress.fetch_add(1, Ordering::Relaxed);
+        if let Some(full) = full {
+            self.close(full);
         }
+        Ok(())
     }
 
     /// Retries a stalled write; whether recording can go on.
     fn unstall(&mut self) -> bool {
         if let Some((robot, stream, payload, since)) = self.stalled.take() {
-            match self.write(robot, stream, payload) {
+            match self.write(&robot, stream, &payload) {
                 Ok(()) => tracing::warn!(paused_s = since.elapsed().as_secs_f64(), "archive writes succeed again: recording resumed"),
-                Err((robot, stream, payload, _)) => {
+                Err(_) => {
                     self.summary.write_errors += 1;
                     self.stalled = Some((robot, stream, payload, since));
                 }
@@ -400,7 +410,11 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
 
     // Bounded in messages and in payload bytes (`queue`, `queue_bytes`): when full, Zenoh holds the senders back.
     let bounds = temu_runtime::Bounds { messages: cfg.queue, bytes: cfg.queue_bytes };
-    let (mut rx, subscriptions) = temu_runtime::subscribe_bounded(&ctx.session, &cfg.selectors, bounds, temu_runtime::key_and_payload).await?;
+    // The payload stays in Zenoh's buffer until it is written (no copy per message).
+    let (mut rx, subscriptions) = temu_runtime::subscribe_bounded(&ctx.session, &cfg.selectors, bounds, |_, s| {
+        (s.key_expr().as_str().to_owned(), s.payload().clone())
+    })
+    .await?;
     tracing::info!(out = %root.display(), selectors = ?cfg.selectors, "recording");
 
     let mut rec = Recording {
@@ -422,7 +436,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
             _ = shutdown.wait() => break,
             msg = rx.recv(), if rec.stalled.is_none() => {
                 let Some((key, payload)) = msg else { break };
-                rec.accept(&key, payload);
+                rec.accept(&key, &payload);
             }
             _ = flush.tick() => {
                 rec.unstall();
@@ -430,7 +444,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
                     rec.close(log);
                 }
                 let mut failed = None;
-                for log in rec.logs.logs.values_mut() {
+                for log in rec.logs.open() {
                     if let Err(e) = log.wal.flush() {
                         failed = Some(e);
                     }
@@ -463,7 +477,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
             continue;
         }
         match tokio::time::timeout(Duration::from_millis(cfg.drain_ms), rx.recv()).await {
-            Ok(Some((key, payload))) => rec.accept(&key, payload),
+            Ok(Some((key, payload))) => rec.accept(&key, &payload),
             _ => break,
         }
     }

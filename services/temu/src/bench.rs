@@ -26,10 +26,66 @@ pub struct BenchArgs {
     /// Skip the serving pipeline (floors, latency, capacity).
     #[arg(long)]
     pub no_pipeline: bool,
+    /// Measure only the recorder (the default 32×32 mix and the full-resolution raw mix) and stop.
+    #[arg(long)]
+    pub recorder_only: bool,
+}
+
+/// The recorder rows: payload MB/s taken (publish → written to the log) and
+/// durable (→ every segment converted and fsynced, the recorder stopped), for
+/// the default 32×32 mix of `default` episodes and for one short episode at
+/// PoseIt's resolutions (tactile and side/top cameras 640×480, main camera
+/// 1280×720, raw rgb8).
+fn recorder_rows(rt: &tokio::runtime::Runtime, default: &[(Stream, Vec<u8>)], dir: &std::path::Path) -> Result<Vec<(String, f64, &'static str)>> {
+    let payload: u64 = default.iter().map(|(_, b)| b.len() as u64).sum();
+    let small = rt.block_on(recorder_throughput(default, payload, &dir.join("recorded-default")))?;
+    let full = full_resolution_mix()?;
+    let full_payload: u64 = full.iter().map(|(_, b)| b.len() as u64).sum();
+    let big = rt.block_on(recorder_throughput(&full, full_payload, &dir.join("recorded-full")))?;
+    let small_floor = rt.block_on(transport_floor(default, payload))?;
+    let big_floor = rt.block_on(transport_floor(&full, full_payload))?;
+    let mb = |b: u64| b as f64 / 1e6;
+    Ok(vec![
+        ("floor: the same puts to a counting subscriber, default 32×32 mix".into(), small_floor, "MB/s payload"),
+        ("floor: the same puts to a counting subscriber, full-resolution raw mix".into(), big_floor, "MB/s payload"),
+        (format!("recorder, default 32×32 mix ({} messages, {:.0} MB): publish → log", default.len(), mb(payload)), small.taken_mbs, "MB/s payload"),
+        ("recorder, default 32×32 mix: publish → durable segments".into(), small.durable_mbs, "MB/s payload"),
+        (format!("recorder, full-resolution raw mix ({} messages, {:.0} MB): publish → log", full.len(), mb(full_payload)), big.taken_mbs, "MB/s payload"),
+        ("recorder, full-resolution raw mix: publish → durable segments".into(), big.durable_mbs, "MB/s payload"),
+    ])
+}
+
+/// One short simulated episode (5 s) at PoseIt's resolutions, wire-encoded.
+fn full_resolution_mix() -> Result<Vec<(Stream, Vec<u8>)>> {
+    use temu_sim::config::{ImageSize, Phases, Resolutions};
+    let vga = ImageSize { width: 640, height: 480 };
+    let cfg = SimConfig {
+        resolutions: Resolutions { tactile: vga, rgb: ImageSize { width: 1280, height: 720 }, side_cam: vga, top_cam: vga },
+        phases: Phases { grasping_s: 1.0, pose_s: 1.0, stability_s: 2.0, retract_s: 0.5, release_s: 0.5, jitter_s: 0.0 },
+        oracle_rollouts: 1,
+        ..SimConfig::default()
+    };
+    let sim = Simulator::new(cfg, 0, 0)?;
+    let plan = sim.plans().next().expect("the simulator plans episodes");
+    Ok(sim.generate(&plan).messages.iter().map(|m| (m.stream(), wire::encode(m))).collect())
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
     let n = if args.quick { 8 } else { args.episodes } as usize;
+    if args.recorder_only {
+        let sim = Simulator::new(SimConfig::default(), 0, 0)?;
+        let plans: Vec<_> = sim.plans().take(n).collect();
+        let msgs: Vec<(Stream, Vec<u8>)> =
+            plans.par_iter().flat_map_iter(|p| sim.generate(p).messages).map(|m| (m.stream(), wire::encode(&m))).collect();
+        let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+        let dir = tempfile::tempdir()?;
+        let mut md = String::from("| benchmark | value | unit |\n|---|---:|---|\n");
+        for (name, v, unit) in recorder_rows(&rt, &msgs, dir.path())? {
+            md.push_str(&format!("| {name} | {v:.0} | {unit} |\n"));
+        }
+        print!("{md}");
+        return Ok(());
+    }
     let cfg = SimConfig::default();
     let sim = Simulator::new(cfg, 0, 0)?;
     let plans: Vec<_> = sim.plans().take(n).collect();
@@ -100,7 +156,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let (dataset, emit_p50_us, emit_p99_us) = window_costs(&root, &dir.path().join("dataset"))?;
     let jpeg = jpeg_costs(if args.quick { 20 } else { 100 })?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    let rec_mbs = rt.block_on(recorder_throughput(&encoded_all, payload, &dir.path().join("recorded")))?;
+    let recorder = recorder_rows(&rt, &encoded_all, dir.path())?;
     let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds))?;
     drop(encoded_all);
 
@@ -113,7 +169,6 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("archive write (Parquet zstd-1, 1 thread)".into(), payload as f64 / 1e6 / write_s, "MB/s payload"),
         ("archive read".into(), payload as f64 / 1e6 / read_s, "MB/s payload"),
         ("archive size".into(), disk as f64 / payload as f64, "bytes on disk per payload byte"),
-        ("recorder over Zenoh loopback TCP (publish → segment)".into(), rec_mbs, "MB/s payload"),
         ("replay --fast over Zenoh loopback TCP (archive → subscriber)".into(), replay_x, "× real time"),
         ("replay --fast".into(), replay_mbs, "MB/s payload"),
         (format!("dataset build, frames layout (seeds' spec, decision + sliding windows, {threads} threads)"), dataset.frames_per_s, "windows/s"),
@@ -130,6 +185,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("JPEG q90 size of a 640×480 tactile frame".into(), jpeg.ratio * 100.0, "% of rgb8"),
         ("payload".into(), payload as f64 / 1e6 / n as f64, "MB per episode"),
     ];
+    // After the archive rows: the recorder over Zenoh loopback TCP, both mixes.
+    let at = rows.iter().position(|r| r.0.starts_with("replay --fast over")).unwrap_or(rows.len());
+    let mut rows = rows;
+    for (i, r) in recorder.into_iter().enumerate() {
+        rows.insert(at + i, r);
+    }
     let mut md = String::new();
     md.push_str("| benchmark | value | unit |\n|---|---:|---|\n");
     for (name, v, unit) in &rows {
@@ -244,7 +305,12 @@ fn walk_size(dir: &std::path::Path) -> u64 {
 /// message (lossless QoS, so it is paced by the recorder's backpressure) to a
 /// recorder in this process over loopback TCP; timed from the first put until
 /// the recorder has taken the last message.
-async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std::path::Path) -> Result<f64> {
+struct RecorderRate {
+    taken_mbs: f64,
+    durable_mbs: f64,
+}
+
+async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std::path::Path) -> Result<RecorderRate> {
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::sync::Arc;
     use temu_runtime::qos::{declare_stream_publisher, QosProfile};
@@ -252,7 +318,8 @@ async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std
 
     let port = free_port()?;
     let zenoh = ZenohConfig::loopback(Some(port), &[]);
-    let cfg = temu_recorder::RecorderConfig { zenoh: zenoh.clone(), out: out.to_path_buf(), ..Default::default() };
+    // Nothing is in flight once the last message is taken: a short drain, so that "durable" is the conversion.
+    let cfg = temu_recorder::RecorderConfig { zenoh: zenoh.clone(), out: out.to_path_buf(), drain_ms: 20, ..Default::default() };
     let (trigger, shutdown) = Shutdown::new();
     let ctx = ServiceContext::start("recorder", Some("bench"), &zenoh, shutdown).await?;
     let progress = Arc::new(AtomicU64::new(0));
@@ -285,8 +352,57 @@ async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std
     }
     let secs = t.elapsed().as_secs_f64();
     trigger.trigger();
-    recorder.await??;
+    let summary = recorder.await??;
+    let durable = t.elapsed().as_secs_f64();
+    anyhow::ensure!(summary.messages == msgs.len() as u64 && summary.unconverted_logs == 0, "the recorder did not record everything: {summary:?}");
     session.close().await.map_err(temu_runtime::zerr)?;
+    Ok(RecorderRate { taken_mbs: payload as f64 / 1e6 / secs, durable_mbs: payload as f64 / 1e6 / durable })
+}
+
+/// The recorder's floor: the same publisher loop (one session, lossless QoS,
+/// one put per message) into a session that only counts what arrives — what
+/// Zenoh over loopback TCP carries of this mix on this machine. MB/s payload.
+async fn transport_floor(msgs: &[(Stream, Vec<u8>)], payload: u64) -> Result<f64> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::Arc;
+    use temu_runtime::qos::{declare_stream_publisher, QosProfile};
+    use temu_runtime::{free_port, ZenohConfig};
+
+    let port = free_port()?;
+    let sink = ZenohConfig::loopback(Some(port), &[]).open().await?;
+    let got = Arc::new(AtomicU64::new(0));
+    let mut subs = Vec::new();
+    for sel in temu_schemas::keys::all_streams(None) {
+        let g = got.clone();
+        subs.push(sink.declare_subscriber(sel).callback(move |_| {
+            g.fetch_add(1, Ordering::Relaxed);
+        }).await.map_err(temu_runtime::zerr)?);
+    }
+    let session = ZenohConfig::loopback(None, &[port]).open().await?;
+    let robot = crate::sim_cmd::robot_id(0);
+    let mut pubs = std::collections::BTreeMap::new();
+    for s in Stream::ALL {
+        pubs.insert(s, declare_stream_publisher(&session, &robot, s, QosProfile::Lossless).await?);
+    }
+    let deadline = Instant::now() + std::time::Duration::from_secs(10);
+    for p in pubs.values() {
+        while !p.matching_status().await.map_err(temu_runtime::zerr)?.matching() {
+            anyhow::ensure!(Instant::now() < deadline, "the counting subscriber did not subscribe");
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+    }
+    let t = Instant::now();
+    for (s, bytes) in msgs {
+        pubs[s].put(bytes.clone()).await.map_err(temu_runtime::zerr)?;
+    }
+    while got.load(Ordering::Relaxed) < msgs.len() as u64 {
+        anyhow::ensure!(t.elapsed().as_secs() < 300, "the counting subscriber stalled");
+        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+    }
+    let secs = t.elapsed().as_secs_f64();
+    drop(subs);
+    session.close().await.map_err(temu_runtime::zerr)?;
+    sink.close().await.map_err(temu_runtime::zerr)?;
     Ok(payload as f64 / 1e6 / secs)
 }
 
