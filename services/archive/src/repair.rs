@@ -76,6 +76,8 @@ pub struct RecoverReport {
     pub logs_converted: u64,
     pub messages_salvaged: u64,
     pub tail_bytes_dropped: u64,
+    /// Frames kept aside in `part-<N>.quarantine` files (corrupt inside a log, or poison).
+    pub frames_quarantined: u64,
     pub leftovers_removed: u64,
     pub episodes_added: u64,
 }
@@ -322,7 +324,8 @@ pub fn recover(root: &Path, props: &WriterProperties) -> Result<RecoverReport> {
                 rep.logs_converted += 1;
                 rep.messages_salvaged += scan.frames;
                 rep.tail_bytes_dropped += scan.tail_bytes;
-                tracing::info!(log = %wal.display(), frames = scan.frames, tail_bytes = scan.tail_bytes, "recovered write-ahead log");
+                rep.frames_quarantined += scan.quarantined;
+                tracing::info!(log = %wal.display(), frames = scan.frames, tail_bytes = scan.tail_bytes, quarantined = scan.quarantined, "recovered write-ahead log");
             }
             // Temporaries without a log are half-written conversions or writes
             // whose source is gone: nothing in them is readable.

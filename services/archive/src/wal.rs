@@ -134,20 +134,30 @@ impl WalWriter {
 pub struct WalScan {
     pub robot: RobotId,
     pub stream: Stream,
-    /// Frames in the valid prefix.
+    /// Valid frames read (every one handed to the caller).
     pub frames: u64,
-    /// Bytes after the valid prefix (a torn or corrupt tail), dropped on recovery.
+    /// Bytes after the last readable frame (a torn or corrupt tail), dropped on recovery.
     pub tail_bytes: u64,
-    /// Why the valid prefix ended early, if it did.
+    /// Why reading ended early, if it did.
     pub tail_problem: Option<String>,
+    /// Frames skipped inside the log — a complete frame that fails its CRC
+    /// with a valid frame right after it, or a frame whose CRC holds but whose
+    /// message does not decode (a poison message) — each handed to the
+    /// `quarantine` callback of [`read_wal_with`], never dropped silently.
+    pub quarantined: u64,
+    pub quarantined_bytes: u64,
+    /// Why the first one was skipped.
+    pub quarantine_problem: Option<String>,
 }
 
-/// Reads a log: its header, then frames until the end or the first bad one.
-/// `each` sees every valid message.
-pub fn read_wal(path: &Path, mut each: impl FnMut(Message, usize) -> Result<()>) -> Result<WalScan> {
-    let file = File::open(path).map_err(io_err(path))?;
-    let total = file.metadata().map_err(io_err(path))?.len();
-    let mut r = BufReader::with_capacity(1 << 20, file);
+/// Reads a log: its header, then frames until the end or a torn tail.
+/// `each` sees every valid message. Frames quarantined ([`WalScan::quarantined`]) are skipped.
+pub fn read_wal(path: &Path, each: impl FnMut(Message, usize) -> Result<()>) -> Result<WalScan> {
+    read_wal_with(path, each, |_| Ok(()))
+}
+
+/// The header of a log file as written ([`WalWriter::create`]).
+fn read_header(r: &mut impl Read, path: &Path) -> Result<(RobotId, Stream, Vec<u8>)> {
     let bad = |detail: String| ArchiveError::Layout { path: path.to_path_buf(), detail };
     let mut head = [0u8; 12];
     r.read_exact(&mut head).map_err(|_| bad("write-ahead log shorter than its header".into()))?;
@@ -165,37 +175,124 @@ pub fn read_wal(path: &Path, mut each: impl FnMut(Message, usize) -> Result<()>)
         .ok()
         .and_then(|s| RobotId::new(s).ok())
         .ok_or_else(|| bad("invalid robot id in header".into()))?;
-    let mut pos = 12 + id.len() as u64;
-    let mut frames = 0u64;
-    let mut payload = Vec::new();
-    let problem = loop {
-        let mut fh = [0u8; 8];
-        match read_full(&mut r, &mut fh) {
-            Ok(0) => break None,
-            Ok(8) => {}
-            Ok(_) => break Some("torn frame header".to_string()),
-            Err(e) => return Err(io_err(path)(e)),
-        }
-        let len = u32::from_le_bytes([fh[0], fh[1], fh[2], fh[3]]) as usize;
-        let crc = u32::from_le_bytes([fh[4], fh[5], fh[6], fh[7]]);
-        if len > MAX_FRAME || pos + 8 + len as u64 > total {
-            break Some(format!("frame of {len} bytes runs past the end of the log"));
-        }
-        payload.resize(len, 0);
-        r.read_exact(&mut payload).map_err(io_err(path))?;
-        if crc32fast::hash(&payload) != crc {
-            break Some("frame fails its CRC".to_string());
-        }
-        let msg = match wire::decode(&payload) {
-            Ok(m) if m.stream() == stream => m,
-            Ok(m) => break Some(format!("frame holds a {} message in a {stream} log", m.stream())),
-            Err(e) => break Some(format!("frame does not decode: {e}")),
-        };
-        each(msg, len)?;
-        pos += 8 + len as u64;
-        frames += 1;
+    let mut raw = head.to_vec();
+    raw.extend_from_slice(&id);
+    Ok((robot, stream, raw))
+}
+
+/// A frame as read: its declared length and CRC, and its payload when it fits in the log.
+enum Frame {
+    End,
+    Torn(String),
+    Whole { crc: u32, payload: Vec<u8> },
+}
+
+fn next_frame(r: &mut impl Read, pos: u64, total: u64, path: &Path) -> Result<Frame> {
+    let mut fh = [0u8; 8];
+    match read_full(r, &mut fh) {
+        Ok(0) => return Ok(Frame::End),
+        Ok(8) => {}
+        Ok(_) => return Ok(Frame::Torn("torn frame header".to_string())),
+        Err(e) => return Err(io_err(path)(e)),
+    }
+    let len = u32::from_le_bytes([fh[0], fh[1], fh[2], fh[3]]) as usize;
+    let crc = u32::from_le_bytes([fh[4], fh[5], fh[6], fh[7]]);
+    if len > MAX_FRAME || pos + 8 + len as u64 > total {
+        return Ok(Frame::Torn(format!("frame of {len} bytes runs past the end of the log")));
+    }
+    let mut payload = vec![0u8; len];
+    r.read_exact(&mut payload).map_err(io_err(path))?;
+    Ok(Frame::Whole { crc, payload })
+}
+
+/// [`read_wal`], handing each quarantined frame (its 8-byte header and
+/// payload, as found) to `quarantine`:
+///
+/// - a frame whose CRC holds but whose message does not decode, or is of
+///   another stream (a poison message: it can never convert), is skipped;
+/// - a complete frame that fails its CRC, followed by a frame that passes
+///   its own, is corruption inside the log (the log goes on), and is skipped;
+/// - anything else ends the read: a torn tail ([`WalScan::tail_bytes`]),
+///   what a crash leaves after the last flush.
+pub fn read_wal_with(
+    path: &Path,
+    mut each: impl FnMut(Message, usize) -> Result<()>,
+    mut quarantine: impl FnMut(&[u8]) -> Result<()>,
+) -> Result<WalScan> {
+    let file = File::open(path).map_err(io_err(path))?;
+    let total = file.metadata().map_err(io_err(path))?.len();
+    let mut r = BufReader::with_capacity(1 << 20, file);
+    let (robot, stream, header) = read_header(&mut r, path)?;
+    let mut scan = WalScan {
+        robot,
+        stream,
+        frames: 0,
+        tail_bytes: 0,
+        tail_problem: None,
+        quarantined: 0,
+        quarantined_bytes: 0,
+        quarantine_problem: None,
     };
-    Ok(WalScan { robot, stream, frames, tail_bytes: total - pos, tail_problem: problem })
+    let mut pos = header.len() as u64;
+    let framed = |crc: u32, payload: &[u8]| -> Vec<u8> {
+        let mut f = Vec::with_capacity(8 + payload.len());
+        f.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+        f.extend_from_slice(&crc.to_le_bytes());
+        f.extend_from_slice(payload);
+        f
+    };
+    let mut ahead: Option<Frame> = None;
+    loop {
+        let frame = match ahead.take() {
+            Some(f) => f,
+            None => next_frame(&mut r, pos, total, path)?,
+        };
+        let (crc, payload) = match frame {
+            Frame::End => break,
+            Frame::Torn(why) => {
+                scan.tail_problem = Some(why);
+                break;
+            }
+            Frame::Whole { crc, payload } => (crc, payload),
+        };
+        let len = payload.len() as u64;
+        let problem = if crc32fast::hash(&payload) != crc {
+            // Inside the log only if the next frame is whole and passes its CRC; otherwise a torn tail.
+            let next = next_frame(&mut r, pos + 8 + len, total, path)?;
+            let resumes = matches!(&next, Frame::Whole { crc, payload } if crc32fast::hash(payload) == *crc);
+            if !resumes {
+                scan.tail_problem = Some("frame fails its CRC".to_string());
+                break;
+            }
+            ahead = Some(next);
+            "frame fails its CRC (the log goes on after it)".to_string()
+        } else {
+            match wire::decode(&payload) {
+                Ok(m) if m.stream() == stream => {
+                    each(m, payload.len())?;
+                    pos += 8 + len;
+                    scan.frames += 1;
+                    continue;
+                }
+                Ok(m) => format!("frame holds a {} message in a {stream} log", m.stream()),
+                Err(e) => format!("frame does not decode: {e}"),
+            }
+        };
+        quarantine(&framed(crc, &payload))?;
+        scan.quarantined += 1;
+        scan.quarantined_bytes += 8 + len;
+        scan.quarantine_problem.get_or_insert(problem);
+        pos += 8 + len;
+    }
+    scan.tail_bytes = total - pos;
+    Ok(scan)
+}
+
+/// Where [`convert_wal`] keeps the quarantined frames of a log: beside its
+/// segment, `part-<N>.quarantine` — a copy of the log's header, then the
+/// frames verbatim (the log's format; no reader of the archive opens it).
+pub fn quarantine_path(dir: &Path, index: u32) -> PathBuf {
+    dir.join(format!("part-{index:06}.quarantine"))
 }
 
 fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
@@ -251,7 +348,26 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
             .write(&batch)
             .map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })
     };
-    let scan = read_wal(wal, |msg, len| {
+    // Quarantined frames go to a side file, created on the first, kept whatever else fails.
+    let qpath = quarantine_path(dir, index);
+    let mut qfile: Option<File> = None;
+    let header = {
+        let mut f = File::open(wal).map_err(io_err(wal))?;
+        read_header(&mut f, wal)?.2
+    };
+    let mut to_quarantine = |frame: &[u8]| -> Result<()> {
+        if qfile.is_none() {
+            // Appends when an earlier attempt already wrote some (then the same frames come again: kept twice
+            // rather than lost).
+            let mut f = File::options().create(true).append(true).open(&qpath).map_err(io_err(&qpath))?;
+            if f.metadata().map_err(io_err(&qpath))?.len() == 0 {
+                f.write_all(&header).map_err(io_err(&qpath))?;
+            }
+            qfile = Some(f);
+        }
+        qfile.as_mut().expect("opened above").write_all(frame).map_err(io_err(&qpath))
+    };
+    let scan = read_wal_with(wal, |msg, len| {
         let stream = msg.stream();
         stream_of = Some(stream);
         payload_total += len as u64;
@@ -262,7 +378,10 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
             flush(&mut writer, &mut buf, stream)?;
         }
         Ok(())
-    })?;
+    }, &mut to_quarantine)?;
+    if let Some(f) = qfile {
+        f.sync_all().map_err(io_err(&qpath))?;
+    }
     if let Some(stream) = stream_of {
         flush(&mut writer, &mut buf, stream)?;
     }

@@ -27,7 +27,13 @@
 //! messages and bytes), so Zenoh applies backpressure and nothing received
 //! is dropped; recording resumes by itself when space returns. A segment
 //! conversion that fails is logged, counted and retried (backoff up to 60
-//! s); its log stays on disk until its Parquet segment is durable. At
+//! s); its log stays on disk until its Parquet segment is durable. A frame
+//! that can never convert — corrupt on disk inside a log (it fails its CRC
+//! and the log goes on after it), or a poison message (its CRC holds, its
+//! message does not decode) — is kept aside verbatim in
+//! `part-<N>.quarantine` beside the segment, counted (`quarantined`) and
+//! logged; the rest of the log converts instead of the log being retried
+//! forever ([`temu_archive::wal::read_wal_with`]). At
 //! shutdown, logs that still cannot be converted are left for the next
 //! start (which recovers them) and reported. The recorder never drops:
 //! it is lossless by backpressure.
@@ -130,6 +136,9 @@ pub struct RecordSummary {
     pub conversion_failures: u64,
     /// Logs left unconverted at shutdown (kept; the next start recovers them).
     pub unconverted_logs: u64,
+    /// Frames of finished logs that could never convert (corrupt on disk, or
+    /// poison), kept aside in `part-<N>.quarantine` beside their segment.
+    pub quarantined: u64,
     /// Messages received but not written when the recorder had to stop
     /// with its disk still failing (never acknowledged as recorded).
     pub unwritten: u64,
@@ -143,7 +152,8 @@ enum Job {
 }
 
 impl Job {
-    fn run(self, props: &WriterProperties) -> std::result::Result<(), (Job, String)> {
+    /// `Ok(frames quarantined)`.
+    fn run(self, props: &WriterProperties) -> std::result::Result<u64, (Job, String)> {
         let path = match self {
             Job::Finish(w) => match w.finish() {
                 Ok(p) => p,
@@ -152,9 +162,28 @@ impl Job {
             Job::Convert(p) => p,
         };
         match convert_wal(&path, props) {
-            Ok(_) => Ok(()),
+            Ok((scan, _)) => {
+                // A finished log is whole: anything skipped or cut off is corruption, kept aside and reported.
+                if scan.quarantined > 0 {
+                    let dir = path.parent().unwrap_or(std::path::Path::new("."));
+                    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                    let side = archive::parse_wal_segment_name(&name).map(|i| temu_archive::wal::quarantine_path(dir, i));
+                    tracing::error!(
+                        log = %path.display(),
+                        frames = scan.quarantined,
+                        bytes = scan.quarantined_bytes,
+                        side_file = %side.as_deref().unwrap_or(dir).display(),
+                        "frames that can never convert were kept aside ({}); the rest of the log converted",
+                        scan.quarantine_problem.as_deref().unwrap_or("")
+                    );
+                }
+                if scan.tail_bytes > 0 {
+                    tracing::error!(log = %path.display(), bytes = scan.tail_bytes, "a finished log ended in unreadable bytes ({}); they were not converted", scan.tail_problem.as_deref().unwrap_or(""));
+                }
+                Ok(scan.quarantined)
+            }
             // Published (atomically) before a failure to delete the log: the log is done.
-            Err(temu_archive::ArchiveError::SegmentExists(_)) => std::fs::remove_file(&path).map_err(|e| (Job::Convert(path.clone()), e.to_string())),
+            Err(temu_archive::ArchiveError::SegmentExists(_)) => std::fs::remove_file(&path).map(|_| 0).map_err(|e| (Job::Convert(path.clone()), e.to_string())),
             Err(e) => Err((Job::Convert(path), e.to_string())),
         }
     }
@@ -169,7 +198,7 @@ impl Job {
 
 /// A conversion running, or waiting to be retried.
 struct Conversion {
-    task: Option<JoinHandle<std::result::Result<(), (Job, String)>>>,
+    task: Option<JoinHandle<std::result::Result<u64, (Job, String)>>>,
     retry: Option<(Job, Instant)>,
     attempts: u32,
 }
@@ -287,7 +316,7 @@ impl Recording {
         self.converting.push(c);
     }
 
-    fn spawn(&self, job: Job) -> JoinHandle<std::result::Result<(), (Job, String)>> {
+    fn spawn(&self, job: Job) -> JoinHandle<std::result::Result<u64, (Job, String)>> {
         let props = self.props.clone();
         tokio::task::spawn_blocking(move || job.run(&props))
     }
@@ -301,7 +330,8 @@ impl Recording {
             if c.task.as_ref().is_some_and(|t| t.is_finished()) {
                 let task = c.task.take().expect("checked");
                 match task.await {
-                    Ok(Ok(())) => {
+                    Ok(Ok(q)) => {
+                        self.summary.quarantined += q;
                         self.converting.swap_remove(i);
                         continue;
                     }
@@ -339,7 +369,10 @@ impl Recording {
         for mut c in std::mem::take(&mut self.converting) {
             let mut job = match c.task.take() {
                 Some(t) => match t.await {
-                    Ok(Ok(())) => continue,
+                    Ok(Ok(q)) => {
+                        self.summary.quarantined += q;
+                        continue;
+                    }
                     Ok(Err((job, e))) => {
                         self.summary.conversion_failures += 1;
                         tracing::error!(log = %job.path().display(), "segment conversion failed: {e}");
@@ -359,7 +392,8 @@ impl Recording {
             let mut done = false;
             for _ in 0..tries {
                 match self.spawn(job).await {
-                    Ok(Ok(())) => {
+                    Ok(Ok(q)) => {
+                        self.summary.quarantined += q;
                         done = true;
                         break;
                     }

@@ -59,11 +59,12 @@ pub fn recover(dir: &Path) -> Result<()> {
     let props = temu_archive::writer_properties(1, 8192)?;
     let rep = temu_archive::repair::recover(dir, &props)?;
     println!(
-        "recovered {}: {} write-ahead logs converted ({} messages salvaged, {} bytes of torn tail dropped), {} half-written files removed, {} episodes added; manifest rewritten",
+        "recovered {}: {} write-ahead logs converted ({} messages salvaged, {} bytes of torn tail dropped, {} frames kept aside in part-N.quarantine files), {} half-written files removed, {} episodes added; manifest rewritten",
         dir.display(),
         rep.logs_converted,
         rep.messages_salvaged,
         rep.tail_bytes_dropped,
+        rep.frames_quarantined,
         rep.leftovers_removed,
         rep.episodes_added
     );
