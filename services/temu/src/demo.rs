@@ -60,6 +60,12 @@ pub struct DemoArgs {
     /// Publish (and record) the simulated frames as JPEG at this quality (1..=100).
     #[arg(long, value_name = "QUALITY", value_parser = clap::value_parser!(u8).range(1..=100))]
     pub jpeg_quality: Option<u8>,
+    /// Replay this archive (at `--rate`, with its recorded timing) instead of
+    /// simulating robots; the run lasts until the replay has published
+    /// everything (`--duration` still bounds it). `--robots`, `--seed` and
+    /// `--jpeg-quality` do not apply.
+    #[arg(long, value_name = "ARCHIVE")]
+    pub replay: Option<PathBuf>,
 }
 
 /// A child process of the demo or the benchmark (`temu_runtime::supervise`).
@@ -210,7 +216,13 @@ pub fn run(args: DemoArgs) -> Result<()> {
                 .with(zenoh::handlers::FifoChannel::new(4096))
                 .await
                 .map_err(zerr)?;
-            println!("services up; simulating {} robots for {} s (rate ×{}) — slip and slipping alerts:", args.robots, args.duration, args.rate);
+            let source = if let Some(archive) = &args.replay {
+                println!("services up; replaying {} (rate ×{}, at most {} s) — slip and slipping alerts:", archive.display(), args.rate, args.duration);
+                vec![s("replay"), p(archive), s("--rate"), args.rate.to_string(), s("--instance"), s("demo")]
+            } else {
+                println!("services up; simulating {} robots for {} s (rate ×{}) — slip and slipping alerts:", args.robots, args.duration, args.rate);
+                Vec::new()
+            };
             let mut ingest = vec![
                 s("ingest"),
                 s("--robots"),
@@ -227,7 +239,12 @@ pub fn run(args: DemoArgs) -> Result<()> {
             if let Some(q) = args.jpeg_quality {
                 ingest.extend([s("--jpeg-quality"), q.to_string()]);
             }
-            procs.push(spawn("ingest", &logs, &client("temu-ingest-demo", ingest))?);
+            let replaying = !source.is_empty();
+            if replaying {
+                procs.push(spawn("replay", &logs, &client("temu-ingest-demo", source))?);
+            } else {
+                procs.push(spawn("ingest", &logs, &client("temu-ingest-demo", ingest))?);
+            }
             let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(args.duration);
             let (mut n, mut n_slipping) = (0u64, 0u64);
             let print_slipping = |bytes: &[u8], key: &str| match temu_schemas::inference::SlippingAlert::from_json(bytes) {
@@ -254,6 +271,10 @@ pub fn run(args: DemoArgs) -> Result<()> {
                         let _ = std::io::stdout().flush();
                     }
                     _ = tokio::time::sleep(Duration::from_millis(500)) => {
+                        // A replay ends by itself once it has published the archive.
+                        if replaying && procs.last_mut().expect("the source is last").exited()?.is_some() {
+                            break;
+                        }
                         for pr in procs.iter_mut() {
                             pr.check_alive()?;
                         }
