@@ -29,6 +29,10 @@ pub struct BenchArgs {
     /// Measure only the recorder (the default 32×32 mix and the full-resolution raw mix) and stop.
     #[arg(long)]
     pub recorder_only: bool,
+    /// Measure only `replay --fast` of this archive to a counting subscriber (× real time over the
+    /// archive's span of episodes, MB/s payload) and stop.
+    #[arg(long, value_name = "ARCHIVE")]
+    pub replay_archive: Option<std::path::PathBuf>,
 }
 
 /// The recorder rows: payload MB/s taken (publish → written to the log) and
@@ -72,6 +76,25 @@ fn full_resolution_mix() -> Result<Vec<(Stream, Vec<u8>)>> {
 
 pub fn run(args: BenchArgs) -> Result<()> {
     let n = if args.quick { 8 } else { args.episodes } as usize;
+    if let Some(path) = &args.replay_archive {
+        let archive = Archive::open(path)?;
+        let counts = archive.manifest().robots.values().flat_map(|r| r.streams.values());
+        let (total, payload) = counts.fold((0u64, 0u64), |(n, b), c| (n + c.messages, b + c.payload_bytes));
+        let mut span = (i64::MAX, i64::MIN);
+        for robot in archive.robots()? {
+            for e in archive.read_episodes(&robot)? {
+                span = (span.0.min(e.start_ns), span.1.max(e.end_ns));
+            }
+        }
+        anyhow::ensure!(span.1 > span.0, "{}: no episodes, so no span of time to compare with", path.display());
+        let seconds = (span.1 - span.0) as f64 * 1e-9;
+        let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+        let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds))?;
+        println!("| benchmark | value | unit |\n|---|---:|---|");
+        println!("| replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes) | {x:.0} | × real time |", path.display(), payload as f64 / 1e6);
+        println!("| replay --fast of {} | {mbs:.0} | MB/s payload |", path.display());
+        return Ok(());
+    }
     if args.recorder_only {
         let sim = Simulator::new(SimConfig::default(), 0, 0)?;
         let plans: Vec<_> = sim.plans().take(n).collect();
