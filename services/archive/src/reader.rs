@@ -40,8 +40,29 @@ pub fn list_segments(dir: &Path) -> Result<Vec<PathBuf>> {
 fn open_parquet(path: &Path, batch_size: usize) -> Result<ParquetRecordBatchReader> {
     let file = File::open(path).map_err(io_err(path))?;
     ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| b.with_batch_size(batch_size).build())
+        .and_then(|b| {
+            let rows = batch_rows_for(b.metadata(), batch_size);
+            b.with_batch_size(rows).build()
+        })
         .map_err(|cause| ArchiveError::Parquet { path: path.to_path_buf(), cause })
+}
+
+/// Bytes a decoded batch aims at: large enough to amortise per-batch work,
+/// small enough that its buffers come from the allocator's heap rather than
+/// fresh zeroed pages each time (at PoseIt's resolutions 1024 rows of frames
+/// are ~1 GB raw; page faults then cost more than decoding).
+const BATCH_BYTES: u64 = 1 << 20;
+
+/// Rows per batch for a file: at most `max_rows`, about [`BATCH_BYTES`] of
+/// decoded data by the first row group's size per row, at least 16.
+fn batch_rows_for(meta: &parquet::file::metadata::ParquetMetaData, max_rows: usize) -> usize {
+    match meta.row_groups().first() {
+        Some(rg) if rg.num_rows() > 0 => {
+            let per_row = (rg.total_byte_size().max(1) as u64).div_ceil(rg.num_rows() as u64).max(1);
+            ((BATCH_BYTES / per_row) as usize).clamp(16, max_rows.max(16))
+        }
+        _ => max_rows,
+    }
 }
 
 /// A stream segment opened to read only the row groups that can hold a
@@ -70,7 +91,8 @@ fn open_segment_between(path: &Path, batch_size: usize, from: i64, to: i64) -> R
     if groups.is_empty() {
         return Ok(None);
     }
-    builder.with_row_groups(groups).with_batch_size(batch_size).build().map(Some).map_err(err)
+    let rows = batch_rows_for(builder.metadata(), batch_size);
+    builder.with_row_groups(groups).with_batch_size(rows).build().map(Some).map_err(err)
 }
 
 impl Archive {
@@ -158,7 +180,7 @@ impl Archive {
             stream,
             segments: self.segments(robot, stream)?.into(),
             current: None,
-            batch_rows: 256,
+            batch_rows: 1024,
             between: Some((from_ns, to_ns)),
             scanned: 0,
         })
