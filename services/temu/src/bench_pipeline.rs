@@ -189,7 +189,7 @@ async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[FloorSize
 
 /// CPU seconds (user + system) and resident memory (MB) of a process, read
 /// with `procfs` (the kernel's tick rate and page size, not assumed ones).
-fn proc_stat(pid: u32) -> Option<(f64, f64)> {
+pub(crate) fn proc_stat(pid: u32) -> Option<(f64, f64)> {
     let stat = procfs::process::Process::new(i32::try_from(pid).ok()?).ok()?.stat().ok()?;
     let cpu_s = (stat.utime + stat.stime) as f64 / procfs::ticks_per_second() as f64;
     let rss_mb = (stat.rss * procfs::page_size()) as f64 / (1024.0 * 1024.0);

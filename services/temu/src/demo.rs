@@ -66,6 +66,66 @@ pub struct DemoArgs {
     /// `--jpeg-quality` do not apply.
     #[arg(long, value_name = "ARCHIVE")]
     pub replay: Option<PathBuf>,
+    /// Sample every process's resident memory and CPU time every 10 s into
+    /// this CSV (`elapsed_s,process,rss_mb,cpu_s`), and print at the end
+    /// whether each stayed flat after the warm-up (a soak:
+    /// `--duration 1800 --rss-log F`).
+    #[arg(long, value_name = "FILE")]
+    pub rss_log: Option<PathBuf>,
+}
+
+/// Resident memory over a run, per process (`--rss-log`).
+struct RssLog {
+    file: std::fs::File,
+    started: Instant,
+    last: Option<Instant>,
+    samples: Vec<(f64, String, f64)>,
+}
+
+impl RssLog {
+    const EVERY: Duration = Duration::from_secs(10);
+
+    fn create(path: &Path) -> Result<RssLog> {
+        let mut file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        writeln!(file, "elapsed_s,process,rss_mb,cpu_s")?;
+        Ok(RssLog { file, started: Instant::now(), last: None, samples: Vec::new() })
+    }
+
+    /// Samples every process when the interval is up.
+    fn tick(&mut self, procs: &[Proc]) -> Result<()> {
+        if self.last.is_some_and(|l| l.elapsed() < Self::EVERY) {
+            return Ok(());
+        }
+        self.last = Some(Instant::now());
+        let t = self.started.elapsed().as_secs_f64();
+        for pr in procs {
+            if let Some((cpu_s, rss_mb)) = crate::bench_pipeline::proc_stat(pr.pid()) {
+                writeln!(self.file, "{t:.1},{},{rss_mb:.1},{cpu_s:.2}", pr.name)?;
+                self.samples.push((t, pr.name.clone(), rss_mb));
+            }
+        }
+        self.file.flush()?;
+        Ok(())
+    }
+
+    /// Per process: RSS at the end of the warm-up (the first sixth of the run, at least 60 s), the
+    /// largest after it, and the growth in percent.
+    fn report(&self) -> String {
+        let end = self.samples.last().map_or(0.0, |s| s.0);
+        let warm = (end / 6.0).max(60.0);
+        let mut names: Vec<&String> = self.samples.iter().map(|s| &s.1).collect();
+        names.sort();
+        names.dedup();
+        let mut out = format!("resident memory over {end:.0} s (warm-up: the first {warm:.0} s):\n| process | RSS after warm-up MB | max after MB | min after MB | growth % |\n|---|---:|---:|---:|---:|\n");
+        for n in names {
+            let after: Vec<f64> = self.samples.iter().filter(|s| &s.1 == n && s.0 >= warm).map(|s| s.2).collect();
+            let Some(&first) = after.first() else { continue };
+            let max = after.iter().copied().fold(f64::MIN, f64::max);
+            let min = after.iter().copied().fold(f64::MAX, f64::min);
+            out.push_str(&format!("| {n} | {first:.1} | {max:.1} | {min:.1} | {:+.1} |\n", (max - first) / first * 100.0));
+        }
+        out
+    }
 }
 
 /// A child process of the demo or the benchmark (`temu_runtime::supervise`).
@@ -247,6 +307,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             }
             let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(args.duration);
             let (mut n, mut n_slipping) = (0u64, 0u64);
+            let mut rss = args.rss_log.as_deref().map(RssLog::create).transpose()?;
             let print_slipping = |bytes: &[u8], key: &str| match temu_schemas::inference::SlippingAlert::from_json(bytes) {
                 Ok(a) => println!("{}", temu_infer::cli::format_slipping(&a)),
                 Err(e) => println!("unreadable slipping alert on {key}: {e}"),
@@ -271,6 +332,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
                         let _ = std::io::stdout().flush();
                     }
                     _ = tokio::time::sleep(Duration::from_millis(500)) => {
+                        if let Some(r) = rss.as_mut() {
+                            r.tick(&procs)?;
+                        }
                         // A replay ends by itself once it has published the archive.
                         if replaying && procs.last_mut().expect("the source is last").exited()?.is_some() {
                             break;
@@ -304,6 +368,11 @@ pub fn run(args: DemoArgs) -> Result<()> {
                 }
             }
             println!("{n} slip alerts, {n_slipping} slipping alerts");
+            if let Some(r) = rss.as_mut() {
+                r.last = None;
+                r.tick(&procs)?;
+                println!("\n{}(every sample: {})", r.report(), args.rss_log.as_deref().map(|p| p.display().to_string()).unwrap_or_default());
+            }
             drop(alerts);
             drop(slipping);
             session.close().await.map_err(zerr)?;
