@@ -41,7 +41,7 @@ fn open_parquet(path: &Path, batch_size: usize) -> Result<ParquetRecordBatchRead
     let file = File::open(path).map_err(io_err(path))?;
     ParquetRecordBatchReaderBuilder::try_new(file)
         .and_then(|b| {
-            let rows = batch_rows_for(b.metadata(), batch_size);
+            let rows = batch_rows_for(b.metadata(), batch_size, BATCH_BYTES);
             b.with_batch_size(rows).build()
         })
         .map_err(|cause| ArchiveError::Parquet { path: path.to_path_buf(), cause })
@@ -53,13 +53,19 @@ fn open_parquet(path: &Path, batch_size: usize) -> Result<ParquetRecordBatchRead
 /// are ~1 GB raw; page faults then cost more than decoding).
 const BATCH_BYTES: u64 = 1 << 20;
 
-/// Rows per batch for a file: at most `max_rows`, about [`BATCH_BYTES`] of
-/// decoded data by the first row group's size per row, at least 16.
-fn batch_rows_for(meta: &parquet::file::metadata::ParquetMetaData, max_rows: usize) -> usize {
+/// … and for time slices ([`Archive::stream_reader_between`]), which the
+/// dataset builder reads on several threads at once: smaller (the sliding
+/// build of the default dataset: 4,738–5,185 windows/s in three runs with
+/// it, 4,088–4,785 in five with 1 MB; the VM's noise is about ±5 %).
+const SLICE_BATCH_BYTES: u64 = 256 << 10;
+
+/// Rows per batch for a file: at most `max_rows`, about `bytes` of decoded
+/// data by the first row group's size per row, at least 16.
+fn batch_rows_for(meta: &parquet::file::metadata::ParquetMetaData, max_rows: usize, bytes: u64) -> usize {
     match meta.row_groups().first() {
         Some(rg) if rg.num_rows() > 0 => {
             let per_row = (rg.total_byte_size().max(1) as u64).div_ceil(rg.num_rows() as u64).max(1);
-            ((BATCH_BYTES / per_row) as usize).clamp(16, max_rows.max(16))
+            ((bytes / per_row) as usize).clamp(16, max_rows.max(16))
         }
         _ => max_rows,
     }
@@ -91,7 +97,7 @@ fn open_segment_between(path: &Path, batch_size: usize, from: i64, to: i64) -> R
     if groups.is_empty() {
         return Ok(None);
     }
-    let rows = batch_rows_for(builder.metadata(), batch_size);
+    let rows = batch_rows_for(builder.metadata(), batch_size, SLICE_BATCH_BYTES);
     builder.with_row_groups(groups).with_batch_size(rows).build().map(Some).map_err(err)
 }
 
