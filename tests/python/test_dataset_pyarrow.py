@@ -65,6 +65,12 @@ def test_the_training_loader_reads_both_layouts_bit_for_bit(built, frames):
     a = data.load(rows, kinds=("decision", "sliding"))
     info = json.loads((frames[0] / "dataset.json").read_text())
     assert info["version"] == 2 and info["layout"] == "frames" and info["values"] == {"ft": "raw", "proprio": "raw"}
+    # Both window files carry the spec they were built with, normalisation included: the rows layout in its
+    # Arrow schema's metadata, the frames layout (which learns the statistics while it writes) in the file's.
+    for out in (rows, *frames):
+        f = pq.ParquetFile(out / "windows" / "part-000000.parquet")
+        meta = {**f.metadata.metadata, **(f.schema_arrow.metadata or {})}
+        assert json.loads(meta[b"temu.window_spec"]) == json.loads((out / "spec.json").read_text()), out
     assert json.loads((rows / "dataset.json").read_text())["version"] == 1
     for out in frames:
         b = data.load(out, kinds=("decision", "sliding"))

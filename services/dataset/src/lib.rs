@@ -786,7 +786,6 @@ enum Tensor {
 /// Row builders for the windows table.
 struct Rows {
     schema: SchemaRef,
-    layout: Layout,
     names: Vec<String>,
     /// Per input: is it an image input (frames layout: indices), its position among the image inputs.
     image_of: Vec<Option<usize>>,
@@ -862,9 +861,12 @@ fn table_schema(spec: &WindowSpec, layout: Layout) -> SchemaRef {
             false,
         ));
     }
-    let meta = [("temu.window_spec".to_string(), spec.to_json()), ("temu.layout".to_string(), layout.name().to_string())]
-        .into_iter()
-        .collect();
+    // The frames layout learns its normalisation during the build: its spec is added to the file's
+    // metadata when the build ends (`temu.window_spec`, as here for the rows layout).
+    let mut meta: std::collections::HashMap<String, String> = [("temu.layout".to_string(), layout.name().to_string())].into_iter().collect();
+    if layout == Layout::Rows {
+        meta.insert("temu.window_spec".to_string(), spec.to_json());
+    }
     Arc::new(Schema::new(fields).with_metadata(meta))
 }
 
@@ -899,7 +901,6 @@ impl Rows {
             .collect();
         Rows {
             schema: table_schema(spec, layout),
-            layout,
             references: images.iter().map(|_| Int64Builder::new()).collect(),
             names,
             image_of,
@@ -1017,7 +1018,6 @@ impl Rows {
             cols.push(Arc::new(self.masks[i].finish()));
         }
         self.len = 0;
-        let _ = self.layout;
         Ok(RecordBatch::try_new(self.schema.clone(), cols)?)
     }
 }
@@ -1266,6 +1266,9 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
         summary.spec_id = spec.id();
     }
     // The windows carry the spec they were built with (its id changes with the statistics).
+    if opts.layout == Layout::Frames {
+        writer.append_key_value_metadata(parquet::file::metadata::KeyValue::new("temu.window_spec".to_string(), spec.to_json()));
+    }
     let file = writer.into_inner()?;
     file.sync_all()?;
     drop(file);

@@ -334,9 +334,8 @@ struct RecorderRate {
 }
 
 async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std::path::Path) -> Result<RecorderRate> {
-    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::sync::atomic::AtomicU64;
     use std::sync::Arc;
-    use temu_runtime::qos::{declare_stream_publisher, QosProfile};
     use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
 
     let port = free_port()?;
@@ -352,27 +351,7 @@ async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std
         let _ = ctx.close().await;
         r
     });
-    let session = ZenohConfig::loopback(None, &[port]).open().await?;
-    let robot = crate::sim_cmd::robot_id(0);
-    let mut pubs = std::collections::BTreeMap::new();
-    for s in Stream::ALL {
-        pubs.insert(s, declare_stream_publisher(&session, &robot, s, QosProfile::Lossless).await?);
-    }
-    let deadline = Instant::now() + std::time::Duration::from_secs(10);
-    for p in pubs.values() {
-        while !p.matching_status().await.map_err(temu_runtime::zerr)?.matching() {
-            anyhow::ensure!(Instant::now() < deadline, "recorder did not subscribe");
-            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
-        }
-    }
-    let t = Instant::now();
-    for (s, bytes) in msgs {
-        pubs[s].put(bytes.clone()).await.map_err(temu_runtime::zerr)?;
-    }
-    while progress.load(Ordering::Relaxed) < msgs.len() as u64 {
-        anyhow::ensure!(t.elapsed().as_secs() < 300, "recorder stalled");
-        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
-    }
+    let (session, t) = publish_all(port, msgs, &progress, "the recorder").await?;
     let secs = t.elapsed().as_secs_f64();
     trigger.trigger();
     let summary = recorder.await??;
@@ -382,13 +361,46 @@ async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std
     Ok(RecorderRate { taken_mbs: payload as f64 / 1e6 / secs, durable_mbs: payload as f64 / 1e6 / durable })
 }
 
+/// One session connected to `port` puts every message (one lossless stream
+/// publisher per stream, once each has a subscriber) and waits until `taken`
+/// has counted them all; returns the session and when the first put went out.
+async fn publish_all(
+    port: u16,
+    msgs: &[(Stream, Vec<u8>)],
+    taken: &std::sync::atomic::AtomicU64,
+    who: &str,
+) -> Result<(zenoh::Session, Instant)> {
+    use temu_runtime::qos::{declare_stream_publisher, QosProfile};
+    let session = temu_runtime::ZenohConfig::loopback(None, &[port]).open().await?;
+    let robot = crate::sim_cmd::robot_id(0);
+    let mut pubs = std::collections::BTreeMap::new();
+    for s in Stream::ALL {
+        pubs.insert(s, declare_stream_publisher(&session, &robot, s, QosProfile::Lossless).await?);
+    }
+    let deadline = Instant::now() + std::time::Duration::from_secs(10);
+    for p in pubs.values() {
+        while !p.matching_status().await.map_err(temu_runtime::zerr)?.matching() {
+            anyhow::ensure!(Instant::now() < deadline, "{who} did not subscribe");
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+    }
+    let t = Instant::now();
+    for (s, bytes) in msgs {
+        pubs[s].put(bytes.clone()).await.map_err(temu_runtime::zerr)?;
+    }
+    while taken.load(std::sync::atomic::Ordering::Relaxed) < msgs.len() as u64 {
+        anyhow::ensure!(t.elapsed().as_secs() < 300, "{who} stalled");
+        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+    }
+    Ok((session, t))
+}
+
 /// The recorder's floor: the same publisher loop (one session, lossless QoS,
 /// one put per message) into a session that only counts what arrives — what
 /// Zenoh over loopback TCP carries of this mix on this machine. MB/s payload.
 async fn transport_floor(msgs: &[(Stream, Vec<u8>)], payload: u64) -> Result<f64> {
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::sync::Arc;
-    use temu_runtime::qos::{declare_stream_publisher, QosProfile};
     use temu_runtime::{free_port, ZenohConfig};
 
     let port = free_port()?;
@@ -401,27 +413,7 @@ async fn transport_floor(msgs: &[(Stream, Vec<u8>)], payload: u64) -> Result<f64
             g.fetch_add(1, Ordering::Relaxed);
         }).await.map_err(temu_runtime::zerr)?);
     }
-    let session = ZenohConfig::loopback(None, &[port]).open().await?;
-    let robot = crate::sim_cmd::robot_id(0);
-    let mut pubs = std::collections::BTreeMap::new();
-    for s in Stream::ALL {
-        pubs.insert(s, declare_stream_publisher(&session, &robot, s, QosProfile::Lossless).await?);
-    }
-    let deadline = Instant::now() + std::time::Duration::from_secs(10);
-    for p in pubs.values() {
-        while !p.matching_status().await.map_err(temu_runtime::zerr)?.matching() {
-            anyhow::ensure!(Instant::now() < deadline, "the counting subscriber did not subscribe");
-            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
-        }
-    }
-    let t = Instant::now();
-    for (s, bytes) in msgs {
-        pubs[s].put(bytes.clone()).await.map_err(temu_runtime::zerr)?;
-    }
-    while got.load(Ordering::Relaxed) < msgs.len() as u64 {
-        anyhow::ensure!(t.elapsed().as_secs() < 300, "the counting subscriber stalled");
-        tokio::time::sleep(std::time::Duration::from_millis(1)).await;
-    }
+    let (session, t) = publish_all(port, msgs, &got, "the counting subscriber").await?;
     let secs = t.elapsed().as_secs_f64();
     drop(subs);
     session.close().await.map_err(temu_runtime::zerr)?;

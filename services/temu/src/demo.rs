@@ -50,6 +50,9 @@ pub struct DemoArgs {
     /// Stream to a live Rerun viewer (URL; default rerun+http://127.0.0.1:9876/proxy) instead of the .rrd file.
     #[arg(long, num_args = 0..=1, default_missing_value = "rerun+http://127.0.0.1:9876/proxy", value_name = "URL")]
     pub rerun_connect: Option<String>,
+    /// No Rerun recording at all (the metrics service without its viewer output).
+    #[arg(long, conflicts_with = "rerun_connect")]
+    pub no_rerun: bool,
     /// Do not record the sensor streams.
     #[arg(long)]
     pub no_record: bool,
@@ -243,6 +246,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         }
         let mut metrics = vec![s("metrics"), s("--summary"), p(&out.join("summary.json")), s("--prometheus"), s("127.0.0.1:0"), s("--instance"), s("demo")];
         match &args.rerun_connect {
+            _ if args.no_rerun => metrics.push(s("--no-rerun")),
             Some(url) => metrics.extend([s("--rerun-connect"), url.clone()]),
             None => metrics.extend([s("--rrd"), p(&out.join("metrics.rrd"))]),
         }
@@ -406,7 +410,16 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let text = std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
     let summary: temu_metrics::core::Summary = serde_json::from_str(&text)?;
     println!("\n{}", temu_metrics::format_summary(&summary));
-    println!("Rerun recording: {}", if args.rerun_connect.is_some() { "streamed live".to_string() } else { out.join("metrics.rrd").display().to_string() });
+    println!(
+        "Rerun recording: {}",
+        if args.no_rerun {
+            "none (--no-rerun)".to_string()
+        } else if args.rerun_connect.is_some() {
+            "streamed live".to_string()
+        } else {
+            out.join("metrics.rrd").display().to_string()
+        }
+    );
     if !args.no_record {
         println!("archive: {} (temu archive info {0})", out.join("archive").display());
     }
