@@ -56,6 +56,7 @@ fn a_corrupt_frame_inside_a_log_is_kept_aside_and_the_rest_converts() {
     assert!(segment.is_some() && !wal.exists());
     assert_eq!((scan.frames, scan.quarantined, scan.tail_bytes), (39, 1, 0), "{scan:?}");
     assert!(scan.quarantine_problem.as_deref().unwrap().contains("CRC"));
+    assert_eq!(scan.quarantine_file, Some(quarantine_path(dir.path(), 0)));
     let mut want = msgs.clone();
     want.remove(17);
     assert_eq!(segment_messages(dir.path()), want, "every other message, in order");
@@ -94,7 +95,7 @@ fn a_torn_tail_is_cut_off_as_before_and_nothing_is_quarantined() {
     let (scan, _) = convert_wal(&wal, &props).unwrap();
     assert_eq!((scan.frames, scan.quarantined, scan.tail_bytes), (39, 0, 20));
     assert_eq!(segment_messages(dir.path()), msgs[..39].to_vec());
-    assert!(!quarantine_path(dir.path(), 0).exists());
+    assert!(!quarantine_path(dir.path(), 0).exists() && scan.quarantine_file.is_none());
     // A last frame whose CRC fails with nothing after it is a torn tail too (unflushed blocks after a crash).
     let b = dir.path().join("b");
     std::fs::create_dir_all(&b).unwrap();

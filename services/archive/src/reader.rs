@@ -38,13 +38,9 @@ pub fn list_segments(dir: &Path) -> Result<Vec<PathBuf>> {
 }
 
 fn open_parquet(path: &Path, batch_size: usize) -> Result<ParquetRecordBatchReader> {
-    let file = File::open(path).map_err(io_err(path))?;
-    ParquetRecordBatchReaderBuilder::try_new(file)
-        .and_then(|b| {
-            let rows = batch_rows_for(b.metadata(), batch_size, BATCH_BYTES);
-            b.with_batch_size(rows).build()
-        })
-        .map_err(|cause| ArchiveError::Parquet { path: path.to_path_buf(), cause })
+    // Without a time slice every row group is read, so there is always a reader.
+    open_segment(path, batch_size, None)?
+        .ok_or_else(|| ArchiveError::Layout { path: path.to_path_buf(), detail: "no row group to read".into() })
 }
 
 /// Bytes a decoded batch aims at: large enough to amortise per-batch work,
@@ -71,14 +67,19 @@ fn batch_rows_for(meta: &parquet::file::metadata::ParquetMetaData, max_rows: usi
     }
 }
 
-/// A stream segment opened to read only the row groups that can hold a
-/// stamp in `[from, to)` (by the `stamp_ns` column's statistics; a row group
-/// without them is read). `None`: no row group can.
-fn open_segment_between(path: &Path, batch_size: usize, from: i64, to: i64) -> Result<Option<ParquetRecordBatchReader>> {
+/// A segment opened for reading in batches of about [`BATCH_BYTES`]; with a
+/// time slice `[from, to)`, only the row groups that can hold a stamp in it
+/// (by the `stamp_ns` column's statistics; a row group without them is read),
+/// in batches of about [`SLICE_BATCH_BYTES`]. `None`: no row group can.
+fn open_segment(path: &Path, batch_size: usize, slice: Option<(i64, i64)>) -> Result<Option<ParquetRecordBatchReader>> {
     use parquet::file::statistics::Statistics;
     let file = File::open(path).map_err(io_err(path))?;
     let err = |cause| ArchiveError::Parquet { path: path.to_path_buf(), cause };
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(err)?;
+    let Some((from, to)) = slice else {
+        let rows = batch_rows_for(builder.metadata(), batch_size, BATCH_BYTES);
+        return builder.with_batch_size(rows).build().map(Some).map_err(err);
+    };
     let stamp_col = builder.metadata().file_metadata().schema_descr().columns().iter().position(|c| c.name() == "stamp_ns");
     let groups: Vec<usize> = builder
         .metadata()
@@ -272,11 +273,7 @@ impl Iterator for SegmentReader {
                 }
             }
             let path = self.segments.pop_front()?;
-            let opened = match self.between {
-                None => open_parquet(&path, self.batch_rows).map(Some),
-                Some((from, to)) => open_segment_between(&path, self.batch_rows, from, to),
-            };
-            match opened {
+            match open_segment(&path, self.batch_rows, self.between) {
                 Ok(Some(r)) => self.current = Some((path, r)),
                 Ok(None) => {}
                 Err(e) => return Some(Err(e)),

@@ -57,9 +57,7 @@ impl WalWriter {
     /// write failed before any of it was buffered): call again with it.
     pub fn append(&mut self, payload: &[u8]) -> Result<()> {
         self.resume()?;
-        let mut head = [0u8; 8];
-        head[..4].copy_from_slice(&(payload.len() as u32).to_le_bytes());
-        head[4..].copy_from_slice(&crc32fast::hash(payload).to_le_bytes());
+        let head = frame_header(payload.len(), crc32fast::hash(payload));
         let len = head.len() + payload.len();
         if self.out.capacity() - self.out.buffer().len() < len {
             self.out.flush().map_err(io_err(&self.path))?;
@@ -148,12 +146,14 @@ pub struct WalScan {
     pub quarantined_bytes: u64,
     /// Why the first one was skipped.
     pub quarantine_problem: Option<String>,
+    /// Where [`convert_wal`] kept them ([`quarantine_path`]), when it did.
+    pub quarantine_file: Option<PathBuf>,
 }
 
 /// Reads a log: its header, then frames until the end or a torn tail.
 /// `each` sees every valid message. Frames quarantined ([`WalScan::quarantined`]) are skipped.
 pub fn read_wal(path: &Path, each: impl FnMut(Message, usize) -> Result<()>) -> Result<WalScan> {
-    read_wal_with(path, each, |_| Ok(()))
+    read_wal_with(path, each, |_, _| Ok(()))
 }
 
 /// The header of a log file as written ([`WalWriter::create`]).
@@ -187,7 +187,16 @@ enum Frame {
     Whole { crc: u32, payload: Vec<u8> },
 }
 
-fn next_frame(r: &mut impl Read, pos: u64, total: u64, path: &Path) -> Result<Frame> {
+/// A frame's 8-byte header: payload length and CRC-32, little-endian.
+fn frame_header(len: usize, crc: u32) -> [u8; 8] {
+    let mut head = [0u8; 8];
+    head[..4].copy_from_slice(&(len as u32).to_le_bytes());
+    head[4..].copy_from_slice(&crc.to_le_bytes());
+    head
+}
+
+/// The next frame, its payload read into `buf` (reused across frames).
+fn next_frame(r: &mut impl Read, pos: u64, total: u64, path: &Path, mut buf: Vec<u8>) -> Result<Frame> {
     let mut fh = [0u8; 8];
     match read_full(r, &mut fh) {
         Ok(0) => return Ok(Frame::End),
@@ -200,13 +209,14 @@ fn next_frame(r: &mut impl Read, pos: u64, total: u64, path: &Path) -> Result<Fr
     if len > MAX_FRAME || pos + 8 + len as u64 > total {
         return Ok(Frame::Torn(format!("frame of {len} bytes runs past the end of the log")));
     }
-    let mut payload = vec![0u8; len];
-    r.read_exact(&mut payload).map_err(io_err(path))?;
-    Ok(Frame::Whole { crc, payload })
+    buf.resize(len, 0);
+    r.read_exact(&mut buf).map_err(io_err(path))?;
+    Ok(Frame::Whole { crc, payload: buf })
 }
 
-/// [`read_wal`], handing each quarantined frame (its 8-byte header and
-/// payload, as found) to `quarantine`:
+/// [`read_wal`], handing each quarantined frame to `quarantine` with the
+/// log's header (`quarantine(header, frame)`; the frame's 8-byte header and
+/// payload as found):
 ///
 /// - a frame whose CRC holds but whose message does not decode, or is of
 ///   another stream (a poison message: it can never convert), is skipped;
@@ -217,7 +227,7 @@ fn next_frame(r: &mut impl Read, pos: u64, total: u64, path: &Path) -> Result<Fr
 pub fn read_wal_with(
     path: &Path,
     mut each: impl FnMut(Message, usize) -> Result<()>,
-    mut quarantine: impl FnMut(&[u8]) -> Result<()>,
+    mut quarantine: impl FnMut(&[u8], &[u8]) -> Result<()>,
 ) -> Result<WalScan> {
     let file = File::open(path).map_err(io_err(path))?;
     let total = file.metadata().map_err(io_err(path))?.len();
@@ -232,20 +242,15 @@ pub fn read_wal_with(
         quarantined: 0,
         quarantined_bytes: 0,
         quarantine_problem: None,
+        quarantine_file: None,
     };
     let mut pos = header.len() as u64;
-    let framed = |crc: u32, payload: &[u8]| -> Vec<u8> {
-        let mut f = Vec::with_capacity(8 + payload.len());
-        f.extend_from_slice(&(payload.len() as u32).to_le_bytes());
-        f.extend_from_slice(&crc.to_le_bytes());
-        f.extend_from_slice(payload);
-        f
-    };
     let mut ahead: Option<Frame> = None;
+    let mut spare = Vec::new();
     loop {
         let frame = match ahead.take() {
             Some(f) => f,
-            None => next_frame(&mut r, pos, total, path)?,
+            None => next_frame(&mut r, pos, total, path, std::mem::take(&mut spare))?,
         };
         let (crc, payload) = match frame {
             Frame::End => break,
@@ -258,7 +263,7 @@ pub fn read_wal_with(
         let len = payload.len() as u64;
         let problem = if crc32fast::hash(&payload) != crc {
             // Inside the log only if the next frame is whole and passes its CRC; otherwise a torn tail.
-            let next = next_frame(&mut r, pos + 8 + len, total, path)?;
+            let next = next_frame(&mut r, pos + 8 + len, total, path, Vec::new())?;
             let resumes = matches!(&next, Frame::Whole { crc, payload } if crc32fast::hash(payload) == *crc);
             if !resumes {
                 scan.tail_problem = Some("frame fails its CRC".to_string());
@@ -272,13 +277,16 @@ pub fn read_wal_with(
                     each(m, payload.len())?;
                     pos += 8 + len;
                     scan.frames += 1;
+                    spare = payload;
                     continue;
                 }
                 Ok(m) => format!("frame holds a {} message in a {stream} log", m.stream()),
                 Err(e) => format!("frame does not decode: {e}"),
             }
         };
-        quarantine(&framed(crc, &payload))?;
+        let mut frame = frame_header(payload.len(), crc).to_vec();
+        frame.extend_from_slice(&payload);
+        quarantine(&header, &frame)?;
         scan.quarantined += 1;
         scan.quarantined_bytes += 8 + len;
         scan.quarantine_problem.get_or_insert(problem);
@@ -351,23 +359,19 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
     // Quarantined frames go to a side file, created on the first, kept whatever else fails.
     let qpath = quarantine_path(dir, index);
     let mut qfile: Option<File> = None;
-    let header = {
-        let mut f = File::open(wal).map_err(io_err(wal))?;
-        read_header(&mut f, wal)?.2
-    };
-    let mut to_quarantine = |frame: &[u8]| -> Result<()> {
+    let mut to_quarantine = |header: &[u8], frame: &[u8]| -> Result<()> {
         if qfile.is_none() {
             // Appends when an earlier attempt already wrote some (then the same frames come again: kept twice
             // rather than lost).
             let mut f = File::options().create(true).append(true).open(&qpath).map_err(io_err(&qpath))?;
             if f.metadata().map_err(io_err(&qpath))?.len() == 0 {
-                f.write_all(&header).map_err(io_err(&qpath))?;
+                f.write_all(header).map_err(io_err(&qpath))?;
             }
             qfile = Some(f);
         }
         qfile.as_mut().expect("opened above").write_all(frame).map_err(io_err(&qpath))
     };
-    let scan = read_wal_with(wal, |msg, len| {
+    let mut scan = read_wal_with(wal, |msg, len| {
         let stream = msg.stream();
         stream_of = Some(stream);
         payload_total += len as u64;
@@ -381,6 +385,7 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
     }, &mut to_quarantine)?;
     if let Some(f) = qfile {
         f.sync_all().map_err(io_err(&qpath))?;
+        scan.quarantine_file = Some(qpath);
     }
     if let Some(stream) = stream_of {
         flush(&mut writer, &mut buf, stream)?;

@@ -294,6 +294,26 @@ fn chunks(plan: &Plan, spec: &WindowSpec, per: usize, sliding: bool, stride: u32
     out
 }
 
+/// The image streams the spec has inputs for, in window input order.
+fn image_streams(spec: &WindowSpec) -> Vec<Stream> {
+    Stream::IMAGES.into_iter().filter(|s| spec.image(*s).is_some()).collect()
+}
+
+/// Each chunk's anchors: every robot's (in end order) split by the chunk its episode belongs to.
+fn anchors_by_chunk(work: &[Chunk], per_robot: Vec<Vec<Anchor>>) -> Vec<Vec<Anchor>> {
+    let chunk_of: std::collections::HashMap<(usize, usize), usize> =
+        work.iter().enumerate().flat_map(|(ci, c)| c.members.iter().map(move |&e| ((c.robot, e), ci))).collect();
+    let mut out = vec![Vec::new(); work.len()];
+    for (r, anchors) in per_robot.into_iter().enumerate() {
+        for a in anchors {
+            if let Some(&ci) = chunk_of.get(&(r, a.episode)) {
+                out[ci].push(a);
+            }
+        }
+    }
+    out
+}
+
 /// Runs the assembler over one chunk's slice of a robot's streams and calls
 /// `each` with every anchored window's end, in end order, exactly when the
 /// live service would take it (once the assembler is ready for its end, or
@@ -525,11 +545,10 @@ fn in_order<T: Send>(
     let stop = AtomicBool::new(false);
     std::thread::scope(|scope| -> Result<()> {
         let (tx, rx) = mpsc::channel::<(usize, Result<T>)>();
-        let mut handles = Vec::with_capacity(threads);
         for _ in 0..threads {
             let tx = tx.clone();
             let (next, merged, stop, work) = (&next, &merged, &stop, &work);
-            handles.push(scope.spawn(move || loop {
+            scope.spawn(move || loop {
                 let i = next.fetch_add(1, Ordering::SeqCst);
                 if i >= n || stop.load(Ordering::SeqCst) {
                     return;
@@ -547,7 +566,7 @@ fn in_order<T: Send>(
                 if tx.send((i, r)).is_err() {
                     return;
                 }
-            }));
+            });
         }
         drop(tx);
         let mut waiting = BTreeMap::new();
@@ -566,12 +585,7 @@ fn in_order<T: Send>(
         })();
         stop.store(true, Ordering::SeqCst);
         merged.1.notify_all();
-        // Joined here, so that a worker's panic is this build's error rather than the caller's panic.
-        let panicked = handles.into_iter().map(|h| h.join()).filter(|j| j.is_err()).count();
         result?;
-        if panicked > 0 {
-            bail!("dataset build: {panicked} worker thread(s) panicked (see the message above); nothing was completed");
-        }
         if expect != n {
             bail!("dataset build: a worker stopped before its chunk was done ({expect} of {n} merged)");
         }
@@ -587,19 +601,21 @@ fn normalization(archive: &Archive, spec: &WindowSpec, plan: &Plan, threads: usi
     stats_spec.ends = Ends::Grid;
     stats_spec.normalization = None;
     let work = chunks(plan, &stats_spec, per, false, 1);
+    let train = plan
+        .robots
+        .iter()
+        .map(|(_, eps, splits)| anchors_for(&stats_spec, eps, false).into_iter().filter(|a| splits[a.episode].random == Split::Train).collect())
+        .collect();
+    let anchors = anchors_by_chunk(&work, train);
     let mut stats = Stats::new();
     in_order(
         threads,
         work.len(),
         |i| {
             let c = &work[i];
-            let (robot, eps, splits) = &plan.robots[c.robot];
-            let anchors: Vec<Anchor> = anchors_for(&stats_spec, eps, false)
-                .into_iter()
-                .filter(|a| splits[a.episode].random == Split::Train && c.members.contains(&a.episode))
-                .collect();
+            let (robot, eps, _) = &plan.robots[c.robot];
             let mut out = Vec::new();
-            windows_of_chunk(archive, robot, &stats_spec, eps, c, anchors, false, 1, 0, |a, asm| {
+            windows_of_chunk(archive, robot, &stats_spec, eps, c, anchors[i].clone(), false, 1, 0, |a, asm| {
                 out.push(asm.refs(a.end_ns));
                 Ok(())
             })?;
@@ -686,7 +702,7 @@ struct ChunkOut {
 /// `stamp_ns` int64 (the frame's stamp plus the spec's clock offset),
 /// `pixels` fixed_size_binary[3·H·W] (planar u8 at the spec's size; field
 /// metadata `temu.shape`). A window's index counts rows over the parts in
-/// name order (what `pyarrow.parquet.read_table(folder)` concatenates).
+/// name order.
 fn frames_schema(plane: usize, shape: [u32; 3]) -> SchemaRef {
     let meta = [("temu.shape".to_string(), serde_json::to_string(&shape).expect("ints"))].into_iter().collect();
     Arc::new(Schema::new(vec![
@@ -777,8 +793,8 @@ impl FrameStore {
     }
 }
 
-/// A column of one image input's frame indices, or of `ft` / `proprio`.
-enum Tensor {
+/// A column of one image input's frame indices, or of an input's values.
+enum Column {
     F32(FixedSizeListBuilder<Float32Builder>),
     Index(FixedSizeListBuilder<Int64Builder>),
 }
@@ -804,7 +820,7 @@ struct Rows {
     splits: [StringBuilder; 3],
     reference: BooleanBuilder,
     non_finite: UInt32Builder,
-    inputs: Vec<Tensor>,
+    inputs: Vec<Column>,
     masks: Vec<FixedSizeListBuilder<UInt8Builder>>,
     /// Frames layout: per image input, the frame subtracted from it (−1: none).
     references: Vec<Int64Builder>,
@@ -831,7 +847,7 @@ fn table_schema(spec: &WindowSpec, layout: Layout) -> SchemaRef {
         Field::new("reference_found", DataType::Boolean, false),
         Field::new("dropped_non_finite", DataType::UInt32, false),
     ];
-    let image_names: Vec<&str> = Stream::IMAGES.iter().filter(|s| spec.image(**s).is_some()).map(|s| s.name()).collect();
+    let image_names: Vec<&str> = image_streams(spec).iter().map(|s| s.name()).collect();
     for name in spec.input_names() {
         let shape = spec.input_shape(name).expect("named by the spec");
         let len: u32 = shape.iter().product();
@@ -873,7 +889,7 @@ fn table_schema(spec: &WindowSpec, layout: Layout) -> SchemaRef {
 impl Rows {
     fn new(spec: &WindowSpec, layout: Layout) -> Rows {
         let names: Vec<String> = spec.input_names().into_iter().map(String::from).collect();
-        let images: Vec<&str> = Stream::IMAGES.iter().filter(|s| spec.image(**s).is_some()).map(|s| s.name()).collect();
+        let images: Vec<&str> = image_streams(spec).iter().map(|s| s.name()).collect();
         let image_of: Vec<Option<usize>> = names.iter().map(|n| images.iter().position(|i| i == n)).collect();
         let inputs = names
             .iter()
@@ -881,11 +897,11 @@ impl Rows {
             .map(|(n, img)| {
                 let shape = spec.input_shape(n).expect("named by the spec");
                 match (layout, img) {
-                    (Layout::Frames, Some(_)) => Tensor::Index(
+                    (Layout::Frames, Some(_)) => Column::Index(
                         FixedSizeListBuilder::new(Int64Builder::new(), (shape[0] * shape[1] / 3) as i32)
                             .with_field(Arc::new(Field::new("item", DataType::Int64, false))),
                     ),
-                    _ => Tensor::F32(
+                    _ => Column::F32(
                         FixedSizeListBuilder::new(Float32Builder::new(), shape.iter().product::<u32>() as i32)
                             .with_field(Arc::new(Field::new("item", DataType::Float32, false))),
                     ),
@@ -952,7 +968,7 @@ impl Rows {
             let name = &self.names[i];
             let (values, mask): (std::borrow::Cow<'_, [f32]>, &[u8]) = match (made, self.image_of[i]) {
                 (Made::Refs { slots, reference, refs }, Some(k)) => {
-                    let Tensor::Index(b) = &mut self.inputs[i] else { bail!("input `{name}`: an index column expected") };
+                    let Column::Index(b) = &mut self.inputs[i] else { bail!("input `{name}`: an index column expected") };
                     let global = |x: i64| if x < 0 { -1 } else { x + offsets[k] };
                     b.values().extend(slots[k].iter().map(|&x| Some(global(x))));
                     b.append(true);
@@ -976,7 +992,7 @@ impl Rows {
                     (v, input.mask.as_slice())
                 }
             };
-            let Tensor::F32(b) = &mut self.inputs[i] else { bail!("input `{name}`: a value column expected") };
+            let Column::F32(b) = &mut self.inputs[i] else { bail!("input `{name}`: a value column expected") };
             b.values().append_slice(&values);
             b.append(true);
             self.masks[i].values().append_slice(mask);
@@ -1008,8 +1024,8 @@ impl Rows {
         cols.push(Arc::new(self.non_finite.finish()));
         for i in 0..self.names.len() {
             match &mut self.inputs[i] {
-                Tensor::F32(b) => cols.push(Arc::new(b.finish())),
-                Tensor::Index(b) => {
+                Column::F32(b) => cols.push(Arc::new(b.finish())),
+                Column::Index(b) => {
                     cols.push(Arc::new(b.finish()));
                     let k = self.image_of[i].expect("index columns are image inputs");
                     cols.push(Arc::new(self.references[k].finish()));
@@ -1054,8 +1070,8 @@ struct DatasetInfo<'a> {
     frames: Option<BTreeMap<&'static str, FrameTableInfo>>,
     #[serde(skip_serializing_if = "Option::is_none")]
     values: Option<BTreeMap<&'static str, &'static str>>,
-    /// Episodes per chunk of the parallel build (frames may repeat across chunks).
-    chunk_episodes: usize,
+    /// Chunks of the parallel build (a frame used by two of them is stored in both).
+    chunks: usize,
     summary: &'a BuildSummary,
     split_counts: BTreeMap<String, BTreeMap<&'static str, u64>>,
     objects: BTreeMap<String, Split>,
@@ -1097,7 +1113,7 @@ fn make_chunk(
     anchors: Vec<Anchor>,
 ) -> Result<ChunkOut> {
     let (robot, eps, _) = &plan.robots[c.robot];
-    let images: Vec<Stream> = Stream::IMAGES.into_iter().filter(|s| spec.image(*s).is_some()).collect();
+    let images = image_streams(spec);
     let mut out = ChunkOut { robot: c.robot, episodes: c.members.len() as u64, windows: Vec::new(), frames: Vec::new() };
     let mut frames: Vec<FrameStore> = images
         .iter()
@@ -1169,7 +1185,7 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
     let part = windows_dir.join("part-000000.parquet");
     let temp = windows_dir.join(".part-000000.parquet.inprogress");
     let props = dataset_properties(1024)?;
-    let images: Vec<Stream> = Stream::IMAGES.into_iter().filter(|s| spec.image(*s).is_some()).collect();
+    let images = image_streams(&spec);
     // Frames layout: rows stored so far per image input (a chunk's indices are offset by them).
     let mut frame_rows: Option<Vec<u64>> = None;
     if opts.layout == Layout::Frames {
@@ -1193,29 +1209,12 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
         .iter()
         .map(|(_, eps, _)| strided(anchors_for(&spec, eps, opts.sliding), opts.stride, eps, opts.dense_near_onset_ns))
         .collect();
-    let member_of: Vec<Vec<usize>> = plan
-        .robots
-        .iter()
-        .enumerate()
-        .map(|(r, (_, eps, _))| {
-            let mut m = vec![usize::MAX; eps.len()];
-            for (ci, c) in work.iter().enumerate().filter(|(_, c)| c.robot == r) {
-                for &i in &c.members {
-                    m[i] = ci;
-                }
-            }
-            m
-        })
-        .collect();
+    let anchors = anchors_by_chunk(&work, anchors);
     let spec_ref = &spec;
     in_order(
         threads,
         work.len(),
-        |ci| {
-            let c = &work[ci];
-            let mine = anchors[c.robot].iter().filter(|a| member_of[c.robot][a.episode] == ci).cloned().collect();
-            make_chunk(&archive, &plan, spec_ref, opts, c, ci, mine)
-        },
+        |ci| make_chunk(&archive, &plan, spec_ref, opts, &work[ci], ci, anchors[ci].clone()),
         |_, chunk| {
             let (robot, eps, splits) = &plan.robots[chunk.robot];
             let offsets: Vec<i64> = match &mut frame_rows {
@@ -1298,7 +1297,7 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
         values: (opts.layout == Layout::Frames)
             .then(|| [FT_INPUT, PROPRIO_INPUT].into_iter().filter(|n| spec.input_shape(n).is_some()).map(|n| (n, "raw")).collect()),
         frames,
-        chunk_episodes: per,
+        chunks: work.len(),
         summary: &summary,
         split_counts,
         objects: plan.object_splits.clone(),

@@ -164,15 +164,12 @@ impl Job {
         match convert_wal(&path, props) {
             Ok((scan, _)) => {
                 // A finished log is whole: anything skipped or cut off is corruption, kept aside and reported.
-                if scan.quarantined > 0 {
-                    let dir = path.parent().unwrap_or(std::path::Path::new("."));
-                    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                    let side = archive::parse_wal_segment_name(&name).map(|i| temu_archive::wal::quarantine_path(dir, i));
+                if let Some(side) = &scan.quarantine_file {
                     tracing::error!(
                         log = %path.display(),
                         frames = scan.quarantined,
                         bytes = scan.quarantined_bytes,
-                        side_file = %side.as_deref().unwrap_or(dir).display(),
+                        side_file = %side.display(),
                         "frames that can never convert were kept aside ({}); the rest of the log converted",
                         scan.quarantine_problem.as_deref().unwrap_or("")
                     );
@@ -211,8 +208,8 @@ struct OpenLog {
 /// The open write-ahead logs, one per (robot, stream).
 struct OpenLogs {
     root: PathBuf,
-    /// Per robot, per stream (by tag): the open log.
-    logs: BTreeMap<RobotId, [Option<OpenLog>; 8]>,
+    /// Per robot, per stream (in `Stream::ALL` order): the open log.
+    logs: BTreeMap<RobotId, [Option<OpenLog>; Stream::ALL.len()]>,
     robots: BTreeSet<RobotId>,
     rotate_bytes: u64,
 }
@@ -220,7 +217,7 @@ struct OpenLogs {
 impl OpenLogs {
     /// Appends a payload; returns the log if it is now due for rotation by size.
     fn append(&mut self, robot: &RobotId, stream: Stream, payload: &[u8]) -> Result<Option<OpenLog>> {
-        let slot = stream.tag() as usize % 8;
+        let slot = Stream::ALL.iter().position(|s| *s == stream).unwrap_or(0);
         // The common case — the robot's log of this stream is open — looks up without allocating.
         if self.logs.get(robot).is_none_or(|l| l[slot].is_none()) {
             let dir = archive::stream_dir(&self.root, robot, stream);

@@ -35,6 +35,16 @@ pub struct BenchArgs {
     pub replay_archive: Option<std::path::PathBuf>,
 }
 
+/// The results as a Markdown table (2 decimals under 10, 1 under 100, else none).
+fn results_table(rows: &[(String, f64, &str)]) -> String {
+    let mut md = String::from("| benchmark | value | unit |\n|---|---:|---|\n");
+    for (name, v, unit) in rows {
+        let digits = if *v < 10.0 { 2 } else if *v < 100.0 { 1 } else { 0 };
+        md.push_str(&format!("| {name} | {v:.digits$} | {unit} |\n"));
+    }
+    md
+}
+
 /// The recorder rows: payload MB/s taken (publish → written to the log) and
 /// durable (→ every segment converted and fsynced, the recorder stopped), for
 /// the default 32×32 mix of `default` episodes and for one short episode at
@@ -90,9 +100,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let seconds = (span.1 - span.0) as f64 * 1e-9;
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds))?;
-        println!("| benchmark | value | unit |\n|---|---:|---|");
-        println!("| replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes) | {x:.0} | × real time |", path.display(), payload as f64 / 1e6);
-        println!("| replay --fast of {} | {mbs:.0} | MB/s payload |", path.display());
+        let what = format!("replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes)", path.display(), payload as f64 / 1e6);
+        print!("{}", results_table(&[(what.clone(), x, "× real time"), (what, mbs, "MB/s payload")]));
         return Ok(());
     }
     if args.recorder_only {
@@ -102,11 +111,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             plans.par_iter().flat_map_iter(|p| sim.generate(p).messages).map(|m| (m.stream(), wire::encode(&m))).collect();
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         let dir = tempfile::tempdir()?;
-        let mut md = String::from("| benchmark | value | unit |\n|---|---:|---|\n");
-        for (name, v, unit) in recorder_rows(&rt, &msgs, dir.path())? {
-            md.push_str(&format!("| {name} | {v:.0} | {unit} |\n"));
-        }
-        print!("{md}");
+        print!("{}", results_table(&recorder_rows(&rt, &msgs, dir.path())?));
         return Ok(());
     }
     let cfg = SimConfig::default();
@@ -215,11 +220,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         rows.insert(at + i, r);
     }
     let mut md = String::new();
-    md.push_str("| benchmark | value | unit |\n|---|---:|---|\n");
-    for (name, v, unit) in &rows {
-        let digits = if *v < 10.0 { 2 } else if *v < 100.0 { 1 } else { 0 };
-        md.push_str(&format!("| {name} | {v:.digits$} | {unit} |\n"));
-    }
+    md.push_str(&results_table(&rows));
     md.push_str(&format!("\n{n} episodes ({sim_seconds:.0} s of simulated time), {threads} CPU threads\n"));
     print!("{md}");
     let pipeline = if args.no_pipeline {

@@ -71,8 +71,8 @@ pub struct DemoArgs {
     pub replay: Option<PathBuf>,
     /// Sample every process's resident memory and CPU time every 10 s into
     /// this CSV (`elapsed_s,process,rss_mb,cpu_s`), and print at the end
-    /// whether each stayed flat after the warm-up (a soak:
-    /// `--duration 1800 --rss-log F`).
+    /// each one's growth after the warm-up (a soak: `--duration 1800
+    /// --rss-log F`).
     #[arg(long, value_name = "FILE")]
     pub rss_log: Option<PathBuf>,
 }

@@ -211,35 +211,24 @@ impl<T> Buffer<T> {
         self.samples.range((l, h)).filter(move |_| !empty)
     }
 
-    /// The sample nearest `target` among those stamped in `[lo, hi)`; ties go
-    /// to the earlier stamp.
-    fn nearest(&self, lo: i128, hi: i128, target: i128) -> Option<&T> {
+    /// The sample nearest `target` among those stamped in `[lo, hi)`, with its
+    /// stamp; ties go to the earlier stamp.
+    fn nearest_entry(&self, lo: i128, hi: i128, target: i128) -> Option<(i64, &T)> {
         let before = self.range(lo, target + 1).next_back();
         let after = self.range(target + 1, hi).next();
         match (before, after) {
             (Some((&sb, b)), Some((&sa, a))) => {
-                if i128::from(sa) - target < target - i128::from(sb) {
-                    Some(&a.value)
-                } else {
-                    Some(&b.value)
-                }
+                Some(if i128::from(sa) - target < target - i128::from(sb) { (sa, &a.value) } else { (sb, &b.value) })
             }
-            (Some((_, b)), None) => Some(&b.value),
-            (None, Some((_, a))) => Some(&a.value),
+            (Some((&sb, b)), None) => Some((sb, &b.value)),
+            (None, Some((&sa, a))) => Some((sa, &a.value)),
             (None, None) => None,
         }
     }
 
-    /// [`Buffer::nearest`]'s stamp.
-    fn nearest_stamp(&self, lo: i128, hi: i128, target: i128) -> Option<i64> {
-        let before = self.range(lo, target + 1).next_back();
-        let after = self.range(target + 1, hi).next();
-        match (before, after) {
-            (Some((&sb, _)), Some((&sa, _))) => Some(if i128::from(sa) - target < target - i128::from(sb) { sa } else { sb }),
-            (Some((&sb, _)), None) => Some(sb),
-            (None, Some((&sa, _))) => Some(sa),
-            (None, None) => None,
-        }
+    /// [`Buffer::nearest_entry`]'s sample.
+    fn nearest(&self, lo: i128, hi: i128, target: i128) -> Option<&T> {
+        self.nearest_entry(lo, hi, target).map(|(_, v)| v)
     }
 
     /// The latest sample stamped in `[lo, hi)`.
@@ -583,10 +572,6 @@ impl Assembler {
     /// latest tactile frame stamped in `[end - history_ns, edge]`.
     /// `None` when the spec has no tactile input, or no edge or frame exists.
     pub fn reference(&self, end_ns: i64) -> Option<Reference> {
-        self.reference_frame(end_ns).map(|(r, _)| r)
-    }
-
-    fn reference_frame(&self, end_ns: i64) -> Option<(Reference, &[u8])> {
         let tactile = self.images.iter().find(|i| i.stream == Stream::Tactile)?;
         let hi = i128::from(end_ns);
         let lo = hi - i128::from(self.spec.history_ns);
@@ -646,12 +631,11 @@ impl Assembler {
                     prev = Some(stamp);
                 }
                 let (edge_ns, frame_ns) = found?;
-                let e = tactile.frames.samples.get(&frame_ns)?;
-                return Some((Reference { edge_ns, frame_ns }, &e.value));
+                return Some(Reference { edge_ns, frame_ns });
             }
         };
-        let (&frame_ns, e) = tactile.frames.range(lo, i128::from(edge) + 1).next_back()?;
-        Some((Reference { edge_ns: edge, frame_ns }, &e.value))
+        let (&frame_ns, _) = tactile.frames.range(lo, i128::from(edge) + 1).next_back()?;
+        Some(Reference { edge_ns: edge, frame_ns })
     }
 
     /// The window ending at `end_ns`: a pure function of the accepted samples
@@ -660,7 +644,7 @@ impl Assembler {
     /// [`Assembler::refs`] made concrete: the frames it names copied in,
     /// `ft` and `proprio` standardised when the spec says so.
     pub fn window(&self, end_ns: i64) -> Window {
-        self.materialize(&self.refs(end_ns))
+        self.materialize(self.refs(end_ns))
     }
 
     /// Which samples the window ending at `end_ns` is made of, without
@@ -684,7 +668,7 @@ impl Assembler {
             for (t, m) in mask.iter_mut().enumerate() {
                 let (lo, hi) = (step(t), step(t) + ts);
                 for j in 0..f {
-                    let Some(stamp) = slot.frames.nearest_stamp(lo, hi, target(lo, ts, j, f)) else { break };
+                    let Some(stamp) = slot.frames.nearest_entry(lo, hi, target(lo, ts, j, f)).map(|(s, _)| s) else { break };
                     *m = 1;
                     slots[t * f + j] = Some(stamp);
                 }
@@ -751,11 +735,13 @@ impl Assembler {
 
     /// The window `refs` describes, from the frames buffered now (`refs` must
     /// come from this assembler's [`Assembler::refs`] with nothing evicted
-    /// since; a frame no longer buffered leaves its slot zero).
-    pub fn materialize(&self, refs: &WindowRefs) -> Window {
+    /// since; a frame no longer buffered leaves its slot zero). Takes `refs`
+    /// so that its masks and numeric inputs move into the window uncopied.
+    pub fn materialize(&self, refs: WindowRefs) -> Window {
         let spec = &self.spec;
         let mut inputs = Vec::with_capacity(refs.images.len() + 2);
-        for (slot, r) in self.images.iter().zip(&refs.images) {
+        let reference_found = refs.reference.is_some();
+        for (slot, r) in self.images.iter().zip(refs.images) {
             let ImageInput { frames, width, height } = slot.input;
             let plane = 3 * width as usize * height as usize;
             let mut data = vec![0u8; r.slots.len() * plane];
@@ -771,33 +757,31 @@ impl Assembler {
                 name: slot.stream.name().to_string(),
                 shape: vec![spec.timesteps, 3 * frames, height, width],
                 data: Tensor::U8(data),
-                mask: r.mask.clone(),
+                mask: r.mask,
                 reference,
             });
         }
-        if let (Some(ft), Some((data, mask))) = (spec.ft, &refs.ft) {
-            let mut data = data.clone();
+        if let (Some(ft), Some((mut data, mask))) = (spec.ft, refs.ft) {
             if let Some(n) = &spec.normalization {
-                standardize(&mut data, mask, &n.ft_mean, &n.ft_std);
+                standardize(&mut data, &mask, &n.ft_mean, &n.ft_std);
             }
             inputs.push(WindowInput {
                 name: FT_INPUT.to_string(),
                 shape: vec![spec.timesteps, ft.readings, FT_DIM as u32],
                 data: Tensor::F32(data),
-                mask: mask.clone(),
+                mask,
                 reference: None,
             });
         }
-        if let Some((data, mask)) = &refs.proprio {
-            let mut data = data.clone();
+        if let Some((mut data, mask)) = refs.proprio {
             if let Some(n) = &spec.normalization {
-                standardize(&mut data, mask, &n.proprio_mean, &n.proprio_std);
+                standardize(&mut data, &mask, &n.proprio_mean, &n.proprio_std);
             }
             inputs.push(WindowInput {
                 name: PROPRIO_INPUT.to_string(),
                 shape: vec![spec.timesteps, PROPRIO_DIM as u32],
                 data: Tensor::F32(data),
-                mask: mask.clone(),
+                mask,
                 reference: None,
             });
         }
@@ -805,7 +789,7 @@ impl Assembler {
             end_ns: refs.end_ns,
             spec_id: self.spec_id.clone(),
             inputs,
-            reference_found: refs.reference.is_some(),
+            reference_found,
             dropped_non_finite: refs.dropped_non_finite,
         }
     }

@@ -196,7 +196,7 @@ impl Source<'_> {
 }
 
 /// The same size: interleaved pixels to planar, nothing else (what the
-/// simulator's default frames take; the general loops below cost ~10× it).
+/// simulator's default frames take).
 fn planar(src: &Source<'_>, plane: usize, out: &mut [u8]) {
     let (r, rest) = out.split_at_mut(plane);
     let (g, b) = rest.split_at_mut(plane);
