@@ -28,14 +28,12 @@ from .metrics import evaluate
 
 
 def default_run_config(iterations: int = 600) -> RunConfig:
-    """The shipped model: the bottleneck transformer (R2 §4.2.2) on the seeds'
-    three modalities — tactile, main camera, F/T — leave-objects-out split,
-    the seeds' recipe scaled to the dataset. (Modality dropout — train
-    `modality_dropout` — was tried at 0.3 and left off: test accuracy 88.7 %
-    vs 89.5 %, and hiding tactile still gives the all-stable 68 %: at the
-    decision point the simulator's RGB and F/T carry no outcome signal for
-    the fused head to fall back on.)"""
-    model = ModelConfig(kind="bottleneck", modalities=["tactile", "rgb", "ft"], embed_dim=64, d_model=64,
+    """The shipped model: the bottleneck transformer (R2 §4.2.2) on four
+    inputs — tactile, main camera, F/T and proprio (joints + gripper width,
+    measured force and force command: the seeds' gripper state and grasp
+    force, so all five of their modalities) — leave-objects-out split, the
+    seeds' recipe scaled to the dataset."""
+    model = ModelConfig(kind="bottleneck", modalities=["tactile", "rgb", "ft", "proprio"], embed_dim=64, d_model=64,
                         heads=4, layers=2, ff_dim=128, bottleneck_tokens=4, bottleneck_layers=2, aux_weight=0.1)
     train = TrainConfig(split="objects", seed=0, iterations=iterations, batch_size=200, lr=0.01,
                         step_at=iterations // 2, drs=True, drs_start=(2 * iterations) // 3, drs_sigma=0.5)
@@ -113,15 +111,19 @@ def model_card(out: Path, *, cfg: RunConfig, ds, metrics: dict, val: dict, expor
         "",
         "## Metrics (test split)",
         "",
-        "| split | n | loss | accuracy | precision | recall | F1 | Pred 1 | Pred 0 | TP | FP | TN | FN | oracle accuracy |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| split | n | loss | accuracy | precision | recall | F1 | Pred 1 | Pred 0 | TP | FP | TN | FN | observable oracle | full oracle |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, r in (("val", val), ("test", m)):
         oa = "—" if r.get("oracle_accuracy") is None else f"{100 * r['oracle_accuracy']:.1f} %"
+        ob = "—" if r.get("observable_oracle_accuracy") is None else f"{100 * r['observable_oracle_accuracy']:.1f} %"
         lines.append(
             f"| {name} | {r['n']} | {r['loss']:.4f} | {100 * r['accuracy']:.1f} % | {r['precision']:.3f} | {r['recall']:.3f} |"
-            f" {r['f1']:.3f} | {r['pred_1']} | {r['pred_0']} | {r['tp']} | {r['fp']} | {r['tn']} | {r['fn']} | {oa} |"
+            f" {r['f1']:.3f} | {r['pred_1']} | {r['pred_0']} | {r['tp']} | {r['fp']} | {r['tn']} | {r['fn']} | {ob} | {oa} |"
         )
+    lines += ["", "Observable oracle: the simulator's P(unstable) with friction and actual grip force redrawn from their"
+              " priors in each rollout (what a model reading every sensor perfectly could know); full oracle: with the"
+              " episode's own hidden physics."]
     lines += [
         "",
         f"ONNX Runtime vs PyTorch parity (batch 1 and 7): max |Δ| = {export_info['parity_max_abs']:.2e}.",
@@ -187,6 +189,10 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--iterations", type=int, default=600)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--only", action="append", help="run only the experiment of this name (repeatable)")
+    pr = sub.add_parser("probe", help="per-modality information: logistic and boosted probes on simple features")
+    pr.add_argument("--dataset", required=True)
+    pr.add_argument("--out", required=True, help="folder for probe.json and PROBE.md")
+    pr.add_argument("--seed", type=int, default=0)
     d = sub.add_parser("default", help="train, evaluate, export the shipped default model and write its card")
     d.add_argument("--dataset", required=True)
     d.add_argument("--out", default="models/default")
@@ -251,6 +257,13 @@ def _run(a) -> int:
 
         cmd = f"temu-models report --dataset {a.dataset} --out {a.out} --iterations {a.iterations} --seed {a.seed}"
         print(run_report(ds, Path(a.out), iterations=a.iterations, seed=a.seed, only=a.only, command=cmd))
+        return 0
+    if a.cmd == "probe":
+        from . import probe
+
+        result = probe.probe(ds, seed=a.seed)
+        probe.write(result, Path(a.out))
+        print(probe.markdown(result))
         return 0
     if a.cmd == "default":
         from .export import export

@@ -24,7 +24,7 @@ from . import INPUT_ORDER
 # Window columns loaded into `Dataset.meta` only when the dataset has them (older builds lack `phase`):
 # `phase` utf8, the episode's phase at the window's last nanosecond (`none`, `grasping`, `pose`, `stability`,
 # `retract`, `release`); `time_to_onset_ns` int64 (null), `slip_onset_ns - end_ns`.
-OPTIONAL_META = ("phase", "time_to_onset_ns")
+OPTIONAL_META = ("phase", "time_to_onset_ns", "observable_oracle_p_unstable")
 
 
 class DatasetError(ValueError):
@@ -190,6 +190,6 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     # Columns newer builders write (the onset task's): loaded when present, absent from `meta` otherwise.
     for c in OPTIONAL_META:
         if c in table.column_names:
-            meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c == "phase" else None)
+            meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c in ("phase", "observable_oracle_p_unstable") else None)
     return Dataset(root=root, spec=spec, info=info, inputs=inputs, masks=masks, labels=labels, splits=splits, meta=meta,
                    hash=dataset_hash(root) if with_hash else "")

@@ -44,9 +44,10 @@ def scores(labels: np.ndarray, logits: np.ndarray, threshold: float = 0.5) -> di
     }
 
 
-def oracle_accuracy(ds: Dataset) -> float | None:
-    """Accuracy of the simulator's oracle (P(unstable | hidden physics) ≥ 0.5) on the split; None without oracle."""
-    p = ds.meta.get("oracle_p_unstable")
+def oracle_accuracy(ds: Dataset, column: str = "oracle_p_unstable") -> float | None:
+    """Accuracy of the simulator's full-information oracle (P(unstable | hidden physics) ≥ 0.5) on the split;
+    None without oracle."""
+    p = ds.meta.get(column)
     if p is None:
         return None
     known = np.array([v is not None for v in p])
@@ -54,6 +55,12 @@ def oracle_accuracy(ds: Dataset) -> float | None:
         return None
     pred = np.array([float(v) for v in p[known]]) >= 0.5
     return float(np.mean(pred == ds.labels[known].astype(bool)))
+
+
+def observable_oracle_accuracy(ds: Dataset) -> float | None:
+    """Accuracy of the simulator's observable oracle (friction and actual grip force redrawn from their priors
+    in each rollout: what a model reading every sensor perfectly could know); None without it."""
+    return oracle_accuracy(ds, "observable_oracle_p_unstable")
 
 
 @torch.no_grad()
@@ -75,4 +82,5 @@ def evaluate(model, ds: Dataset) -> dict:
     logits, _ = predict(model, ds)
     out = scores(ds.labels, logits)
     out["oracle_accuracy"] = oracle_accuracy(ds)
+    out["observable_oracle_accuracy"] = observable_oracle_accuracy(ds)
     return out

@@ -8,6 +8,10 @@ GRU, unidirectional and 6-layer variants), R3 Table 5's modifications
 bottleneck transformers. Plots: ρ per modality during training without and
 with OGM, training loss with and without DRS, the PFS insertion curves and a
 GradCAM example.
+
+Resumable run by run: each finished run leaves `runs/<split>/<name>/result.json` (its metrics, history and
+analyses, with the dataset hash and config it came from); a rerun into the same folder reuses every result
+whose dataset and config still match and trains only the rest, so a CPU report (hours) survives being stopped.
 """
 
 from __future__ import annotations
@@ -43,16 +47,19 @@ def experiments() -> list[tuple[str, ModelConfig, dict]]:
         ("Tactile + RGB + F/T + GF (LSTM)", rnn(TRI + ["proprio"]), {}),
         ("Tactile + RGB + F/T (GRU)", rnn(TRI, rnn="gru"), {}),
         ("Tactile + RGB + F/T (Unidirectional LSTM)", rnn(TRI, bidirectional=False), {}),
-        ("Tactile + RGB + F/T (6 layer LSTM)", rnn(TRI, rnn_layers=6), {}),
+        ("Tactile + RGB + F/T (6 layer LSTM)", rnn(TRI, rnn_layers=6), {"iterations_scale": 2}),
         ("+ balanced projections (R3 mod. 1)", rnn(TRI, projections=PROJ), {}),
         ("+ balanced projections, DRS off", rnn(TRI, projections=PROJ), {"drs": False}),
         ("+ balanced projections + OGM", rnn(TRI, projections=PROJ), {"ogm": True}),
-        ("Vanilla multimodal transformer", ModelConfig(kind="transformer", modalities=TRI, embed_dim=64), {}),
-        ("Multimodal bottleneck transformer", ModelConfig(kind="bottleneck", modalities=TRI, embed_dim=64), {}),
+        ("Vanilla multimodal transformer", ModelConfig(kind="transformer", modalities=TRI + ["proprio"], embed_dim=64), {}),
+        ("Multimodal bottleneck transformer", ModelConfig(kind="bottleneck", modalities=TRI + ["proprio"], embed_dim=64), {}),
     ]
 
 
 def _train_cfg(iterations: int, split: str, seed: int, **over) -> TrainConfig:
+    """The seeds' recipe at `iterations` (times `iterations_scale`: the seeds train 6 layers twice as long)."""
+    over = dict(over)
+    iterations *= int(over.pop("iterations_scale", 1))
     base = TrainConfig(split=split, seed=seed, iterations=iterations, step_at=max(1, iterations // 2),
                        drs_start=max(1, (2 * iterations) // 3))
     return replace(base, **over)
@@ -61,12 +68,36 @@ def _train_cfg(iterations: int, split: str, seed: int, **over) -> TrainConfig:
 def _row(name: str, r: dict, rho: dict | None) -> str:
     rho_s = " ".join(f"{m}:{v['rho']:.2f}" for m, v in (rho or {}).items())
     oa = "—" if r.get("oracle_accuracy") is None else f"{100 * r['oracle_accuracy']:.1f}"
+    ob = "—" if r.get("observable_oracle_accuracy") is None else f"{100 * r['observable_oracle_accuracy']:.1f}"
     return (f"| {name} | {r['loss']:.4f} | {100 * r['accuracy']:.2f} | {r['precision']:.3f} | {r['recall']:.3f} | "
-            f"{r['f1']:.3f} | {r['pred_1']} | {r['pred_0']} | {r['tp']} | {r['fp']} | {r['tn']} | {r['fn']} | {oa} | {rho_s} |")
+            f"{r['f1']:.3f} | {r['pred_1']} | {r['pred_0']} | {r['tp']} | {r['fp']} | {r['tn']} | {r['fn']} | {ob} | {oa} | "
+            f"{rho_s} |")
 
 
 HEADER = ("| Methods | Loss↓ | Accuracy (%)↑ | Precision↑ | Recall↑ | F1↑ | Pred 1 | Pred 0 | TP | FP | TN | FN | "
-          "oracle acc. (%) | ρ per modality |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+          "observable oracle (%) | full oracle (%) | ρ per modality |\n"
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|")
+
+
+def _cached(run_dir: Path, ds: Dataset, cfg: RunConfig) -> dict | None:
+    """A finished run's result from an earlier report into the same folder, if it is for this dataset and config."""
+    path = run_dir / "result.json"
+    if not path.is_file():
+        return None
+    try:
+        r = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    if r.get("dataset_hash") != ds.hash or r.get("config") != json.loads(json.dumps(asdict(cfg))):
+        return None
+    return r
+
+
+def _save_result(run_dir: Path, ds: Dataset, run: dict, history: list) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tmp = run_dir / "result.json.tmp"
+    tmp.write_text(json.dumps({**run, "dataset_hash": ds.hash, "history": history}, indent=1, default=float))
+    tmp.replace(run_dir / "result.json")
 
 
 def _plots(out: Path, histories: dict[str, list], pfs_rows: list[dict], cam: tuple | None) -> list[str]:
@@ -153,8 +184,23 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
             if any(m not in ds.inputs for m in mcfg.modalities):
                 continue
             cfg = RunConfig(model=mcfg, train=_train_cfg(iterations, split, seed, **over))
+            run_dir = out / "runs" / split / name.replace(" ", "_").replace("/", "-")
+            done = _cached(run_dir, ds, cfg)
+            if done is not None:
+                history = done.pop("history")
+                done.pop("dataset_hash")
+                tables[split].append(_row(name, done["test"], done["rho"]))
+                if split == "random":
+                    histories[name] = history
+                pfs_rows += done.get("pfs", [])
+                if cam is None and (run_dir / "cam.npz").is_file():
+                    z = np.load(run_dir / "cam.npz")
+                    cam = (z["img"], z["sal"], int(z["label"]))
+                results["runs"].append(done)
+                print(f"report: {split} / {name}: reused {run_dir / 'result.json'}", flush=True)
+                continue
             t0 = time.time()
-            res = train(ds, cfg, out / "runs" / split / name.replace(" ", "_").replace("/", "-"), progress=False)
+            res = train(ds, cfg, run_dir, progress=False)
             model = res.model.eval()
             metrics = evaluate(model, test)
             rho = confidence_and_rho(model, test) if len(mcfg.modalities) > 1 else None
@@ -178,6 +224,8 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
                     sal = gradcam(model, w, mk, "tactile")
                     img = test.inputs["tactile"][i, -1, -3:].transpose(1, 2, 0) + 0.5
                     cam = (img, sal[-1], int(test.labels[i]))
+                    np.savez(run_dir / "cam.npz", img=cam[0], sal=cam[1], label=cam[2])
+            _save_result(run_dir, ds, run, res.history)
             results["runs"].append(run)
     (out / "results.json").write_text(json.dumps(results, indent=2, default=float))
     plots = _plots(out, histories, pfs_rows, cam)

@@ -21,7 +21,7 @@ def test_metadata_is_complete():
     spec = json.loads(meta["temu.window_spec"])
     assert spec["format"] == "temu-window-spec" and spec["normalization"] is not None
     mods = json.loads(meta["temu.modalities"])
-    assert mods == ["tactile", "rgb", "ft"]
+    assert mods == ["tactile", "rgb", "ft", "proprio"]
     shapes = json.loads(meta["temu.input_shapes"])
     means = json.loads(meta["temu.dataset_means"])
     for m in mods:
@@ -30,6 +30,7 @@ def test_metadata_is_complete():
     metrics = json.loads(meta["temu.test_metrics"])["test"]
     assert metrics["tp"] + metrics["fp"] + metrics["tn"] + metrics["fn"] == metrics["n"]
     assert 0.5 < metrics["accuracy"] <= metrics["oracle_accuracy"] + 0.05
+    assert metrics["observable_oracle_accuracy"] <= metrics["oracle_accuracy"] + 0.05
 
 
 def test_runs_in_onnx_runtime_at_any_batch_size():
@@ -46,5 +47,5 @@ def test_runs_in_onnx_runtime_at_any_batch_size():
             feeds[f"{m}_mask"] = np.ones((b, shape[0]), np.float32)
         feeds["rgb_mask"][:, :] = 0.0  # a dead camera still gives finite predictions
         slip, probes = sess.run(["slip_logit", "probe_logits"], feeds)
-        assert slip.shape == (b,) and probes.shape == (b, 3)
+        assert slip.shape == (b,) and probes.shape == (b, len(shapes))
         assert np.isfinite(slip).all() and np.isfinite(probes).all()

@@ -43,8 +43,10 @@
 //!   `ground_truth`), then nullable columns, set only for the kinds listed:
 //!   `phase` utf8 (`grasping` `pose` `stability` `retract` `release` `done`;
 //!   phase_start, phase_outcome), `outcome` utf8 (`pass` `slip` `drop`;
-//!   phase_outcome), `unstable` bool, `slip_onset_ns` int64 and
-//!   `oracle_p_unstable` float32 (ground_truth; each null when unknown).
+//!   phase_outcome), `unstable` bool, `slip_onset_ns` int64,
+//!   `oracle_p_unstable` float32 and `observable_oracle_p_unstable` float32
+//!   (ground_truth; each null when unknown; the last may be absent, as in
+//!   archives written before the observable oracle).
 //!   A value in a column its kind does not use is rejected.
 #![forbid(unsafe_code)]
 
@@ -145,6 +147,7 @@ fn build_schema(stream: Stream) -> Schema {
             Field::new("unstable", DataType::Boolean, true),
             Field::new("slip_onset_ns", DataType::Int64, true),
             Field::new("oracle_p_unstable", DataType::Float32, true),
+            Field::new("observable_oracle_p_unstable", DataType::Float32, true),
         ]),
     }
     let metadata = HashMap::from([
@@ -279,14 +282,15 @@ fn event_columns(events: &[&EpisodeEvent], columns: &mut Vec<ArrayRef>) -> Resul
     };
     columns.push(Arc::new(events.iter().map(|e| outcome(&e.kind)).collect::<StringArray>()));
     let gt = |e: &&EpisodeEvent| match e.kind {
-        EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable } => {
-            (unstable, slip_onset_ns, oracle_p_unstable)
+        EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable } => {
+            (unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable)
         }
-        _ => (None, None, None),
+        _ => (None, None, None, None),
     };
     columns.push(Arc::new(events.iter().map(|e| gt(e).0).collect::<BooleanArray>()));
     columns.push(Arc::new(events.iter().map(|e| gt(e).1).collect::<Int64Array>()));
     columns.push(Arc::new(events.iter().map(|e| gt(e).2).collect::<Float32Array>()));
+    columns.push(Arc::new(events.iter().map(|e| gt(e).3).collect::<Float32Array>()));
     Ok(())
 }
 
@@ -442,6 +446,14 @@ impl<'a> Columns<'a> {
         col.as_any().downcast_ref::<A>().ok_or_else(wrong)
     }
 
+    /// A column of exactly type `expected` that older writers may leave out.
+    fn optional<A: Array + 'static>(&self, name: &str, expected: &DataType) -> Result<Option<&'a A>, BatchError> {
+        match self.batch.column_by_name(name) {
+            None => Ok(None),
+            Some(_) => self.typed(name, expected).map(Some),
+        }
+    }
+
     /// A non-null column.
     fn get<A: Array + 'static>(&self, name: &str, expected: &DataType) -> Result<&'a A, BatchError> {
         let col = self.typed::<A>(name, expected)?;
@@ -495,6 +507,8 @@ fn events_from(cols: &Columns<'_>, n: usize, header: impl Fn(usize) -> Header) -
     let unstable = cols.typed::<BooleanArray>("unstable", &DataType::Boolean)?;
     let slip = cols.typed::<Int64Array>("slip_onset_ns", &DataType::Int64)?;
     let oracle = cols.typed::<Float32Array>("oracle_p_unstable", &DataType::Float32)?;
+    let none = Float32Array::new_null(n);
+    let observable = cols.optional::<Float32Array>("observable_oracle_p_unstable", &DataType::Float32)?.unwrap_or(&none);
 
     let phase_at = |i: usize| -> Result<Phase, BatchError> {
         let s = required(phase, "phase", i)?;
@@ -523,15 +537,19 @@ fn events_from(cols: &Columns<'_>, n: usize, header: impl Fn(usize) -> Header) -
                         (unstable, "unstable"),
                         (slip, "slip_onset_ns"),
                         (oracle, "oracle_p_unstable"),
+                        (observable, "observable_oracle_p_unstable"),
                     ] {
                         unused(col, name, i, k)?;
                     }
                     EventKind::PhaseStart { phase: phase_at(i)? }
                 }
                 KIND_PHASE_OUTCOME => {
-                    for (col, name) in
-                        [(unstable as &dyn Array, "unstable"), (slip, "slip_onset_ns"), (oracle, "oracle_p_unstable")]
-                    {
+                    for (col, name) in [
+                        (unstable as &dyn Array, "unstable"),
+                        (slip, "slip_onset_ns"),
+                        (oracle, "oracle_p_unstable"),
+                        (observable, "observable_oracle_p_unstable"),
+                    ] {
                         unused(col, name, i, k)?;
                     }
                     let s = required(outcome, "outcome", i)?;
@@ -545,6 +563,7 @@ fn events_from(cols: &Columns<'_>, n: usize, header: impl Fn(usize) -> Header) -
                         unstable: unstable.is_valid(i).then(|| unstable.value(i)),
                         slip_onset_ns: slip.is_valid(i).then(|| slip.value(i)),
                         oracle_p_unstable: oracle.is_valid(i).then(|| oracle.value(i)),
+                        observable_oracle_p_unstable: observable.is_valid(i).then(|| observable.value(i)),
                     }
                 }
                 other => return Err(invalid("kind", i, other)),

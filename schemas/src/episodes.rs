@@ -19,8 +19,12 @@
 //! | `<phase>_outcome` | utf8, null | pass / slip / drop for grasping, pose, stability, retract |
 //! | `unstable` | bool, null | the seeds' label (stability slip or drop); null without a stability outcome |
 //! | `slip_onset_ns` | int64, null | start of the gross slip of an unstable episode |
-//! | `oracle_p_unstable` | float32, null | P(unstable \| hidden physics) from the simulator's oracle |
-//! | `mass_kg`, `friction`, `lever_arm_m`, `shake_accel_mps2` | float32, null | hidden physics (simulator only) |
+//! | `oracle_p_unstable` | float32, null | P(unstable \| hidden physics) from the simulator's full-information oracle |
+//! | `observable_oracle_p_unstable` | float32, null | P(unstable \| what sensors observe) from the simulator's observable oracle |
+//! | `mass_kg`, `friction`, `lever_arm_m`, `shake_accel_mps2`, `actual_force_n` | float32, null | hidden physics (simulator only) |
+//!
+//! `observable_oracle_p_unstable` and `actual_force_n` came later: a table
+//! written without them reads with both unknown.
 
 use std::sync::Arc;
 
@@ -50,6 +54,8 @@ pub struct HiddenPhysics {
     pub friction: f32,
     pub lever_arm_m: f32,
     pub shake_accel_mps2: f32,
+    /// The grip force the fingers actually applied (the command is `force_level_n`).
+    pub actual_force_n: Option<f32>,
 }
 
 /// One row of the episodes table.
@@ -68,6 +74,7 @@ pub struct EpisodeRecord {
     pub unstable: Option<bool>,
     pub slip_onset_ns: Option<i64>,
     pub oracle_p_unstable: Option<f32>,
+    pub observable_oracle_p_unstable: Option<f32>,
     pub hidden: Option<HiddenPhysics>,
 }
 
@@ -108,6 +115,7 @@ impl EpisodeRecord {
             unstable: None,
             slip_onset_ns: None,
             oracle_p_unstable: None,
+            observable_oracle_p_unstable: None,
             hidden: None,
         };
         let mut truth_seen = false;
@@ -128,11 +136,12 @@ impl EpisodeRecord {
                         rec.outcomes[i] = Some(outcome);
                     }
                 }
-                EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable } => {
+                EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable } => {
                     truth_seen = true;
                     rec.unstable = unstable;
                     rec.slip_onset_ns = slip_onset_ns;
                     rec.oracle_p_unstable = oracle_p_unstable;
+                    rec.observable_oracle_p_unstable = observable_oracle_p_unstable;
                 }
             }
         }
@@ -167,10 +176,12 @@ pub fn episodes_schema() -> SchemaRef {
         Field::new("unstable", DataType::Boolean, true),
         Field::new("slip_onset_ns", DataType::Int64, true),
         Field::new("oracle_p_unstable", DataType::Float32, true),
+        Field::new("observable_oracle_p_unstable", DataType::Float32, true),
         Field::new("mass_kg", DataType::Float32, true),
         Field::new("friction", DataType::Float32, true),
         Field::new("lever_arm_m", DataType::Float32, true),
         Field::new("shake_accel_mps2", DataType::Float32, true),
+        Field::new("actual_force_n", DataType::Float32, true),
     ]);
     let meta = [
         ("temu.table".to_string(), "episodes".to_string()),
@@ -193,6 +204,8 @@ pub fn episodes_to_batch(recs: &[EpisodeRecord]) -> Result<RecordBatch, ArrowErr
     let mut unstable = BooleanBuilder::with_capacity(n);
     let mut onset = Int64Builder::with_capacity(n);
     let mut oracle = Float32Builder::with_capacity(n);
+    let mut observable = Float32Builder::with_capacity(n);
+    let mut actual_force = Float32Builder::with_capacity(n);
     let mut hidden: Vec<Float32Builder> = (0..4).map(|_| Float32Builder::with_capacity(n)).collect();
     for r in recs {
         episode.append_value(r.episode);
@@ -210,6 +223,8 @@ pub fn episodes_to_batch(recs: &[EpisodeRecord]) -> Result<RecordBatch, ArrowErr
         unstable.append_option(r.unstable);
         onset.append_option(r.slip_onset_ns);
         oracle.append_option(r.oracle_p_unstable);
+        observable.append_option(r.observable_oracle_p_unstable);
+        actual_force.append_option(r.hidden.and_then(|h| h.actual_force_n));
         let h = r.hidden.map(|h| [h.mass_kg, h.friction, h.lever_arm_m, h.shake_accel_mps2]);
         for (i, b) in hidden.iter_mut().enumerate() {
             b.append_option(h.map(|h| h[i]));
@@ -228,7 +243,9 @@ pub fn episodes_to_batch(recs: &[EpisodeRecord]) -> Result<RecordBatch, ArrowErr
     cols.push(Arc::new(unstable.finish()));
     cols.push(Arc::new(onset.finish()));
     cols.push(Arc::new(oracle.finish()));
+    cols.push(Arc::new(observable.finish()));
     cols.extend(hidden.iter_mut().map(|b| Arc::new(b.finish()) as ArrayRef));
+    cols.push(Arc::new(actual_force.finish()));
     RecordBatch::try_new(episodes_schema(), cols)
 }
 
@@ -240,6 +257,14 @@ fn col<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Result<&'a T, Batc
         expected,
         found: c.data_type().clone(),
     })
+}
+
+/// A column older writers may leave out.
+fn optional_col<'a, T: 'static>(batch: &'a RecordBatch, name: &str) -> Result<Option<&'a T>, BatchError> {
+    match batch.column_by_name(name) {
+        None => Ok(None),
+        Some(_) => col(batch, name).map(Some),
+    }
 }
 
 fn required<A: Array>(a: &A, name: &str, row: usize) -> Result<(), BatchError> {
@@ -265,6 +290,8 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, Ba
     let unstable: &BooleanArray = col(batch, "unstable")?;
     let onset: &Int64Array = col(batch, "slip_onset_ns")?;
     let oracle: &Float32Array = col(batch, "oracle_p_unstable")?;
+    let observable: Option<&Float32Array> = optional_col(batch, "observable_oracle_p_unstable")?;
+    let actual_force: Option<&Float32Array> = optional_col(batch, "actual_force_n")?;
     let hidden_names = ["mass_kg", "friction", "lever_arm_m", "shake_accel_mps2"];
     let hidden: Vec<&Float32Array> = hidden_names.iter().map(|n| col(batch, n)).collect::<Result<_, _>>()?;
 
@@ -296,7 +323,13 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, Ba
         let h: Vec<Option<f32>> = hidden.iter().map(|a| opt_f32(a, i)).collect();
         let hidden = match (h[0], h[1], h[2], h[3]) {
             (Some(mass_kg), Some(friction), Some(lever_arm_m), Some(shake_accel_mps2)) => {
-                Some(HiddenPhysics { mass_kg, friction, lever_arm_m, shake_accel_mps2 })
+                Some(HiddenPhysics {
+                    mass_kg,
+                    friction,
+                    lever_arm_m,
+                    shake_accel_mps2,
+                    actual_force_n: actual_force.and_then(|a| opt_f32(a, i)),
+                })
             }
             _ => None,
         };
@@ -312,6 +345,7 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, Ba
             unstable: (!unstable.is_null(i)).then(|| unstable.value(i)),
             slip_onset_ns: opt_i64(onset, i),
             oracle_p_unstable: opt_f32(oracle, i),
+            observable_oracle_p_unstable: observable.and_then(|a| opt_f32(a, i)),
             hidden,
         });
     }

@@ -323,8 +323,13 @@ pub enum EventKind {
         unstable: Option<bool>,
         /// Start of the gross slip that made the episode unstable, sensor ns.
         slip_onset_ns: Option<i64>,
-        /// P(unstable | hidden physics), estimated by the simulator's oracle.
+        /// P(unstable | hidden physics), estimated by the simulator's
+        /// full-information oracle.
         oracle_p_unstable: Option<f32>,
+        /// P(unstable | what the sensors could observe), estimated by the
+        /// simulator's observable oracle (friction and actual grip force
+        /// redrawn from their priors in each rollout).
+        observable_oracle_p_unstable: Option<f32>,
     },
 }
 

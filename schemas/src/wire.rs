@@ -58,7 +58,10 @@
 //!       2 phase outcome    phase u8, outcome u8 (Outcome::tag)
 //!       3 ground truth     unstable u8 (0 false, 1 true, 255 none)
 //!                          slip_onset flag u8 (0 none, 1 some), then i64 only if 1
-//!                          oracle flag u8 (0 none, 1 some), then f32 only if 1
+//!                          oracle flags u8: bit 0 full-information oracle,
+//!                            bit 1 observable oracle (no other bits), then
+//!                            one f32 per set bit, full first (flags 0 and 1
+//!                            are the encoding before the observable oracle)
 //! ```
 //!
 //! Fixed sizes: prefix 6, header 16, ft body 24, gripper body 12, joints body
@@ -147,9 +150,10 @@ pub fn encoded_len(msg: &Message) -> usize {
                 let kind = match e.kind {
                     EventKind::PhaseStart { .. } => 1,
                     EventKind::PhaseOutcome { .. } => 2,
-                    EventKind::GroundTruth { slip_onset_ns, oracle_p_unstable, .. } => {
+                    EventKind::GroundTruth { slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable, .. } => {
                         3 + if slip_onset_ns.is_some() { 8 } else { 0 }
                             + if oracle_p_unstable.is_some() { 4 } else { 0 }
+                            + if observable_oracle_p_unstable.is_some() { 4 } else { 0 }
                     }
                 };
                 8 + 1 + e.object.len() + 4 + 1 + 1 + kind
@@ -207,7 +211,7 @@ pub fn encode_into(msg: &Message, out: &mut Vec<u8>) {
                     out.push(phase.tag());
                     out.push(outcome.tag());
                 }
-                EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable } => {
+                EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable } => {
                     out.push(KIND_GROUND_TRUTH);
                     out.push(match unstable {
                         Some(false) => 0,
@@ -221,12 +225,11 @@ pub fn encode_into(msg: &Message, out: &mut Vec<u8>) {
                         }
                         None => out.push(0),
                     }
-                    match oracle_p_unstable {
-                        Some(p) => {
-                            out.push(1);
-                            out.extend_from_slice(&p.to_bits().to_le_bytes());
-                        }
-                        None => out.push(0),
+                    out.push(
+                        oracle_p_unstable.map_or(0, |_| ORACLE_FULL) | observable_oracle_p_unstable.map_or(0, |_| ORACLE_OBSERVABLE),
+                    );
+                    for p in [oracle_p_unstable, observable_oracle_p_unstable].into_iter().flatten() {
+                        out.extend_from_slice(&p.to_bits().to_le_bytes());
                     }
                 }
             }
@@ -522,11 +525,16 @@ fn read_event(r: &mut Reader<'_>, header: Header) -> Result<EpisodeEvent, Decode
                 true => Some(r.i64("event.slip_onset_ns")?),
                 false => None,
             };
-            let oracle_p_unstable = match r.tag("event.oracle_flag", flag)? {
+            let oracles = r.tag("event.oracle_flags", |v| (v & !(ORACLE_FULL | ORACLE_OBSERVABLE) == 0).then_some(v))?;
+            let oracle_p_unstable = match oracles & ORACLE_FULL != 0 {
                 true => Some(r.f32("event.oracle_p_unstable")?),
                 false => None,
             };
-            EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable }
+            let observable_oracle_p_unstable = match oracles & ORACLE_OBSERVABLE != 0 {
+                true => Some(r.f32("event.observable_oracle_p_unstable")?),
+                false => None,
+            };
+            EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable }
         }
         value => return Err(DecodeError::InvalidEnum { field: "event.kind", value }),
     };
@@ -534,6 +542,10 @@ fn read_event(r: &mut Reader<'_>, header: Header) -> Result<EpisodeEvent, Decode
 }
 
 /// An option flag: exactly 0 or 1, so that every message has one encoding.
+/// Ground truth's oracle flag bits.
+const ORACLE_FULL: u8 = 1;
+const ORACLE_OBSERVABLE: u8 = 2;
+
 fn flag(v: u8) -> Option<bool> {
     match v {
         0 => Some(false),

@@ -67,7 +67,8 @@ fn schemas_have_the_documented_columns() {
     assert_eq!(names(Stream::Joints), "stamp_ns seq position velocity");
     assert_eq!(
         names(Stream::Events),
-        "stamp_ns seq episode object force_level_n pose kind phase outcome unstable slip_onset_ns oracle_p_unstable"
+        "stamp_ns seq episode object force_level_n pose kind phase outcome unstable slip_onset_ns oracle_p_unstable \
+         observable_oracle_p_unstable"
     );
 }
 
@@ -83,7 +84,7 @@ fn schema_types_nullability_and_metadata() {
         let nullable: Vec<&str> =
             schema.fields().iter().filter(|f| f.is_nullable()).map(|f| f.name().as_str()).collect();
         let want: &[&str] = if s == Stream::Events {
-            &["phase", "outcome", "unstable", "slip_onset_ns", "oracle_p_unstable"]
+            &["phase", "outcome", "unstable", "slip_onset_ns", "oracle_p_unstable", "observable_oracle_p_unstable"]
         } else {
             &[]
         };
@@ -115,6 +116,7 @@ fn schema_types_nullability_and_metadata() {
         ("unstable", DataType::Boolean),
         ("slip_onset_ns", DataType::Int64),
         ("oracle_p_unstable", DataType::Float32),
+        ("observable_oracle_p_unstable", DataType::Float32),
     ] {
         assert_eq!(ev.field_with_name(name).unwrap().data_type(), &t, "{name}");
     }
@@ -182,6 +184,9 @@ fn event_columns_are_as_documented() {
     let oracle = col("oracle_p_unstable");
     let oracle = oracle.as_any().downcast_ref::<Float32Array>().unwrap();
     assert!(oracle.value(3).is_nan() && oracle.is_null(4) && oracle.value(5) == 0.25);
+    let observable = col("observable_oracle_p_unstable");
+    let observable = observable.as_any().downcast_ref::<Float32Array>().unwrap();
+    assert!(observable.value(3) == 0.5 && observable.is_null(4) && observable.is_null(5));
     let slip = col("slip_onset_ns");
     let slip = slip.as_any().downcast_ref::<Int64Array>().unwrap();
     assert_eq!((slip.value(3), slip.is_null(5)), (-5, true));
@@ -279,12 +284,43 @@ fn missing_columns_are_rejected() {
     for s in Stream::ALL {
         let batch = sample_batch(s);
         for name in column_names(s) {
+            if name == "observable_oracle_p_unstable" {
+                continue; // optional: see the next test
+            }
             match back(s, &without(&batch, &name)) {
                 Err(BatchError::MissingColumn(c)) => assert_eq!(c, name),
                 r => panic!("{s} without {name}: {r:?}"),
             }
         }
     }
+}
+
+#[test]
+fn events_written_before_the_observable_oracle_still_read() {
+    // Archives written before the column existed: every row reads with the
+    // observable oracle unknown and everything else unchanged.
+    let batch = sample_batch(Stream::Events);
+    let old = back(Stream::Events, &without(&batch, "observable_oracle_p_unstable")).unwrap();
+    let new = back(Stream::Events, &batch).unwrap();
+    assert_eq!(old.len(), new.len());
+    let mut saw_one = false;
+    for (o, n) in old.iter().zip(&new) {
+        match (o, n) {
+            (Message::Event(o), Message::Event(n)) => match (&o.kind, &n.kind) {
+                (
+                    EventKind::GroundTruth { observable_oracle_p_unstable: None, oracle_p_unstable: a, .. },
+                    EventKind::GroundTruth { observable_oracle_p_unstable: v, oracle_p_unstable: b, .. },
+                ) => {
+                    saw_one |= v.is_some();
+                    assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits));
+                }
+                (EventKind::GroundTruth { .. }, _) => panic!("{o:?}"),
+                (a, b) => assert_eq!(a, b),
+            },
+            _ => unreachable!(),
+        }
+    }
+    assert!(saw_one, "the sample has an observable oracle to lose");
 }
 
 #[test]
@@ -405,7 +441,12 @@ fn event_kind_requires_and_forbids_the_right_columns() {
     let slip = Arc::new(Int64Array::from(vec![None, Some(1), None, None, None, None, None]));
     invalid(back(Stream::Events, &replace(&batch, "slip_onset_ns", slip)), "slip_onset_ns", 1);
     let oracle = Arc::new(Float32Array::from(vec![None, None, None, None, None, None, Some(0.5)]));
-    invalid(back(Stream::Events, &replace(&batch, "oracle_p_unstable", oracle)), "oracle_p_unstable", 6);
+    invalid(back(Stream::Events, &replace(&batch, "oracle_p_unstable", oracle.clone())), "oracle_p_unstable", 6);
+    invalid(
+        back(Stream::Events, &replace(&batch, "observable_oracle_p_unstable", oracle)),
+        "observable_oracle_p_unstable",
+        6,
+    );
     // Over-long object names.
     let long = "o".repeat(MAX_NAME_LEN + 1);
     invalid(back(Stream::Events, &set_str("object", 5, Some(&long))), "object", 5);

@@ -25,7 +25,12 @@ fn events(stability: Option<Outcome>, truth: bool) -> Vec<EpisodeEvent> {
     }
     v.push(ev(30, EventKind::PhaseStart { phase: Phase::Retract }));
     if truth {
-        v.push(ev(40, EventKind::GroundTruth { unstable: Some(true), slip_onset_ns: Some(25), oracle_p_unstable: Some(0.75) }));
+        v.push(ev(40, EventKind::GroundTruth {
+            unstable: Some(true),
+            slip_onset_ns: Some(25),
+            oracle_p_unstable: Some(0.75),
+            observable_oracle_p_unstable: Some(0.625),
+        }));
     }
     v
 }
@@ -42,6 +47,7 @@ fn summary_follows_the_events() {
     assert_eq!(r.unstable, None, "no stability outcome, no label");
     let r = EpisodeRecord::from_events(&events(Some(Outcome::Drop), true)).unwrap();
     assert_eq!((r.unstable, r.slip_onset_ns, r.oracle_p_unstable), (Some(true), Some(25), Some(0.75)));
+    assert_eq!(r.observable_oracle_p_unstable, Some(0.625));
     assert!(EpisodeRecord::from_events(&[]).is_err());
     let mut mixed = events(None, false);
     mixed[1].episode = 5;
@@ -51,7 +57,7 @@ fn summary_follows_the_events() {
 #[test]
 fn round_trip_through_arrow() {
     let mut a = EpisodeRecord::from_events(&events(Some(Outcome::Pass), false)).unwrap();
-    a.hidden = Some(HiddenPhysics { mass_kg: 0.11, friction: 0.6, lever_arm_m: 0.06, shake_accel_mps2: 28.0 });
+    a.hidden = Some(HiddenPhysics { mass_kg: 0.11, friction: 0.6, lever_arm_m: 0.06, shake_accel_mps2: 28.0, actual_force_n: Some(13.5) });
     let b = EpisodeRecord::from_events(&events(None, true)).unwrap();
     let batch = episodes_to_batch(&[a.clone(), b.clone()]).unwrap();
     assert_eq!(batch.schema(), episodes_schema());

@@ -110,7 +110,7 @@ fn image_layout_is_as_documented() {
 #[test]
 fn event_layout_is_as_documented() {
     let gt =
-        event_msg("ab", EventKind::GroundTruth { unstable: None, slip_onset_ns: Some(-1), oracle_p_unstable: None });
+        event_msg("ab", EventKind::GroundTruth { unstable: None, slip_onset_ns: Some(-1), oracle_p_unstable: None, observable_oracle_p_unstable: None });
     let mut want = prefix(Stream::Events);
     want.extend_from_slice(&1i64.to_le_bytes());
     want.extend_from_slice(&2u64.to_le_bytes());
@@ -121,6 +121,40 @@ fn event_layout_is_as_documented() {
     want.extend_from_slice(&(-1i64).to_le_bytes());
     want.push(0);
     assert_eq!(wire::encode(&gt), want);
+
+    // Oracle flags: bit 0 full, bit 1 observable, values in that order.
+    let both = event_msg(
+        "",
+        EventKind::GroundTruth {
+            unstable: Some(true),
+            slip_onset_ns: None,
+            oracle_p_unstable: Some(0.75),
+            observable_oracle_p_unstable: Some(0.5),
+        },
+    );
+    let bytes = wire::encode(&both);
+    let tail = &bytes[bytes.len() - 12..];
+    assert_eq!(&tail[..4], &[3, 1, 0, 3], "kind, unstable, onset flag, oracle flags");
+    assert_eq!(&tail[4..8], &0.75f32.to_le_bytes());
+    assert_eq!(&tail[8..], &0.5f32.to_le_bytes());
+    assert_eq!(wire::decode(&bytes).unwrap(), both);
+    let only_observable = event_msg(
+        "",
+        EventKind::GroundTruth {
+            unstable: None,
+            slip_onset_ns: None,
+            oracle_p_unstable: None,
+            observable_oracle_p_unstable: Some(0.25),
+        },
+    );
+    let bytes = wire::encode(&only_observable);
+    assert_eq!(&bytes[bytes.len() - 5..], &[2, 0, 0, 0x80, 0x3E]);
+    assert_eq!(wire::decode(&bytes).unwrap(), only_observable);
+    // Any other flag bit is refused, not skipped.
+    let mut bad = wire::encode(&only_observable);
+    let at = bad.len() - 5;
+    bad[at] = 6;
+    assert!(matches!(wire::decode(&bad), Err(DecodeError::InvalidEnum { field: "event.oracle_flags", value: 6 })));
 
     let po = event_msg("", EventKind::PhaseOutcome { phase: Phase::Stability, outcome: Outcome::Drop });
     let bytes = wire::encode(&po);

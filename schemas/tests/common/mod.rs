@@ -82,13 +82,15 @@ pub fn event_kind() -> impl Strategy<Value = EventKind> {
     prop_oneof![
         phase().prop_map(|phase| EventKind::PhaseStart { phase }),
         (phase(), outcome()).prop_map(|(phase, outcome)| EventKind::PhaseOutcome { phase, outcome }),
-        (any::<Option<bool>>(), any::<Option<i64>>(), proptest::option::of(any_f32())).prop_map(
-            |(unstable, slip_onset_ns, oracle_p_unstable)| EventKind::GroundTruth {
-                unstable,
-                slip_onset_ns,
-                oracle_p_unstable
-            }
-        ),
+        (
+            any::<Option<bool>>(),
+            any::<Option<i64>>(),
+            proptest::option::of(any_f32()),
+            proptest::option::of(any_f32())
+        )
+            .prop_map(|(unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable)| {
+                EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable }
+            }),
     ]
 }
 
@@ -141,9 +143,24 @@ fn f32s_same(a: &[f32], b: &[f32]) -> bool {
 fn kind_same(a: &EventKind, b: &EventKind) -> bool {
     match (a, b) {
         (
-            EventKind::GroundTruth { unstable: u1, slip_onset_ns: s1, oracle_p_unstable: o1 },
-            EventKind::GroundTruth { unstable: u2, slip_onset_ns: s2, oracle_p_unstable: o2 },
-        ) => u1 == u2 && s1 == s2 && o1.map(f32::to_bits) == o2.map(f32::to_bits),
+            EventKind::GroundTruth {
+                unstable: u1,
+                slip_onset_ns: s1,
+                oracle_p_unstable: o1,
+                observable_oracle_p_unstable: v1,
+            },
+            EventKind::GroundTruth {
+                unstable: u2,
+                slip_onset_ns: s2,
+                oracle_p_unstable: o2,
+                observable_oracle_p_unstable: v2,
+            },
+        ) => {
+            u1 == u2
+                && s1 == s2
+                && o1.map(f32::to_bits) == o2.map(f32::to_bits)
+                && v1.map(f32::to_bits) == v2.map(f32::to_bits)
+        }
         _ => a == b,
     }
 }
@@ -272,12 +289,18 @@ pub fn samples(stream: Stream) -> Vec<Message> {
                         unstable: Some(true),
                         slip_onset_ns: Some(-5),
                         oracle_p_unstable: Some(f32::NAN),
+                        observable_oracle_p_unstable: Some(0.5),
                     },
                 ),
                 ev(
                     4,
                     &"x".repeat(MAX_NAME_LEN),
-                    EventKind::GroundTruth { unstable: None, slip_onset_ns: None, oracle_p_unstable: None },
+                    EventKind::GroundTruth {
+                        unstable: None,
+                        slip_onset_ns: None,
+                        oracle_p_unstable: None,
+                        observable_oracle_p_unstable: None,
+                    },
                 ),
                 ev(
                     5,
@@ -286,6 +309,7 @@ pub fn samples(stream: Stream) -> Vec<Message> {
                         unstable: Some(false),
                         slip_onset_ns: None,
                         oracle_p_unstable: Some(0.25),
+                        observable_oracle_p_unstable: None,
                     },
                 ),
                 ev(6, "box", EventKind::PhaseOutcome { phase: Phase::Release, outcome: Outcome::Drop }),

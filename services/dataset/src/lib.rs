@@ -45,7 +45,8 @@
 //! `pose` uint8, `force_level_n` float32, `slip_onset_ns` int64 (null),
 //! `time_to_onset_ns` int64 (null: `slip_onset_ns - end_ns`), `phase` utf8
 //! (the phase the episode is in at the window's last nanosecond, `none`
-//! before the first), `oracle_p_unstable` float32 (null),
+//! before the first), `oracle_p_unstable` and `observable_oracle_p_unstable`
+//! float32 (null: the simulator's two oracles),
 //! `split_random`, `split_objects`, `split_poses` utf8 (`train` | `val` |
 //! `test`), `reference_found` bool, `dropped_non_finite` uint32, and per input:
 //!
@@ -817,6 +818,7 @@ struct Rows {
     to_onset: Int64Builder,
     phase: StringBuilder,
     oracle: Float32Builder,
+    observable_oracle: Float32Builder,
     splits: [StringBuilder; 3],
     reference: BooleanBuilder,
     non_finite: UInt32Builder,
@@ -841,6 +843,7 @@ fn table_schema(spec: &WindowSpec, layout: Layout) -> SchemaRef {
         Field::new("time_to_onset_ns", DataType::Int64, true),
         Field::new("phase", DataType::Utf8, false),
         Field::new("oracle_p_unstable", DataType::Float32, true),
+        Field::new("observable_oracle_p_unstable", DataType::Float32, true),
         Field::new("split_random", DataType::Utf8, false),
         Field::new("split_objects", DataType::Utf8, false),
         Field::new("split_poses", DataType::Utf8, false),
@@ -932,6 +935,7 @@ impl Rows {
             to_onset: Int64Builder::new(),
             phase: StringBuilder::new(),
             oracle: Float32Builder::new(),
+            observable_oracle: Float32Builder::new(),
             splits: [StringBuilder::new(), StringBuilder::new(), StringBuilder::new()],
             reference: BooleanBuilder::new(),
             non_finite: UInt32Builder::new(),
@@ -959,6 +963,7 @@ impl Rows {
         self.to_onset.append_option(e.slip_onset_ns.map(|o| o - end_ns));
         self.phase.append_value(phase_at(e, end_ns - 1));
         self.oracle.append_option(e.oracle_p_unstable);
+        self.observable_oracle.append_option(e.observable_oracle_p_unstable);
         for (b, split) in self.splits.iter_mut().zip([s.random, s.objects, s.poses]) {
             b.append_value(split.name());
         }
@@ -1016,6 +1021,7 @@ impl Rows {
             Arc::new(self.to_onset.finish()),
             Arc::new(self.phase.finish()),
             Arc::new(self.oracle.finish()),
+            Arc::new(self.observable_oracle.finish()),
         ];
         for b in &mut self.splits {
             cols.push(Arc::new(b.finish()));

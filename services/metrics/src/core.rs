@@ -577,7 +577,7 @@ mod tests {
             let outcome = if u { Outcome::Slip } else { Outcome::Pass };
             sc.event(robot, &ev(start + 19 * S, ep, EventKind::PhaseOutcome { phase: Phase::Stability, outcome }));
         }
-        sc.event(robot, &ev(start + 22 * S, ep, EventKind::GroundTruth { unstable, slip_onset_ns: onset, oracle_p_unstable: Some(0.9) }));
+        sc.event(robot, &ev(start + 22 * S, ep, EventKind::GroundTruth { unstable, slip_onset_ns: onset, oracle_p_unstable: Some(0.9), observable_oracle_p_unstable: Some(0.2) }));
     }
 
     fn pred(robot: &str, ep: u64, end: i64, p: f32, phase: Phase) -> Prediction {

@@ -525,7 +525,7 @@ fn plan_folder(dir: &Path) -> std::result::Result<Plan, FolderReport> {
         events.push((next, EventKind::PhaseOutcome { phase: *phase, outcome: *o }));
     }
     let unstable = outcomes.get(&Phase::Stability).map(|o| o.is_unstable());
-    events.push((end, EventKind::GroundTruth { unstable, slip_onset_ns: None, oracle_p_unstable: None }));
+    events.push((end, EventKind::GroundTruth { unstable, slip_onset_ns: None, oracle_p_unstable: None, observable_oracle_p_unstable: None }));
     events.sort_by_key(|e| e.0);
     // f/t
     let mut ft = Vec::new();

@@ -1,8 +1,7 @@
 //! Prints label statistics of the physics alone (no sensor rendering) for
 //! tuning: `cargo run --release -p temu-sim --example calibrate -- 2000`.
-use temu_sim::physics::{self, Hidden, Shake};
-use temu_sim::rng::Rng;
-use temu_sim::{catalog, SimConfig, Simulator};
+use temu_sim::physics;
+use temu_sim::{SimConfig, Simulator};
 
 fn main() {
     let n: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(1000);
@@ -15,12 +14,10 @@ fn main() {
     let mut by_force = std::collections::BTreeMap::<u64, (u64, u64)>::new();
     let mut by_pose = std::collections::BTreeMap::<u8, (u64, u64)>::new();
     let mut oracle_right = 0u64;
+    let mut observable_right = 0u64;
     let mut labelled = 0u64;
     for plan in sim.plans().take(n as usize) {
-        let obj = catalog::OBJECTS[plan.object];
-        let pose = catalog::pose(plan.pose).unwrap();
-        let h = Hidden::draw(obj, pose, plan.force_level_n, &cfg.physics, &mut Rng::derive(1, &[0, plan.index, 2]));
-        let shake = Shake::draw(&cfg.physics, &mut Rng::derive(1, &[0, plan.index, 3]));
+        let (h, shake) = sim.hidden(&plan);
         let traj = physics::simulate(&h, &cfg, &plan.timing, shake);
         let o = traj.tallies[2].outcome(&cfg.physics);
         let idx = match o { None => 0, Some(temu_schemas::Outcome::Pass) => 1, Some(temu_schemas::Outcome::Slip) => 2, Some(temu_schemas::Outcome::Drop) => 3 };
@@ -31,15 +28,16 @@ fn main() {
             e.0 += 1; e.1 += o.is_unstable() as u64;
             let e = by_pose.entry(plan.pose).or_default();
             e.0 += 1; e.1 += o.is_unstable() as u64;
-            let p = physics::oracle(&h, &cfg, &plan.timing, traj.at_stability, &mut Rng::derive(1, &[0, plan.index, 4])).unwrap();
-            if (p >= 0.5) == o.is_unstable() { oracle_right += 1; }
+            let (full, observable) = sim.oracles(&plan, &h, &traj);
+            if (full.unwrap() >= 0.5) == o.is_unstable() { oracle_right += 1; }
+            if (observable.unwrap() >= 0.5) == o.is_unstable() { observable_right += 1; }
         }
     }
     println!("n={n} before_stability={} pass={} slip={} drop={}", counts[0], counts[1], counts[2], counts[3]);
     println!("labelled: pass {:.1}% slip {:.1}% drop {:.1}%  (PoseIt 62.4/25.7/11.8); failed before stability {:.1}% (PoseIt ~9%)",
         100.0 * counts[1] as f64 / labelled as f64, 100.0 * counts[2] as f64 / labelled as f64, 100.0 * counts[3] as f64 / labelled as f64,
         100.0 * counts[0] as f64 / n as f64);
-    println!("oracle accuracy {:.3}", oracle_right as f64 / labelled as f64);
+    println!("oracle accuracy {:.3}, observable oracle {:.3}", oracle_right as f64 / labelled as f64, observable_right as f64 / labelled as f64);
     for (f, (a, u)) in by_force { println!("  F{f}: unstable {:.2} of {a}", u as f64 / a as f64); }
     for (p, (a, u)) in by_pose { print!(" p{p}:{:.2}", u as f64 / a as f64); }
     println!();

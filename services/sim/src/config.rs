@@ -81,14 +81,32 @@ impl Default for Phases {
 }
 
 /// The hidden physics' tunables. Defaults are calibrated to PoseIt's label
-/// balance (see the crate docs and `temu sim --stats`).
+/// balance — 62.4 % pass / 25.7 % slip / 11.8 % drop of labelled episodes,
+/// ~9 % lost before the shake — by
+/// `cargo run --release -p temu-sim --example calibrate -- 800`, which gives
+/// pass 63.5 % / slip 18.1 % / drop 18.4 %, 9.6 % lost before the shake (the
+/// label counts of a `temu sim` run are printed at its end).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Physics {
     /// Kinetic / static friction ratio.
     pub kinetic_ratio: f64,
-    /// Contact radius at 10 N normal force, metres (grows as N^(1/3)).
-    pub contact_radius_10n_m: f64,
+    /// Scale of every catalog object's median friction against the gel pads
+    /// (calibrates the label balance).
+    pub friction_scale: f64,
+    /// Median effective modulus E* of the GelSight gel against an object,
+    /// pascals: sets the Hertzian patch size on curved objects (~6 mm radius
+    /// on a tennis ball at 10 N with the default).
+    pub gel_modulus_pa: f64,
+    /// Log-normal sigma of the gel modulus between episodes (gel batches,
+    /// wear, temperature).
+    pub gel_modulus_sigma: f64,
+    /// Log-normal sigma of the actual grip force around the command (the
+    /// gripper's force loop).
+    pub force_sigma: f64,
+    /// Share of the commanded force that never builds up on the softest
+    /// object (scaled by the object's softness).
+    pub soft_force_loss: f64,
     /// Translational slip speed per unit of excess load ratio, m/s.
     pub slip_speed_mps: f64,
     /// Rotational slip speed per unit of excess load ratio, rad/s.
@@ -119,8 +137,12 @@ pub struct Physics {
 impl Default for Physics {
     fn default() -> Self {
         Physics {
-            kinetic_ratio: 0.8,
-            contact_radius_10n_m: 0.0062,
+            kinetic_ratio: 0.5,
+            friction_scale: 0.72,
+            gel_modulus_pa: 1.15e6,
+            gel_modulus_sigma: 0.2,
+            force_sigma: 0.2,
+            soft_force_loss: 0.5,
             slip_speed_mps: 0.006,
             twist_speed_radps: 0.25,
             placement_sigma_m: 0.004,
@@ -223,7 +245,8 @@ impl SimConfig {
         }
         let ph = &self.physics;
         for (field, v) in [
-            ("physics.contact_radius_10n_m", ph.contact_radius_10n_m),
+            ("physics.gel_modulus_pa", ph.gel_modulus_pa),
+            ("physics.friction_scale", ph.friction_scale),
             ("physics.slip_speed_mps", ph.slip_speed_mps),
             ("physics.twist_speed_radps", ph.twist_speed_radps),
             ("physics.shake_hz_min", ph.shake_hz_min),
@@ -242,10 +265,15 @@ impl SimConfig {
             ("physics.shake_accel_mps2", ph.shake_accel_mps2),
             ("physics.shake_roll_rad", ph.shake_roll_rad),
             ("physics.shake_sigma", ph.shake_sigma),
+            ("physics.gel_modulus_sigma", ph.gel_modulus_sigma),
+            ("physics.force_sigma", ph.force_sigma),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, format!("must be zero or positive, got {v}"));
             }
+        }
+        if !(ph.soft_force_loss >= 0.0 && ph.soft_force_loss < 1.0) {
+            return bad("physics.soft_force_loss", format!("must be in [0, 1), got {}", ph.soft_force_loss));
         }
         if !(ph.kinetic_ratio > 0.0 && ph.kinetic_ratio <= 1.0) {
             return bad("physics.kinetic_ratio", format!("must be in (0, 1], got {}", ph.kinetic_ratio));

@@ -24,6 +24,7 @@ const PURPOSE_SHAKE: u64 = 3;
 const PURPOSE_ORACLE: u64 = 4;
 const PURPOSE_BIAS: u64 = 5;
 const PURPOSE_RIG: u64 = 6;
+const PURPOSE_OBSERVABLE_ORACLE: u64 = 7;
 const PURPOSE_SENSOR: u64 = 100;
 
 /// What an episode is and when it runs, decided before any physics.
@@ -123,19 +124,41 @@ impl Simulator {
         })
     }
 
-    /// Simulates one planned episode. Event `seq`s are left at 0: see [`EventSeq`].
-    pub fn generate(&self, plan: &EpisodePlan) -> Episode {
+    /// The hidden physics and the shake of a planned episode (what
+    /// [`Simulator::generate`] simulates; cheap).
+    pub fn hidden(&self, plan: &EpisodePlan) -> (Hidden, Shake) {
         let cfg = &self.cfg;
         let object = OBJECTS[plan.object];
         let pose_spec = pose(plan.pose).expect("plans draw poses below NUM_POSES");
         let hidden =
             Hidden::draw(object, pose_spec, plan.force_level_n, &cfg.physics, &mut self.rng(plan.index, PURPOSE_HIDDEN));
         let shake = Shake::draw(&cfg.physics, &mut self.rng(plan.index, PURPOSE_SHAKE));
-        let traj = physics::simulate(&hidden, cfg, &plan.timing, shake);
-        let oracle =
-            physics::oracle(&hidden, cfg, &plan.timing, traj.at_stability, &mut self.rng(plan.index, PURPOSE_ORACLE));
+        (hidden, shake)
+    }
 
-        let mut messages = self.events(plan, &hidden, &traj, oracle);
+    /// Both oracles of an episode: (full-information, observable).
+    pub fn oracles(&self, plan: &EpisodePlan, hidden: &Hidden, traj: &Trajectory) -> (Option<f64>, Option<f64>) {
+        let (cfg, t) = (&self.cfg, &plan.timing);
+        let full = physics::oracle(hidden, cfg, t, traj.at_stability, &mut self.rng(plan.index, PURPOSE_ORACLE));
+        let observable = physics::observable_oracle(
+            hidden,
+            cfg,
+            t,
+            traj.at_stability,
+            &mut self.rng(plan.index, PURPOSE_OBSERVABLE_ORACLE),
+        );
+        (full, observable)
+    }
+
+    /// Simulates one planned episode. Event `seq`s are left at 0: see [`EventSeq`].
+    pub fn generate(&self, plan: &EpisodePlan) -> Episode {
+        let cfg = &self.cfg;
+        let (hidden, shake) = self.hidden(plan);
+        let object = hidden.object;
+        let traj = physics::simulate(&hidden, cfg, &plan.timing, shake);
+        let oracles = self.oracles(plan, &hidden, &traj);
+
+        let mut messages = self.events(plan, &hidden, &traj, oracles);
         let events: Vec<EpisodeEvent> = messages
             .iter()
             .filter_map(|m| if let Message::Event(e) = m { Some(e.clone()) } else { None })
@@ -146,6 +169,7 @@ impl Simulator {
             friction: hidden.friction as f32,
             lever_arm_m: hidden.lever_arm_m() as f32,
             shake_accel_mps2: shake.accel_mps2 as f32,
+            actual_force_n: Some(hidden.actual_force_n as f32),
         });
         self.sensor_messages(plan, &hidden, &traj, &mut messages);
         // Stable sort: events keep their production order at equal stamps.
@@ -153,7 +177,7 @@ impl Simulator {
         Episode { plan: *plan, record, messages }
     }
 
-    fn events(&self, plan: &EpisodePlan, h: &Hidden, traj: &Trajectory, oracle: Option<f64>) -> Vec<Message> {
+    fn events(&self, plan: &EpisodePlan, h: &Hidden, traj: &Trajectory, oracles: (Option<f64>, Option<f64>)) -> Vec<Message> {
         let p = &self.cfg.physics;
         let t = &plan.timing;
         let mut out = Vec::with_capacity(12);
@@ -187,7 +211,15 @@ impl Simulator {
             Some(true) => Some(traj.tallies[2].first_slip_ns.unwrap_or(t.phase_start_ns(2))),
             _ => None,
         };
-        push(last, EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable: oracle.map(|p| p as f32) });
+        push(
+            last,
+            EventKind::GroundTruth {
+                unstable,
+                slip_onset_ns,
+                oracle_p_unstable: oracles.0.map(|p| p as f32),
+                observable_oracle_p_unstable: oracles.1.map(|p| p as f32),
+            },
+        );
         out
     }
 
@@ -216,14 +248,27 @@ impl Simulator {
                 let header = Header { stamp_ns, seq: k as u64 };
                 let s = traj.at(t, stamp_ns);
                 let msg = match stream {
-                    Stream::Tactile => Message::Tactile(sensors::tactile(&self.rig, h, s, res.tactile, header, &mut rng)),
-                    Stream::Rgb => Message::Rgb(sensors::camera(View::Full, h, s, res.rgb, header, &mut rng)),
-                    Stream::SideCam => Message::SideCam(sensors::camera(View::Side, h, s, res.side_cam, header, &mut rng)),
-                    Stream::TopCam => Message::TopCam(sensors::camera(View::Top, h, s, res.top_cam, header, &mut rng)),
-                    Stream::ForceTorque => {
-                        Message::ForceTorque(sensors::force_torque(h, s, &bias, stamp_ns as f64 * 1e-9, header, &mut rng))
+                    Stream::Tactile => {
+                        Message::Tactile(sensors::tactile(&self.rig, &bias, h, s, res.tactile, header, &mut rng))
                     }
-                    Stream::Gripper => Message::Gripper(sensors::gripper(h, s, header, &mut rng)),
+                    Stream::Rgb => Message::Rgb(sensors::camera(View::Full, &bias, h, s, res.rgb, header, &mut rng)),
+                    Stream::SideCam => {
+                        Message::SideCam(sensors::camera(View::Side, &bias, h, s, res.side_cam, header, &mut rng))
+                    }
+                    Stream::TopCam => {
+                        Message::TopCam(sensors::camera(View::Top, &bias, h, s, res.top_cam, header, &mut rng))
+                    }
+                    Stream::ForceTorque => Message::ForceTorque(sensors::force_torque(
+                        &self.rig,
+                        h,
+                        s,
+                        &bias,
+                        stamp_ns as f64 * 1e-9,
+                        (stamp_ns - t.start_ns) as f64 * 1e-9,
+                        header,
+                        &mut rng,
+                    )),
+                    Stream::Gripper => Message::Gripper(sensors::gripper(h, s, &bias, header, &mut rng)),
                     Stream::Joints => Message::Joints(sensors::joints(s, header, &mut rng)),
                     Stream::Events => unreachable!("events are not sampled"),
                 };
@@ -245,6 +290,8 @@ pub struct LabelStats {
     /// Fraction of labelled episodes with an oracle estimate that the oracle
     /// (P ≥ 0.5) classifies right; NaN when no episode has one (not simulated).
     pub oracle_accuracy: f64,
+    /// The same for the observable oracle (what the sensors could know).
+    pub observable_oracle_accuracy: f64,
 }
 
 impl LabelStats {
@@ -252,6 +299,7 @@ impl LabelStats {
         use temu_schemas::Outcome;
         let mut s = LabelStats { episodes: records.len() as u64, ..Default::default() };
         let (mut right, mut judged) = (0u64, 0u64);
+        let (mut obs_right, mut obs_judged) = (0u64, 0u64);
         for r in records {
             match r.outcome(Phase::Stability) {
                 None => s.failed_before_stability += 1,
@@ -263,8 +311,13 @@ impl LabelStats {
                 judged += 1;
                 right += ((p >= 0.5) == u) as u64;
             }
+            if let (Some(u), Some(p)) = (r.unstable, r.observable_oracle_p_unstable) {
+                obs_judged += 1;
+                obs_right += ((p >= 0.5) == u) as u64;
+            }
         }
         s.oracle_accuracy = if judged == 0 { f64::NAN } else { right as f64 / judged as f64 };
+        s.observable_oracle_accuracy = if obs_judged == 0 { f64::NAN } else { obs_right as f64 / obs_judged as f64 };
         s
     }
 

@@ -10,9 +10,14 @@
 //!   the gripper frame, `a_com` including the wrist's angular motion) and with
 //!   a torque about the pad normal `τ = (r × F)_x − I α_x`, `r` the lever arm
 //!   from the contact centre to the centre of mass.
+//! - `N` is the grip force the fingers actually apply, not the command: a
+//!   force-controlled gripper settles around its command (and short of it on
+//!   soft objects), see [`Hidden::draw`].
 //! - Two pads at normal force `N` resist shear up to `2 μ N` and torsion up to
-//!   `2 · (3π/16) μ N a` (Hertzian patch of radius `a ∝ N^(1/3)`). The load
-//!   ratio is the elliptic limit-surface norm `λ = √((|F_t|/2μN)² + (τ/τ_max)²)`.
+//!   `2 μ N r_t`, `r_t` the mean distance of the contact pressure from the
+//!   patch centre ([`Contact`]: a Hertzian disc on a sphere, a Hertzian strip
+//!   on a cylinder, the pad-filling face of a flat object). The load ratio is
+//!   the elliptic limit-surface norm `λ = √((|F_t|/2μN)² + (τ/τ_max)²)`.
 //! - λ < 1: stick, with an incipient-slip annulus at the rim whose stick radius
 //!   is `c = a (1 − λ)^(1/3)` (Cattaneo–Mindlin) — what the GelSight markers show.
 //!   λ ≥ 1: gross slip, which continues until λ falls below the kinetic ratio
@@ -23,7 +28,7 @@
 //!   slide or twist past the drop thresholds), `slip` when the slide or twist
 //!   within the phase passes the slip thresholds, else `pass`.
 
-use crate::catalog::{ObjectSpec, PoseSpec};
+use crate::catalog::{ObjectSpec, PoseSpec, Surface};
 use crate::config::{Physics, SimConfig};
 use crate::rng::Rng;
 
@@ -154,12 +159,32 @@ impl Shake {
     }
 }
 
+/// Half the side of a GelSight pad (a 20 mm square), metres.
+pub const PAD_HALF_M: f64 = 0.01;
+
+/// The contact patch on one pad, in the pad plane (y sideways, z along the
+/// approach axis).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Contact {
+    /// Half-extents of the patch along y and z, metres (a disc has both equal).
+    pub half: [f64; 2],
+    /// Ellipsoidal (Hertzian) pressure profile; false: even pressure (a flat face).
+    pub hertzian: bool,
+    /// Mean distance of the pressure from the centre: the torsional lever, metres.
+    pub torsion_radius: f64,
+    /// Peak indentation of the gel, metres (what the GelSight's shading shows).
+    pub indentation_m: f64,
+}
+
 /// The hidden state of an episode that is fixed for its whole run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Hidden {
     pub object: ObjectSpec,
     pub pose: PoseSpec,
+    /// The commanded grip force (PoseIt's force level), newtons.
     pub force_level_n: f64,
+    /// The grip force the fingers actually apply once closed, newtons.
+    pub actual_force_n: f64,
     pub friction: f64,
     /// Lever arm at rest, gripper frame: (0, sideways placement, along approach).
     pub lever: V3,
@@ -167,22 +192,53 @@ pub struct Hidden {
     pub inertia_x: f64,
     /// Contact height of the grasp point when the object stands on the table.
     pub grasp_height_m: f64,
+    /// This episode's effective gel modulus E*, pascals (gel batch, wear, temperature).
+    pub gel_modulus_pa: f64,
 }
 
 impl Hidden {
     pub fn draw(object: ObjectSpec, pose: PoseSpec, force_level_n: f64, p: &Physics, rng: &mut Rng) -> Hidden {
-        let friction = object.friction * rng.lognormal(object.friction_spread);
+        let friction = Self::draw_friction(&object, p, rng);
         let side = p.placement_sigma_m * rng.normal();
         let along = (object.com_offset_m + p.lever_sigma_m * rng.normal()).clamp(0.0, object.length_m * 0.45);
         let inertia_x = object.mass_kg * (object.depth_m.powi(2) + object.length_m.powi(2)) / 12.0;
+        let actual_force_n = Self::draw_actual_force(&object, force_level_n, p, rng);
+        let gel_modulus_pa = p.gel_modulus_pa * rng.lognormal(p.gel_modulus_sigma);
         Hidden {
             object,
             pose,
             force_level_n,
+            actual_force_n,
             friction,
             lever: [0.0, side, along],
             inertia_x,
             grasp_height_m: along + object.length_m / 2.0,
+            gel_modulus_pa,
+        }
+    }
+
+    /// The friction coefficient of one grasp: the object's median times a
+    /// log-normal spread (surface state, dust, where the pads land).
+    pub fn draw_friction(object: &ObjectSpec, p: &Physics, rng: &mut Rng) -> f64 {
+        p.friction_scale * object.friction * rng.lognormal(object.friction_spread)
+    }
+
+    /// The grip force one grasp actually applies for a command: the force
+    /// loop settles within `force_sigma` (log-normal) of the command, and a
+    /// soft object gives way under the fingers so that up to
+    /// `soft_force_loss` of the command never builds up.
+    pub fn draw_actual_force(object: &ObjectSpec, command_n: f64, p: &Physics, rng: &mut Rng) -> f64 {
+        command_n * (1.0 - p.soft_force_loss * object.softness) * rng.lognormal(p.force_sigma)
+    }
+
+    /// The same grasp with what no sensor observes — the friction
+    /// coefficient and the actual grip force — redrawn from their priors:
+    /// one rollout of the observable oracle.
+    pub fn redraw_unobservable(&self, p: &Physics, rng: &mut Rng) -> Hidden {
+        Hidden {
+            friction: Self::draw_friction(&self.object, p, rng),
+            actual_force_n: Self::draw_actual_force(&self.object, self.force_level_n, p, rng),
+            ..*self
         }
     }
 
@@ -190,9 +246,46 @@ impl Hidden {
         norm(self.lever)
     }
 
-    /// Hertzian contact radius at normal force `n`.
-    pub fn contact_radius(&self, p: &Physics, n: f64) -> f64 {
-        (p.contact_radius_10n_m * (n.max(0.0) / 10.0).cbrt()).min(self.object.depth_m / 2.0).max(1e-4)
+    /// The contact patch at normal force `n` (Hertz for curved surfaces,
+    /// K. L. Johnson, *Contact Mechanics*, §4.2 and §5.2 — disc radius
+    /// `a = (3NR/4E*)^(1/3)`, strip half-width `b = (4NR/πLE*)^(1/2)`; a flat
+    /// face fills the pad up to its own extent, conforming a little further
+    /// as the force rises). Patches are clipped to the pad.
+    pub fn contact(&self, n: f64) -> Contact {
+        let n = n.max(0.0);
+        let e = self.gel_modulus_pa;
+        let o = &self.object;
+        // The face under the pad cannot be larger than the object.
+        let face = [(o.depth_m / 2.0).min(PAD_HALF_M), (o.length_m / 2.0).min(PAD_HALF_M)];
+        match o.surface {
+            Surface::Sphere(r) => {
+                let a = (3.0 * n * r / (4.0 * e)).cbrt().clamp(1e-4, face[0].min(face[1]));
+                Contact { half: [a, a], hertzian: true, torsion_radius: 3.0 * std::f64::consts::PI / 16.0 * a, indentation_m: a * a / r }
+            }
+            Surface::Cylinder(r) => {
+                let len = 2.0 * face[1];
+                let b = (4.0 * n * r / (std::f64::consts::PI * len * e)).sqrt().clamp(1e-4, face[0]);
+                // A strip of half-length l: the pressure's mean distance from
+                // the centre is about l/2 along it, widened by b.
+                let l = face[1];
+                Contact {
+                    half: [b, l],
+                    hertzian: true,
+                    torsion_radius: 0.5 * l + 0.3 * b,
+                    indentation_m: b * b / (2.0 * r),
+                }
+            }
+            Surface::Flat => {
+                // Gel conforming to a flat face: 80 % of the face at first
+                // touch, all of it by ~20 N.
+                let fill = 0.8 + 0.2 * (1.0 - (-n / 10.0).exp());
+                let half = [(face[0] * fill).max(1e-4), (face[1] * fill).max(1e-4)];
+                // Uniform pressure on a rectangle: mean distance ≈ 0.38 (hy + hz)
+                // (0.765 h for a square of half-side h).
+                let area = 4.0 * half[0] * half[1];
+                Contact { half, hertzian: false, torsion_radius: 0.38 * (half[0] + half[1]), indentation_m: n / area / e * 2e-3 }
+            }
+        }
     }
 }
 
@@ -239,7 +332,7 @@ pub fn kinematics(h: &Hidden, timing: &Timing, shake: &Shake, t_ns: i64) -> Kine
         k.vel = [0.0, 0.0, (z1 - z0) * sd / d];
         k.acc = [0.0, 0.0, (z1 - z0) * sdd / (d * d)];
     };
-    let f = h.force_level_n;
+    let f = h.actual_force_n;
     let i = (0..5).rev().find(|&i| t_ns >= timing.phase_start_ns(i)).unwrap_or(0);
     let (u, d) = phase_of(i);
     match i {
@@ -338,14 +431,14 @@ pub struct Loads {
     pub torque_x: f64,
     pub shear_capacity: f64,
     pub torsion_capacity: f64,
-    pub contact_radius: f64,
+    pub contact: Contact,
     /// Load ratio λ.
     pub ratio: f64,
     pub shear_ratio: f64,
     pub torsion_ratio: f64,
 }
 
-pub fn loads(h: &Hidden, p: &Physics, k: &Kinematics, lever: V3) -> Loads {
+pub fn loads(h: &Hidden, k: &Kinematics, lever: V3) -> Loads {
     let r = gripper_rotation(k.tilt_x, k.tilt_y, k.roll);
     let g_g = mat_t_vec(&r, [0.0, 0.0, -G]);
     let a_g = mat_t_vec(&r, k.acc);
@@ -356,9 +449,9 @@ pub fn loads(h: &Hidden, p: &Physics, k: &Kinematics, lever: V3) -> Loads {
     let force = scale(sub(g_g, a_com), m * k.load_share);
     let torque_x = (cross(lever, force)[0] - h.inertia_x * k.alpha_x) * k.load_share;
     let n = k.normal_n;
-    let a = h.contact_radius(p, n);
+    let contact = h.contact(n);
     let shear_capacity = 2.0 * h.friction * n;
-    let torsion_capacity = 2.0 * (3.0 * std::f64::consts::PI / 16.0) * h.friction * n * a;
+    let torsion_capacity = 2.0 * h.friction * n * contact.torsion_radius;
     let shear = (force[1] * force[1] + force[2] * force[2]).sqrt();
     let (shear_ratio, torsion_ratio) = if k.load_share <= 0.0 {
         (0.0, 0.0)
@@ -372,7 +465,7 @@ pub fn loads(h: &Hidden, p: &Physics, k: &Kinematics, lever: V3) -> Loads {
         torque_x,
         shear_capacity,
         torsion_capacity,
-        contact_radius: a,
+        contact,
         ratio: (shear_ratio * shear_ratio + torsion_ratio * torsion_ratio).sqrt(),
         shear_ratio,
         torsion_ratio,
@@ -516,7 +609,7 @@ pub fn simulate(h: &Hidden, cfg: &SimConfig, timing: &Timing, shake: Shake) -> T
             }
         }
         let was_dropped = slip.dropped;
-        let l = loads(h, p, &kin, slip.lever(h));
+        let l = loads(h, &kin, slip.lever(h));
         let was_slipping = slip.slipping;
         let (ds, dw) = if kin.released { (0.0, 0.0) } else { slip.step(p, &l, DT) };
         let t = &mut tallies[ph];
@@ -551,7 +644,7 @@ pub fn stability_rollout(h: &Hidden, cfg: &SimConfig, timing: &Timing, start: Sl
     for step in 0..steps {
         let t_ns = t0 + (step as f64 * ORACLE_DT * 1e9) as i64;
         let kin = kinematics(h, timing, &shake, t_ns);
-        let l = loads(h, p, &kin, slip.lever(h));
+        let l = loads(h, &kin, slip.lever(h));
         let (ds, dw) = slip.step(p, &l, ORACLE_DT);
         tally.slide_m += ds;
         tally.twist_rad += dw;
@@ -563,9 +656,9 @@ pub fn stability_rollout(h: &Hidden, cfg: &SimConfig, timing: &Timing, start: Sl
     tally.outcome(p).is_some_and(|o| o.is_unstable())
 }
 
-/// The oracle: P(unstable | hidden physics and the state at the start of the
-/// stability phase), from `rollouts` fresh shakes. `None` when the object was
-/// already gone before the shake.
+/// The full-information oracle: P(unstable | hidden physics and the state at
+/// the start of the stability phase), from `rollouts` fresh shakes. `None`
+/// when the object was already gone before the shake.
 pub fn oracle(h: &Hidden, cfg: &SimConfig, timing: &Timing, at_stability: SlipState, rng: &mut Rng) -> Option<f64> {
     if at_stability.dropped {
         return None;
@@ -575,6 +668,33 @@ pub fn oracle(h: &Hidden, cfg: &SimConfig, timing: &Timing, at_stability: SlipSt
         .filter(|_| {
             let shake = Shake::draw(&cfg.physics, rng);
             stability_rollout(h, cfg, timing, at_stability, shake)
+        })
+        .count();
+    Some(unstable as f64 / k as f64)
+}
+
+/// The observable oracle: like [`oracle`], but each rollout also redraws what
+/// no sensor observes — the friction coefficient and the actual grip force —
+/// from their priors ([`Hidden::redraw_unobservable`]), keeping what the
+/// sensors do see (object, pose, command, lever arm, the state at the start
+/// of the shake). A model that reads every sensor perfectly can do about as
+/// well as this; the full-information oracle is out of any model's reach.
+pub fn observable_oracle(
+    h: &Hidden,
+    cfg: &SimConfig,
+    timing: &Timing,
+    at_stability: SlipState,
+    rng: &mut Rng,
+) -> Option<f64> {
+    if at_stability.dropped {
+        return None;
+    }
+    let k = cfg.oracle_rollouts.max(1);
+    let unstable = (0..k)
+        .filter(|_| {
+            let redrawn = h.redraw_unobservable(&cfg.physics, rng);
+            let shake = Shake::draw(&cfg.physics, rng);
+            stability_rollout(&redrawn, cfg, timing, at_stability, shake)
         })
         .count();
     Some(unstable as f64 / k as f64)

@@ -14,14 +14,7 @@ fn physics_outcomes(n: usize, seed: u64) -> Vec<(f64, f64, f64, Option<Outcome>)
     sim.plans()
         .take(n)
         .map(|plan| {
-            let h = Hidden::draw(
-                OBJECTS[plan.object],
-                catalog::pose(plan.pose).unwrap(),
-                plan.force_level_n,
-                &cfg.physics,
-                &mut Rng::derive(seed, &[0, plan.index, 2]),
-            );
-            let shake = Shake::draw(&cfg.physics, &mut Rng::derive(seed, &[0, plan.index, 3]));
+            let (h, shake) = sim.hidden(&plan);
             let traj = physics::simulate(&h, &cfg, &plan.timing, shake);
             (plan.force_level_n, h.object.mass_kg, h.lever_arm_m(), traj.tallies[2].outcome(&cfg.physics))
         })
@@ -31,6 +24,17 @@ fn physics_outcomes(n: usize, seed: u64) -> Vec<(f64, f64, f64, Option<Outcome>)
 fn unstable_rate<'a>(rows: impl Iterator<Item = &'a (f64, f64, f64, Option<Outcome>)>) -> (f64, usize) {
     let labelled: Vec<bool> = rows.filter_map(|r| r.3.map(|o| o.is_unstable())).collect();
     (labelled.iter().filter(|u| **u).count() as f64 / labelled.len() as f64, labelled.len())
+}
+
+#[test]
+fn label_balance_and_losses_before_the_shake_are_poseits() {
+    // PoseIt: 62.4 % of labelled episodes pass the shake; ~9 % of episodes
+    // lose the object before it.
+    let rows = physics_outcomes(1600, 13);
+    let (unstable, labelled) = unstable_rate(rows.iter());
+    let lost = (rows.len() - labelled) as f64 / rows.len() as f64;
+    assert!((0.56..0.69).contains(&(1.0 - unstable)), "pass share {}", 1.0 - unstable);
+    assert!((0.06..0.13).contains(&lost), "lost before the shake {lost}");
 }
 
 #[test]
@@ -70,7 +74,8 @@ fn controlled_changes_move_the_load_ratio_the_right_way() {
     let cfg = SimConfig::default();
     let sim = Simulator::new(cfg.clone(), 3, 0).unwrap();
     let plan = sim.plans().next().unwrap();
-    let base = Hidden::draw(OBJECTS[7], catalog::pose(3).unwrap(), 15.0, &cfg.physics, &mut Rng::new(5));
+    let mut base = Hidden::draw(OBJECTS[7], catalog::pose(3).unwrap(), 40.0, &cfg.physics, &mut Rng::new(5));
+    base.actual_force_n = 40.0;
     let shake = Shake::draw(&cfg.physics, &mut Rng::new(6));
     let peak = |h: &Hidden| {
         let t = physics::simulate(h, &cfg, &plan.timing, shake);
@@ -82,7 +87,7 @@ fn controlled_changes_move_the_load_ratio_the_right_way() {
     let mut long = base;
     long.lever[2] *= 1.5;
     let mut firm = base;
-    firm.force_level_n = 40.0;
+    firm.actual_force_n = 80.0;
     let b = peak(&base);
     assert!(peak(&heavy) > b, "mass");
     assert!(peak(&long) > b, "lever arm");

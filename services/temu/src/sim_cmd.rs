@@ -131,4 +131,10 @@ pub fn print_label_stats(s: &LabelStats) {
     if s.oracle_accuracy.is_finite() {
         println!("oracle accuracy (P(unstable | hidden physics) ≥ 0.5): {:.1} %", 100.0 * s.oracle_accuracy);
     }
+    if s.observable_oracle_accuracy.is_finite() {
+        println!(
+            "observable oracle accuracy (friction and actual grip force redrawn from their priors): {:.1} %",
+            100.0 * s.observable_oracle_accuracy
+        );
+    }
 }

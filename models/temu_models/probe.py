@@ -1,0 +1,197 @@
+"""`temu-models probe`: how much each modality tells about the label, without training the big models.
+
+Simple per-modality features of the decision windows (the window that ends where the shake starts), then a
+logistic regression and a small gradient-boosted model on each modality alone and on all of them together,
+scored on the test part of the random and the leave-objects-out splits (trained on train + val: the probes have
+no hyper-parameters to choose). The features (one row per window; the window's last timestep is "now"):
+
+| modality | features |
+|---|---|
+| `gripper` | grasp-force command, measured width and measured force at the last timestep (proprio 12–14) |
+| `ft` | per-axis means of the last second's readings; the lift step (last second minus the window's first present second); torque magnitude; force spread within the last second (vibration) |
+| `joints` | joint positions at the last timestep; mean |joint velocity| over the window |
+| `rgb` | the first 16 principal components of the main camera's last frame |
+| `tactile` | the first 16 principal components of the last (reference-subtracted) tactile frame; contact area (share of pixels that changed by more than 4 % of full scale); mean |change| inside it; shear proxy (mean |difference| between the last frame and the first one in contact: the markers' travel) |
+
+PCA is fitted on the training part only. A target of the simulator-fidelity work: every single modality at most
+75 % accurate, all together within 5 points of the observable oracle.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .data import Dataset
+from .metrics import observable_oracle_accuracy, oracle_accuracy
+
+MODALITIES = ("gripper", "ft", "joints", "rgb", "tactile")
+PCA_COMPONENTS = 16
+CHANGED = 0.04  # tactile: |change| above 4 % of full scale counts as contact
+
+
+def _last_present(mask: np.ndarray) -> np.ndarray:
+    """Index of the last present timestep per row (0 when none is)."""
+    T = mask.shape[1]
+    rev = np.argmax(mask[:, ::-1] > 0, axis=1)
+    return np.where(mask.any(axis=1), T - 1 - rev, 0)
+
+
+def _first_present(mask: np.ndarray) -> np.ndarray:
+    return np.argmax(mask > 0, axis=1)
+
+
+def _at(x: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return x[np.arange(len(x)), t]
+
+
+def _raw_numeric(ds: Dataset, name: str) -> np.ndarray:
+    """`ft` / `proprio` in physical units (the loader standardises them with the spec's constants)."""
+    x = ds.inputs[name].astype(np.float64)
+    norm = ds.spec.get("normalization")
+    if norm is None:
+        return x
+    mean = np.asarray(norm[f"{name}_mean"], np.float64)
+    std = np.asarray(norm[f"{name}_std"], np.float64)
+    present = ds.masks[name] > 0
+    x[present] = x[present] * std + mean
+    return x
+
+
+def numeric_features(ds: Dataset) -> dict[str, np.ndarray]:
+    """The features that need no fitting: gripper, ft, joints, and tactile's area / intensity / shear."""
+    out: dict[str, np.ndarray] = {}
+    if "proprio" in ds.inputs:
+        p = _raw_numeric(ds, "proprio")
+        last = _at(p, _last_present(ds.masks["proprio"]))
+        out["gripper"] = last[:, 12:15]
+        out["joints"] = np.concatenate([last[:, :6], np.abs(p[:, :, 6:12]).mean(axis=1)], axis=1)
+    if "ft" in ds.inputs:
+        f = _raw_numeric(ds, "ft")  # [N, T, readings, 6]
+        m = ds.masks["ft"]
+        last = _at(f, _last_present(m))
+        first = _at(f, _first_present(m))
+        last_mean = last.mean(axis=1)
+        step = last_mean - first.mean(axis=1)
+        torque = np.linalg.norm(last_mean[:, 3:6], axis=1, keepdims=True)
+        spread = last[:, :, :3].std(axis=1)
+        out["ft"] = np.concatenate([last_mean, step, torque, spread], axis=1)
+    return out
+
+
+def _last_frame(ds: Dataset, name: str) -> np.ndarray:
+    """The last frame (3 channels) of the last present timestep, flattened."""
+    x = ds.inputs[name]
+    t = _last_present(ds.masks[name])
+    step = _at(x, t)  # [N, F*3, H, W]
+    return step[:, -3:].reshape(len(x), -1).astype(np.float64)
+
+
+def _tactile_numeric(ds: Dataset) -> np.ndarray:
+    x = ds.inputs["tactile"]
+    m = ds.masks["tactile"]
+    last = _at(x, _last_present(m))[:, -3:].astype(np.float64)  # [N, 3, H, W]
+    changed = np.abs(last).max(axis=1) > CHANGED
+    area = changed.mean(axis=(1, 2))
+    inside = np.where(changed[:, None], np.abs(last), 0.0).sum(axis=(1, 2, 3)) / np.maximum(changed.sum(axis=(1, 2)) * 3, 1)
+    # First timestep in contact: the first whose frame changed anywhere.
+    frames = x[:, :, -3:].astype(np.float64)  # [N, T, 3, H, W]
+    touched = (np.abs(frames).max(axis=(2, 3, 4)) > CHANGED) & (m > 0)
+    first = np.where(touched.any(axis=1), np.argmax(touched, axis=1), _last_present(m))
+    shear = np.abs(last - _at(frames, first)).mean(axis=(1, 2, 3))
+    return np.stack([area, inside, shear], axis=1)
+
+
+class _Pca:
+    def __init__(self, k: int):
+        self.k = k
+
+    def fit(self, x: np.ndarray) -> "_Pca":
+        self.mean = x.mean(axis=0)
+        _, _, vt = np.linalg.svd(x - self.mean, full_matrices=False)
+        self.components = vt[: self.k]
+        return self
+
+    def transform(self, x: np.ndarray) -> np.ndarray:
+        return (x - self.mean) @ self.components.T
+
+
+def features(train: Dataset, test: Dataset) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per-modality feature matrices of both parts; PCA fitted on `train` only."""
+    tr, te = numeric_features(train), numeric_features(test)
+    if "rgb" in train.inputs:
+        pca = _Pca(PCA_COMPONENTS).fit(_last_frame(train, "rgb"))
+        tr["rgb"], te["rgb"] = pca.transform(_last_frame(train, "rgb")), pca.transform(_last_frame(test, "rgb"))
+    if "tactile" in train.inputs:
+        pca = _Pca(PCA_COMPONENTS).fit(_last_frame(train, "tactile"))
+        tr["tactile"] = np.concatenate([pca.transform(_last_frame(train, "tactile")), _tactile_numeric(train)], axis=1)
+        te["tactile"] = np.concatenate([pca.transform(_last_frame(test, "tactile")), _tactile_numeric(test)], axis=1)
+    return tr, te
+
+
+def _models(seed: int):
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    return {
+        "logistic": lambda: make_pipeline(StandardScaler(), LogisticRegression(C=1.0, max_iter=5000)),
+        "boosted": lambda: HistGradientBoostingClassifier(max_iter=200, max_depth=3, learning_rate=0.05,
+                                                          l2_regularization=1.0, random_state=seed),
+    }
+
+
+def probe(ds: Dataset, splits=("random", "objects"), seed: int = 0) -> dict:
+    """Accuracy of each probe on each modality alone and on all together, per split; plus both oracles."""
+    out: dict = {"splits": {}}
+    for rule in splits:
+        part = ds.splits[rule]
+        train, test = ds.select(part != "test"), ds.select(part == "test")
+        tr, te = features(train, test)
+        mods = [m for m in MODALITIES if m in tr]
+        rows = {}
+        majority = float(max(test.labels.mean(), 1 - test.labels.mean()))
+        for name, make in _models(seed).items():
+            for group in mods + ["all"]:
+                cols = mods if group == "all" else [group]
+                xtr = np.concatenate([tr[c] for c in cols], axis=1)
+                xte = np.concatenate([te[c] for c in cols], axis=1)
+                model = make().fit(xtr, train.labels.astype(int))
+                acc = float(np.mean(model.predict(xte) == test.labels.astype(int)))
+                rows.setdefault(group, {})[name] = acc
+        out["splits"][rule] = {
+            "n_train": len(train), "n_test": len(test), "majority": majority,
+            "oracle_accuracy": oracle_accuracy(test), "observable_oracle_accuracy": observable_oracle_accuracy(test),
+            "accuracy": rows,
+        }
+    return out
+
+
+def markdown(result: dict) -> str:
+    lines = ["| modality | " + " | ".join(f"{r}: logistic | {r}: boosted" for r in result["splits"]) + " |",
+             "|---|" + "---:|---:|" * len(result["splits"])]
+    first = next(iter(result["splits"].values()))
+    for group in first["accuracy"]:
+        cells = []
+        for r in result["splits"].values():
+            a = r["accuracy"][group]
+            cells += [f"{100 * a['logistic']:.1f} %", f"{100 * a['boosted']:.1f} %"]
+        lines.append(f"| {group} | " + " | ".join(cells) + " |")
+    for key, label in (("majority", "majority class"), ("observable_oracle_accuracy", "observable oracle"),
+                       ("oracle_accuracy", "full-information oracle")):
+        cells = []
+        for r in result["splits"].values():
+            v = r[key]
+            cells += ["—" if v is None else f"{100 * v:.1f} %"] * 2
+        lines.append(f"| *{label}* | " + " | ".join(cells) + " |")
+    ns = ", ".join(f"{rule}: {r['n_train']} train+val / {r['n_test']} test windows" for rule, r in result["splits"].items())
+    return "\n".join(lines) + f"\n\nDecision windows ({ns}).\n"
+
+
+def write(result: dict, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "probe.json").write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    (out / "PROBE.md").write_text("# Per-modality probes\n\n" + markdown(result))

@@ -1,0 +1,222 @@
+//! What each simulated sensor observes, and how noisily: the properties the
+//! sensor docs in `temu_sim::sensors` promise.
+
+use temu_schemas::{Header, Message, Phase, Stream};
+use temu_sim::catalog::{self, Surface, OBJECTS};
+use temu_sim::config::ImageSize;
+use temu_sim::physics::{self, Hidden};
+use temu_sim::rng::Rng;
+use temu_sim::sensors::{self, EpisodeBias, SensorRig};
+use temu_sim::{EventSeq, SimConfig, Simulator};
+
+fn object(name: &str) -> catalog::ObjectSpec {
+    *OBJECTS.iter().find(|o| o.name == name).unwrap()
+}
+
+/// A grasp of `name` at exactly `force` N, mid-pose-phase sample.
+fn held(name: &str, force: f64) -> (Hidden, physics::Sample, physics::Timing) {
+    let cfg = SimConfig::default();
+    let sim = Simulator::new(cfg.clone(), 5, 0).unwrap();
+    let plan = sim.plans().next().unwrap();
+    let mut h = Hidden::draw(object(name), catalog::pose(0).unwrap(), force, &cfg.physics, &mut Rng::new(9));
+    h.actual_force_n = force;
+    h.gel_modulus_pa = cfg.physics.gel_modulus_pa;
+    let shake = physics::Shake::draw(&cfg.physics, &mut Rng::new(3));
+    let traj = physics::simulate(&h, &cfg, &plan.timing, shake);
+    let t = plan.timing.phase_start_ns(1) + 2_000_000_000;
+    (h, *traj.at(&plan.timing, t), plan.timing)
+}
+
+/// Pixels of a tactile frame that differ from the same pad untouched by more
+/// than the pixel noise could explain.
+fn contact_pixels(name: &str, force: f64) -> usize {
+    let size = ImageSize { width: 64, height: 64 };
+    let rig = SensorRig::new(&mut Rng::new(1));
+    let bias = EpisodeBias::draw(&mut Rng::new(2));
+    let (h, s, _) = held(name, force);
+    let frame = sensors::tactile(&rig, &bias, &h, &s, size, Header::default(), &mut Rng::new(4));
+    let mut free = s;
+    free.kin.closure = 0.0;
+    let bg = sensors::tactile(&rig, &bias, &h, &free, size, Header::default(), &mut Rng::new(4));
+    frame.data.chunks(3).zip(bg.data.chunks(3)).filter(|(a, b)| a.iter().zip(*b).any(|(x, y)| x.abs_diff(*y) > 12)).count()
+}
+
+#[test]
+fn tactile_contact_follows_object_geometry_at_a_fixed_force() {
+    // The contact patch itself.
+    let ball = held("tennisBall", 15.0).0.contact(15.0);
+    let block = held("woodenBlock", 15.0).0.contact(15.0);
+    let pen = held("markerPen", 15.0).0.contact(15.0);
+    assert!(matches!(object("tennisBall").surface, Surface::Sphere(_)));
+    assert!(block.half[0] * block.half[1] > 1.5 * ball.half[0] * ball.half[1], "a flat face fills more of the pad: {block:?} vs {ball:?}");
+    assert!(pen.half[1] > 2.0 * pen.half[0], "a cylinder makes a strip: {pen:?}");
+    // Hertz: a disc grows as N^(1/3) (until it fills the pad), a flat face barely grows.
+    let ball40 = held("tennisBall", 40.0).0.contact(40.0);
+    let r = ball40.half[0] / ball.half[0];
+    assert!((r - (40.0f64 / 15.0).cbrt()).abs() < 0.02, "disc radius ratio {r}");
+    let block80 = held("woodenBlock", 80.0).0.contact(80.0);
+    assert!(block80.half[0] / block.half[0] < 1.1);
+    // And the rendered frame shows it: same force, different patches.
+    let (ball_px, block_px) = (contact_pixels("tennisBall", 15.0), contact_pixels("woodenBlock", 15.0));
+    assert!(ball_px > 20 && block_px > 20, "{ball_px} {block_px}");
+    assert!(ball_px.abs_diff(block_px) as f64 > 0.2 * ball_px.max(block_px) as f64, "ball {ball_px} px vs block {block_px} px");
+    assert!(contact_pixels("tennisBall", 40.0) > ball_px, "a harder press on a ball shows a larger patch");
+}
+
+fn records(n: usize, seed: u64) -> Vec<temu_sim::Episode> {
+    let sim = Simulator::new(SimConfig::default(), seed, 0).unwrap();
+    let mut seq = EventSeq::default();
+    sim.plans()
+        .take(n)
+        .map(|p| {
+            let mut e = sim.generate(&p);
+            seq.assign(&mut e);
+            e
+        })
+        .collect()
+}
+
+#[test]
+fn the_same_command_gives_different_actual_forces_lower_on_soft_objects() {
+    let cfg = SimConfig::default();
+    let sim = Simulator::new(cfg.clone(), 17, 0).unwrap();
+    let plans: Vec<_> = sim.plans().take(400).filter(|p| p.force_level_n == 40.0).collect();
+    let actual: Vec<(f64, f64)> = plans
+        .iter()
+        .map(|p| {
+            let (h, _) = sim.hidden(p);
+            (h.actual_force_n, h.object.softness)
+        })
+        .collect();
+    assert!(actual.len() > 50);
+    let mut forces: Vec<f64> = actual.iter().map(|a| a.0).collect();
+    forces.sort_by(f64::total_cmp);
+    forces.dedup();
+    assert_eq!(forces.len(), actual.len(), "every episode its own actual force");
+    assert!(actual.iter().all(|a| a.0 != 40.0));
+    let mean = |soft: bool| {
+        let v: Vec<f64> = actual.iter().filter(|a| (a.1 >= 0.3) == soft).map(|a| a.0).collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    assert!(mean(true) < 0.9 * mean(false), "soft {} vs rigid {}", mean(true), mean(false));
+    // The gripper reports the actual force (noisily), not the command.
+    let eps = records(6, 17);
+    for e in &eps {
+        let hidden = e.record.hidden.unwrap();
+        let actual = hidden.actual_force_n.unwrap() as f64;
+        let pose = e.record.phase_start(Phase::Pose).unwrap();
+        let stab = e.record.phase_start(Phase::Stability).unwrap();
+        let readings: Vec<f64> = e
+            .messages
+            .iter()
+            .filter_map(|m| match m {
+                Message::Gripper(g) if g.header.stamp_ns >= pose && g.header.stamp_ns < stab => Some(g.force_n as f64),
+                _ => None,
+            })
+            .collect();
+        let mean = readings.iter().sum::<f64>() / readings.len() as f64;
+        // Within the per-episode gain error (log-normal σ 0.25: 3σ ≈ ×2.1) of the actual force.
+        assert!(mean > actual / 2.2 - 1.0 && mean < actual * 2.2 + 1.0, "episode {}: gripper {mean} vs actual {actual}", e.record.episode);
+    }
+}
+
+#[test]
+fn gripper_width_has_the_sensor_resolution() {
+    let eps = records(2, 23);
+    let widths: Vec<f32> = eps
+        .iter()
+        .flat_map(|e| e.messages.iter())
+        .filter_map(|m| match m {
+            Message::Gripper(g) => Some(g.width_m),
+            _ => None,
+        })
+        .collect();
+    assert!(widths.len() > 100);
+    for w in widths {
+        let steps = w as f64 / 1e-4;
+        assert!((steps - steps.round()).abs() < 1e-3, "width {w} m is not a multiple of 0.1 mm");
+    }
+}
+
+fn std(v: &[f64]) -> f64 {
+    let m = v.iter().sum::<f64>() / v.len() as f64;
+    (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+}
+
+#[test]
+fn force_torque_noise_bias_and_drift_as_documented() {
+    let rig = SensorRig::new(&mut Rng::new(1));
+    let (h, s, _) = held("woodenBlock", 40.0);
+    // White noise: one sample repeated at one instant of the episode.
+    let bias = EpisodeBias::draw(&mut Rng::new(2));
+    let mut rng = Rng::new(3);
+    let reads: Vec<_> =
+        (0..4000).map(|_| sensors::force_torque(&rig, &h, &s, &bias, 1.0, 1.0, Header::default(), &mut rng)).collect();
+    for i in 0..3 {
+        let f: Vec<f64> = reads.iter().map(|r| r.force[i] as f64).collect();
+        let t: Vec<f64> = reads.iter().map(|r| r.torque[i] as f64).collect();
+        assert!((std(&f) - 0.2).abs() < 0.02, "force noise {}", std(&f));
+        assert!((std(&t) - 0.01).abs() < 0.001, "torque noise {}", std(&t));
+    }
+    // Bias: per episode, 1 N standard deviation across episodes.
+    let offsets: Vec<f64> = (0..2000)
+        .map(|i| {
+            let b = EpisodeBias::draw(&mut Rng::new(100 + i));
+            let r = sensors::force_torque(&rig, &h, &s, &b, 1.0, 0.0, Header::default(), &mut Rng::new(7));
+            r.force[2] as f64
+        })
+        .collect();
+    assert!((std(&offsets) - 1.0).abs() < 0.1, "bias spread {}", std(&offsets));
+    // Drift: the same episode 20 s later reads a different offset, linear in time.
+    let mean_at = |t: f64| {
+        let mut rng = Rng::new(5);
+        let v: Vec<f64> = (0..4000)
+            .map(|_| sensors::force_torque(&rig, &h, &s, &bias, 1.0, t, Header::default(), &mut rng).force[0] as f64)
+            .collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    let (m0, m10, m20) = (mean_at(0.0), mean_at(10.0), mean_at(20.0));
+    let expect = bias.ft_force_drift[0] * 10.0;
+    assert!((m10 - m0 - expect).abs() < 0.02 && (m20 - m10 - expect).abs() < 0.02, "{m0} {m10} {m20} vs {expect}/10 s");
+}
+
+#[test]
+fn images_carry_pixel_noise() {
+    let eps = records(1, 29);
+    for stream in [Stream::Tactile, Stream::Rgb] {
+        let frames: Vec<&Vec<u8>> = eps[0]
+            .messages
+            .iter()
+            .filter(|m| m.stream() == stream)
+            .filter_map(|m| match m {
+                Message::Tactile(f) | Message::Rgb(f) => Some(&f.data),
+                _ => None,
+            })
+            .take(2)
+            .collect();
+        // The first frames of an episode see the same still scene; noise makes them differ.
+        let differ = frames[0].iter().zip(frames[1]).filter(|(a, b)| a != b).count();
+        assert!(differ as f64 > 0.3 * frames[0].len() as f64, "{stream}: {differ} of {} bytes differ", frames[0].len());
+    }
+}
+
+#[test]
+fn both_oracles_are_reported_and_the_observable_one_knows_less() {
+    let eps = records(80, 31);
+    let mut differ = 0;
+    let mut labelled = 0;
+    for e in &eps {
+        let r = &e.record;
+        match r.unstable {
+            Some(_) => {
+                labelled += 1;
+                let (full, obs) = (r.oracle_p_unstable.unwrap(), r.observable_oracle_p_unstable.unwrap());
+                assert!((0.0..=1.0).contains(&full) && (0.0..=1.0).contains(&obs));
+                differ += (full != obs) as usize;
+            }
+            None => assert_eq!((r.oracle_p_unstable, r.observable_oracle_p_unstable), (None, None)),
+        }
+    }
+    assert!(labelled > 60);
+    assert!(differ > labelled / 4, "redrawing friction and force changes the estimate: {differ} of {labelled}");
+}
