@@ -79,11 +79,12 @@ def _load_checkpoint(path: Path, ds):
 
     ck = torch.load(path, map_location="cpu", weights_only=True)
     cfg = RunConfig.from_dict(ck["config"])
+    ds = ds.for_split(cfg.train.split)
     if ck.get("spec") is not None and ck["spec"] != ds.spec:
         raise ConfigError(f"{path}: the checkpoint was trained on another window spec than {ds.root}/spec.json")
     model = build_model(cfg.model, ds.info["inputs"])
     model.load_state_dict(ck["model"])
-    return model.eval(), cfg, ck
+    return model.eval(), cfg, ck, ds
 
 
 def model_card(out: Path, *, cfg: RunConfig, ds, metrics: dict, val: dict, export_info: dict, command: str,
@@ -224,14 +225,14 @@ def _run(a) -> int:
     ds = data_mod.load(a.dataset)
     if a.cmd == "train":
         cfg = RunConfig.load(a.config)
-        res = train(ds, cfg, Path(a.out), resume=a.resume)
+        res = train(ds.for_split(cfg.train.split), cfg, Path(a.out), resume=a.resume)
         print(f"trained: best val loss {res.best_val:.4f}; checkpoint {res.checkpoint}")
         return 0
     if a.cmd == "evaluate":
         from .analysis import ablations, confidence_and_rho, pixel_fidelity
         from . import IMAGE_INPUTS
 
-        model, cfg, _ = _load_checkpoint(Path(a.checkpoint), ds)
+        model, cfg, _, ds = _load_checkpoint(Path(a.checkpoint), ds)
         train_part = ds.split(cfg.train.split, "train")
         part = ds.split(a.split or cfg.train.split, a.part)
         out = {
@@ -246,7 +247,7 @@ def _run(a) -> int:
     if a.cmd == "export":
         from .export import export
 
-        model, cfg, _ = _load_checkpoint(Path(a.checkpoint), ds)
+        model, cfg, _, ds = _load_checkpoint(Path(a.checkpoint), ds)
         test = ds.split(cfg.train.split, "test")
         info = export(model, test, a.out, name=a.name, version=a.version, metrics=evaluate(model, test),
                       run_config=asdict(cfg))
@@ -271,6 +272,7 @@ def _run(a) -> int:
         out = Path(a.out)
         out.mkdir(parents=True, exist_ok=True)
         cfg = default_run_config(a.iterations)
+        ds = ds.for_split(cfg.train.split)
         (out / "run.json").write_text(json.dumps(asdict(cfg), indent=2, sort_keys=True) + "\n")
         t0 = time.time()
         res = train(ds, cfg, out / "run")
@@ -469,6 +471,7 @@ def _onset(a) -> int:
     ds = onset_dataset(full, after_ns)
     del full
     rule = cfg.train.split
+    ds = ds.for_split(rule)
     if rule not in ds.splits:
         raise data_mod.DatasetError(f"{ds.root}: no split rule {rule!r}")
     for p in ("train", "val", "test"):

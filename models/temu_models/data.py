@@ -42,6 +42,12 @@ class Dataset:
     splits: dict[str, np.ndarray]  # rule → array of "train" | "val" | "test"
     meta: dict[str, np.ndarray] = field(default_factory=dict)  # robot, episode, object, pose, kind, oracle_p_unstable, phase?, …
     hash: str = ""
+    # Frames layout: the raw `ft` / `proprio` values, and per split rule the spec whose normalisation comes from
+    # that rule's training windows (`specs/<rule>.json`). `normalized_for` names the rule whose statistics
+    # `inputs` are standardised with (None: a dataset without per-split specs; `spec.json` is the random split's).
+    raw: dict[str, np.ndarray] = field(default_factory=dict)
+    split_specs: dict[str, dict] = field(default_factory=dict)
+    normalized_for: str | None = None
 
     @property
     def names(self) -> list[str]:
@@ -62,7 +68,28 @@ class Dataset:
             splits={k: v[idx] for k, v in self.splits.items()},
             meta={k: v[idx] for k, v in self.meta.items()},
             hash=self.hash,
+            raw={k: v[idx] for k, v in self.raw.items()},
+            split_specs=self.split_specs,
+            normalized_for=self.normalized_for,
         )
+
+    def for_split(self, rule: str) -> "Dataset":
+        """The dataset with `ft` / `proprio` standardised with the statistics of `rule`'s training windows and
+        that rule's spec (what a model trained on `rule` must embed): no test window's values leak into the
+        normalisation. A dataset without per-split specs (rows layout, or a spec that came with its own
+        normalisation) is returned as it is."""
+        if not self.split_specs or rule == self.normalized_for:
+            return self
+        if rule not in self.split_specs:
+            raise DatasetError(f"{self.root}: no spec for split rule {rule!r} (have {', '.join(self.split_specs)})")
+        spec = self.split_specs[rule]
+        inputs = dict(self.inputs)
+        for name, raw in self.raw.items():
+            inputs[name] = _standardised(name, raw, self.masks[name], spec)
+        info = {**self.info, "spec_id": self.info["split_specs"][rule]}
+        return Dataset(root=self.root, spec=spec, info=info, inputs=inputs, masks=self.masks, labels=self.labels,
+                       splits=self.splits, meta=self.meta, hash=self.hash, raw=self.raw,
+                       split_specs=self.split_specs, normalized_for=rule)
 
     def split(self, rule: str, part: str) -> "Dataset":
         if rule not in self.splits:
@@ -83,7 +110,8 @@ def dataset_hash(root: Path) -> str:
     """sha256 over spec.json, dataset.json, the window files and (frames layout) the frame files (names and
     bytes)."""
     h = hashlib.sha256()
-    files = [root / "spec.json", root / "dataset.json"] + sorted((root / "windows").glob("part-*.parquet"))
+    files = ([root / "spec.json", root / "dataset.json"] + sorted((root / "specs").glob("*.json"))
+             + sorted((root / "windows").glob("part-*.parquet")))
     files += sorted((root / "frames").glob("*/part-*.parquet"))
     for f in files:
         h.update(f.relative_to(root).as_posix().encode() if f.parent.parent.name == "frames" else f.name.encode())
@@ -165,7 +193,7 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     if table.num_rows == 0:
         raise DatasetError(f"{root}: no windows of kind {', '.join(kinds)}")
     shapes = info["inputs"]
-    inputs, masks = {}, {}
+    inputs, masks, raw = {}, {}, {}
     T = int(spec["timesteps"])
     layout = info.get("layout", "rows")
     if layout not in ("rows", "frames"):
@@ -178,7 +206,8 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
         if layout == "frames" and name + "_frames" in table.column_names:
             inputs[name] = _image_values(root, name, shape, table, mask)
         elif layout == "frames" and info.get("values", {}).get(name) == "raw":
-            inputs[name] = _standardised(name, table[name].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, *shape), mask, spec)
+            raw[name] = table[name].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, *shape)
+            inputs[name] = _standardised(name, raw[name], mask, spec)
         else:
             inputs[name] = table[name].combine_chunks().values.to_numpy(zero_copy_only=False).reshape(-1, *shape).astype(np.float32, copy=False)
         masks[name] = mask.astype(np.float32)
@@ -191,5 +220,12 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     for c in OPTIONAL_META:
         if c in table.column_names:
             meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c in ("phase", "observable_oracle_p_unstable") else None)
+    split_specs = {}
+    for rule, spec_id in (info.get("split_specs") or {}).items():
+        path = root / "specs" / f"{rule}.json"
+        if not path.is_file():
+            raise DatasetError(f"{path}: missing — dataset.json names it (split_specs)")
+        split_specs[rule] = json.loads(path.read_text())
     return Dataset(root=root, spec=spec, info=info, inputs=inputs, masks=masks, labels=labels, splits=splits, meta=meta,
-                   hash=dataset_hash(root) if with_hash else "")
+                   hash=dataset_hash(root) if with_hash else "", raw=raw, split_specs=split_specs,
+                   normalized_for="random" if split_specs else None)

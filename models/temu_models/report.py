@@ -178,7 +178,10 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
     cam = None
     tables = {s: [] for s in splits}
     exps = [e for e in (exps if exps is not None else experiments()) if only is None or e[0] in only]
+    root_ds = ds
     for split in splits:
+        # The split's own normalisation (its training windows' statistics), as each model embeds it.
+        ds = root_ds.for_split(split)
         train_part, test = ds.split(split, "train"), ds.split(split, "test")
         for name, mcfg, over in exps:
             if any(m not in ds.inputs for m in mcfg.modalities):

@@ -286,6 +286,11 @@ def train(
                           f"be in 1..train.iterations-1 ({t.iterations - 1})")
     if t.ogm and not t.ogm_alpha >= 0:
         raise ConfigError("train.ogm_alpha must be >= 0")
+    if dataset.split_specs and dataset.normalized_for != t.split:
+        raise ConfigError(
+            f"{dataset.root}: its ft/proprio are standardised with the {dataset.normalized_for!r} split's training "
+            f"statistics, but train.split is {t.split!r}: train on `dataset.for_split({t.split!r})` so that the "
+            "normalisation (and the spec the model embeds) comes from this split's training windows only")
     device = _device(t.device)
     train_ds = dataset.split(t.split, "train")
     val_ds = dataset.split(t.split, "val")

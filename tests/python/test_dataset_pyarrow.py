@@ -140,3 +140,44 @@ def test_one_decision_window_per_labelled_episode(built):
         assert {r["split_random"], r["split_objects"], r["split_poses"]} <= {"train", "val", "test"}
     info = json.loads((out / "dataset.json").read_text())
     assert info["summary"]["episodes_excluded"] == len(eps) - len(labelled)
+
+
+def test_each_split_rule_gets_the_statistics_of_its_own_training_windows(frames):
+    """No leakage: the spec a model trained on a split embeds standardises with that split's training windows
+    only (the leave-objects-out test objects never enter the objects split's statistics)."""
+    from temu_models import data
+    from temu_models.cli import default_run_config
+    from temu_models.config import ConfigError
+    from temu_models.train import train
+
+    out = frames[0]
+    info = json.loads((out / "dataset.json").read_text())
+    t = pq.read_table(out / "windows")
+    T = json.loads((out / "spec.json").read_text())["timesteps"]
+    kind = np.asarray(t["kind"].to_pylist())
+    ft = t["ft"].combine_chunks().values.to_numpy().reshape(-1, *info["inputs"]["ft"]).astype(np.float64)
+    mask = t["ft_mask"].combine_chunks().values.to_numpy().reshape(-1, T)
+    specs = {}
+    for rule in ("random", "objects", "poses"):
+        spec = json.loads((out / "specs" / f"{rule}.json").read_text())
+        specs[rule] = spec
+        train_rows = (kind == "decision") & (np.asarray(t[f"split_{rule}"].to_pylist()) == "train")
+        present = ft[train_rows][mask[train_rows] != 0].reshape(-1, 6)
+        assert len(present) > 0, rule
+        assert np.allclose(spec["normalization"]["ft_mean"], present.mean(axis=0), rtol=1e-4, atol=1e-4), rule
+        assert np.allclose(spec["normalization"]["ft_std"], present.std(axis=0), rtol=1e-3, atol=1e-4), rule
+    assert specs["random"] == json.loads((out / "spec.json").read_text()), "spec.json is the random split's"
+    assert specs["objects"]["normalization"] != specs["random"]["normalization"]
+
+    ds = data.load(out, kinds=("decision", "sliding"))
+    assert ds.normalized_for == "random"
+    objects = ds.for_split("objects")
+    assert objects.spec == specs["objects"] and objects.info["spec_id"] == info["split_specs"]["objects"]
+    norm = specs["objects"]["normalization"]
+    m = objects.masks["ft"] != 0
+    want = (objects.raw["ft"][m] - np.asarray(norm["ft_mean"], np.float32)) / np.asarray(norm["ft_std"], np.float32)
+    assert np.array_equal(objects.inputs["ft"][m], want.astype(np.float32))
+    # Training on one split with another split's statistics is refused before any training.
+    cfg = default_run_config(1)
+    with pytest.raises(ConfigError, match="for_split"):
+        train(ds, cfg, out / "never")

@@ -15,10 +15,17 @@
 //! the same archive gives the same windows bit for bit offline and through
 //! replay → windowing service: training/serving skew has nowhere to hide.
 //!
-//! Normalisation: if the spec has none, a first pass computes per-channel
-//! mean and standard deviation of `ft` and `proprio` over the unmasked
-//! timesteps of the *training* windows of the random split, and the output
-//! spec (`D/spec.json`) carries them; the windows are then built with it.
+//! Normalisation: if the spec has none, per-channel mean and standard
+//! deviation of `ft` and `proprio` over the unmasked timesteps of the
+//! *training* decision windows of the random split go into the output spec
+//! (`D/spec.json`). The frames layout stores raw values and also writes, for
+//! each split rule, the spec whose statistics come from *that* rule's
+//! training windows (`D/specs/<rule>.json`, ids in `dataset.json`'s
+//! `split_specs`): a model trained on the leave-objects-out split takes its
+//! statistics from its own training part, never from the test objects (the
+//! loader's `Dataset.for_split`). The rows layout stores standardised values:
+//! a first pass computes the random split's statistics and the windows are
+//! built with them.
 //!
 //! ## Parallel, in chunks
 //!
@@ -35,6 +42,7 @@
 //!
 //! ```text
 //! D/spec.json                          the window spec the windows were built with (embed it in the model)
+//! D/specs/<rule>.json                  (frames layout) the spec with <rule>'s training statistics
 //! D/dataset.json                       source archive, seed, counts, split membership, input shapes, layout
 //! D/windows/part-000000.parquet        one row per window
 //! D/frames/<input>/part-<chunk>.parquet   (frames layout) each prepared frame once
@@ -492,8 +500,11 @@ impl Moments {
     }
 }
 
+/// The split rules, in the order of `split_random`, `split_objects`, `split_poses`.
+pub const SPLIT_RULES: [&str; 3] = ["random", "objects", "poses"];
+
 /// Normalisation statistics accumulated in the one fixed order (robots in
-/// order, each robot's training decision windows of the random split in end
+/// order, each robot's training decision windows of a split rule in end
 /// order), whichever layout, chunking or thread count built them.
 struct Stats {
     ft: Moments,
@@ -1078,6 +1089,10 @@ struct DatasetInfo<'a> {
     values: Option<BTreeMap<&'static str, &'static str>>,
     /// Chunks of the parallel build (a frame used by two of them is stored in both).
     chunks: usize,
+    /// Frames layout: per split rule, the id of `specs/<rule>.json` (the spec
+    /// with that rule's training statistics).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    split_specs: Option<BTreeMap<&'static str, String>>,
     summary: &'a BuildSummary,
     split_counts: BTreeMap<String, BTreeMap<&'static str, u64>>,
     objects: BTreeMap<String, Split>,
@@ -1205,7 +1220,8 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
     let mut writer = ArrowWriter::try_new(File::create(&temp)?, rows.schema.clone(), Some(props))?;
     let mut summary = BuildSummary { spec_id: spec.id(), episodes_excluded: plan.excluded, ..Default::default() };
     let mut split_counts: BTreeMap<String, BTreeMap<&'static str, u64>> = BTreeMap::new();
-    let mut stats = Stats::new();
+    // Per split rule (random, objects, poses), over that rule's training windows.
+    let mut stats = [Stats::new(), Stats::new(), Stats::new()];
     let mut done = 0u64;
 
     let work = chunks(&plan, &spec, per, opts.sliding, opts.stride);
@@ -1245,10 +1261,14 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
                     for (rule, split) in [("random", s.random), ("objects", s.objects), ("poses", s.poses)] {
                         *split_counts.entry(rule.to_string()).or_default().entry(split.name()).or_default() += 1;
                     }
-                    if stats_here && s.random == Split::Train {
+                    if stats_here {
                         if let Made::Refs { refs, .. } = made {
                             let (ft, pr) = raw_numeric(refs);
-                            stats.add(ft, pr);
+                            for (st, split) in stats.iter_mut().zip([s.random, s.objects, s.poses]) {
+                                if split == Split::Train {
+                                    st.add(ft, pr);
+                                }
+                            }
                         }
                     }
                 } else {
@@ -1266,8 +1286,17 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
     if rows.len > 0 {
         writer.write(&rows.finish()?)?;
     }
+    let mut split_specs = BTreeMap::new();
     if stats_here {
-        spec.normalization = Some(stats.finish());
+        let specs_dir = opts.out.join("specs");
+        std::fs::create_dir_all(&specs_dir).with_context(|| format!("creating {}", specs_dir.display()))?;
+        for (rule, st) in SPLIT_RULES.iter().zip(&stats) {
+            let mut s = spec.clone();
+            s.normalization = Some(st.finish());
+            write_atomic(&specs_dir.join(format!("{rule}.json")), s.to_json().as_bytes())?;
+            split_specs.insert(*rule, s.id());
+        }
+        spec.normalization = Some(stats[0].finish());
         summary.spec_id = spec.id();
     }
     // The windows carry the spec they were built with (its id changes with the statistics).
@@ -1304,6 +1333,7 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
             .then(|| [FT_INPUT, PROPRIO_INPUT].into_iter().filter(|n| spec.input_shape(n).is_some()).map(|n| (n, "raw")).collect()),
         frames,
         chunks: work.len(),
+        split_specs: (!split_specs.is_empty()).then_some(split_specs),
         summary: &summary,
         split_counts,
         objects: plan.object_splits.clone(),

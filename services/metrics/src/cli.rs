@@ -34,6 +34,9 @@ pub struct MetricsArgs {
     /// Write the summary JSON here at shutdown.
     #[arg(long)]
     pub summary: Option<PathBuf>,
+    /// Write every finalised episode here, one JSON object per line.
+    #[arg(long, value_name = "FILE")]
+    pub episodes: Option<PathBuf>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -63,6 +66,9 @@ impl MetricsArgs {
         }
         if self.summary.is_some() {
             cfg.summary = self.summary.clone();
+        }
+        if self.episodes.is_some() {
+            cfg.episodes = self.episodes.clone();
         }
         cfg.validate()?;
         Ok(cfg)

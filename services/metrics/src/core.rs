@@ -147,6 +147,9 @@ pub struct Summary {
     /// Oracle accuracy (P(unstable | hidden physics) ≥ 0.5 vs label) of the
     /// scored episodes, when the source reports it.
     pub oracle_accuracy: Option<f64>,
+    /// The same for the observable oracle (friction and actual grip force
+    /// redrawn from their priors: what the sensors could know).
+    pub observable_oracle_accuracy: Option<f64>,
     pub lead_time_s: Stats,
     /// Slipping alerts received (the slip-onset model).
     pub slipping_alerts: u64,
@@ -199,6 +202,7 @@ pub struct Scorer {
     newest_pred: BTreeMap<String, (u64, i64)>,
     summary: Summary,
     oracle: Scores,
+    observable_oracle: Scores,
     lead: std::collections::VecDeque<f64>,
     onset: OnsetScores,
     onset_latency: std::collections::VecDeque<(f64, f64)>,
@@ -452,6 +456,9 @@ impl Scorer {
                 if let Some(o) = rec.oracle_p_unstable {
                     self.oracle.add(o >= 0.5, unstable);
                 }
+                if let Some(o) = rec.observable_oracle_p_unstable {
+                    self.observable_oracle.add(o >= 0.5, unstable);
+                }
                 for (m, q) in probes {
                     let s = if unstable { f64::from(*q) } else { 1.0 - f64::from(*q) };
                     *self.conf_sum.entry(m.clone()).or_default() += s;
@@ -510,6 +517,7 @@ impl Scorer {
         s.episodes_seen = self.summary.episodes_finalised + self.episodes.values().filter(|e| !e.events.is_empty()).count() as u64;
         s.decision_threshold = self.decision_threshold;
         s.oracle_accuracy = self.oracle.accuracy;
+        s.observable_oracle_accuracy = self.observable_oracle.accuracy;
         s.lead_time_s = Stats::exact(&self.lead.iter().copied().collect::<Vec<f64>>());
         if s.slipping_alerts > 0 {
             let mut o = self.onset.clone();
@@ -542,8 +550,8 @@ impl Scorer {
     }
 }
 
-/// One finalised episode (for the log and Rerun).
-#[derive(Debug, Clone, PartialEq)]
+/// One finalised episode (for the log, Rerun and the episodes file).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct FinalisedEpisode {
     pub robot: String,
     pub episode: u64,
@@ -631,6 +639,7 @@ mod tests {
         assert_eq!((s.sliding.n, s.sliding.tp, s.sliding.fn_, s.sliding.tn), (4, 1, 2, 1));
         assert_eq!((s.alert_episodes.tp, s.alert_episodes.tn), (1, 1));
         assert_eq!(s.oracle_accuracy, Some(0.5), "oracle 0.9 on both: right on the unstable one only");
+        assert_eq!(s.observable_oracle_accuracy, Some(0.5), "observable oracle 0.2 on both: right on the stable one only");
         // ρ: s_a = mean(0.9, 1 − 0.3) = 0.8, s_b = 0.5 → ρ_a = 1.6, ρ_b = 0.625.
         assert!((s.confidence["a"] - 0.8).abs() < 1e-6 && (s.rho["a"] - 1.6).abs() < 1e-5 && (s.rho["b"] - 0.625).abs() < 1e-5, "{:?}", s.rho);
         assert_eq!(s.latency_ms["window"].p50, Some(1.0));

@@ -61,6 +61,11 @@ pub struct MetricsConfig {
     pub prometheus: Option<String>,
     /// Summary JSON written at shutdown.
     pub summary: Option<PathBuf>,
+    /// Every finalised episode as a line of JSON (robot, episode, object,
+    /// unstable, decision_p, alerted, lead_time_s, onset_to_alert_ms),
+    /// written as it is finalised: what `models/tools/live_vs_offline.py`
+    /// compares with the offline scores. `None` = not written.
+    pub episodes: Option<PathBuf>,
     pub queue: usize,
     /// An episode with no message for this long (seconds, receive clock) is
     /// finalised as it stands (a real robot never sends ground truth).
@@ -80,6 +85,7 @@ impl Default for MetricsConfig {
             image_every_ms: 500,
             prometheus: Some("127.0.0.1:9464".into()),
             summary: None,
+            episodes: None,
             queue: 4096,
             episode_timeout_s: 120.0,
             idle_evict_s: 300.0,
@@ -109,6 +115,22 @@ impl MetricsConfig {
 pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
     cfg.validate()?;
     let mut viz = viz::Viz::open(&cfg)?;
+    let mut episodes = match &cfg.episodes {
+        Some(path) => Some(std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        )),
+        None => None,
+    };
+    let mut finalised = |viz: &mut viz::Viz, fin: &crate::core::FinalisedEpisode| -> Result<()> {
+        viz.episode(fin);
+        if let Some(w) = episodes.as_mut() {
+            use std::io::Write;
+            serde_json::to_writer(&mut *w, fin)?;
+            w.write_all(b"\n")?;
+            w.flush()?;
+        }
+        Ok(())
+    };
     let snapshot = Arc::new(Mutex::new(Summary::default()));
     let prom = match &cfg.prometheus {
         Some(addr) => {
@@ -145,7 +167,7 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
                 Ok(p) if p.robot == robot.as_str() => {
                     viz.prediction(&p);
                     for fin in scorer.prediction(&p, rx_ns) {
-                        viz.episode(&fin);
+                        finalised(&mut viz, &fin)?;
                     }
                     true
                 }
@@ -186,7 +208,7 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
             },
             Some(Inbound::Sensor { robot, msg: Message::Event(ev) }) => {
                 for fin in scorer.event(robot.as_str(), &ev) {
-                    viz.episode(&fin);
+                    finalised(&mut viz, &fin)?;
                 }
                 true
             }
@@ -204,7 +226,7 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
         if last_snapshot.elapsed() >= std::time::Duration::from_millis(500) {
             let s = |v: f64| (v * 1e9) as i64;
             for fin in scorer.expire(s(cfg.episode_timeout_s), s(cfg.idle_evict_s)) {
-                viz.episode(&fin);
+                finalised(&mut viz, &fin)?;
             }
             *snapshot.lock().expect("snapshot lock") = scorer.summary();
             last_snapshot = std::time::Instant::now();
@@ -212,7 +234,7 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
     }
     subs.stop();
     for fin in scorer.finish() {
-        viz.episode(&fin);
+        finalised(&mut viz, &fin)?;
     }
     let summary = scorer.summary();
     *snapshot.lock().expect("snapshot lock") = summary.clone();
@@ -267,6 +289,18 @@ fn num(v: Option<f64>) -> String {
 }
 
 /// The table printed at shutdown (and by the demo).
+/// The Wilson score interval (95 %, z = 1.96) of a proportion `p` of `n`
+/// trials: what a decision-point accuracy on `n` episodes can claim.
+pub fn wilson_interval(p: f64, n: u64) -> (f64, f64) {
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (n, z) = (n as f64, 1.96f64);
+    let centre = (p + z * z / (2.0 * n)) / (1.0 + z * z / n);
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / (1.0 + z * z / n);
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
 pub fn format_summary(s: &Summary) -> String {
     let mut o = String::new();
     use std::fmt::Write;
@@ -300,8 +334,15 @@ pub fn format_summary(s: &Summary) -> String {
             sc.fn_
         );
     }
+    if let (Some(acc), n) = (s.decision.accuracy, s.decision.n) {
+        let (lo, hi) = wilson_interval(acc, n);
+        let _ = writeln!(o, "\ndecision-point accuracy {:.1} % (95 % interval {:.1}–{:.1} %, {n} episodes)", 100.0 * acc, 100.0 * lo, 100.0 * hi);
+    }
+    if let Some(o2) = s.observable_oracle_accuracy {
+        let _ = writeln!(o, "observable oracle accuracy on the same episodes: {:.1} %", 100.0 * o2);
+    }
     if let Some(o2) = s.oracle_accuracy {
-        let _ = writeln!(o, "\noracle accuracy on the same episodes: {:.1} %", 100.0 * o2);
+        let _ = writeln!(o, "full-information oracle accuracy on the same episodes: {:.1} %", 100.0 * o2);
     }
     let l = &s.lead_time_s;
     let _ = writeln!(o, "lead time (slip onset − first alert, s): n {}  mean {}  p50 {}  min {}  max {}", l.n, num(l.mean), num(l.p50), num(l.min), num(l.max));
@@ -319,4 +360,21 @@ pub fn format_summary(s: &Summary) -> String {
         }
     }
     o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wilson_interval;
+
+    #[test]
+    fn wilson_interval_matches_the_closed_form() {
+        // 400 of 500 right: 80 % with 95 % interval 76.3–83.3 % (Wilson 1927).
+        let (lo, hi) = wilson_interval(0.8, 500);
+        assert!((lo - 0.7627).abs() < 5e-4 && (hi - 0.8327).abs() < 5e-4, "{lo} {hi}");
+        // 60 episodes give about ±10 points; none gives no information.
+        let (lo, hi) = wilson_interval(0.783, 60);
+        assert!(hi - lo > 0.19 && hi - lo < 0.23, "{lo} {hi}");
+        assert_eq!(wilson_interval(0.5, 0), (0.0, 1.0));
+        assert_eq!(wilson_interval(1.0, 10).1, 1.0);
+    }
 }

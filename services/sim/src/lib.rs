@@ -7,14 +7,19 @@
 //! grasp force from PoseIt's {5, 15, 40, 80} N and one of 16 holding poses,
 //! then runs PoseIt's phases: grasping (~5 s) → pose (~5 s) → stability, a
 //! shake (~9 s) → retract → release. Whether the object slips follows from
-//! contact mechanics ([`physics`]): translational slip when the shear exceeds
-//! μN, rotational slip when the torque exceeds the torsional friction limit,
-//! incipient slip at the rim as the load ratio rises — plus the shake's noise.
-//! Every sensor ([`sensors`]) sees that hidden state partially and noisily;
-//! no single modality determines the label.
+//! contact mechanics ([`physics`]) at the grip force the fingers actually
+//! apply (not the command): translational slip when the shear exceeds μN,
+//! rotational slip when the torque exceeds the torsional friction limit of a
+//! contact patch shaped by the object's surface, incipient slip at the rim as
+//! the load ratio rises — plus the shake's noise. Every sensor ([`sensors`])
+//! sees that hidden state partially and through its instrument's noise, bias
+//! and resolution; no single modality determines the label.
 //!
-//! The oracle re-simulates each episode's shake with fresh noise to estimate
-//! P(unstable | hidden physics): the ceiling models are judged against.
+//! Two oracles re-simulate each episode's shake with fresh noise: the
+//! full-information one estimates P(unstable | hidden physics), the ceiling
+//! no model reaches; the observable one also redraws what no sensor observes
+//! (friction, actual grip force) from their priors — about what a model that
+//! reads every sensor perfectly could know.
 //!
 //! Output is deterministic: the same seed and config give byte-identical
 //! messages ([`rng`] is a fixed generator, and every random draw has its own

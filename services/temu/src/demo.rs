@@ -244,7 +244,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             let args = vec![s("window"), s("--spec"), p(spec), s("--task"), s("onset"), s("--instance"), s("demo-onset")];
             procs.push(spawn("window-onset", &logs, &client("temu-window", args))?);
         }
-        let mut metrics = vec![s("metrics"), s("--summary"), p(&out.join("summary.json")), s("--prometheus"), s("127.0.0.1:0"), s("--instance"), s("demo")];
+        let mut metrics = vec![s("metrics"), s("--summary"), p(&out.join("summary.json")), s("--episodes"), p(&out.join("episodes.jsonl")), s("--prometheus"), s("127.0.0.1:0"), s("--instance"), s("demo")];
         match &args.rerun_connect {
             _ if args.no_rerun => metrics.push(s("--no-rerun")),
             Some(url) => metrics.extend([s("--rerun-connect"), url.clone()]),

@@ -1,0 +1,181 @@
+"""Live = offline: score the same episodes offline (dataset builder + ONNX Runtime) and through the live pipeline
+(replay → window → infer → metrics), and explain every difference.
+
+    python models/tools/live_vs_offline.py --archive A --live OUT/episodes.jsonl --model M.onnx --out WORK
+
+`--live` is the `temu metrics --episodes` file of a run that replayed archive A (`temu demo --replay A` writes
+it beside its summary). Offline, the archive's decision windows are built with the model's own spec
+(`temu model spec`, normalisation included) and scored by ONNX Runtime; live, the decision-point p is the one
+the metrics service matched to the same episode. Episodes are joined by (robot, episode). Printed and written
+to WORK/live_vs_offline.{json,md}: both accuracies on the joined episodes with 95 % Wilson intervals, both
+oracles', the live alert rates on stable and unstable episodes, |Δp| between the two scores, and each episode
+whose decision differs or that only one side scored, with the reason that can be read off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from temu_models import data  # noqa: E402
+from temu_models.export import read_metadata  # noqa: E402
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def offline_scores(archive: Path, model: Path, work: Path, temu: str) -> tuple[dict, "data.Dataset"]:
+    """(robot, episode) → offline p, from the archive's decision windows built with the model's spec."""
+    import onnxruntime as ort
+
+    work.mkdir(parents=True, exist_ok=True)
+    spec = work / "spec.json"
+    spec.write_text(subprocess.run([temu, "model", "spec", str(model)], check=True, capture_output=True, text=True).stdout)
+    ds_dir = work / "dataset"
+    if not (ds_dir / "dataset.json").is_file():
+        subprocess.run([temu, "dataset", "build", "--archive", str(archive), "--spec", str(spec), "--out", str(ds_dir),
+                        "--seed", "0"], check=True)
+    ds = data.load(ds_dir)
+    meta = read_metadata(model)
+    mods = json.loads(meta["temu.modalities"])
+    sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    logits = []
+    for s in range(0, len(ds), 64):
+        feeds = {}
+        for m in mods:
+            feeds[m] = np.ascontiguousarray(ds.inputs[m][s:s + 64])
+            feeds[f"{m}_mask"] = np.ascontiguousarray(ds.masks[m][s:s + 64])
+        logits.append(sess.run(["slip_logit"], feeds)[0])
+    p = 1.0 / (1.0 + np.exp(-np.concatenate(logits)))
+    out = {(str(r), int(e)): float(q) for r, e, q in zip(ds.meta["robot"], ds.meta["episode"], p)}
+    return out, ds
+
+
+def compare(archive: Path, live_path: Path, model: Path, work: Path, temu: str, threshold: float = 0.5) -> dict:
+    offline, ds = offline_scores(archive, model, work, temu)
+    label = {(str(r), int(e)): bool(y) for r, e, y in zip(ds.meta["robot"], ds.meta["episode"], ds.labels)}
+    oracle = {(str(r), int(e)): o for r, e, o in zip(ds.meta["robot"], ds.meta["episode"], ds.meta["oracle_p_unstable"])}
+    obs_col = ds.meta.get("observable_oracle_p_unstable")
+    observable = ({(str(r), int(e)): o for r, e, o in zip(ds.meta["robot"], ds.meta["episode"], obs_col)}
+                  if obs_col is not None else {})
+    live = {}
+    for line in live_path.read_text().splitlines():
+        if line.strip():
+            e = json.loads(line)
+            live[(str(e["robot"]), int(e["episode"]))] = e
+    joined = sorted(k for k in offline if k in live and live[k].get("decision_p") is not None)
+    only_offline = sorted(k for k in offline if k not in joined)
+    only_live = sorted(k for k, e in live.items() if e.get("unstable") is not None and e.get("decision_p") is not None
+                       and k not in offline)
+    n = len(joined)
+    right_off = sum((offline[k] >= threshold) == label[k] for k in joined)
+    right_live = sum((live[k]["decision_p"] >= threshold) == label[k] for k in joined)
+    dp = np.array([abs(offline[k] - live[k]["decision_p"]) for k in joined]) if joined else np.zeros(0)
+    flipped = [k for k in joined if (offline[k] >= threshold) != (live[k]["decision_p"] >= threshold)]
+    right_oracle = sum((float(oracle[k]) >= 0.5) == label[k] for k in joined if oracle.get(k) is not None)
+    n_oracle = sum(oracle.get(k) is not None for k in joined)
+    right_obs = sum((float(observable[k]) >= 0.5) == label[k] for k in joined if observable.get(k) is not None)
+    n_obs = sum(observable.get(k) is not None for k in joined)
+    stable = [k for k in live if live[k].get("unstable") is False]
+    unstable = [k for k in live if live[k].get("unstable") is True]
+    reasons = {}
+    for k in only_offline:
+        if k not in live:
+            reasons[f"{k[0]}/{k[1]}"] = "not finalised by the live metrics service (episode not replayed or cut off)"
+        else:
+            reasons[f"{k[0]}/{k[1]}"] = "finalised live without a decision-point prediction (no window ended by the stability start)"
+    return {
+        "archive": str(archive), "model": str(model), "threshold": threshold,
+        "episodes": {"offline": len(offline), "live_labelled": sum(e.get("unstable") is not None for e in live.values()),
+                     "joined": n, "only_offline": len(only_offline), "only_live": len(only_live)},
+        "offline_accuracy": right_off / n if n else None, "offline_interval": wilson(right_off, n),
+        "live_accuracy": right_live / n if n else None, "live_interval": wilson(right_live, n),
+        "oracle_accuracy": right_oracle / n_oracle if n_oracle else None,
+        "observable_oracle_accuracy": right_obs / n_obs if n_obs else None,
+        "abs_dp": {"max": float(dp.max()) if n else None, "mean": float(dp.mean()) if n else None,
+                   "p99": float(np.quantile(dp, 0.99)) if n else None},
+        "flipped": [{"robot": k[0], "episode": k[1], "offline_p": offline[k], "live_p": live[k]["decision_p"]} for k in flipped],
+        "missing": reasons,
+        "alerts": {"stable": len(stable), "stable_alerted": sum(bool(live[k].get("alerted")) for k in stable),
+                   "unstable": len(unstable), "unstable_alerted": sum(bool(live[k].get("alerted")) for k in unstable)},
+    }
+
+
+def markdown(r: dict) -> str:
+    e, a = r["episodes"], r["alerts"]
+    pct = lambda v: "—" if v is None else f"{100 * v:.1f} %"  # noqa: E731
+    iv = lambda t: f"{100 * t[0]:.1f}–{100 * t[1]:.1f} %"  # noqa: E731
+    lines = [
+        f"| | accuracy | 95 % interval |", "|---|---:|---:|",
+        f"| live (replay → window → infer → metrics) | {pct(r['live_accuracy'])} | {iv(r['live_interval'])} |",
+        f"| offline (dataset builder + ONNX Runtime) | {pct(r['offline_accuracy'])} | {iv(r['offline_interval'])} |",
+        f"| observable oracle | {pct(r['observable_oracle_accuracy'])} | |",
+        f"| full-information oracle | {pct(r['oracle_accuracy'])} | |",
+        "",
+        f"{e['joined']} labelled episodes scored both ways ({e['offline']} offline, {e['live_labelled']} labelled live;"
+        f" {e['only_offline']} only offline, {e['only_live']} only live). |Δp| between the two scores: max"
+        f" {r['abs_dp']['max']:.2e}, mean {r['abs_dp']['mean']:.2e}; decisions that differ: {len(r['flipped'])}.",
+        f"Live predictive alerts: {a['stable_alerted']} of {a['stable']} stable episodes"
+        f" ({pct(a['stable_alerted'] / a['stable'] if a['stable'] else None)}), {a['unstable_alerted']} of"
+        f" {a['unstable']} unstable ({pct(a['unstable_alerted'] / a['unstable'] if a['unstable'] else None)}).",
+    ]
+    if r["missing"]:
+        lines += ["", "Scored offline only:"] + [f"- {k}: {why}" for k, why in list(r["missing"].items())[:20]]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--archive", required=True, type=Path)
+    ap.add_argument("--live", required=True, type=Path, help="the `temu metrics --episodes` file of the replay")
+    ap.add_argument("--model", required=True, type=Path)
+    ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--temu", default=os.environ.get("TEMU_BIN", "temu"))
+    ap.add_argument("--threshold", type=float, default=0.5)
+    ap.add_argument("--card", type=Path, help="a model card whose `## Live` section is replaced by the result")
+    ap.add_argument("--command", default="", help="the commands that made the run, quoted in the card")
+    a = ap.parse_args(argv)
+    r = compare(a.archive, a.live, a.model, a.out, a.temu, a.threshold)
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "live_vs_offline.json").write_text(json.dumps(r, indent=2) + "\n")
+    md = markdown(r)
+    (a.out / "live_vs_offline.md").write_text(md)
+    print(md)
+    if a.card:
+        update_card(a.card, md, a.command)
+    return 0
+
+
+def update_card(card: Path, md: str, command: str) -> None:
+    """Replaces (or appends) the card's `## Live` section, up to the next `## ` heading."""
+    text = card.read_text()
+    section = "## Live (fresh simulator seeds, through the pipeline)\n\n" + md
+    if command:
+        section += "\n```sh\n" + command.strip() + "\n```\n"
+    start = text.find("## Live")
+    if start < 0:
+        at = text.find("## Reproduce")
+        text = text[:at] + section + "\n" + text[at:] if at >= 0 else text.rstrip() + "\n\n" + section
+    else:
+        end = text.find("\n## ", start + 3)
+        text = text[:start] + section + ("\n" + text[end + 1:] if end >= 0 else "")
+    card.write_text(text)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
