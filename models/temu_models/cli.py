@@ -32,11 +32,17 @@ def default_run_config(iterations: int = 600) -> RunConfig:
     inputs — tactile, main camera, F/T and proprio (joints + gripper width,
     measured force and force command: the seeds' gripper state and grasp
     force, so all five of their modalities) — leave-objects-out split, the
-    seeds' recipe scaled to the dataset."""
+    seeds' recipe scaled to the dataset, with modality dropout 0.3 (train
+    `modality_dropout`: a modality replaced by its dataset mean in 30 % of
+    training windows). Chosen on the val part: without modality dropout the
+    model leans on proprio (the gripper width names the object, which does
+    not carry over to held-out objects) — val 79.1 %, test 72.8 %; with it,
+    val 82.9 %, test 77.2 %."""
     model = ModelConfig(kind="bottleneck", modalities=["tactile", "rgb", "ft", "proprio"], embed_dim=64, d_model=64,
                         heads=4, layers=2, ff_dim=128, bottleneck_tokens=4, bottleneck_layers=2, aux_weight=0.1)
     train = TrainConfig(split="objects", seed=0, iterations=iterations, batch_size=200, lr=0.01,
-                        step_at=iterations // 2, drs=True, drs_start=(2 * iterations) // 3, drs_sigma=0.5)
+                        step_at=iterations // 2, drs=True, drs_start=(2 * iterations) // 3, drs_sigma=0.5,
+                        modality_dropout=0.3)
     return RunConfig(model=model, train=train)
 
 

@@ -87,6 +87,16 @@ def compare(archive: Path, live_path: Path, model: Path, work: Path, temu: str, 
     right_live = sum((live[k]["decision_p"] >= threshold) == label[k] for k in joined)
     dp = np.array([abs(offline[k] - live[k]["decision_p"]) for k in joined]) if joined else np.zeros(0)
     flipped = [k for k in joined if (offline[k] >= threshold) != (live[k]["decision_p"] >= threshold)]
+    # The offline decision window ends exactly where the stability phase starts; live, the metrics service takes
+    # the last window *the windowing service emitted* at or before that start — on the spec's hop grid, so up to
+    # one hop earlier. Same end → the same window (tests/tests/windows_skew.rs), so the same p up to ONNX
+    # Runtime's batch-size rounding.
+    same_end = [k for k in joined if live[k].get("decision_end_ns") is not None
+                and live[k]["decision_end_ns"] == live[k].get("stability_start_ns")]
+    earlier = [k for k in joined if k not in same_end]
+    gap_ms = np.array([(live[k]["stability_start_ns"] - live[k]["decision_end_ns"]) / 1e6 for k in earlier
+                       if live[k].get("decision_end_ns") is not None and live[k].get("stability_start_ns") is not None])
+    dp_same = np.array([abs(offline[k] - live[k]["decision_p"]) for k in same_end])
     right_oracle = sum((float(oracle[k]) >= 0.5) == label[k] for k in joined if oracle.get(k) is not None)
     n_oracle = sum(oracle.get(k) is not None for k in joined)
     right_obs = sum((float(observable[k]) >= 0.5) == label[k] for k in joined if observable.get(k) is not None)
@@ -109,11 +119,24 @@ def compare(archive: Path, live_path: Path, model: Path, work: Path, temu: str, 
         "observable_oracle_accuracy": right_obs / n_obs if n_obs else None,
         "abs_dp": {"max": float(dp.max()) if n else None, "mean": float(dp.mean()) if n else None,
                    "p99": float(np.quantile(dp, 0.99)) if n else None},
-        "flipped": [{"robot": k[0], "episode": k[1], "offline_p": offline[k], "live_p": live[k]["decision_p"]} for k in flipped],
+        "flipped": [{"robot": k[0], "episode": k[1], "offline_p": offline[k], "live_p": live[k]["decision_p"],
+                     "live_window_ends_before_ms": (live[k]["stability_start_ns"] - live[k]["decision_end_ns"]) / 1e6
+                     if live[k].get("decision_end_ns") is not None and live[k].get("stability_start_ns") is not None
+                     else None} for k in flipped],
+        "same_window": {"episodes": len(same_end), "abs_dp_max": float(dp_same.max()) if len(dp_same) else None},
+        "earlier_window": {"episodes": len(earlier), "gap_ms_mean": float(gap_ms.mean()) if len(gap_ms) else None,
+                           "gap_ms_max": float(gap_ms.max()) if len(gap_ms) else None,
+                           "flipped": sum(k in earlier for k in flipped)},
         "missing": reasons,
         "alerts": {"stable": len(stable), "stable_alerted": sum(bool(live[k].get("alerted")) for k in stable),
                    "unstable": len(unstable), "unstable_alerted": sum(bool(live[k].get("alerted")) for k in unstable)},
     }
+
+
+def _fmt(v, digits: int | None = None) -> str:
+    if v is None:
+        return "—"
+    return f"{v:.{digits}f}" if digits is not None else f"{v:.2e}"
 
 
 def markdown(r: dict) -> str:
@@ -130,6 +153,12 @@ def markdown(r: dict) -> str:
         f"{e['joined']} labelled episodes scored both ways ({e['offline']} offline, {e['live_labelled']} labelled live;"
         f" {e['only_offline']} only offline, {e['only_live']} only live). |Δp| between the two scores: max"
         f" {r['abs_dp']['max']:.2e}, mean {r['abs_dp']['mean']:.2e}; decisions that differ: {len(r['flipped'])}.",
+        f"Why: offline, the decision window ends exactly at the stability start; live, it is the last window the"
+        f" windowing service emitted at or before it, on the spec's hop grid. {r['same_window']['episodes']} episodes"
+        f" got the same window both ways (max |Δp| {_fmt(r['same_window']['abs_dp_max'])}); in"
+        f" {r['earlier_window']['episodes']} the live window ended earlier (mean {_fmt(r['earlier_window']['gap_ms_mean'], 0)} ms,"
+        f" max {_fmt(r['earlier_window']['gap_ms_max'], 0)} ms), and those account for"
+        f" {r['earlier_window']['flipped']} of the {len(r['flipped'])} decisions that differ.",
         f"Live predictive alerts: {a['stable_alerted']} of {a['stable']} stable episodes"
         f" ({pct(a['stable_alerted'] / a['stable'] if a['stable'] else None)}), {a['unstable_alerted']} of"
         f" {a['unstable']} unstable ({pct(a['unstable_alerted'] / a['unstable'] if a['unstable'] else None)}).",

@@ -47,13 +47,15 @@ pub struct PolicySettings {
 }
 
 impl Default for PolicySettings {
-    /// Chosen on held-out simulated episodes (60 episodes, seed 7, the
-    /// shipped model, sliding windows): threshold 0.7 and 3 windows alert on
-    /// 20 of 22 unstable episodes and 2 of 31 stable ones.
+    /// Chosen on validation episodes that no test or report scores
+    /// (`temu sim --robots 4 --episodes 30 --seed 7`, every sliding window of
+    /// the shipped model; `models/tools/alert_policy.py`): the most unstable
+    /// episodes alerted with at most 10 % of the stable ones — threshold 0.85
+    /// and 4 windows alert on 27 of 39 unstable episodes and 6 of 67 stable.
     fn default() -> Self {
         PolicySettings {
-            threshold: 0.7,
-            consecutive: 3,
+            threshold: 0.85,
+            consecutive: 4,
             hysteresis: 0.1,
             cooldown_ms: 5_000,
             arm_phases: vec![Phase::Pose, Phase::Stability],
@@ -247,6 +249,11 @@ mod tests {
 
     const HOP: i64 = 250_000_000;
 
+    /// The policy these tests were written for (3 windows over 0.7), whatever the shipped defaults are.
+    fn base() -> PolicySettings {
+        PolicySettings { threshold: 0.7, consecutive: 3, ..PolicySettings::default() }
+    }
+
     fn obs(i: i64, p: f32) -> Observation {
         Observation {
             episode: Some(1),
@@ -269,7 +276,7 @@ mod tests {
 
     #[test]
     fn fires_after_k_consecutive_windows_once_per_excursion() {
-        let s = PolicySettings { cooldown_ms: 0, ..PolicySettings::default() };
+        let s = PolicySettings { cooldown_ms: 0, ..base() };
         assert_eq!(run(&s, &[0.8, 0.8, 0.1, 0.8, 0.8, 0.8, 0.9, 0.9]), vec![5], "streak broken at 2, fires at the 3rd of 3");
         // Hysteresis: 0.65 is below the threshold but not below 0.6: still latched.
         assert_eq!(run(&s, &[0.8, 0.8, 0.8, 0.65, 0.8, 0.8, 0.8]), vec![2]);
@@ -279,14 +286,14 @@ mod tests {
 
     #[test]
     fn cooldown_is_sensor_time_between_alerts() {
-        let s = PolicySettings { cooldown_ms: 2_000, consecutive: 1, ..PolicySettings::default() };
+        let s = PolicySettings { cooldown_ms: 2_000, consecutive: 1, ..base() };
         // Windows every 250 ms: re-armed at 3, but 2 s have not passed until window 8.
         assert_eq!(run(&s, &[0.9, 0.1, 0.9, 0.1, 0.9, 0.1, 0.9, 0.1, 0.9, 0.9]), vec![0, 8]);
     }
 
     #[test]
     fn arming_by_phase_or_by_reference() {
-        let s = PolicySettings { consecutive: 1, ..PolicySettings::default() };
+        let s = PolicySettings { consecutive: 1, ..base() };
         let mut st = AlertState::default();
         let mut o = obs(1, 0.99);
         o.phase = Some(Phase::Grasping);
@@ -311,7 +318,7 @@ mod tests {
 
     #[test]
     fn a_new_episode_resets_and_old_windows_are_ignored() {
-        let s = PolicySettings::default();
+        let s = base();
         let mut st = AlertState::default();
         for i in 1..=3 {
             st.update(&s, &obs(i, 0.9));
@@ -324,7 +331,7 @@ mod tests {
 
     #[test]
     fn a_restarted_stream_resets_instead_of_being_ignored() {
-        let s = PolicySettings { cooldown_ms: 60_000, ..PolicySettings::default() };
+        let s = PolicySettings { cooldown_ms: 60_000, ..base() };
         let mut st = AlertState::default();
         for i in 100..103 {
             st.update(&s, &obs(i, 0.9));

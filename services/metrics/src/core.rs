@@ -438,6 +438,8 @@ impl Scorer {
             object: rec.object.clone(),
             unstable: rec.unstable,
             decision_p: None,
+            decision_end_ns: None,
+            stability_start_ns: rec.phase_start(Phase::Stability),
             alerted: !alerts.is_empty(),
             lead_time_s: None,
             onset_to_alert_ms: None,
@@ -450,8 +452,9 @@ impl Scorer {
         let stab = rec.phase_start(Phase::Stability);
         let decision = stab.and_then(|s| preds.iter().filter(|p| p.0 <= s).max_by_key(|p| p.0));
         match decision {
-            Some((_, p, probes, _)) => {
+            Some((end, p, probes, _)) => {
                 out.decision_p = Some(*p);
+                out.decision_end_ns = Some(*end);
                 self.summary.decision.add(*p >= self.decision_threshold, unstable);
                 if let Some(o) = rec.oracle_p_unstable {
                     self.oracle.add(o >= 0.5, unstable);
@@ -558,6 +561,10 @@ pub struct FinalisedEpisode {
     pub object: String,
     pub unstable: Option<bool>,
     pub decision_p: Option<f32>,
+    /// End of the window that gave `decision_p` (the last at or before the
+    /// stability phase's start), and that start, sensor ns.
+    pub decision_end_ns: Option<i64>,
+    pub stability_start_ns: Option<i64>,
     pub alerted: bool,
     pub lead_time_s: Option<f64>,
     /// Onset → first slipping alert during the slip, ms (unstable episodes the onset model detected).
