@@ -28,3 +28,33 @@ def test_report_writes_tables_plots_and_the_rerun_command(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert len(results["runs"]) == 3 and all(r["test"]["n"] == 8 for r in results["runs"])
     assert (tmp_path / "loss_drs.png").is_file() and (tmp_path / "rho_ogm.png").is_file()
+
+
+def test_a_stopped_report_resumes_run_by_run(tmp_path, capsys):
+    """A rerun into the same folder reuses every finished run whose dataset and config match, and trains the
+    rest; a changed config is trained again."""
+    ds = image_dataset(n=40)
+    ds.splits = {r: np.array(["train"] * 24 + ["val"] * 8 + ["test"] * 8) for r in ("random", "objects")}
+    ds.info["inputs"]["ft"] = [3, 4, 6]
+    exps = []
+    for n, m, over in experiments():
+        if n in ("Tactile Only (CNN + MLP)", "+ balanced projections (R3 mod. 1)"):
+            m.modalities = ["tactile"] if "Only" in n else ["tactile", "ft"]
+            if m.projections:
+                m.projections = {"tactile": 8, "ft": 4}
+            m.rnn_hidden = 8
+            m.embed_dim = 8
+            exps.append((n, m, over))
+    # The first run was "stopped" after its first experiment.
+    run_report(ds, tmp_path, iterations=4, splits=("random",), exps=exps[:1])
+    first = json.loads((tmp_path / "results.json").read_text())["runs"][0]
+    capsys.readouterr()
+    run_report(ds, tmp_path, iterations=4, splits=("random",), exps=exps)
+    out = capsys.readouterr().out
+    assert out.count("reused") == 1 and exps[0][0] in out
+    runs = json.loads((tmp_path / "results.json").read_text())["runs"]
+    assert len(runs) == 2 and runs[0]["test"] == first["test"] and runs[0]["seconds"] == first["seconds"]
+    # Another iteration count is another config: nothing is reused.
+    capsys.readouterr()
+    run_report(ds, tmp_path, iterations=5, splits=("random",), exps=exps[:1])
+    assert "reused" not in capsys.readouterr().out

@@ -166,7 +166,7 @@ async fn replayed_archive_raises_alerts_on_unstable_episodes_the_same_way_twice(
     assert!(first.predictions.len() > 200, "{} predictions", first.predictions.len());
     let model = &first.predictions[0].model;
     for p in &first.predictions {
-        assert!((0.0..=1.0).contains(&p.p_slip) && p.probes.len() == 3 && &p.model == model, "{p:?}");
+        assert!((0.0..=1.0).contains(&p.p_slip) && p.probes.len() == 4 && &p.model == model, "{p:?}");
         assert!(p.degraded.is_empty(), "all streams were replayed: {p:?}");
         assert!(p.timing.sample_rx_unix_ns.is_some() && p.timing.batch_size >= 1);
     }
