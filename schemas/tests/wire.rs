@@ -329,7 +329,8 @@ fn event_tags_and_flags_are_strict() {
     assert_eq!(with(3, &[2, 0, 0]), bad("event.unstable", 2));
     assert_eq!(with(3, &[254, 0, 0]), bad("event.unstable", 254));
     assert_eq!(with(3, &[0, 2, 0]), bad("event.slip_onset_flag", 2));
-    assert_eq!(with(3, &[0, 0, 255]), bad("event.oracle_flag", 255));
+    assert_eq!(with(3, &[0, 0, 255]), bad("event.oracle_flags", 255));
+    assert_eq!(with(3, &[0, 0, 4]), bad("event.oracle_flags", 4));
     // Absent options carry no value bytes.
     assert!(with(3, &[255, 0, 0]).is_ok());
     assert_eq!(with(3, &[255, 0, 0, 0]), Err(DecodeError::TrailingBytes(1)));

@@ -373,9 +373,9 @@ mod tests {
 
     #[test]
     fn settings_are_validated() {
-        assert!(PolicySettings { threshold: 1.0, ..Default::default() }.validate("alert").is_err());
-        assert!(PolicySettings { consecutive: 0, ..Default::default() }.validate("alert").is_err());
-        assert!(PolicySettings { hysteresis: 0.8, ..Default::default() }.validate("alert").is_err());
+        assert!(PolicySettings { threshold: 1.0, ..base() }.validate("alert").is_err());
+        assert!(PolicySettings { consecutive: 0, ..base() }.validate("alert").is_err());
+        assert!(PolicySettings { hysteresis: 0.8, ..base() }.validate("alert").is_err());
         let mut p = AlertPolicy::default();
         p.robots.insert("r1".into(), PolicySettings { threshold: -1.0, ..Default::default() });
         let e = p.validate().unwrap_err().to_string();
