@@ -17,42 +17,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from temu_models import data  # noqa: E402
-from temu_models.export import read_metadata  # noqa: E402
+from model_scoring import model_dataset, onnx_p  # noqa: E402
 
 ARMED = ("pose", "stability")
 
 
 def window_scores(archive: Path, model: Path, work: Path, temu: str):
-    import onnxruntime as ort
-
-    work.mkdir(parents=True, exist_ok=True)
-    spec = work / "spec.json"
-    spec.write_text(subprocess.run([temu, "model", "spec", str(model)], check=True, capture_output=True, text=True).stdout)
-    ds_dir = work / "dataset"
-    if not (ds_dir / "dataset.json").is_file():
-        subprocess.run([temu, "dataset", "build", "--archive", str(archive), "--spec", str(spec), "--out", str(ds_dir),
-                        "--sliding", "--seed", "0"], check=True)
-    ds = data.load(ds_dir, kinds=("sliding",))
-    mods = json.loads(read_metadata(model)["temu.modalities"])
-    sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
-    logits = []
-    for s in range(0, len(ds), 128):
-        feeds = {}
-        for m in mods:
-            feeds[m] = np.ascontiguousarray(ds.inputs[m][s:s + 128])
-            feeds[f"{m}_mask"] = np.ascontiguousarray(ds.masks[m][s:s + 128])
-        logits.append(sess.run(["slip_logit"], feeds)[0])
-    p = 1.0 / (1.0 + np.exp(-np.concatenate(logits)))
-    return ds, p
+    ds = model_dataset(archive, model, work, temu, sliding=True)
+    return ds, onnx_p(model, ds)
 
 
 def episodes(ds, p) -> list[tuple[bool, np.ndarray, np.ndarray]]:

@@ -18,16 +18,14 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from temu_models import data  # noqa: E402
-from temu_models.export import read_metadata  # noqa: E402
+from model_scoring import data, model_dataset, onnx_p  # noqa: E402
 
 
 def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -41,29 +39,9 @@ def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 def offline_scores(archive: Path, model: Path, work: Path, temu: str) -> tuple[dict, "data.Dataset"]:
     """(robot, episode) → offline p, from the archive's decision windows built with the model's spec."""
-    import onnxruntime as ort
-
-    work.mkdir(parents=True, exist_ok=True)
-    spec = work / "spec.json"
-    spec.write_text(subprocess.run([temu, "model", "spec", str(model)], check=True, capture_output=True, text=True).stdout)
-    ds_dir = work / "dataset"
-    if not (ds_dir / "dataset.json").is_file():
-        subprocess.run([temu, "dataset", "build", "--archive", str(archive), "--spec", str(spec), "--out", str(ds_dir),
-                        "--seed", "0"], check=True)
-    ds = data.load(ds_dir)
-    meta = read_metadata(model)
-    mods = json.loads(meta["temu.modalities"])
-    sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
-    logits = []
-    for s in range(0, len(ds), 64):
-        feeds = {}
-        for m in mods:
-            feeds[m] = np.ascontiguousarray(ds.inputs[m][s:s + 64])
-            feeds[f"{m}_mask"] = np.ascontiguousarray(ds.masks[m][s:s + 64])
-        logits.append(sess.run(["slip_logit"], feeds)[0])
-    p = 1.0 / (1.0 + np.exp(-np.concatenate(logits)))
-    out = {(str(r), int(e)): float(q) for r, e, q in zip(ds.meta["robot"], ds.meta["episode"], p)}
-    return out, ds
+    ds = model_dataset(archive, model, work, temu, sliding=False)
+    p = onnx_p(model, ds)
+    return {(str(r), int(e)): float(q) for r, e, q in zip(ds.meta["robot"], ds.meta["episode"], p)}, ds
 
 
 def compare(archive: Path, live_path: Path, model: Path, work: Path, temu: str, threshold: float = 0.5) -> dict:

@@ -5,7 +5,10 @@ use temu_schemas::{EventKind, Message, Outcome, Phase, Stream};
 use temu_sim::catalog::{self, OBJECTS};
 use temu_sim::physics::{self, Hidden, Shake};
 use temu_sim::rng::Rng;
-use temu_sim::{EventSeq, LabelStats, SimConfig, Simulator};
+use temu_sim::{LabelStats, SimConfig, Simulator};
+
+mod common;
+use common::episodes;
 
 /// Physics-only outcomes of many planned episodes: (force, mass, lever, outcome).
 fn physics_outcomes(n: usize, seed: u64) -> Vec<(f64, f64, f64, Option<Outcome>)> {
@@ -94,18 +97,6 @@ fn controlled_changes_move_the_load_ratio_the_right_way() {
     assert!(peak(&firm) < b, "grip force");
 }
 
-fn episodes(n: usize, seed: u64) -> Vec<temu_sim::Episode> {
-    let sim = Simulator::new(SimConfig::default(), seed, 0).unwrap();
-    let mut seq = EventSeq::default();
-    sim.plans()
-        .take(n)
-        .map(|p| {
-            let mut e = sim.generate(&p);
-            seq.assign(&mut e);
-            e
-        })
-        .collect()
-}
 
 #[test]
 fn slip_onsets_only_in_unstable_episodes_and_within_the_shake() {

@@ -7,7 +7,10 @@ use temu_sim::config::ImageSize;
 use temu_sim::physics::{self, Hidden};
 use temu_sim::rng::Rng;
 use temu_sim::sensors::{self, EpisodeBias, SensorRig};
-use temu_sim::{EventSeq, SimConfig, Simulator};
+use temu_sim::{SimConfig, Simulator};
+
+mod common;
+use common::episodes as records;
 
 fn object(name: &str) -> catalog::ObjectSpec {
     *OBJECTS.iter().find(|o| o.name == name).unwrap()
@@ -63,18 +66,6 @@ fn tactile_contact_follows_object_geometry_at_a_fixed_force() {
     assert!(contact_pixels("tennisBall", 40.0) > ball_px, "a harder press on a ball shows a larger patch");
 }
 
-fn records(n: usize, seed: u64) -> Vec<temu_sim::Episode> {
-    let sim = Simulator::new(SimConfig::default(), seed, 0).unwrap();
-    let mut seq = EventSeq::default();
-    sim.plans()
-        .take(n)
-        .map(|p| {
-            let mut e = sim.generate(&p);
-            seq.assign(&mut e);
-            e
-        })
-        .collect()
-}
 
 #[test]
 fn the_same_command_gives_different_actual_forces_lower_on_soft_objects() {
