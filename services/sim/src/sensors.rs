@@ -29,14 +29,16 @@
 //!   the width and 0.3 % per-frame jitter, per-pixel noise σ 3 DN (*assumed*,
 //!   a webcam-class sensor).
 //! - Force/torque at the wrist ([`force_torque`]): gravity and inertia of
-//!   the tool (a WSG 50 weighs 1.2 kg by Weiss's datasheet; with fingers and
-//!   flange 1.35 kg, ±30 g and ±5 mm of centre of mass per robot) and of the
+//!   the tool (a WSG 50 weighs about 1.2 kg — Weiss's datasheet figure as
+//!   recalled, not checked against a stored source; with fingers and flange
+//!   1.35 kg, ±30 g and ±5 mm of centre of mass per robot) and of the
 //!   object; a per-robot crosstalk matrix (2 % off-diagonal, *assumed*); a
 //!   per-episode bias (1 N, 0.04 N·m: the sensor is not re-zeroed between
 //!   grasps, *assumed*) and linear thermal drift (0.02 N/s, 0.001 N·m/s,
-//!   *assumed*); white noise 0.2 N, 0.01 N·m (twice the Robotiq FT 300
-//!   datasheet's 0.1 N / 0.005 N·m signal noise, for an unfiltered 100 Hz
-//!   stream); stick–slip vibration while slipping.
+//!   *assumed*); white noise 0.2 N, 0.01 N·m (twice the 0.1 N / 0.005 N·m
+//!   signal noise recalled from the Robotiq FT 300 datasheet, not checked
+//!   against a stored source, for an unfiltered 100 Hz stream); stick–slip
+//!   vibration while slipping.
 //! - Gripper ([`gripper`]): width (object width less pad and object
 //!   compression) with noise and quantised to 0.1 mm (*assumed* for the
 //!   WSG 50's reported position); the measured force — the motor-current
