@@ -52,7 +52,7 @@ test: build venv ort
 	TEMU_BIN=$(TEMU) $(PY) -m pytest -q tests/python models/tests
 
 bench: build ort
-	$(TEMU) bench --out out/bench
+	$(TEMU) bench --out out/bench --update-doc BENCHMARKS.md
 
 bench-quick: build ort
 	$(TEMU) bench --quick

@@ -19,6 +19,7 @@ pub mod archive;
 pub mod batches;
 pub mod episodes;
 pub mod inference;
+pub mod json_schemas;
 pub mod keys;
 pub mod messages;
 pub mod window;

@@ -1,7 +1,5 @@
 //! Predictions and alerts: JSON round trip, refusals, and agreement with
-//! their JSON Schemas (checked by a small validator of the keywords the
-//! schemas use: type, const, enum, required, properties,
-//! additionalProperties, items, minimum, maximum).
+//! their JSON Schemas (checked by the `jsonschema` crate).
 
 use std::collections::BTreeMap;
 
@@ -77,86 +75,13 @@ fn slipping() -> SlippingAlert {
     }
 }
 
-fn type_ok(t: &str, v: &Value) -> bool {
-    match t {
-        "object" => v.is_object(),
-        "array" => v.is_array(),
-        "string" => v.is_string(),
-        "integer" => v.is_i64() || v.is_u64(),
-        "number" => v.is_number(),
-        "boolean" => v.is_boolean(),
-        "null" => v.is_null(),
-        other => panic!("validator does not know type {other}"),
-    }
-}
-
+/// Every violation of `schema` by `v` (`temu_schemas::json_schemas`: the `jsonschema` crate, draft 2020-12).
 fn validate(schema: &Value, v: &Value, path: &str) -> Vec<String> {
-    let mut errs = Vec::new();
-    let s = schema.as_object().unwrap();
-    for k in s.keys() {
-        assert!(
-            ["$schema", "$id", "title", "description", "type", "const", "enum", "required", "properties", "additionalProperties", "items", "minimum", "maximum", "pattern"]
-                .contains(&k.as_str()),
-            "the validator does not know keyword {k} at {path}"
-        );
-    }
-    if let Some(t) = s.get("type") {
-        let ok = match t {
-            Value::String(t) => type_ok(t, v),
-            Value::Array(ts) => ts.iter().any(|t| type_ok(t.as_str().unwrap(), v)),
-            _ => panic!("bad type"),
-        };
-        if !ok {
-            errs.push(format!("{path}: {v} is not {t}"));
-            return errs;
-        }
-    }
-    if let Some(c) = s.get("const") {
-        if c != v {
-            errs.push(format!("{path}: {v} != const {c}"));
-        }
-    }
-    if let Some(Value::Array(e)) = s.get("enum") {
-        if !e.contains(v) {
-            errs.push(format!("{path}: {v} not in enum"));
-        }
-    }
-    if let (Some(min), Some(x)) = (s.get("minimum").and_then(Value::as_f64), v.as_f64()) {
-        if x < min {
-            errs.push(format!("{path}: {x} < {min}"));
-        }
-    }
-    if let (Some(max), Some(x)) = (s.get("maximum").and_then(Value::as_f64), v.as_f64()) {
-        if x > max {
-            errs.push(format!("{path}: {x} > {max}"));
-        }
-    }
-    if let Value::Object(o) = v {
-        let props = s.get("properties").and_then(Value::as_object);
-        if let Some(Value::Array(req)) = s.get("required") {
-            for r in req {
-                if !o.contains_key(r.as_str().unwrap()) {
-                    errs.push(format!("{path}: missing required {r}"));
-                }
-            }
-        }
-        for (k, x) in o {
-            match props.and_then(|p| p.get(k)) {
-                Some(ps) => errs.extend(validate(ps, x, &format!("{path}.{k}"))),
-                None => match s.get("additionalProperties") {
-                    Some(Value::Bool(false)) => errs.push(format!("{path}: unexpected property {k}")),
-                    Some(ap @ Value::Object(_)) => errs.extend(validate(ap, x, &format!("{path}.{k}"))),
-                    _ => {}
-                },
-            }
-        }
-    }
-    if let (Value::Array(items), Some(is)) = (v, s.get("items")) {
-        for (i, x) in items.iter().enumerate() {
-            errs.extend(validate(is, x, &format!("{path}[{i}]")));
-        }
-    }
-    errs
+    temu_schemas::json_schemas::violations(&schema.to_string(), v)
+        .unwrap_or_else(|e| panic!("{path}: {e}"))
+        .into_iter()
+        .map(|e| format!("{path} {e}"))
+        .collect()
 }
 
 #[test]
@@ -175,13 +100,20 @@ fn messages_validate_against_their_schemas() {
         keys.sort();
         assert_eq!(req, keys);
     }
-    // The validator catches what it should.
+    // The schemas refuse what consumers must not get: out of range, unknown, missing, and a robot id
+    // the key grammar does not allow (`pattern`).
     let mut bad = a.clone();
     bad["p_slip"] = Value::from(1.5);
     bad["extra"] = Value::from(1);
-    bad.as_object_mut().unwrap().remove("robot");
+    bad.as_object_mut().unwrap().remove("model");
     let errs = validate(&als, &bad, "alert");
     assert_eq!(errs.len(), 3, "{errs:?}");
+    for (schema, msg, what) in [(&ps, &p, "prediction"), (&als, &a, "alert")] {
+        let mut bad = msg.clone();
+        bad["robot"] = Value::from("r0/../r1");
+        let errs = validate(schema, &bad, what);
+        assert!(errs.len() == 1 && errs[0].contains("/robot"), "{what}: {errs:?}");
+    }
 }
 
 #[test]

@@ -214,8 +214,8 @@ async fn replayed_archive_raises_alerts_on_unstable_episodes_the_same_way_twice(
     assert!(sm["latency_ms"]["inference"]["n"].as_u64().unwrap() > 0);
     let prom = first.prometheus.unwrap();
     assert!(prom.starts_with("HTTP/1.1 200"), "{prom}");
-    assert!(prom.contains("temu_predictions_total "), "{prom}");
-    assert!(prom.contains("temu_confusion{scope=\"decision\",cell=\"tp\"}"), "{prom}");
+    assert!(prom.contains("temu_metrics_predictions_total "), "{prom}");
+    assert!(prom.contains("temu_metrics_confusion_total{scope=\"decision\",cell=\"tp\"}"), "{prom}");
     let rrd = std::fs::metadata(dir.path().join("run1/metrics.rrd")).unwrap();
     assert!(rrd.len() > 10_000, "the Rerun file has the run in it: {} bytes", rrd.len());
 }

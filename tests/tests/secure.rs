@@ -6,7 +6,8 @@
 //! - a client without a certificate, with one from another CA, or with an expired one cannot connect;
 //! - an authenticated ingest identity cannot put alerts, predictions or another robot's sensor data: the
 //!   legitimate subscriber receives none of it while legitimate messages of the same run arrive;
-//! - a non-operator identity asking the reload queryable gets no reply, the operator gets one;
+//! - a non-operator identity asking the reload queryable gets no reply, the operator gets one; the same for
+//!   the services' summary queryables;
 //! - a wrong password is refused.
 
 use std::path::{Path, PathBuf};
@@ -235,6 +236,16 @@ async fn the_pipeline_runs_under_the_acl_and_only_the_operator_may_reload() {
     let r = replies.recv_async().await.unwrap_or_else(|e| panic!("the operator gets a reply: {e}\n{}\n--- router ---\n{}", infer.log_text(), router.log_text()));
     let text = String::from_utf8_lossy(&r.result().unwrap().payload().to_bytes()).to_string();
     assert!(text.contains("\"ok\":true"), "{text}");
+
+    // The services' summaries: the operator's query is answered by both services, the consumer's by none.
+    for service in ["window", "infer"] {
+        let theirs = temu_runtime::report::query_summaries(&consumer, service, Duration::from_secs(3)).await.unwrap();
+        assert!(theirs.is_empty(), "a non-operator gets no {service} summary: {theirs:?}");
+        let ours = temu_runtime::report::query_summaries(&operator, service, Duration::from_secs(20)).await.unwrap();
+        assert_eq!(ours.len(), 1, "the operator gets the {service} summary");
+        let (field, least) = if service == "window" { ("windows", 8) } else { ("predictions", 8) };
+        assert!(ours[0].1[field].as_u64().unwrap() >= least, "{service}: {}", ours[0].1);
+    }
     consumer.close().await.unwrap();
     operator.close().await.unwrap();
     let log = infer.stop(Duration::from_secs(30));

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{anyhow, bail, Context, Result};
-use temu_runtime::cli::{run_service, ConfigArg, ZenohArgs};
+use temu_runtime::cli::{run_service, ConfigArg, ReportArgs, ZenohArgs};
 use temu_runtime::config::load_or_default;
 use temu_runtime::{zerr, ServiceContext, Shutdown};
 use temu_schemas::inference::{SlipAlert, SlippingAlert};
@@ -44,6 +44,8 @@ pub struct InferArgs {
     #[arg(long, value_name = "SECONDS")]
     pub idle_evict_s: Option<f64>,
     #[command(flatten)]
+    pub report: ReportArgs,
+    #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
 
@@ -51,6 +53,7 @@ impl InferArgs {
     pub fn to_config(&self) -> Result<InferConfig> {
         let mut cfg: InferConfig = load_or_default(self.config.config.as_deref())?;
         cfg.zenoh.apply(&self.zenoh.overrides());
+        self.report.apply(&mut cfg.prometheus, &mut cfg.summary);
         if let Some(m) = &self.model {
             cfg.model = m.clone();
         }

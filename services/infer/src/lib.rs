@@ -62,6 +62,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use temu_runtime::telemetry::DropCounter;
 use temu_runtime::qos::{declare_output_publisher, Output};
+use temu_runtime::report::{by, Exposition, Metrics, Report, Unit};
 use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{
     decode_window_timing, unix_now_ns, Prediction, SlipAlert, SlippingAlert, Timing, INFERENCE_MESSAGE_VERSION,
@@ -160,6 +161,10 @@ pub struct InferConfig {
     pub slipping: SlippingSettings,
     /// Also publish each slip alert as a ROS 2 `std_msgs/msg/String` (the alert JSON).
     pub ros2_alerts: temu_ros2::alerts::Ros2AlertsConfig,
+    /// Prometheus endpoint (`host:port`); `None` = off.
+    pub prometheus: Option<String>,
+    /// Summary JSON written at shutdown; `None` = not written.
+    pub summary: Option<PathBuf>,
 }
 
 impl Default for InferConfig {
@@ -184,6 +189,8 @@ impl Default for InferConfig {
             alert_robots: BTreeMap::new(),
             slipping: SlippingSettings::default(),
             ros2_alerts: temu_ros2::alerts::Ros2AlertsConfig::default(),
+            prometheus: None,
+            summary: None,
         }
     }
 }
@@ -234,7 +241,7 @@ impl InferConfig {
 }
 
 /// What a run did.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct InferSummary {
     pub windows: u64,
     pub predictions: u64,
@@ -259,6 +266,32 @@ pub struct InferSummary {
     pub reloads: u64,
     pub reloads_rejected: u64,
     pub model: String,
+    /// Windows (and their bytes) queued when the summary was taken (0 at shutdown).
+    #[serde(default)]
+    pub queued: u64,
+    #[serde(default)]
+    pub queued_bytes: u64,
+}
+
+impl Exposition for InferSummary {
+    fn expose(&self, m: &mut Metrics<'_, '_>) -> std::fmt::Result {
+        m.counter("windows", "Windows received.", self.windows)?;
+        m.counter("predictions", "Predictions published.", self.predictions)?;
+        m.counter("degraded_predictions", "Predictions with an imputed modality.", self.degraded_predictions)?;
+        m.counter("alerts", "Alerts published (slip alerts; slipping alerts for a slip-onset model).", self.alerts)?;
+        m.counter("batches", "Model runs.", self.batches)?;
+        m.counters("queue_dropped", "Windows dropped by the full queue (the robot's oldest first), per robot.", by("robot", &self.queue_dropped_by_robot))?;
+        m.counter("refused", "Windows refused: undecodable, spec mismatch, wrong shapes, bad key.", self.refused)?;
+        m.counter("out_of_order", "Windows ignored by the alert policy as older than one already seen.", self.out_of_order)?;
+        m.counter("stream_restarts", "Robots whose windows or events jumped back in time (alert state reset).", self.stream_restarts)?;
+        m.counter("evicted", "Robots forgotten after idle_evict_s without a window.", self.evicted)?;
+        m.counter("put_failed", "Prediction or alert puts that failed.", self.put_failed)?;
+        m.counter("reloads", "Model reloads that took effect.", self.reloads)?;
+        m.counter("reloads_rejected", "Model reloads refused (the old model kept serving).", self.reloads_rejected)?;
+        m.gauge("queued", "Windows queued for the model now.", None, self.queued as f64)?;
+        m.gauge("queued", "Bytes of the windows queued for the model now.", Some(Unit::Bytes), self.queued_bytes as f64)?;
+        m.info("model", "The model being served.", vec![("model", self.model.clone())])
+    }
 }
 
 struct Queued {
@@ -339,6 +372,12 @@ impl WindowQueue {
         }
         self.ready.notify_one();
         dropped
+    }
+
+    /// (windows, bytes) queued now.
+    fn held(&self) -> (usize, u64) {
+        let g = self.inner.lock().expect("queue lock");
+        (g.len, g.bytes)
     }
 
     fn close(&self) {
@@ -453,13 +492,15 @@ fn file_stamp(path: &std::path::Path) -> Option<(u64, SystemTime)> {
     Some((m.len(), m.modified().ok()?))
 }
 
+/// The run's counts, shared by the subscriber callbacks, the inference
+/// thread and the publisher; they are the published summary itself.
 struct Counters {
-    summary: Mutex<InferSummary>,
+    summary: Report<InferSummary>,
 }
 
 impl Counters {
     fn add(&self, f: impl FnOnce(&mut InferSummary)) {
-        f(&mut self.summary.lock().expect("counters lock"));
+        self.summary.update(f);
     }
 }
 
@@ -475,7 +516,8 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     tracing::info!(model = %model.info.id, %task, spec = %model.info.spec_id, modalities = ?model.info.modalities, ort = ?ortlib::loaded_path(), "model loaded");
     check_served_spec(&ctx.session, &cfg, task, &model.info.spec_id).await?;
 
-    let counters = Arc::new(Counters { summary: Mutex::new(InferSummary { model: model.info.id.clone(), ..Default::default() }) });
+    let counters = Arc::new(Counters { summary: Report::new(InferSummary { model: model.info.id.clone(), ..Default::default() }) });
+    let exposed = counters.summary.expose(ctx, cfg.prometheus.as_deref()).await?;
     let queue = Arc::new(WindowQueue::new(cfg.queue, cfg.queue_bytes));
     let tracker = Arc::new(Mutex::new(EpisodeTracker::default()));
     let refused = Arc::new(Intake::new("window refused"));
@@ -511,7 +553,14 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     let result = worker.join().map_err(|_| anyhow!("the inference thread panicked"))?;
     published?;
     result?;
-    let summary = counters.summary.lock().expect("counters lock").clone();
+    exposed.stop();
+    let summary = counters.summary.update(|s| {
+        (s.queued, s.queued_bytes) = (0, 0);
+        s.clone()
+    });
+    if let Some(path) = &cfg.summary {
+        temu_runtime::report::write_summary(path, &summary)?;
+    }
     tracing::info!(?summary, "inference stopped");
     Ok(summary)
 }
@@ -781,6 +830,8 @@ fn inference_loop(
             }
         }
         let Some(batch) = queue.take(cfg.max_batch, wait, tick) else { break };
+        let (n, b) = queue.held();
+        counters.add(|s| (s.queued, s.queued_bytes) = (n as u64, b));
         if batch.is_empty() {
             continue;
         }

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use temu_replay::cli::parse_qos;
-use temu_runtime::cli::{run_service, ConfigArg, ZenohArgs};
+use temu_runtime::cli::{run_service, ConfigArg, ReportArgs, ZenohArgs};
 use temu_runtime::config::load_or_default;
 use temu_runtime::qos::QosProfile;
 
@@ -58,6 +58,8 @@ pub struct IngestArgs {
     #[arg(long, value_name = "QUALITY")]
     pub jpeg_quality: Option<u8>,
     #[command(flatten)]
+    pub report: ReportArgs,
+    #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
 
@@ -87,6 +89,7 @@ impl IngestArgs {
     pub fn to_config(&self) -> Result<IngestConfig> {
         let mut cfg: IngestConfig = load_or_default(self.config.config.as_deref())?;
         cfg.zenoh.apply(&self.zenoh.overrides());
+        self.report.apply(&mut cfg.prometheus, &mut cfg.summary);
         if let Some(s) = self.source {
             cfg.source = s;
         }

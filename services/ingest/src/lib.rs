@@ -38,6 +38,7 @@
 pub mod cli;
 pub mod ros2;
 
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{anyhow, Context, Result};
@@ -45,6 +46,7 @@ use serde::{Deserialize, Serialize};
 use temu_replay::publish::{put_message, Pacer};
 use temu_replay::{ReplayConfig, ReplaySummary};
 use temu_runtime::qos::{declare_stream_publisher, QosProfile};
+use temu_runtime::report::{Exposition, Metrics, Report};
 use temu_runtime::telemetry::DropCounter;
 use temu_runtime::{ServiceContext, Shutdown, ZenohConfig};
 use temu_schemas::keys::RobotId;
@@ -98,6 +100,10 @@ pub struct IngestConfig {
     /// windowing service decodes them; a fleet's bandwidth and archive size
     /// become a setting. Unset: raw frames as the source gives them.
     pub jpeg_quality: Option<u8>,
+    /// Prometheus endpoint (`host:port`); `None` = off.
+    pub prometheus: Option<String>,
+    /// Summary JSON written at shutdown; `None` = not written.
+    pub summary: Option<PathBuf>,
 }
 
 /// The simulator source.
@@ -253,7 +259,7 @@ impl IngestConfig {
 }
 
 /// What an ingest run did.
-#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, schemars::JsonSchema)]
 pub struct IngestSummary {
     /// Messages published (puts that succeeded).
     pub messages: u64,
@@ -282,11 +288,13 @@ pub fn robot_id(i: u64) -> RobotId {
 /// `cfg.zenoh` is not used here: the session is the context's.
 pub async fn run(cfg: IngestConfig, ctx: &ServiceContext) -> Result<IngestSummary> {
     cfg.validate()?;
-    match cfg.source {
-        SourceKind::Sim => run_sim(&cfg.sim, cfg.qos, cfg.jpeg_quality, ctx).await,
+    let report = Report::new(IngestSummary::default());
+    let exposed = report.expose(ctx, cfg.prometheus.as_deref()).await?;
+    let summary = match cfg.source {
+        SourceKind::Sim => run_sim(&cfg.sim, cfg.qos, cfg.jpeg_quality, ctx, &report).await?,
         SourceKind::Replay => {
             let r = temu_replay::run(cfg.replay, ctx).await?;
-            Ok(IngestSummary {
+            IngestSummary {
                 messages: r.messages,
                 episodes: 0,
                 payload_bytes: r.payload_bytes,
@@ -295,22 +303,40 @@ pub async fn run(cfg: IngestConfig, ctx: &ServiceContext) -> Result<IngestSummar
                 wall_s: r.wall_s,
                 replay: Some(r),
                 ros2: None,
-            })
+            }
         }
-        SourceKind::Ros2 => ros2::run_ros2(&cfg.ros2, ROS2_QUEUE, cfg.qos, cfg.jpeg_quality, ctx).await,
+        SourceKind::Ros2 => ros2::run_ros2(&cfg.ros2, ROS2_QUEUE, cfg.qos, cfg.jpeg_quality, ctx, &report).await?,
+    };
+    report.set(&summary);
+    exposed.stop();
+    if let Some(path) = &cfg.summary {
+        temu_runtime::report::write_summary(path, &summary)?;
+    }
+    Ok(summary)
+}
+
+impl Exposition for IngestSummary {
+    fn expose(&self, m: &mut Metrics<'_, '_>) -> std::fmt::Result {
+        m.counter("messages", "Messages published.", self.messages)?;
+        m.counter("payload_bytes", "Wire-encoded bytes of the messages published.", self.payload_bytes)?;
+        m.counter("episodes", "Episodes published completely (sim source).", self.episodes)?;
+        m.counter("publish_errors", "Puts that failed and were skipped.", self.publish_errors)?;
+        m.counter("muted", "Messages left out by sim.mute rules.", self.muted)?;
+        if let Some(r) = &self.ros2 {
+            let topic = |t: &String| vec![("topic", t.clone())];
+            m.counters("ros2_received", "ROS 2 samples received, per topic.", r.iter().map(|(t, x)| (topic(t), x.received)))?;
+            m.counters("ros2_emitted", "TEMU messages published from a ROS 2 topic.", r.iter().map(|(t, x)| (topic(t), x.emitted)))?;
+            m.counters(
+                "ros2_dropped",
+                "ROS 2 samples refused, per topic and reason.",
+                r.iter().flat_map(|(t, x)| x.dropped.iter().map(move |(why, n)| (vec![("topic", t.clone()), ("reason", why.clone())], *n))),
+            )?;
+        }
+        Ok(())
     }
 }
 
-/// What one robot task did.
-#[derive(Debug, Default)]
-struct RobotStats {
-    messages: u64,
-    episodes: u64,
-    payload_bytes: u64,
-    muted: u64,
-}
-
-async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, jpeg: Option<u8>, ctx: &ServiceContext) -> Result<IngestSummary> {
+async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, jpeg: Option<u8>, ctx: &ServiceContext, report: &Report<IngestSummary>) -> Result<IngestSummary> {
     let started = Instant::now();
     let drops = Arc::new(DropCounter::new("ingest publish"));
     let mut tasks = tokio::task::JoinSet::new();
@@ -342,19 +368,17 @@ async fn run_sim(cfg: &SimSourceConfig, qos: QosProfile, jpeg: Option<u8>, ctx: 
             session: ctx.session.clone(),
             shutdown: ctx.shutdown.clone(),
             drops: Arc::clone(&drops),
+            report: report.clone(),
         };
         tasks.spawn(task.run());
     }
     tracing::info!(robots = cfg.robots, seed = cfg.seed, episodes = ?cfg.episodes, rate = cfg.rate, fast = cfg.fast, "ingest (sim) started");
-    let mut summary = IngestSummary::default();
     // An error of one robot returns at once; dropping the JoinSet aborts the others.
     while let Some(joined) = tasks.join_next().await {
-        let stats = joined.context("ingest: robot task failed")??;
-        summary.messages += stats.messages;
-        summary.episodes += stats.episodes;
-        summary.payload_bytes += stats.payload_bytes;
-        summary.muted += stats.muted;
+        joined.context("ingest: robot task failed")??;
     }
+    // The robot tasks counted into the report as they published.
+    let mut summary = report.get();
     summary.publish_errors = drops.total();
     summary.wall_s = started.elapsed().as_secs_f64();
     tracing::info!(
@@ -379,6 +403,8 @@ struct RobotTask {
     session: Session,
     shutdown: Shutdown,
     drops: Arc<DropCounter>,
+    /// The service's counts, kept current message by message.
+    report: Report<IngestSummary>,
 }
 
 /// Simulates one episode on a blocking thread (the physics, rendering and
@@ -397,8 +423,7 @@ fn generate(sim: &Arc<Simulator>, plan: EpisodePlan, jpeg: Option<u8>) -> JoinHa
 }
 
 impl RobotTask {
-    async fn run(mut self) -> Result<RobotStats> {
-        let mut stats = RobotStats::default();
+    async fn run(mut self) -> Result<()> {
         let limit = self.episodes.unwrap_or(u64::MAX);
         let sim = Arc::clone(&self.sim);
         let mut plans = sim.plans();
@@ -434,18 +459,21 @@ impl RobotTask {
                     }
                 }
                 if self.mute.iter().any(|m| m.mutes(&self.robot, msg)) {
-                    stats.muted += 1;
+                    self.report.update(|s| s.muted += 1);
                     continue;
                 }
                 let publisher = &self.publishers[usize::from(msg.stream().tag()) - 1];
-                if let Some(n) = put_message(&self.session, publisher, msg, &mut buf, &self.drops).await? {
-                    stats.messages += 1;
-                    stats.payload_bytes += n as u64;
+                match put_message(&self.session, publisher, msg, &mut buf, &self.drops).await? {
+                    Some(n) => self.report.update(|s| {
+                        s.messages += 1;
+                        s.payload_bytes += n as u64;
+                    }),
+                    None => self.report.update(|s| s.publish_errors += 1),
                 }
             }
-            stats.episodes += 1;
+            self.report.update(|s| s.episodes += 1);
             tracing::debug!(robot = %self.robot, episode = episode.plan.index, "episode published");
         }
-        Ok(stats)
+        Ok(())
     }
 }

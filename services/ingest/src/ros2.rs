@@ -39,6 +39,7 @@ pub async fn run_ros2(
     profile: QosProfile,
     jpeg: Option<u8>,
     ctx: &ServiceContext,
+    report: &temu_runtime::report::Report<IngestSummary>,
 ) -> Result<IngestSummary> {
     let started = std::time::Instant::now();
     let map = map.check().context("invalid ingest config: `ros2`")?;
@@ -68,10 +69,18 @@ pub async fn run_ros2(
     let mut out: Vec<Message> = Vec::new();
     let mut buf = Vec::new();
     let mut shutdown = ctx.shutdown.clone();
+    let mut refresh = tokio::time::interval(temu_runtime::report::REFRESH);
+    refresh.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         let (i, rx_ns, payload) = tokio::select! {
             biased;
             _ = shutdown.wait() => break,
+            _ = refresh.tick() => {
+                summary.wall_s = started.elapsed().as_secs_f64();
+                summary.ros2 = Some(conv.reports().clone());
+                report.set(&summary);
+                continue;
+            }
             m = rx.recv() => match m { Some(m) => m, None => break },
         };
         let s = &subs[i];

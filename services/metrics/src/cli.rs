@@ -20,8 +20,21 @@ pub struct MetricsArgs {
     #[arg(long)]
     pub rrd: Option<PathBuf>,
     /// No Rerun output at all.
-    #[arg(long, conflicts_with_all = ["rrd", "rerun_connect"])]
+    #[arg(long, conflicts_with_all = ["rrd", "rerun_connect", "rerun_serve"])]
     pub no_rerun: bool,
+    /// Host a Rerun web viewer at HOST:PORT (default 127.0.0.1:9090) instead of writing a file; the data
+    /// goes over gRPC on --rerun-grpc-port.
+    #[arg(long, num_args = 0..=1, default_missing_value = "127.0.0.1:9090", value_name = "HOST:PORT", conflicts_with = "rerun_connect")]
+    pub rerun_serve: Option<String>,
+    /// The gRPC port the hosted web viewer reads from (default 9876).
+    #[arg(long, value_name = "PORT")]
+    pub rerun_grpc_port: Option<u16>,
+    /// Start a new Rerun file (NAME.1.rrd, NAME.2.rrd, …) once the current one has this many MiB.
+    #[arg(long, value_name = "MIB")]
+    pub rrd_rotate_mb: Option<u64>,
+    /// … or is this many seconds old.
+    #[arg(long, value_name = "SECONDS")]
+    pub rrd_rotate_s: Option<f64>,
     /// Stream to a live Rerun viewer instead of a file (default URL rerun+http://127.0.0.1:9876/proxy).
     #[arg(long, num_args = 0..=1, default_missing_value = "rerun+http://127.0.0.1:9876/proxy", value_name = "URL")]
     pub rerun_connect: Option<String>,
@@ -54,9 +67,22 @@ impl MetricsArgs {
         if self.no_rerun {
             cfg.rrd = None;
             cfg.rerun_connect = None;
+            cfg.rerun_serve = None;
         }
         if self.rerun_connect.is_some() {
             cfg.rerun_connect = self.rerun_connect.clone();
+        }
+        if self.rerun_serve.is_some() {
+            cfg.rerun_serve = self.rerun_serve.clone();
+        }
+        if let Some(p) = self.rerun_grpc_port {
+            cfg.rerun_grpc_port = p;
+        }
+        if let Some(m) = self.rrd_rotate_mb {
+            cfg.rrd_rotate_mb = m;
+        }
+        if let Some(s) = self.rrd_rotate_s {
+            cfg.rrd_rotate_s = s;
         }
         if let Some(p) = &self.prometheus {
             cfg.prometheus = Some(p.clone());

@@ -47,7 +47,7 @@ use temu_runtime::histogram::Histogram;
 use temu_schemas::messages::{EpisodeEvent, EventKind, Phase};
 
 /// A confusion matrix and the seeds' scores.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Scores {
     pub n: u64,
     pub tp: u64,
@@ -99,7 +99,7 @@ pub const STAGES: [&str; 9] =
     ["sensor_wait", "window", "transport", "queue", "inference", "publish", "prediction_e2e", "alert_e2e", "slipping_e2e"];
 
 /// How the slip-onset model's `slipping` alerts did (see the module docs).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct OnsetScores {
     /// Labelled unstable episodes with a ground-truth slip onset.
     pub unstable_episodes: u64,
@@ -126,7 +126,7 @@ pub struct OnsetScores {
 }
 
 /// What the metrics service reports.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Summary {
     pub robots: u64,
     /// Distinct (robot, episode) pairs seen in events.
@@ -550,6 +550,14 @@ impl Scorer {
             }
         }
         s
+    }
+}
+
+impl Scorer {
+    /// Per latency stage, cumulative counts at `le_s` (seconds), for Prometheus.
+    pub fn latency_buckets(&self, le_s: &[f64]) -> BTreeMap<String, temu_runtime::report::Buckets> {
+        let le_ms: Vec<f64> = le_s.iter().map(|s| s * 1e3).collect();
+        self.latency.iter().map(|(stage, h)| (stage.to_string(), h.buckets(&le_ms, 1e-3))).collect()
     }
 }
 

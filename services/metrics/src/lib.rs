@@ -15,7 +15,8 @@
 //!   the sensor-time timeline, alerts, degraded-mode changes, finalised
 //!   episodes, tactile frames (rate-limited) — into an `.rrd` file by
 //!   default, or live to a viewer (`--rerun-connect`);
-//! - serves Prometheus text format on `GET /metrics` ([`prometheus`]);
+//! - serves Prometheus metrics on `GET /metrics` ([`prometheus`], through
+//!   [`temu_runtime::report`]);
 //! - at shutdown finalises pending episodes, writes the summary JSON and
 //!   prints a table ([`format_summary`]).
 //!
@@ -27,7 +28,6 @@ pub mod prometheus;
 pub mod viz;
 
 use std::path::PathBuf;
-use std::sync::{Arc, Mutex};
 
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
@@ -37,6 +37,8 @@ use temu_schemas::keys::{self, RobotId, Topic};
 use temu_schemas::{Message, Stream};
 
 use crate::core::{OnsetScores, Scorer, Summary};
+use crate::prometheus::Shown;
+use temu_runtime::report::Report;
 
 /// The service name (liveliness `temu/v1/@service/metrics/<instance>`).
 pub const SERVICE: &str = "metrics";
@@ -55,6 +57,18 @@ pub struct MetricsConfig {
     /// Stream to a live Rerun viewer at this URL instead of the file
     /// (e.g. `rerun+http://127.0.0.1:9876/proxy`).
     pub rerun_connect: Option<String>,
+    /// Host a Rerun web viewer at this `host:port` instead of writing a file:
+    /// the viewer over HTTP, the data over gRPC on `rerun_grpc_port`.
+    pub rerun_serve: Option<String>,
+    /// The gRPC port of `rerun_serve` (the data the web viewer reads).
+    pub rerun_grpc_port: u16,
+    /// What `rerun_serve` keeps for viewers that connect late, MB (the oldest
+    /// goes first; static data is kept).
+    pub rerun_serve_memory_mb: u64,
+    /// Start the next Rerun file once this one has this many MiB (0 = never).
+    pub rrd_rotate_mb: u64,
+    /// … or is this many seconds old (0 = never).
+    pub rrd_rotate_s: f64,
     /// Log a tactile frame per robot at most this often, sensor ms (0 = never).
     pub image_every_ms: u64,
     /// Prometheus endpoint address (`host:port`; port 0 = any); `None` = off.
@@ -82,6 +96,11 @@ impl Default for MetricsConfig {
             decision_threshold: 0.5,
             rrd: Some(PathBuf::from("temu-metrics.rrd")),
             rerun_connect: None,
+            rerun_serve: None,
+            rerun_grpc_port: 9876,
+            rerun_serve_memory_mb: 512,
+            rrd_rotate_mb: 0,
+            rrd_rotate_s: 0.0,
             image_every_ms: 500,
             prometheus: Some("127.0.0.1:9464".into()),
             summary: None,
@@ -100,6 +119,12 @@ impl MetricsConfig {
         }
         if self.queue == 0 {
             anyhow::bail!("invalid metrics config: `queue` must be positive");
+        }
+        if self.rerun_connect.is_some() && self.rerun_serve.is_some() {
+            anyhow::bail!("invalid metrics config: `rerun_connect` and `rerun_serve` exclude each other");
+        }
+        if !(self.rrd_rotate_s.is_finite() && self.rrd_rotate_s >= 0.0) {
+            anyhow::bail!("invalid metrics config: `rrd_rotate_s` must be 0 (never) or a positive number of seconds, got {}", self.rrd_rotate_s);
         }
         for (name, v) in [("episode_timeout_s", self.episode_timeout_s), ("idle_evict_s", self.idle_evict_s)] {
             if !(v.is_finite() && v > 0.0) {
@@ -131,16 +156,12 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
         }
         Ok(())
     };
-    let snapshot = Arc::new(Mutex::new(Summary::default()));
-    let prom = match &cfg.prometheus {
-        Some(addr) => {
-            let (bound, task) = prometheus::serve(addr, snapshot.clone()).await?;
-            tracing::info!(%bound, "Prometheus metrics on http://{bound}/metrics");
-            println!("metrics: Prometheus on http://{bound}/metrics");
-            Some(task)
-        }
-        None => None,
-    };
+    let report = Report::new(Shown::default());
+    let exposed = report.expose(ctx, cfg.prometheus.as_deref()).await?;
+    if let Some(bound) = exposed.prometheus_addr() {
+        println!("metrics: Prometheus on http://{bound}/metrics");
+    }
+    let shown = |scorer: &Scorer| Shown { summary: scorer.summary(), latency: scorer.latency_buckets(&prometheus::LATENCY_BUCKETS_S) };
     let mut sel = Vec::new();
     for t in [Topic::Prediction, Topic::SlipAlert, Topic::SlippingAlert, Topic::Stream(Stream::Events)] {
         sel.extend(keys::topic_selectors(&cfg.robots, t));
@@ -153,11 +174,22 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
     let intake = Intake::new("metrics input dropped");
     let mut scorer = Scorer::new(cfg.decision_threshold);
     let mut shutdown = ctx.shutdown.clone();
-    let mut last_snapshot = std::time::Instant::now();
+    let mut refresh = tokio::time::interval(temu_runtime::report::REFRESH);
+    refresh.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         let (key, payload) = tokio::select! {
             biased;
             _ = shutdown.wait() => break,
+            _ = refresh.tick() => {
+                let s = |v: f64| (v * 1e9) as i64;
+                scorer.tick(unix_now_ns());
+                for fin in scorer.expire(s(cfg.episode_timeout_s), s(cfg.idle_evict_s)) {
+                    finalised(&mut viz, &fin)?;
+                }
+                report.set(&shown(&scorer));
+                viz.tick();
+                continue;
+            }
             m = rx.recv() => match m { Some(m) => m, None => break },
         };
         let rx_ns = unix_now_ns();
@@ -223,30 +255,19 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
         if !accepted {
             scorer.malformed();
         }
-        if last_snapshot.elapsed() >= std::time::Duration::from_millis(500) {
-            let s = |v: f64| (v * 1e9) as i64;
-            for fin in scorer.expire(s(cfg.episode_timeout_s), s(cfg.idle_evict_s)) {
-                finalised(&mut viz, &fin)?;
-            }
-            *snapshot.lock().expect("snapshot lock") = scorer.summary();
-            last_snapshot = std::time::Instant::now();
-        }
     }
     subs.stop();
     for fin in scorer.finish() {
         finalised(&mut viz, &fin)?;
     }
-    let summary = scorer.summary();
-    *snapshot.lock().expect("snapshot lock") = summary.clone();
+    let last = shown(&scorer);
+    report.set(&last);
+    exposed.stop();
+    let summary = last.summary;
     viz.summary(&summary);
     viz.close();
-    if let Some(task) = prom {
-        task.abort();
-    }
     if let Some(path) = &cfg.summary {
-        let tmp = path.with_extension("json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(&summary)?).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+        temu_runtime::report::write_summary(path, &summary)?;
     }
     Ok(summary)
 }

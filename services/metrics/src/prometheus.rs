@@ -1,110 +1,103 @@
-//! A minimal Prometheus text-format endpoint (`GET /metrics`) on tokio.
-//!
-//! One request per connection, `Connection: close`; anything but
-//! `GET /metrics` gets 404. Enough for a Prometheus scrape or `curl`,
-//! without an HTTP framework.
+//! The metrics service's Prometheus families (served by
+//! [`temu_runtime::report`], names prefixed `temu_metrics_`): what it
+//! received, the online scores by scope, ρ and confidence per modality, the
+//! slip-onset scores, and a histogram per latency stage (seconds, from the
+//! service's fixed-memory HDR histograms).
 
-use std::fmt::Write as _;
-use std::sync::{Arc, Mutex};
+use std::collections::BTreeMap;
 
-use anyhow::{Context, Result};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::TcpListener;
+use serde::Serialize;
+use temu_runtime::report::{Buckets, Exposition, Labels, Metrics, Unit};
 
 use crate::core::Summary;
 
-/// Renders a summary in the Prometheus text exposition format.
-pub fn render(s: &Summary) -> String {
-    let mut o = String::new();
-    let mut gauge = |name: &str, help: &str, kind: &str, v: f64, labels: &str| {
-        if !o.contains(&format!("# HELP {name} ")) {
-            let _ = writeln!(o, "# HELP {name} {help}\n# TYPE {name} {kind}");
-        }
-        let _ = writeln!(o, "{name}{labels} {v}");
-    };
-    gauge("temu_predictions_total", "Predictions received.", "counter", s.predictions as f64, "");
-    gauge("temu_degraded_predictions_total", "Predictions with an imputed modality.", "counter", s.degraded_predictions as f64, "");
-    gauge("temu_alerts_total", "Slip alerts received.", "counter", s.alerts as f64, "");
-    gauge("temu_slipping_alerts_total", "Slipping alerts (slip-onset model) received.", "counter", s.slipping_alerts as f64, "");
-    gauge("temu_episodes_total", "Episodes seen in events.", "counter", s.episodes_seen as f64, "");
-    gauge("temu_episodes_labelled_total", "Finalised episodes with a label.", "counter", s.episodes_labelled as f64, "");
-    gauge("temu_malformed_messages_total", "Messages that could not be read.", "counter", s.malformed as f64, "");
-    for (scope, sc) in [("decision", &s.decision), ("sliding", &s.sliding), ("alert", &s.alert_episodes)] {
-        for (cell, v) in [("tp", sc.tp), ("fp", sc.fp), ("tn", sc.tn), ("fn", sc.fn_)] {
-            gauge("temu_confusion", "Confusion counts by scope (decision point, sliding windows, alerted episodes).", "gauge", v as f64, &format!("{{scope=\"{scope}\",cell=\"{cell}\"}}"));
-        }
-        for (m, v) in [("accuracy", sc.accuracy), ("precision", sc.precision), ("recall", sc.recall), ("f1", sc.f1)] {
-            if let Some(v) = v {
-                gauge("temu_score", "Online scores by scope.", "gauge", v, &format!("{{scope=\"{scope}\",metric=\"{m}\"}}"));
-            }
-        }
-    }
-    for (m, v) in &s.rho {
-        gauge("temu_modality_rho", "Discrepancy ratio per modality (R3 eq. 2) at the decision point.", "gauge", *v, &format!("{{modality=\"{m}\"}}"));
-    }
-    for (stage, st) in &s.latency_ms {
-        for (q, v) in [("0.5", st.p50), ("0.99", st.p99), ("1", st.max)] {
-            if let Some(v) = v {
-                gauge("temu_latency_ms", "Latency per pipeline stage, ms.", "summary", v, &format!("{{stage=\"{stage}\",quantile=\"{q}\"}}"));
-            }
-        }
-        gauge("temu_latency_ms_count", "Samples per stage.", "counter", st.n as f64, &format!("{{stage=\"{stage}\"}}"));
-    }
-    if let Some(on) = &s.onset {
-        for (m, v) in [
-            ("detection_rate", on.detection_rate),
-            ("false_alarms_per_stable_episode", on.false_alarms_per_stable_episode),
-            ("onset_to_alert_ms_p50", on.onset_to_alert_ms.p50),
-            ("onset_to_alert_ms_p99", on.onset_to_alert_ms.p99),
-        ] {
-            if let Some(v) = v {
-                gauge("temu_onset", "Slip-onset model: detection during the slip, false alarms, onset to alert.", "gauge", v, &format!("{{metric=\"{m}\"}}"));
-            }
-        }
-    }
-    if let Some(v) = s.lead_time_s.mean {
-        gauge("temu_lead_time_seconds_mean", "Mean slip onset − first alert, sensor seconds.", "gauge", v, "");
-    }
-    o
+/// Upper bounds of the latency histograms, seconds (0.5 ms … 10 s).
+pub const LATENCY_BUCKETS_S: [f64; 14] = [0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
+
+/// What the metrics service shows: its summary (the JSON of `/summary`, the
+/// control queryable and `--summary`), and the latency histograms' buckets.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Shown {
+    #[serde(flatten)]
+    pub summary: Summary,
+    /// Per stage: cumulative counts at [`LATENCY_BUCKETS_S`].
+    #[serde(skip)]
+    pub latency: BTreeMap<String, Buckets>,
 }
 
-/// Serves `/metrics` from `snapshot` until the task is aborted. Returns the
-/// bound address (port 0 picks a free one).
-pub async fn serve(listen: &str, snapshot: Arc<Mutex<Summary>>) -> Result<(std::net::SocketAddr, tokio::task::JoinHandle<()>)> {
-    let listener = TcpListener::bind(listen).await.with_context(|| format!("binding the Prometheus endpoint {listen}"))?;
-    let addr = listener.local_addr()?;
-    let task = tokio::spawn(async move {
-        loop {
-            let Ok((mut sock, _)) = listener.accept().await else { continue };
-            let snapshot = snapshot.clone();
-            tokio::spawn(async move {
-                let mut buf = vec![0u8; 4096];
-                let mut n = 0;
-                // Read the request head (bounded).
-                while n < buf.len() {
-                    match tokio::time::timeout(std::time::Duration::from_secs(5), sock.read(&mut buf[n..])).await {
-                        Ok(Ok(0)) | Err(_) | Ok(Err(_)) => break,
-                        Ok(Ok(k)) => n += k,
-                    }
-                    if buf[..n].windows(4).any(|w| w == b"\r\n\r\n") {
-                        break;
-                    }
-                }
-                let head = String::from_utf8_lossy(&buf[..n]);
-                let ok = head.starts_with("GET /metrics ") || head.starts_with("GET /metrics?");
-                let (status, body) = if ok {
-                    ("200 OK", render(&snapshot.lock().expect("snapshot lock")))
-                } else {
-                    ("404 Not Found", "only GET /metrics is served\n".to_string())
-                };
-                let resp = format!(
-                    "HTTP/1.1 {status}\r\nContent-Type: text/plain; version=0.0.4\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
-                    body.len()
-                );
-                let _ = sock.write_all(resp.as_bytes()).await;
-                let _ = sock.shutdown().await;
-            });
+fn scope(name: &str, extra: (&'static str, &str)) -> Labels {
+    vec![("scope", name.to_string()), (extra.0, extra.1.to_string())]
+}
+
+impl Exposition for Shown {
+    fn expose(&self, m: &mut Metrics<'_, '_>) -> std::fmt::Result {
+        let s = &self.summary;
+        m.counter("predictions", "Predictions received.", s.predictions)?;
+        m.counter("predictions_unscored", "Predictions of episodes never labelled.", s.predictions_unscored)?;
+        m.counter("degraded_predictions", "Predictions with an imputed modality.", s.degraded_predictions)?;
+        m.counter("alerts", "Slip alerts received.", s.alerts)?;
+        m.counter("slipping_alerts", "Slipping alerts (slip-onset model) received.", s.slipping_alerts)?;
+        m.counter("episodes_seen", "Distinct (robot, episode) pairs seen in events.", s.episodes_seen)?;
+        m.counter("episodes_finalised", "Episodes finalised.", s.episodes_finalised)?;
+        m.counter("episodes_labelled", "Finalised episodes with a label.", s.episodes_labelled)?;
+        m.counter("episodes_unstable", "Labelled episodes that were unstable.", s.episodes_unstable)?;
+        m.counter("episodes_timed_out", "Episodes finalised after episode_timeout_s without ground truth.", s.episodes_timed_out)?;
+        m.counter("malformed", "Messages that could not be read.", s.malformed)?;
+        m.counter("stream_restarts", "Robots whose episode events jumped back in time.", s.stream_restarts)?;
+        m.counter("robots_evicted", "Robots forgotten after idle_evict_s.", s.robots_evicted)?;
+        m.gauge("robots", "Robots being scored.", None, s.robots as f64)?;
+        let scopes = [("decision", &s.decision), ("sliding", &s.sliding), ("alert", &s.alert_episodes)];
+        m.counters(
+            "confusion",
+            "Confusion counts by scope: decision point, sliding windows, alerted episodes.",
+            scopes.iter().flat_map(|(name, sc)| [("tp", sc.tp), ("fp", sc.fp), ("tn", sc.tn), ("fn", sc.fn_)].map(|(cell, v)| (scope(name, ("cell", cell)), v))),
+        )?;
+        m.gauges(
+            "score",
+            "Online scores by scope (ratios in [0, 1]).",
+            None,
+            scopes.iter().flat_map(|(name, sc)| {
+                [("accuracy", sc.accuracy), ("precision", sc.precision), ("recall", sc.recall), ("f1", sc.f1)]
+                    .into_iter()
+                    .filter_map(move |(metric, v)| v.map(|v| (scope(name, ("metric", metric)), v)))
+            }),
+        )?;
+        m.gauges(
+            "oracle_accuracy",
+            "Accuracy of the simulator's oracles on the scored episodes (full information; observable).",
+            None,
+            [("full", s.oracle_accuracy), ("observable", s.observable_oracle_accuracy)]
+                .into_iter()
+                .filter_map(|(k, v)| v.map(|v| (vec![("oracle", k.to_string())], v))),
+        )?;
+        m.gauges("modality_rho", "Discrepancy ratio per modality (R3 eq. 2) at the decision point.", None, temu_runtime::report::by("modality", &s.rho))?;
+        m.gauges("modality_confidence", "Mean probe confidence per modality at the decision point.", None, temu_runtime::report::by("modality", &s.confidence))?;
+        if let Some(v) = s.lead_time_s.mean {
+            m.gauge("lead_time_mean", "Mean slip onset − first alert, sensor time.", Some(Unit::Seconds), v)?;
         }
-    });
-    Ok((addr, task))
+        if let Some(on) = &s.onset {
+            m.gauges(
+                "onset",
+                "Slip-onset model: detection during the slip, false alarms per stable episode (ratios).",
+                None,
+                [("detection_rate", on.detection_rate), ("false_alarms_per_stable_episode", on.false_alarms_per_stable_episode)]
+                    .into_iter()
+                    .filter_map(|(k, v)| v.map(|v| (vec![("metric", k.to_string())], v))),
+            )?;
+            m.gauges(
+                "onset_to_alert",
+                "Slip onset → slipping alert at this subscriber, by quantile.",
+                Some(Unit::Seconds),
+                [("0.5", on.onset_to_alert_ms.p50), ("0.99", on.onset_to_alert_ms.p99)]
+                    .into_iter()
+                    .filter_map(|(q, v)| v.map(|v| (vec![("quantile", q.to_string())], v / 1e3))),
+            )?;
+        }
+        m.histograms(
+            "latency",
+            "Latency per pipeline stage (sensor_wait in sensor time, the others wall clock).",
+            Some(Unit::Seconds),
+            self.latency.iter().map(|(stage, b)| (vec![("stage", stage.clone())], b.clone())),
+        )
+    }
 }

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use temu_runtime::cli::{run_service, ConfigArg, ZenohArgs};
+use temu_runtime::cli::{run_service, ConfigArg, ReportArgs, ZenohArgs};
 use temu_runtime::config::load_or_default;
 
 use crate::RecorderConfig;
@@ -25,6 +25,8 @@ pub struct RecordArgs {
     #[arg(long)]
     pub rotate_bytes: Option<u64>,
     #[command(flatten)]
+    pub report: ReportArgs,
+    #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
 
@@ -32,6 +34,7 @@ impl RecordArgs {
     pub fn to_config(&self) -> Result<RecorderConfig> {
         let mut cfg: RecorderConfig = load_or_default(self.config.config.as_deref())?;
         cfg.zenoh.apply(&self.zenoh.overrides());
+        self.report.apply(&mut cfg.prometheus, &mut cfg.summary);
         if let Some(o) = &self.out {
             cfg.out = o.clone();
         }

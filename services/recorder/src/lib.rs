@@ -53,6 +53,7 @@ use temu_runtime::{Intake, ServiceContext, ZenohConfig};
 use temu_schemas::keys::{self, RobotId};
 use temu_schemas::{archive, Stream};
 use tokio::task::JoinHandle;
+use temu_runtime::report::{Exposition, Metrics, Report, Unit};
 
 pub mod cli;
 
@@ -78,6 +79,10 @@ pub struct RecorderConfig {
     pub zstd_level: i32,
     /// On shutdown, keep receiving until nothing arrives for this long.
     pub drain_ms: u64,
+    /// Prometheus endpoint (`host:port`); `None` = off.
+    pub prometheus: Option<String>,
+    /// Summary JSON written at shutdown; `None` = not written.
+    pub summary: Option<PathBuf>,
 }
 
 impl Default for RecorderConfig {
@@ -93,6 +98,8 @@ impl Default for RecorderConfig {
             queue_bytes: 256 << 20,
             zstd_level: 1,
             drain_ms: 300,
+            prometheus: None,
+            summary: None,
         }
     }
 }
@@ -122,7 +129,7 @@ impl RecorderConfig {
 }
 
 /// What a recording did.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 pub struct RecordSummary {
     pub messages: u64,
     pub payload_bytes: u64,
@@ -142,6 +149,29 @@ pub struct RecordSummary {
     /// Messages received but not written when the recorder had to stop
     /// with its disk still failing (never acknowledged as recorded).
     pub unwritten: u64,
+    /// Messages (and payload bytes) queued when the summary was taken (0 at shutdown).
+    #[serde(default)]
+    pub queued: u64,
+    #[serde(default)]
+    pub queued_bytes: u64,
+}
+
+impl Exposition for RecordSummary {
+    fn expose(&self, m: &mut Metrics<'_, '_>) -> std::fmt::Result {
+        m.counter("messages", "Messages written to the archive's logs.", self.messages)?;
+        m.counter("payload_bytes", "Payload bytes of the messages written.", self.payload_bytes)?;
+        m.counter("malformed", "Messages refused as malformed (counted and logged).", self.malformed)?;
+        m.counter("segments", "Segments converted to Parquet.", self.segments)?;
+        m.counter("episodes_added", "Episodes added to the episodes table.", self.episodes_added)?;
+        m.counter("recovered_at_start", "Messages salvaged from an interrupted recording at start.", self.recovered_at_start)?;
+        m.counter("write_errors", "Writes or flushes that failed (each retried).", self.write_errors)?;
+        m.counter("conversion_failures", "Segment conversions that failed (each retried).", self.conversion_failures)?;
+        m.counter("quarantined", "Log frames that could never convert, kept aside in a quarantine file.", self.quarantined)?;
+        m.counter("unwritten", "Messages received but never written (stopped with the disk failing).", self.unwritten)?;
+        m.gauge("unconverted_logs", "Logs left unconverted at shutdown.", None, self.unconverted_logs as f64)?;
+        m.gauge("queued", "Messages received and not yet written.", None, self.queued as f64)?;
+        m.gauge("queued", "Payload bytes received and not yet written.", Some(Unit::Bytes), self.queued_bytes as f64)
+    }
 }
 
 /// Closing a log: fsync it, then convert it. What is left to do comes back
@@ -457,6 +487,9 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
         progress,
         stalled: None,
     };
+    let report = Report::new(RecordSummary::default());
+    let exposed = report.expose(ctx, cfg.prometheus.as_deref()).await?;
+    let mut refreshed = Instant::now();
     let mut flush = tokio::time::interval(Duration::from_millis(cfg.flush_ms));
     let mut shutdown = ctx.shutdown.clone();
     let rotate_after = Duration::from_secs_f64(cfg.rotate_secs);
@@ -495,6 +528,14 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
                     None => {}
                 }
                 rec.tend_conversions().await;
+                if refreshed.elapsed() >= temu_runtime::report::REFRESH {
+                    refreshed = Instant::now();
+                    let mut now = rec.summary.clone();
+                    now.malformed = rec.intake.dropped();
+                    let (n, b) = rx.held();
+                    (now.queued, now.queued_bytes) = (n as u64, b);
+                    report.set(&now);
+                }
             }
         }
     }
@@ -541,6 +582,11 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
     let mut summary = rec.summary;
     summary.episodes_added = added;
     summary.malformed = rec.intake.dropped();
+    report.set(&summary);
+    exposed.stop();
+    if let Some(path) = &cfg.summary {
+        temu_runtime::report::write_summary(path, &summary)?;
+    }
     tracing::info!(messages = summary.messages, segments = summary.segments, malformed = summary.malformed, "recording closed");
     Ok(summary)
 }

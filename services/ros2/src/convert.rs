@@ -32,7 +32,7 @@ use crate::cdr::{self, CdrError};
 use crate::map::{CheckedMap, Extract, GripperField, RosType, StampSource};
 
 /// What happened to one ROS topic's samples.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct TopicReport {
     pub ty: String,
     /// Samples received (live) or read (bag).

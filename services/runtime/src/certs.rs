@@ -272,6 +272,9 @@ fn strs(v: &[&str]) -> Vec<String> {
 ///   predictions and alerts (both models': `prediction[/onset]`,
 ///   `alert/slip`, `alert/slipping`; and `ros2_alert_keys`), declare and answer its
 ///   reload queryable `temu/v1/@control/infer/*/reload`;
+/// - every service (ingest, window, infer, recorder, metrics): declare and
+///   answer its summary queryable `temu/v1/@control/<service>/*/summary`
+///   (asked only by the operator);
 /// - recorder: subscribe to sensors and events; metrics: sensors, events,
 ///   predictions, alerts; alerts consumers: predictions and alerts;
 /// - operator: query `temu/v1/@control/**` (the only one), subscribe to and
@@ -325,6 +328,14 @@ pub fn access_control(fleet: &Fleet) -> serde_json::Value {
         let key = if service == "operator" { "temu/v1/@service/*/*".to_string() } else { format!("temu/v1/@service/{service}/*") };
         rule(&format!("token-{service}"), &["liveliness_token"], &["ingress"], &[key])
     };
+    // Every service answers `temu/v1/@control/<service>/<instance>/summary`; only the operator may ask.
+    let summary = |service: &str| {
+        let key = vec![format!("temu/v1/@control/{service}/*/summary")];
+        [
+            rule(&format!("summary-{service}"), &["declare_queryable", "reply"], &["ingress"], &key),
+            rule(&format!("summary-{service}-query"), &["query"], &["egress"], &key),
+        ]
+    };
     let mut add = |subject: &str, service: &str, own: Vec<&str>, extra: Vec<serde_json::Value>, rules: &mut Vec<serde_json::Value>| {
         let t = token(service);
         let tid = t["id"].as_str().unwrap_or_default().to_string();
@@ -332,6 +343,14 @@ pub fn access_control(fleet: &Fleet) -> serde_json::Value {
             rules.push(t);
         }
         let mut ids: Vec<String> = own.into_iter().map(str::to_string).collect();
+        if service != "operator" && service != "alerts" {
+            for r in summary(service) {
+                ids.push(r["id"].as_str().unwrap_or_default().to_string());
+                if !rules.iter().any(|x| x["id"] == r["id"]) {
+                    rules.push(r);
+                }
+            }
+        }
         ids.push(tid);
         ids.push("declarations-out".into());
         for r in extra {

@@ -98,6 +98,30 @@ pub struct ConfigArg {
     pub config: Option<PathBuf>,
 }
 
+/// How a long-running service shows its figures (see [`crate::report`]).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ReportArgs {
+    /// Serve Prometheus metrics (`GET /metrics`, OpenMetrics text) and the
+    /// summary (`GET /summary`) on host:port (port 0 = any free port); off by default.
+    #[arg(long, value_name = "ADDR")]
+    pub prometheus: Option<String>,
+    /// Write the summary JSON here at shutdown.
+    #[arg(long, value_name = "FILE")]
+    pub summary: Option<PathBuf>,
+}
+
+impl ReportArgs {
+    /// The flags over a config's `prometheus` and `summary`.
+    pub fn apply(&self, prometheus: &mut Option<String>, summary: &mut Option<PathBuf>) {
+        if self.prometheus.is_some() {
+            prometheus.clone_from(&self.prometheus);
+        }
+        if self.summary.is_some() {
+            summary.clone_from(&self.summary);
+        }
+    }
+}
+
 /// Runs a service process: tracing, a multi-threaded runtime, SIGINT/SIGTERM
 /// as the shutdown signal, the Zenoh session and liveliness token, `body`, and
 /// a clean close (token undeclared, session closed) whatever `body` returned.

@@ -27,7 +27,7 @@ pub struct Histogram {
 }
 
 /// What a [`Histogram`] says; every figure is `None` when nothing was recorded.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Summary {
     pub n: u64,
     pub mean: Option<f64>,
@@ -140,6 +140,23 @@ impl Histogram {
         }
     }
 
+    /// Cumulative counts at the upper bounds `le` (ascending, the
+    /// histogram's unit), scaled by `scale` into the exposition's unit (e.g.
+    /// 1e-3: ms recorded, seconds exposed), for a Prometheus histogram.
+    /// HDR's bucket holding a bound counts wholly below it, so a value up to
+    /// 0.1 % above a bound may count at or below it.
+    pub fn buckets(&self, le: &[f64], scale: f64) -> crate::report::Buckets {
+        let out = le
+            .iter()
+            .map(|&b| {
+                let top = (b / self.resolution).floor();
+                let n = if top < 0.0 { 0 } else { self.h.count_between(0, top as u64) };
+                (b * scale, n)
+            })
+            .collect();
+        crate::report::Buckets { le: out, sum: self.sum * scale, count: self.h.len() }
+    }
+
     /// A histogram of `values` (benchmarks).
     pub fn of(values: impl IntoIterator<Item = f64>, mut h: Histogram) -> Histogram {
         for v in values {
@@ -181,6 +198,19 @@ mod tests {
         h.record(1e9);
         assert_eq!((h.len(), h.saturated()), (1, 1));
         assert_eq!(h.summary().max, Some(3.6e6));
+    }
+
+    #[test]
+    fn buckets_are_cumulative_and_scaled() {
+        let mut h = Histogram::millis();
+        for v in [0.5, 1.5, 1.5, 7.0, 120.0] {
+            h.record(v);
+        }
+        let b = h.buckets(&[1.0, 2.0, 10.0, 100.0], 1e-3);
+        assert_eq!(b.le.iter().map(|x| x.1).collect::<Vec<_>>(), vec![1, 3, 4, 4]);
+        assert!((b.le[0].0 - 0.001).abs() < 1e-12);
+        assert_eq!(b.count, 5);
+        assert!((b.sum - 0.1305).abs() < 1e-9);
     }
 
     #[test]

@@ -297,6 +297,12 @@ impl<T> FairInbox<T> {
         }
     }
 
+    /// (messages, bytes) queued now, over all lanes.
+    pub fn held(&self) -> (usize, u64) {
+        let g = self.shared.lock();
+        (g.lanes.values().map(|(q, _)| q.len()).sum(), g.total_bytes)
+    }
+
     /// Items dropped so far, per key.
     pub fn dropped(&self) -> std::collections::BTreeMap<String, u64> {
         self.shared.lock().dropped.clone()

@@ -14,6 +14,7 @@ pub mod config;
 pub mod histogram;
 pub mod intake;
 pub mod qos;
+pub mod report;
 pub mod shm;
 pub mod shutdown;
 pub mod supervise;

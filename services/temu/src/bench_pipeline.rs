@@ -69,7 +69,8 @@ pub struct Step {
     pub windows_lost: u64,
     /// Windows the inference queue dropped (oldest first).
     pub queue_dropped: u64,
-    /// Sensor samples the windower dropped (late, duplicate, …).
+    /// Sensor samples the windower dropped: refused (late, duplicate, …) or
+    /// lost to a full input lane.
     pub window_input_dropped: u64,
     /// Last sample at the windower → prediction here, ms.
     pub e2e_ms: Dist,
@@ -196,12 +197,6 @@ pub(crate) fn proc_stat(pid: u32) -> Option<(f64, f64)> {
     Some((cpu_s, rss_mb))
 }
 
-fn parse_after(log: &str, prefix: &str, marker: &str) -> Option<u64> {
-    let line = log.lines().rev().find(|l| l.starts_with(prefix))?;
-    let i = line.find(marker)?;
-    line[..i].split_whitespace().last()?.parse().ok()
-}
-
 struct Pipeline {
     port: u16,
     logs: PathBuf,
@@ -285,8 +280,13 @@ async fn start_pipeline_for(
     if secure.is_none() {
         crate::demo::wait_port(port, Duration::from_secs(10))?;
     }
-    let window = crate::demo::spawn("window", &logs, &c("temu-window", &["window", "--spec", &spec.display().to_string(), "--task", task.name()]))?;
-    let infer = crate::demo::spawn("infer", &logs, &c("temu-infer", &["infer", "--model", &model.display().to_string()]))?;
+    let summary = |name: &str| logs.join(format!("{name}.summary.json")).display().to_string();
+    let window = crate::demo::spawn(
+        "window",
+        &logs,
+        &c("temu-window", &["window", "--spec", &spec.display().to_string(), "--task", task.name(), "--summary", &summary("window")]),
+    )?;
+    let infer = crate::demo::spawn("infer", &logs, &c("temu-infer", &["infer", "--model", &model.display().to_string(), "--summary", &summary("infer")]))?;
     Ok(Pipeline { port, logs, router, window, infer })
 }
 
@@ -362,11 +362,8 @@ async fn step(
     drop(preds);
     drop(alerts);
     session.close().await.map_err(zerr)?;
-    let (wlog, ilog) = stop_pipeline(&mut p)?;
-    // A figure the service did not report is an error, never 0 (a lost-window count that cannot fail).
-    let windows = parse_after(&wlog, "windowed", " windows;").context("the windowing service's summary line")?;
-    let window_input_dropped = parse_after(&wlog, "windowed", " inputs dropped").context("the windowing service's summary line")?;
-    let queue_dropped = parse_after(&ilog, "inferred", " dropped by the full queue").context("the inference service's summary line")?;
+    let (ws, is) = stop_pipeline(&mut p)?;
+    let (windows, window_input_dropped, queue_dropped) = (ws.windows, ws.dropped + ws.input_dropped.values().sum::<u64>(), is.queue_dropped);
     let load = service_load(&pids, &start_stats, &cpu_end, &peak_rss, elapsed);
     let e2e: Vec<f64> = got_preds
         .iter()
@@ -472,10 +469,8 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
     let elapsed = seconds;
     drop((preds, alerts, events));
     session.close().await.map_err(zerr)?;
-    let (wlog, ilog) = stop_pipeline(&mut p)?;
-    let windows = parse_after(&wlog, "windowed", " windows;").context("the onset windowing service's summary line")?;
-    let window_input_dropped = parse_after(&wlog, "windowed", " inputs dropped").context("the onset windowing service's summary line")?;
-    let queue_dropped = parse_after(&ilog, "inferred", " dropped by the full queue").context("the onset inference service's summary line")?;
+    let (ws, is) = stop_pipeline(&mut p)?;
+    let (windows, window_input_dropped, queue_dropped) = (ws.windows, ws.dropped + ws.input_dropped.values().sum::<u64>(), is.queue_dropped);
     let load = service_load(&pids, &start_stats, &cpu_end, &peak_rss, elapsed);
     scorer.finish();
     let st = Step {
@@ -556,15 +551,22 @@ fn service_load(
 }
 
 /// Stops the pipeline's services in order (inference, windowing, router); their logs (window, infer).
-fn stop_pipeline(p: &mut Pipeline) -> Result<(String, String)> {
+/// Stops the pipeline; the windowing and inference services' summary files
+/// (a summary that is missing, or lacks a figure, is an error: never a 0).
+fn stop_pipeline(p: &mut Pipeline) -> Result<(temu_windower::WindowerSummary, temu_infer::InferSummary)> {
     p.infer.interrupt();
     p.infer.wait(Duration::from_secs(30))?;
     p.window.interrupt();
     p.window.wait(Duration::from_secs(30))?;
     p.router.interrupt();
     let _ = p.router.wait(Duration::from_secs(10));
-    let read = |f: &str| std::fs::read_to_string(p.logs.join(f)).unwrap_or_default();
-    Ok((read("window.log"), read("infer.log")))
+    Ok((read_summary(&p.logs.join("window.summary.json"))?, read_summary(&p.logs.join("infer.summary.json"))?))
+}
+
+/// A service's `--summary` file.
+pub(crate) fn read_summary<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading the service summary {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a complete service summary", path.display()))
 }
 
 /// Opens a session, retrying until the router accepts it (a QUIC listener has no TCP port to probe).

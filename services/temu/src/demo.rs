@@ -239,7 +239,13 @@ pub fn run(args: DemoArgs) -> Result<()> {
         if !args.secure {
             wait_port(port, Duration::from_secs(10))?;
         }
-        procs.push(spawn("window", &logs, &client("temu-window", vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")]))?);
+        // Every service's figures at shutdown, read back for the closing lines.
+        let summary_of = |name: &str| [s("--summary"), p(&logs.join(format!("{name}.summary.json")))];
+        let with = |mut v: Vec<String>, name: &str| {
+            v.extend(summary_of(name));
+            v
+        };
+        procs.push(spawn("window", &logs, &client("temu-window", with(vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")], "window")))?);
         if let Some(spec) = &onset_spec {
             let args = vec![s("window"), s("--spec"), p(spec), s("--task"), s("onset"), s("--instance"), s("demo-onset")];
             procs.push(spawn("window-onset", &logs, &client("temu-window", args))?);
@@ -252,9 +258,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
         }
         procs.push(spawn("metrics", &logs, &client("temu-metrics", metrics))?);
         if !args.no_record {
-            procs.push(spawn("record", &logs, &client("temu-recorder", vec![s("record"), s("--out"), p(&out.join("archive")), s("--instance"), s("demo")]))?);
+            procs.push(spawn("record", &logs, &client("temu-recorder", with(vec![s("record"), s("--out"), p(&out.join("archive")), s("--instance"), s("demo")], "record")))?);
         }
-        procs.push(spawn("infer", &logs, &client("temu-infer", vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")]))?);
+        procs.push(spawn("infer", &logs, &client("temu-infer", with(vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")], "infer")))?);
         if onset_spec.is_some() {
             let a = vec![s("infer"), s("--model"), p(&args.onset_model), s("--instance"), s("demo-onset")];
             procs.push(spawn("infer-onset", &logs, &client("temu-infer", a))?);
@@ -303,6 +309,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             if let Some(q) = args.jpeg_quality {
                 ingest.extend([s("--jpeg-quality"), q.to_string()]);
             }
+            ingest.extend(summary_of("ingest"));
             let replaying = !source.is_empty();
             if replaying {
                 procs.push(spawn("replay", &logs, &client("temu-ingest-demo", source))?);
@@ -410,6 +417,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let text = std::fs::read_to_string(&summary_path).with_context(|| format!("reading {}", summary_path.display()))?;
     let summary: temu_metrics::core::Summary = serde_json::from_str(&text)?;
     println!("\n{}", temu_metrics::format_summary(&summary));
+    println!("{}", pipeline_line(&logs, args.replay.is_none(), !args.no_record)?);
     println!(
         "Rerun recording: {}",
         if args.no_rerun {
@@ -425,6 +433,35 @@ pub fn run(args: DemoArgs) -> Result<()> {
     }
     println!("logs: {}", logs.display());
     Ok(())
+}
+
+/// What the services said of themselves at shutdown (their `--summary`
+/// files; a missing file or figure is an error).
+fn pipeline_line(logs: &Path, simulated: bool, recorded: bool) -> Result<String> {
+    use crate::bench_pipeline::read_summary;
+    let w: temu_windower::WindowerSummary = read_summary(&logs.join("window.summary.json"))?;
+    let i: temu_infer::InferSummary = read_summary(&logs.join("infer.summary.json"))?;
+    let mut line = String::from("pipeline:");
+    if simulated {
+        let g: serde_json::Value = read_summary(&logs.join("ingest.summary.json"))?;
+        let n = |k: &str| g[k].as_u64().ok_or_else(|| anyhow!("ingest.summary.json has no `{k}`"));
+        line += &format!(" ingest published {} messages ({} failed);", n("messages")?, n("publish_errors")?);
+    }
+    line += &format!(
+        " window {} samples → {} windows ({} refused, {} lost to full lanes, {} clock resets);",
+        w.samples,
+        w.windows,
+        w.dropped,
+        w.input_dropped.values().sum::<u64>(),
+        w.clock_resets
+    );
+    line += &format!(" infer {} predictions, {} alerts ({} windows dropped by the queue, {} refused)", i.predictions, i.alerts, i.queue_dropped, i.refused);
+    if recorded {
+        let r: serde_json::Value = read_summary(&logs.join("record.summary.json"))?;
+        let n = |k: &str| r[k].as_u64().ok_or_else(|| anyhow!("record.summary.json has no `{k}`"));
+        line += &format!("; recorder {} messages ({} malformed, {} unwritten)", n("messages")?, n("malformed")?, n("unwritten")?);
+    }
+    Ok(line)
 }
 
 pub(crate) fn wait_port(port: u16, timeout: Duration) -> Result<()> {

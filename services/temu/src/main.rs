@@ -8,6 +8,7 @@ mod certs_cmd;
 mod dataset_cmd;
 mod demo;
 mod router_cmd;
+mod schema_cmd;
 mod sim_cmd;
 
 use std::path::PathBuf;
@@ -57,6 +58,9 @@ enum Command {
     Router(router_cmd::RouterArgs),
     /// A fleet CA, one TLS identity per service role, and the router's access control.
     Certs(certs_cmd::CertsArgs),
+    /// TEMU's JSON Schemas: list, print, validate captured messages and service summaries.
+    #[command(subcommand)]
+    Schema(schema_cmd::SchemaCommand),
     /// Import external datasets into an archive.
     #[command(subcommand)]
     Import(ImportCommand),
@@ -110,12 +114,17 @@ fn main() -> ExitCode {
         Command::Dataset(cmd) => dataset_cmd::run(cmd),
         Command::Router(args) => router_cmd::run(args),
         Command::Certs(args) => certs_cmd::run(args),
+        Command::Schema(cmd) => schema_cmd::run(cmd),
         Command::Import(ImportCommand::Poseit(cmd)) => temu_poseit::cli::main(cmd),
         Command::Import(ImportCommand::Rosbag(args)) => temu_ros2::cli::main(args),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) if e.downcast_ref::<archive_cmd::ProblemsFound>().is_some() => ExitCode::FAILURE,
+        Err(e) if e.downcast_ref::<schema_cmd::Invalid>().is_some() => {
+            eprintln!("{e}");
+            ExitCode::FAILURE
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use temu_runtime::cli::{run_service, ConfigArg, ZenohArgs};
+use temu_runtime::cli::{run_service, ConfigArg, ReportArgs, ZenohArgs};
 use temu_runtime::config::load_or_default;
 use temu_schemas::keys::{RobotId, Task};
 
@@ -37,6 +37,8 @@ pub struct WindowArgs {
     #[arg(long, value_name = "MIB")]
     pub shm_pool_mb: Option<u64>,
     #[command(flatten)]
+    pub report: ReportArgs,
+    #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
 
@@ -44,6 +46,7 @@ impl WindowArgs {
     pub fn to_config(&self) -> Result<WindowerConfig> {
         let mut cfg: WindowerConfig = load_or_default(self.config.config.as_deref())?;
         cfg.zenoh.apply(&self.zenoh.overrides());
+        self.report.apply(&mut cfg.prometheus, &mut cfg.summary);
         if let Some(s) = &self.spec {
             cfg.spec = Some(s.clone());
         }

@@ -39,6 +39,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use temu_runtime::qos::{declare_output_publisher, Output};
+use temu_runtime::report::{by_robot_and_topic, Exposition, Metrics, Report, Unit};
 use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{encode_window_timing, unix_now_ns, WindowTiming};
 use temu_schemas::keys::{self, RobotId, Task};
@@ -88,6 +89,10 @@ pub struct WindowerConfig {
     /// A window stays in the pool until every subscriber (the inference
     /// service's queue) has dropped it.
     pub shm_pool_mb: u64,
+    /// Prometheus endpoint (`host:port`); `None` = off.
+    pub prometheus: Option<String>,
+    /// Summary JSON written at shutdown; `None` = not written.
+    pub summary: Option<PathBuf>,
 }
 
 /// Windows the pool holds when `shm_pool_mb = 0`: 32 robots × 8 in flight.
@@ -108,6 +113,8 @@ impl Default for WindowerConfig {
             task: Task::Predictive,
             shm: true,
             shm_pool_mb: 0,
+            prometheus: None,
+            summary: None,
         }
     }
 }
@@ -148,8 +155,8 @@ impl WindowerConfig {
     }
 }
 
-/// What a run did.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+/// What a run did (the JSON of `--summary`, `/summary` and the summary queryable).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct WindowerSummary {
     pub samples: u64,
     pub windows: u64,
@@ -178,6 +185,10 @@ pub struct WindowerSummary {
     pub shm_fallbacks: u64,
     /// Encoded bytes of the last window (the spec fixes the size).
     pub window_bytes: u64,
+    /// Samples (and their payload bytes) in the input lanes when the
+    /// summary was taken (0 at shutdown).
+    pub queued: u64,
+    pub queued_bytes: u64,
 }
 
 struct RobotState {
@@ -294,6 +305,10 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         total_bytes: cfg.queue_total_bytes,
     };
     let (mut rx, subscriptions) = temu_runtime::subscribe_fair(&ctx.session, &selectors, bounds, "window input dropped (the robot's lane is full)").await?;
+    let report = Report::new(WindowerSummary::default());
+    let exposed = report.expose(ctx, cfg.prometheus.as_deref()).await?;
+    let mut refresh = tokio::time::interval(temu_runtime::report::REFRESH);
+    refresh.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     tracing::info!(spec = %spec_id, task = %cfg.task, selectors = ?selectors, "windowing");
     let mut robots: BTreeMap<RobotId, RobotState> = BTreeMap::new();
     let mut seen: std::collections::BTreeSet<RobotId> = std::collections::BTreeSet::new();
@@ -308,6 +323,10 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         let (key, payload) = tokio::select! {
             biased;
             _ = shutdown.wait() => break,
+            _ = refresh.tick() => {
+                report.set(&current(&summary, &robots, &seen, &intake, &rx, &out));
+                continue;
+            }
             m = rx.recv() => match m { Some(m) => m, None => break },
             _ = sweep.tick() => {
                 let idle: Vec<RobotId> = robots.iter().filter(|(_, st)| st.last_rx.elapsed() >= idle_after).map(|(r, _)| r.clone()).collect();
@@ -360,15 +379,15 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         publish(st, &robot, &mut windows, timing, &out, &mut summary, &failed).await;
     }
     subscriptions.stop();
-    summary.input_dropped = rx.dropped();
     for q in &queryables {
         q.abort();
     }
-    summary.robots = seen.len() as u64;
-    summary.ahead += robots.values().map(|st| st.streamer.assembler().counters().total().ahead).sum::<u64>();
-    summary.after_emit += robots.values().map(|st| st.streamer.assembler().counters().total().after_emit).sum::<u64>();
-    summary.dropped = intake.dropped();
-    out.count(&mut summary);
+    let summary = current(&summary, &robots, &seen, &intake, &rx, &out);
+    report.set(&summary);
+    exposed.stop();
+    if let Some(path) = &cfg.summary {
+        temu_runtime::report::write_summary(path, &summary)?;
+    }
     tracing::info!(
         windows = summary.windows,
         robots = summary.robots,
@@ -384,6 +403,47 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         "windowing stopped"
     );
     Ok(summary)
+}
+
+/// The run's figures so far: the loop's own counts plus what the robots'
+/// streamers, the intake, the input lanes and the pool hold.
+fn current(
+    summary: &WindowerSummary,
+    robots: &BTreeMap<RobotId, RobotState>,
+    seen: &std::collections::BTreeSet<RobotId>,
+    intake: &Intake,
+    rx: &temu_runtime::FairInbox<(String, Vec<u8>)>,
+    out: &Out,
+) -> WindowerSummary {
+    let mut s = summary.clone();
+    s.input_dropped = rx.dropped();
+    (s.queued, s.queued_bytes) = { let (n, b) = rx.held(); (n as u64, b) };
+    s.robots = seen.len() as u64;
+    s.ahead += robots.values().map(|st| st.streamer.assembler().counters().total().ahead).sum::<u64>();
+    s.after_emit += robots.values().map(|st| st.streamer.assembler().counters().total().after_emit).sum::<u64>();
+    s.dropped = intake.dropped();
+    out.count(&mut s);
+    s
+}
+
+impl Exposition for WindowerSummary {
+    fn expose(&self, m: &mut Metrics<'_, '_>) -> std::fmt::Result {
+        m.counter("samples", "Sensor samples received.", self.samples)?;
+        m.counter("windows", "Windows published.", self.windows)?;
+        m.counter("robots_seen", "Distinct robots seen over the run.", self.robots)?;
+        m.counter("dropped", "Samples refused: undecodable, unused stream, duplicate, late, non-finite, ahead, beyond max_robots.", self.dropped)?;
+        m.counter("clock_resets", "Robots reset onto a new clock (stream restarts, clock jumps).", self.clock_resets)?;
+        m.counter("ahead", "Samples refused as stamped implausibly far ahead.", self.ahead)?;
+        m.counter("after_emit", "Samples accepted after a window holding their stamp had gone out.", self.after_emit)?;
+        m.counter("evicted", "Robots evicted after idle_evict_s without a sample.", self.evicted)?;
+        m.counter("put_failed", "Window puts that failed.", self.put_failed)?;
+        m.counters("input_dropped", "Samples dropped because their robot's input lane was full, per robot and topic.", by_robot_and_topic(&self.input_dropped))?;
+        m.counter("shm_windows", "Windows put from shared memory.", self.shm_windows)?;
+        m.counter("shm_fallbacks", "Windows put from the heap (pool full, or shared memory off).", self.shm_fallbacks)?;
+        m.gauge("window", "Encoded size of the last window.", Some(Unit::Bytes), self.window_bytes as f64)?;
+        m.gauge("queued", "Samples queued in the input lanes now.", None, self.queued as f64)?;
+        m.gauge("queued", "Payload bytes queued in the input lanes now.", Some(Unit::Bytes), self.queued_bytes as f64)
+    }
 }
 
 /// Asks the windowing service of `task` for its spec of `robot` (waits up to `timeout`).
