@@ -243,9 +243,13 @@ impl InferConfig {
 /// What a run did.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct InferSummary {
+    /// Windows received.
     pub windows: u64,
+    /// Predictions published.
     pub predictions: u64,
+    /// Alerts published (slip alerts; slipping alerts for a slip-onset model).
     pub alerts: u64,
+    /// Model runs.
     pub batches: u64,
     /// Windows dropped by the full queue (the robot's oldest first).
     pub queue_dropped: u64,
@@ -262,13 +266,18 @@ pub struct InferSummary {
     pub evicted: u64,
     /// Predictions or alerts whose put failed (logged; the others still go out).
     pub put_failed: u64,
+    /// Predictions with an imputed modality.
     pub degraded_predictions: u64,
+    /// Model reloads that took effect.
     pub reloads: u64,
+    /// Model reloads refused (the old model kept serving).
     pub reloads_rejected: u64,
+    /// The model being served (`name@version#hash`).
     pub model: String,
     /// Windows (and their bytes) queued when the summary was taken (0 at shutdown).
     #[serde(default)]
     pub queued: u64,
+    /// … and their bytes.
     #[serde(default)]
     pub queued_bytes: u64,
 }

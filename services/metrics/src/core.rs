@@ -128,21 +128,33 @@ pub struct OnsetScores {
 /// What the metrics service reports.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Summary {
+    /// Robots being scored.
     pub robots: u64,
     /// Distinct (robot, episode) pairs seen in events.
     pub episodes_seen: u64,
+    /// Episodes finalised (ended, timed out, restarted or evicted).
     pub episodes_finalised: u64,
+    /// Finalised episodes with a label.
     pub episodes_labelled: u64,
+    /// … of them unstable.
     pub episodes_unstable: u64,
     /// Labelled episodes without a decision-point prediction.
     pub episodes_without_decision: u64,
+    /// Predictions received.
     pub predictions: u64,
+    /// Predictions of episodes never labelled.
     pub predictions_unscored: u64,
+    /// Predictions with an imputed modality.
     pub degraded_predictions: u64,
+    /// Slip alerts received.
     pub alerts: u64,
+    /// Threshold on p_slip of the decision-point and sliding scores.
     pub decision_threshold: f32,
+    /// At the seeds' decision point (the last window ending at or before the stability phase).
     pub decision: Scores,
+    /// Over sliding windows (pose and stability phases).
     pub sliding: Scores,
+    /// Episodes by whether an alert was raised.
     pub alert_episodes: Scores,
     /// Oracle accuracy (P(unstable | hidden physics) ≥ 0.5 vs label) of the
     /// scored episodes, when the source reports it.
@@ -150,14 +162,18 @@ pub struct Summary {
     /// The same for the observable oracle (friction and actual grip force
     /// redrawn from their priors: what the sensors could know).
     pub observable_oracle_accuracy: Option<f64>,
+    /// Slip onset − first alert, sensor seconds.
     pub lead_time_s: Stats,
     /// Slipping alerts received (the slip-onset model).
     pub slipping_alerts: u64,
     /// The slip-onset scores; present once a slipping alert has arrived (a
     /// fleet without the onset model has nothing to score).
     pub onset: Option<OnsetScores>,
+    /// Mean probe confidence per modality at the decision point.
     pub confidence: BTreeMap<String, f64>,
+    /// Discrepancy ratio per modality (R3 eq. 2) at the decision point.
     pub rho: BTreeMap<String, f64>,
+    /// Latency per pipeline stage, ms (`sensor_wait` in sensor time, the others wall clock).
     pub latency_ms: BTreeMap<String, Stats>,
     /// Messages that could not be read (counted and logged by the service).
     pub malformed: u64,

@@ -62,6 +62,8 @@ pub struct Viz {
     rotate_after: Option<Duration>,
     decision_threshold: f64,
     robots: BTreeSet<String>,
+    /// The robots in the order they appeared (their colours).
+    order: Vec<String>,
     alert_threshold: BTreeMap<String, f64>,
     last_p: BTreeMap<String, f64>,
     last_image: BTreeMap<String, i64>,
@@ -69,6 +71,10 @@ pub struct Viz {
     /// Every `.rrd` file written so far.
     pub files: Vec<PathBuf>,
 }
+
+/// p_slip colours, one per robot in the order they appear (then again).
+const PALETTE: [[u8; 3]; 8] =
+    [[40, 110, 220], [0, 160, 120], [230, 120, 0], [160, 80, 200], [200, 50, 90], [110, 160, 30], [20, 170, 200], [150, 110, 60]];
 
 /// The `index`-th file of a rotated recording: the base path, then `stem.<index>.rrd`.
 pub fn rotated_path(base: &Path, index: u32) -> PathBuf {
@@ -102,7 +108,7 @@ pub fn blueprint(robots: &BTreeSet<String>) -> Blueprint {
         rows.push(
             Horizontal::new([p.into(), probes.into(), tactile.into(), log.into()])
                 .with_name(format!("robot {r}"))
-                .with_column_shares([3.0, 2.0, 1.0, 2.0])
+                .with_column_shares([3.0, 2.0, 1.5, 2.0])
                 .into(),
         );
     }
@@ -164,6 +170,7 @@ impl Viz {
             rotate_after: (cfg.rrd_rotate_s > 0.0).then(|| Duration::from_secs_f64(cfg.rrd_rotate_s)),
             decision_threshold: f64::from(cfg.decision_threshold),
             robots: BTreeSet::new(),
+            order: Vec::new(),
             alert_threshold: BTreeMap::new(),
             last_p: BTreeMap::new(),
             last_image: BTreeMap::new(),
@@ -185,11 +192,12 @@ impl Viz {
         }
     }
 
-    /// The series styles of a robot (static: they hold for the whole recording).
-    fn styles(rec: &rerun::RecordingStream, r: &str) -> rerun::RecordingStreamResult<()> {
+    /// The series styles of a robot (static: they hold for the whole recording);
+    /// `index` picks its p_slip colour, so the fleet view tells robots apart.
+    fn styles(rec: &rerun::RecordingStream, r: &str, index: usize) -> rerun::RecordingStreamResult<()> {
         let base = format!("robots/{r}");
         let line = |name: &str, rgb: [u8; 3], width: f32| rerun::SeriesLines::new().with_names([name]).with_colors([rgb]).with_widths([width]);
-        rec.log_static(format!("{base}/p_slip"), &line("p_slip", [40, 110, 220], 2.0))?;
+        rec.log_static(format!("{base}/p_slip"), &line(&format!("{r} p_slip"), PALETTE[index % PALETTE.len()], 2.0))?;
         rec.log_static(format!("{base}/threshold/decision"), &line("decision threshold", [150, 150, 150], 1.0))?;
         rec.log_static(format!("{base}/threshold/alert"), &line("alert threshold", [220, 60, 50], 1.0))?;
         rec.log_static(format!("{base}/degraded"), &line("imputed modalities", [120, 120, 120], 1.5))?;
@@ -206,9 +214,10 @@ impl Viz {
             return;
         }
         self.robots.insert(r.to_owned());
-        let bp = blueprint(&self.robots);
+        self.order.push(r.to_owned());
+        let (bp, index) = (blueprint(&self.robots), self.order.len() - 1);
         self.with(|rec| {
-            Self::styles(rec, r)?;
+            Self::styles(rec, r, index)?;
             bp.send(rec, BlueprintActivation { make_active: true, make_default: true })
         });
     }
@@ -324,10 +333,10 @@ impl Viz {
                 tracing::info!(from = %path.display(), to = %next.display(), "Rerun recording rotated");
                 self.files.push(next);
                 self.rec = Some(rec);
-                let (robots, bp) = (self.robots.clone(), blueprint(&self.robots));
+                let (order, bp) = (self.order.clone(), blueprint(&self.robots));
                 self.with(|rec| {
-                    for r in &robots {
-                        Self::styles(rec, r)?;
+                    for (i, r) in order.iter().enumerate() {
+                        Self::styles(rec, r, i)?;
                     }
                     bp.send(rec, BlueprintActivation { make_active: true, make_default: true })
                 });

@@ -131,11 +131,17 @@ impl RecorderConfig {
 /// What a recording did.
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, schemars::JsonSchema)]
 pub struct RecordSummary {
+    /// Messages written to the archive.
     pub messages: u64,
+    /// Their payload bytes.
     pub payload_bytes: u64,
+    /// Messages refused as malformed (counted and logged, not recorded).
     pub malformed: u64,
+    /// Segments converted to Parquet.
     pub segments: u64,
+    /// Episodes added to the episodes table at shutdown.
     pub episodes_added: u64,
+    /// Messages salvaged at start from an interrupted recording.
     pub recovered_at_start: u64,
     /// Writes that failed (each retried until it went through).
     pub write_errors: u64,
@@ -152,6 +158,7 @@ pub struct RecordSummary {
     /// Messages (and payload bytes) queued when the summary was taken (0 at shutdown).
     #[serde(default)]
     pub queued: u64,
+    /// … and their payload bytes.
     #[serde(default)]
     pub queued_bytes: u64,
 }

@@ -382,3 +382,78 @@ pub async fn query_summaries(session: &zenoh::Session, service: &str, timeout: D
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+    #[derive(Debug, Clone, Default, Serialize)]
+    struct Figures {
+        things: u64,
+        per_robot: BTreeMap<String, u64>,
+        #[serde(skip)]
+        latency: Buckets,
+    }
+
+    impl Exposition for Figures {
+        fn expose(&self, m: &mut Metrics<'_, '_>) -> std::fmt::Result {
+            m.counter("things", "Things counted.", self.things)?;
+            m.counters("lost", "Lost, per robot.", by("robot", &self.per_robot))?;
+            m.histograms("latency", "Latency.", Some(Unit::Seconds), [(vec![("stage", "x".to_string())], self.latency.clone())])
+        }
+    }
+
+    async fn get(addr: std::net::SocketAddr, path: &str) -> String {
+        let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+        s.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n").as_bytes()).await.unwrap();
+        let mut out = String::new();
+        s.read_to_string(&mut out).await.unwrap();
+        out
+    }
+
+    #[tokio::test]
+    async fn metrics_are_openmetrics_text_and_the_server_is_bounded() {
+        let report = Report::new(Figures::default());
+        report.update(|f| {
+            f.things = 7;
+            f.per_robot.insert("r1".into(), 2);
+            f.latency = Buckets { le: vec![(0.001, 1), (0.01, 3)], sum: 0.02, count: 4 };
+        });
+        let (addr, task) = serve("127.0.0.1:0", report.clone(), "svc".into()).await.unwrap();
+        let text = get(addr, "/metrics").await;
+        assert!(text.starts_with("HTTP/1.1 200") && text.contains(CONTENT_TYPE), "{text}");
+        for line in [
+            "# TYPE temu_svc_things counter",
+            "temu_svc_things_total 7",
+            "temu_svc_lost_total{robot=\"r1\"} 2",
+            "# TYPE temu_svc_latency_seconds histogram",
+            "temu_svc_latency_seconds_bucket{le=\"0.001\",stage=\"x\"} 1",
+            "temu_svc_latency_seconds_bucket{le=\"0.01\",stage=\"x\"} 3",
+            "temu_svc_latency_seconds_bucket{le=\"+Inf\",stage=\"x\"} 4",
+            "temu_svc_latency_seconds_count{stage=\"x\"} 4",
+            "# EOF",
+        ] {
+            assert!(text.contains(line), "no `{line}` in\n{text}");
+        }
+        assert!(get(addr, "/summary").await.contains("\"things\": 7"));
+        assert!(get(addr, "/other").await.starts_with("HTTP/1.1 404"));
+
+        // MAX_CONNECTIONS connections that never finish their request head hold every slot (connections
+        // are accepted in arrival order): the next request is not served until one of them closes. The
+        // negative needs a window; 300 ms is far longer than the answers above took, and far shorter
+        // than HEADER_TIMEOUT, which would free a slot by itself.
+        let mut idle = Vec::new();
+        for _ in 0..MAX_CONNECTIONS {
+            let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+            s.write_all(b"GET /metr").await.unwrap();
+            idle.push(s);
+        }
+        let mut waiting = tokio::spawn(get(addr, "/metrics"));
+        assert!(tokio::time::timeout(Duration::from_millis(300), &mut waiting).await.is_err(), "served with every slot taken");
+        drop(idle.pop());
+        let text = tokio::time::timeout(Duration::from_secs(30), waiting).await.expect("answered once a slot is free").unwrap();
+        assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+        task.abort();
+    }
+}

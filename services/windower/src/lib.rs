@@ -158,10 +158,13 @@ impl WindowerConfig {
 /// What a run did (the JSON of `--summary`, `/summary` and the summary queryable).
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct WindowerSummary {
+    /// Sensor samples received.
     pub samples: u64,
+    /// Windows published.
     pub windows: u64,
     /// Robots seen over the run.
     pub robots: u64,
+    /// Samples refused: undecodable, unused stream, duplicate, late, non-finite, ahead, beyond `max_robots` (counted and logged).
     pub dropped: u64,
     /// Robots reset onto a new clock (stream restarts, clock jumps).
     pub clock_resets: u64,
@@ -188,6 +191,7 @@ pub struct WindowerSummary {
     /// Samples (and their payload bytes) in the input lanes when the
     /// summary was taken (0 at shutdown).
     pub queued: u64,
+    /// … and their payload bytes.
     pub queued_bytes: u64,
 }
 
