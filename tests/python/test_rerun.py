@@ -20,6 +20,7 @@ import urllib.request
 from pathlib import Path
 
 import pyarrow as pa
+import pytest
 from rerun.experimental import RrdReader
 
 from ros2_kit import ROOT, TEMU, Router, Service, free_port, wait_until
@@ -130,6 +131,7 @@ def check_demo_recording(out: Path, robots: list):
         assert f"+ /robots/{robot}/probe/**" in views[f"{robot}: probes, imputed modalities"]["contents"]
 
 
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the live copy, read while it is written
 def test_web_viewer_and_rotation(tmp_path):
     router = Router()
     web, grpc = free_port(), free_port()
