@@ -562,14 +562,11 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     let result = worker.join().map_err(|_| anyhow!("the inference thread panicked"))?;
     published?;
     result?;
-    exposed.stop();
     let summary = counters.summary.update(|s| {
         (s.queued, s.queued_bytes) = (0, 0);
         s.clone()
     });
-    if let Some(path) = &cfg.summary {
-        temu_runtime::report::write_summary(path, &summary)?;
-    }
+    counters.summary.finish(exposed, &summary, cfg.summary.as_deref())?;
     tracing::info!(?summary, "inference stopped");
     Ok(summary)
 }

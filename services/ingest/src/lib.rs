@@ -307,11 +307,7 @@ pub async fn run(cfg: IngestConfig, ctx: &ServiceContext) -> Result<IngestSummar
         }
         SourceKind::Ros2 => ros2::run_ros2(&cfg.ros2, ROS2_QUEUE, cfg.qos, cfg.jpeg_quality, ctx, &report).await?,
     };
-    report.set(&summary);
-    exposed.stop();
-    if let Some(path) = &cfg.summary {
-        temu_runtime::report::write_summary(path, &summary)?;
-    }
+    report.finish(exposed, &summary, cfg.summary.as_deref())?;
     Ok(summary)
 }
 

@@ -261,14 +261,11 @@ pub async fn run(cfg: MetricsConfig, ctx: &ServiceContext) -> Result<Summary> {
         finalised(&mut viz, &fin)?;
     }
     let last = shown(&scorer);
-    report.set(&last);
-    exposed.stop();
+    // `Shown` serialises as the summary alone (the histogram buckets are for Prometheus).
+    report.finish(exposed, &last, cfg.summary.as_deref())?;
     let summary = last.summary;
     viz.summary(&summary);
     viz.close();
-    if let Some(path) = &cfg.summary {
-        temu_runtime::report::write_summary(path, &summary)?;
-    }
     Ok(summary)
 }
 

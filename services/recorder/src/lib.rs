@@ -589,11 +589,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
     let mut summary = rec.summary;
     summary.episodes_added = added;
     summary.malformed = rec.intake.dropped();
-    report.set(&summary);
-    exposed.stop();
-    if let Some(path) = &cfg.summary {
-        temu_runtime::report::write_summary(path, &summary)?;
-    }
+    report.finish(exposed, &summary, cfg.summary.as_deref())?;
     tracing::info!(messages = summary.messages, segments = summary.segments, malformed = summary.malformed, "recording closed");
     Ok(summary)
 }

@@ -163,8 +163,14 @@ async fn services_talk_through_a_router_in_client_mode() {
         r
     });
     let publisher = client.open().await.unwrap();
-    // The recorder's liveliness token is visible through the router.
-    let tokens = publisher.liveliness().get(keys::liveliness_selector(Some("recorder")).unwrap()).await.unwrap();
+    // The recorder's liveliness token is visible through the router: first as it reaches the router (its
+    // declaration and this query travel on different connections, so wait for it, as an event) …
+    let selector = keys::liveliness_selector(Some("recorder")).unwrap();
+    let announced = publisher.liveliness().declare_subscriber(selector.clone()).history(true).await.unwrap();
+    let first = tokio::time::timeout(std::time::Duration::from_secs(20), announced.recv_async()).await.expect("the token through the router").unwrap();
+    assert_eq!(first.key_expr().as_str(), keys::liveliness_key("recorder", "via-router").unwrap());
+    // … then as the only one a query finds.
+    let tokens = publisher.liveliness().get(selector).await.unwrap();
     let mut seen = Vec::new();
     while let Ok(reply) = tokens.recv_async().await {
         if let Ok(s) = reply.result() {

@@ -144,6 +144,20 @@ impl<S: Exposition> Report<S> {
     }
 }
 
+impl<S: Exposition> Report<S> {
+    /// The end of a run: `last` published (for a scrape that comes before the
+    /// process exits), the endpoints stopped, and `last` written to `path`
+    /// (`--summary`) when one is set.
+    pub fn finish(&self, exposed: Exposed, last: &S, path: Option<&Path>) -> Result<()> {
+        self.set(last);
+        exposed.stop();
+        match path {
+            Some(p) => write_summary(p, last),
+            None => Ok(()),
+        }
+    }
+}
+
 /// The running endpoints; dropping it (or [`Exposed::stop`]) ends them.
 pub struct Exposed {
     query: tokio::task::JoinHandle<()>,

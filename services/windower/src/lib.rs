@@ -387,11 +387,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         q.abort();
     }
     let summary = current(&summary, &robots, &seen, &intake, &rx, &out);
-    report.set(&summary);
-    exposed.stop();
-    if let Some(path) = &cfg.summary {
-        temu_runtime::report::write_summary(path, &summary)?;
-    }
+    report.finish(exposed, &summary, cfg.summary.as_deref())?;
     tracing::info!(
         windows = summary.windows,
         robots = summary.robots,
