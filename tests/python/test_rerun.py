@@ -115,7 +115,7 @@ def check_demo_recording(out: Path, robots: list):
     for t in lines:
         assert re.fullmatch(r"(SLIP ALERT episode (\d+|-): p_slip \d\.\d{3} ≥ \d\.\d\d for \d+ windows"
                             r"|SLIPPING episode (\d+|-): p_slipping \d\.\d{3} ≥ \d\.\d\d at frame t=[\d.]+ s)( \(degraded: .*\))?", t), t
-    doc = values(rows, "/summary", "TextDocument:text") or [t for b in rows.get("/summary", []) for t in b.get("TextDocument:text", [])]
+    doc = [t for b in rows.get("/summary", []) for t in b.get("TextDocument:text", [])]  # static: no timeline
     assert any("decision point" in str(d) for d in doc), doc
 
     # The blueprint: a fleet row, then one row per robot with its views on its entities.

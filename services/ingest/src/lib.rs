@@ -259,7 +259,7 @@ impl IngestConfig {
 }
 
 /// What an ingest run did.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct IngestSummary {
     /// Messages published (puts that succeeded).
     pub messages: u64,

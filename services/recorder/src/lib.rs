@@ -129,7 +129,7 @@ impl RecorderConfig {
 }
 
 /// What a recording did.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct RecordSummary {
     /// Messages written to the archive.
     pub messages: u64,

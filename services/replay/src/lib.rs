@@ -186,7 +186,7 @@ impl ReplayConfig {
 }
 
 /// What a replay did.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, schemars::JsonSchema)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct ReplaySummary {
     /// Messages published (puts that succeeded).
     pub messages: u64,

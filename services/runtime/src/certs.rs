@@ -258,6 +258,9 @@ fn strs(v: &[&str]) -> Vec<String> {
     v.iter().map(|s| s.to_string()).collect()
 }
 
+/// The services that answer a summary queryable (`crate::report`).
+const SUMMARY_SERVICES: [&str; 5] = ["ingest", "window", "infer", "recorder", "metrics"];
+
 /// The router's `access_control` section for `fleet`: `default_permission`
 /// deny; per role, what it may send (ingress at the router) and receive
 /// (egress); keyed on certificate common names.
@@ -343,7 +346,7 @@ pub fn access_control(fleet: &Fleet) -> serde_json::Value {
             rules.push(t);
         }
         let mut ids: Vec<String> = own.into_iter().map(str::to_string).collect();
-        if service != "operator" && service != "alerts" {
+        if SUMMARY_SERVICES.contains(&service) {
             for r in summary(service) {
                 ids.push(r["id"].as_str().unwrap_or_default().to_string());
                 if !rules.iter().any(|x| x["id"] == r["id"]) {

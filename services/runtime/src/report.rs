@@ -199,6 +199,13 @@ pub fn write_summary<S: Serialize>(path: &Path, summary: &S) -> Result<()> {
     Ok(())
 }
 
+/// A service's `--summary` file, as written by [`write_summary`] (a missing
+/// file, or one that lacks a figure of `T`, is an error: never a 0).
+pub fn read_summary<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading the service summary {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a complete service summary", path.display()))
+}
+
 #[derive(Debug)]
 struct Collect<S>(Report<S>);
 
@@ -302,12 +309,15 @@ pub fn by<'a, V: Copy + 'a>(label: &'static str, map: impl IntoIterator<Item = (
 }
 
 /// Per-key counts (keys `temu/v1/<robot>/sensor/<stream>` and the like) as
-/// series labelled `robot` and `stream` (the key's topic after the robot).
+/// series labelled `robot` and `topic` (`keys::parse`; a key that is not a
+/// TEMU key keeps its whole text as the topic).
 pub fn by_robot_and_topic(map: &BTreeMap<String, u64>) -> Vec<(Labels, u64)> {
     map.iter()
         .map(|(key, v)| {
-            let robot = keys::robot_chunk(key).unwrap_or("").to_string();
-            let topic = key.splitn(4, '/').nth(3).unwrap_or("").to_string();
+            let (robot, topic) = match keys::parse(key) {
+                Ok((robot, topic)) => (robot.as_str().to_string(), topic.to_string()),
+                Err(_) => (String::new(), key.clone()),
+            };
             (vec![("robot", robot), ("topic", topic)], *v)
         })
         .collect()
@@ -424,6 +434,14 @@ mod tests {
         let mut out = String::new();
         s.read_to_string(&mut out).await.unwrap();
         out
+    }
+
+    #[test]
+    fn per_key_counts_are_labelled_by_robot_and_topic() {
+        let m = BTreeMap::from([("temu/v1/r3/sensor/tactile".to_string(), 4), ("other/key".to_string(), 1)]);
+        let s = by_robot_and_topic(&m);
+        assert!(s.contains(&(vec![("robot", "r3".into()), ("topic", "sensor/tactile".into())], 4)), "{s:?}");
+        assert!(s.contains(&(vec![("robot", String::new()), ("topic", "other/key".into())], 1)), "{s:?}");
     }
 
     #[tokio::test]

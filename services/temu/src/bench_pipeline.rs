@@ -11,6 +11,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use temu_runtime::report::read_summary;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 use temu_runtime::{free_port, zerr, Mode, TlsFiles, ZenohConfig};
@@ -561,12 +562,6 @@ fn stop_pipeline(p: &mut Pipeline) -> Result<(temu_windower::WindowerSummary, te
     p.router.interrupt();
     let _ = p.router.wait(Duration::from_secs(10));
     Ok((read_summary(&p.logs.join("window.summary.json"))?, read_summary(&p.logs.join("infer.summary.json"))?))
-}
-
-/// A service's `--summary` file.
-pub(crate) fn read_summary<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading the service summary {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not a complete service summary", path.display()))
 }
 
 /// Opens a session, retrying until the router accepts it (a QUIC listener has no TCP port to probe).

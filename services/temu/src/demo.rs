@@ -438,14 +438,13 @@ pub fn run(args: DemoArgs) -> Result<()> {
 /// What the services said of themselves at shutdown (their `--summary`
 /// files; a missing file or figure is an error).
 fn pipeline_line(logs: &Path, simulated: bool, recorded: bool) -> Result<String> {
-    use crate::bench_pipeline::read_summary;
+    use temu_runtime::report::read_summary;
     let w: temu_windower::WindowerSummary = read_summary(&logs.join("window.summary.json"))?;
     let i: temu_infer::InferSummary = read_summary(&logs.join("infer.summary.json"))?;
     let mut line = String::from("pipeline:");
     if simulated {
-        let g: serde_json::Value = read_summary(&logs.join("ingest.summary.json"))?;
-        let n = |k: &str| g[k].as_u64().ok_or_else(|| anyhow!("ingest.summary.json has no `{k}`"));
-        line += &format!(" ingest published {} messages ({} failed);", n("messages")?, n("publish_errors")?);
+        let g: temu_ingest::IngestSummary = read_summary(&logs.join("ingest.summary.json"))?;
+        line += &format!(" ingest published {} messages ({} failed);", g.messages, g.publish_errors);
     }
     line += &format!(
         " window {} samples → {} windows ({} refused, {} lost to full lanes, {} clock resets);",
@@ -457,9 +456,8 @@ fn pipeline_line(logs: &Path, simulated: bool, recorded: bool) -> Result<String>
     );
     line += &format!(" infer {} predictions, {} alerts ({} windows dropped by the queue, {} refused)", i.predictions, i.alerts, i.queue_dropped, i.refused);
     if recorded {
-        let r: serde_json::Value = read_summary(&logs.join("record.summary.json"))?;
-        let n = |k: &str| r[k].as_u64().ok_or_else(|| anyhow!("record.summary.json has no `{k}`"));
-        line += &format!("; recorder {} messages ({} malformed, {} unwritten)", n("messages")?, n("malformed")?, n("unwritten")?);
+        let r: temu_recorder::RecordSummary = read_summary(&logs.join("record.summary.json"))?;
+        line += &format!("; recorder {} messages ({} malformed, {} unwritten)", r.messages, r.malformed, r.unwritten);
     }
     Ok(line)
 }
