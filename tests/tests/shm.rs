@@ -88,3 +88,67 @@ async fn shared_memory_and_tcp_deliver_identical_windows() {
     assert!(ends.windows(2).all(|p| p[0] < p[1]), "in order");
     drop(router);
 }
+
+/// `temu replay --shm` encodes its frames straight into a shared-memory pool: a
+/// local subscriber gets them as references into it, a subscriber with
+/// shared memory off the same bytes over TCP, and both get exactly the wire
+/// encoding of what the archive holds, in the archive's order per stream.
+#[tokio::test(flavor = "multi_thread")]
+async fn replay_sends_frames_from_shared_memory_with_the_archive_bytes() {
+    use temu_schemas::{wire, Stream};
+
+    let dir = tempfile::tempdir().unwrap();
+    let archive = dir.path().join("archive");
+    // 128×96 rgb8 frames (36 kB each): above replay's 16 KiB shared-memory threshold; F/T stays below it.
+    let sim_toml = dir.path().join("sim.toml");
+    std::fs::write(&sim_toml, "[resolutions]\ntactile = { width = 128, height = 96 }\n").unwrap();
+    temu_ok(&["sim", "--robots", "1", "--episodes", "1", "--seed", "3", "--config", sim_toml.to_str().unwrap(), "--out", archive.to_str().unwrap()]);
+    let logs = dir.path().join("logs");
+    let (router, port) = router(&logs);
+    let open = |shm: bool| {
+        let mut c = ZenohConfig::loopback(None, &[port]).with_mode(Mode::Client);
+        c.shared_memory = Some(shm);
+        c
+    };
+    let (local, remote) = (open(true).open().await.unwrap(), open(false).open().await.unwrap());
+    let fifo = || zenoh::handlers::FifoChannel::new(1 << 15);
+    let robot = keys::RobotId::new("r0").unwrap();
+    let mut subs = Vec::new();
+    for stream in [Stream::Tactile, Stream::ForceTorque] {
+        let key = keys::stream_key(&robot, stream);
+        subs.push((stream, local.declare_subscriber(key.clone()).with(fifo()).await.unwrap(), remote.declare_subscriber(key).with(fifo()).await.unwrap()));
+    }
+    let mut args = vec![s("replay"), archive.display().to_string(), s("--fast"), s("--shm"), s("--await-subscribers"), s("10")];
+    args.extend(client_args(port));
+    let log = Proc::spawn("replay", &logs, &args).wait(Duration::from_secs(120));
+    let line = log.lines().find(|l| l.starts_with("replayed ")).unwrap_or_else(|| panic!("no summary line:\n{log}"));
+    assert!(line.contains(" 0 from the heap"), "{line}");
+
+    let store = temu_archive::Archive::open(&archive).unwrap();
+    for (stream, via_shm, via_tcp) in &subs {
+        let want: Vec<Vec<u8>> = store.read_stream(&robot, *stream).unwrap().iter().map(wire::encode).collect();
+        assert!(want.len() > 20, "{stream}: {} messages", want.len());
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        while a.len() < want.len() || b.len() < want.len() {
+            while let Ok(Some(x)) = via_shm.try_recv() {
+                a.push(x);
+            }
+            while let Ok(Some(x)) = via_tcp.try_recv() {
+                b.push(x);
+            }
+            assert!(tokio::time::Instant::now() < deadline, "{stream}: {} and {} of {} arrived", a.len(), b.len(), want.len());
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        assert_eq!((a.len(), b.len()), (want.len(), want.len()), "{stream}: each message once");
+        let large = *stream == Stream::Tactile;
+        for ((x, y), w) in a.iter().zip(&b).zip(&want) {
+            assert_eq!(x.payload().as_shm().is_some(), large, "{stream}: frames by reference, small messages as bytes");
+            assert!(y.payload().as_shm().is_none(), "shared memory off: bytes");
+            assert_eq!(x.payload().to_bytes().as_ref(), w.as_slice(), "{stream}: the archive's message");
+            assert_eq!(y.payload().to_bytes().as_ref(), w.as_slice(), "{stream}: the archive's message");
+        }
+    }
+    assert!(line.contains(&format!(" {} from shared memory", store.read_stream(&robot, Stream::Tactile).unwrap().len())), "{line}");
+    drop(router);
+}

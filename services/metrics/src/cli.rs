@@ -29,12 +29,16 @@ pub struct MetricsArgs {
     /// The gRPC port the hosted web viewer reads from (default 9876).
     #[arg(long, value_name = "PORT")]
     pub rerun_grpc_port: Option<u16>,
-    /// Start a new Rerun file (NAME.1.rrd, NAME.2.rrd, …) once the current one has this many MiB.
+    /// Start a new Rerun file (NAME.1.rrd, NAME.2.rrd, …) once the current one has this many MiB
+    /// (default 128; 0 = never: the file's in-memory index then grows with it).
     #[arg(long, value_name = "MIB")]
     pub rrd_rotate_mb: Option<u64>,
     /// … or is this many seconds old.
     #[arg(long, value_name = "SECONDS")]
     pub rrd_rotate_s: Option<f64>,
+    /// Batch the Rerun file's data for this many seconds per chunk (default 10).
+    #[arg(long, value_name = "SECONDS")]
+    pub rrd_flush_s: Option<f64>,
     /// Stream to a live Rerun viewer instead of a file (default URL rerun+http://127.0.0.1:9876/proxy).
     #[arg(long, num_args = 0..=1, default_missing_value = "rerun+http://127.0.0.1:9876/proxy", value_name = "URL")]
     pub rerun_connect: Option<String>,
@@ -84,6 +88,9 @@ impl MetricsArgs {
         if let Some(s) = self.rrd_rotate_s {
             cfg.rrd_rotate_s = s;
         }
+        if let Some(s) = self.rrd_flush_s {
+            cfg.rrd_flush_s = s;
+        }
         if let Some(p) = &self.prometheus {
             cfg.prometheus = Some(p.clone());
         }
@@ -103,10 +110,30 @@ impl MetricsArgs {
 
 pub fn main(args: MetricsArgs) -> Result<()> {
     let cfg = args.to_config()?;
+    limit_malloc_arenas();
     let summary = run_service(crate::SERVICE, &cfg.zenoh.clone(), args.zenoh.instance.as_deref(), |ctx| async move {
         let r = crate::run(cfg, &ctx).await;
         (ctx, r)
     })?;
     println!("{}", crate::format_summary(&summary));
     Ok(())
+}
+
+/// glibc's malloc, tuned for a service that runs for days: each thread that
+/// allocates gets its own arena (up to 8 per core), and large blocks freed
+/// back into an arena are rarely returned to the OS. Every Rerun file
+/// rotation starts new encoder threads and frees the closed file's footer
+/// (the index of every chunk in it, megabytes of vectors), so without this
+/// the resident memory crept up by a few MB per rotation while the heap
+/// stayed flat (heaptrack; RELIABILITY.md). Two arenas, and blocks from
+/// 256 KiB up always in their own mappings (the threshold fixed, not raised
+/// by glibc as large blocks are freed), keep it flat; the service makes few
+/// such allocations (the footer's vectors, the batches of the Rerun file).
+fn limit_malloc_arenas() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `mallopt` only sets allocator parameters; called before the service's threads start.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 10);
+    }
 }

@@ -66,9 +66,15 @@ pub struct MetricsConfig {
     /// goes first; static data is kept).
     pub rerun_serve_memory_mb: u64,
     /// Start the next Rerun file once this one has this many MiB (0 = never).
+    /// An RRD file's footer indexes every chunk written to it and is held in
+    /// memory until the file closes, so this bounds the service's memory.
     pub rrd_rotate_mb: u64,
     /// … or is this many seconds old (0 = never).
     pub rrd_rotate_s: f64,
+    /// Batch what goes to the Rerun file for this many seconds into one chunk
+    /// per entity (the SDK's default, 0.2 s, is for live viewers): fewer,
+    /// larger chunks make the file smaller and its in-memory footer shorter.
+    pub rrd_flush_s: f64,
     /// Log a tactile frame per robot at most this often, sensor ms (0 = never).
     pub image_every_ms: u64,
     /// Prometheus endpoint address (`host:port`; port 0 = any); `None` = off.
@@ -99,8 +105,9 @@ impl Default for MetricsConfig {
             rerun_serve: None,
             rerun_grpc_port: 9876,
             rerun_serve_memory_mb: 512,
-            rrd_rotate_mb: 0,
+            rrd_rotate_mb: 128,
             rrd_rotate_s: 0.0,
+            rrd_flush_s: 10.0,
             image_every_ms: 500,
             prometheus: Some("127.0.0.1:9464".into()),
             summary: None,
@@ -122,6 +129,9 @@ impl MetricsConfig {
         }
         if self.rerun_connect.is_some() && self.rerun_serve.is_some() {
             anyhow::bail!("invalid metrics config: `rerun_connect` and `rerun_serve` exclude each other");
+        }
+        if !(self.rrd_flush_s.is_finite() && self.rrd_flush_s > 0.0 && self.rrd_flush_s <= 60.0) {
+            anyhow::bail!("invalid metrics config: `rrd_flush_s` must be a number of seconds in (0, 60], got {}", self.rrd_flush_s);
         }
         if !(self.rrd_rotate_s.is_finite() && self.rrd_rotate_s >= 0.0) {
             anyhow::bail!("invalid metrics config: `rrd_rotate_s` must be 0 (never) or a positive number of seconds, got {}", self.rrd_rotate_s);
@@ -394,5 +404,23 @@ mod tests {
         assert!(hi - lo > 0.19 && hi - lo < 0.23, "{lo} {hi}");
         assert_eq!(wilson_interval(0.5, 0), (0.0, 1.0));
         assert_eq!(wilson_interval(1.0, 10).1, 1.0);
+    }
+
+    /// The Rerun file's defaults bound the service's memory (rotation) and
+    /// its chunk count (batching); values that cannot work are refused by name.
+    #[test]
+    fn rerun_file_settings_default_to_bounded_memory_and_bad_ones_are_refused() {
+        let ok = super::MetricsConfig::default();
+        ok.validate().unwrap();
+        assert!(ok.rrd_rotate_mb > 0 && ok.rrd_flush_s >= 1.0, "{} MiB, {} s", ok.rrd_rotate_mb, ok.rrd_flush_s);
+        for (cfg, field) in [
+            (super::MetricsConfig { rrd_flush_s: 0.0, ..ok.clone() }, "rrd_flush_s"),
+            (super::MetricsConfig { rrd_flush_s: f64::NAN, ..ok.clone() }, "rrd_flush_s"),
+            (super::MetricsConfig { rrd_flush_s: 600.0, ..ok.clone() }, "rrd_flush_s"),
+            (super::MetricsConfig { rrd_rotate_s: -1.0, ..ok.clone() }, "rrd_rotate_s"),
+        ] {
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
     }
 }

@@ -59,6 +59,8 @@ pub struct Viz {
     rec: Option<rerun::RecordingStream>,
     sink: Sink,
     rotate_bytes: u64,
+    /// How long the file sink batches data per chunk.
+    flush: Duration,
     rotate_after: Option<Duration>,
     decision_threshold: f64,
     robots: BTreeSet<String>,
@@ -115,11 +117,20 @@ pub fn blueprint(robots: &BTreeSet<String>) -> Blueprint {
     Blueprint::new(Vertical::new(rows)).with_auto_views(false).with_auto_layout(false)
 }
 
-fn open_file(path: &Path) -> Result<rerun::RecordingStream> {
+/// A Rerun file whose data is batched for `flush` per chunk (8 MiB at most),
+/// on the `sensor_time` timeline alone.
+fn open_file(path: &Path, flush: Duration) -> Result<rerun::RecordingStream> {
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| anyhow!("creating {}: {e}", dir.display()))?;
     }
-    rerun::RecordingStreamBuilder::new("temu").save(path).map_err(|e| anyhow!("opening the Rerun file {}: {e}", path.display()))
+    let batching = rerun::log::ChunkBatcherConfig { flush_tick: flush, flush_num_bytes: 8 << 20, ..rerun::log::ChunkBatcherConfig::DEFAULT };
+    let rec = rerun::RecordingStreamBuilder::new("temu")
+        .batcher_config(batching)
+        .save(path)
+        .map_err(|e| anyhow!("opening the Rerun file {}: {e}", path.display()))?;
+    // Everything is on `sensor_time`; the wall clock of logging would double the index columns of every chunk.
+    rec.set_log_time_enabled(false);
+    Ok(rec)
 }
 
 /// `host:port` → (host, port).
@@ -155,7 +166,7 @@ impl Viz {
             println!("metrics: Rerun web viewer on {url}");
             (Some(rec), Sink::Serve { _web: Box::new(server) })
         } else if let Some(path) = &cfg.rrd {
-            (Some(open_file(path)?), Sink::File { base: path.clone(), index: 0, opened: Instant::now() })
+            (Some(open_file(path, Duration::from_secs_f64(cfg.rrd_flush_s))?), Sink::File { base: path.clone(), index: 0, opened: Instant::now() })
         } else {
             (None, Sink::Off)
         };
@@ -167,6 +178,7 @@ impl Viz {
             rec,
             sink,
             rotate_bytes: cfg.rrd_rotate_mb.saturating_mul(1 << 20),
+            flush: Duration::from_secs_f64(cfg.rrd_flush_s),
             rotate_after: (cfg.rrd_rotate_s > 0.0).then(|| Duration::from_secs_f64(cfg.rrd_rotate_s)),
             decision_threshold: f64::from(cfg.decision_threshold),
             robots: BTreeSet::new(),
@@ -326,7 +338,7 @@ impl Viz {
                 tracing::error!("flushing the Rerun recording {}: {e}", path.display());
             }
         }
-        match open_file(&next) {
+        match open_file(&next, self.flush) {
             Ok(rec) => {
                 *index += 1;
                 *opened = Instant::now();

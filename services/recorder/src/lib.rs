@@ -79,6 +79,11 @@ pub struct RecorderConfig {
     pub zstd_level: i32,
     /// On shutdown, keep receiving until nothing arrives for this long.
     pub drain_ms: u64,
+    /// At most this many segment conversions run at once; the rest wait their
+    /// turn (their logs already handed to the OS). Every log of a fleet
+    /// rotates on the same tick, and each conversion holds its batches and
+    /// Parquet buffers, so this bounds the recorder's memory.
+    pub conversions: usize,
     /// Prometheus endpoint (`host:port`); `None` = off.
     pub prometheus: Option<String>,
     /// Summary JSON written at shutdown; `None` = not written.
@@ -98,6 +103,7 @@ impl Default for RecorderConfig {
             queue_bytes: 256 << 20,
             zstd_level: 1,
             drain_ms: 300,
+            conversions: 2,
             prometheus: None,
             summary: None,
         }
@@ -117,6 +123,9 @@ impl RecorderConfig {
         }
         if self.flush_ms == 0 || self.queue == 0 {
             bail!("recorder: `flush_ms` and `queue` must be positive");
+        }
+        if self.conversions == 0 {
+            bail!("recorder: `conversions` (segment conversions at once) must be at least 1");
         }
         if self.queue_bytes < 1 << 20 {
             bail!("recorder: `queue_bytes` must be at least 1048576, got {}", self.queue_bytes);
@@ -161,6 +170,10 @@ pub struct RecordSummary {
     /// … and their payload bytes.
     #[serde(default)]
     pub queued_bytes: u64,
+    /// Segment conversions running or waiting their turn (or a retry) when
+    /// the summary was taken (0 at shutdown).
+    #[serde(default)]
+    pub converting: u64,
 }
 
 impl Exposition for RecordSummary {
@@ -177,7 +190,8 @@ impl Exposition for RecordSummary {
         m.counter("unwritten", "Messages received but never written (stopped with the disk failing).", self.unwritten)?;
         m.gauge("unconverted_logs", "Logs left unconverted at shutdown.", None, self.unconverted_logs as f64)?;
         m.gauge("queued", "Messages received and not yet written.", None, self.queued as f64)?;
-        m.gauge("queued", "Payload bytes received and not yet written.", Some(Unit::Bytes), self.queued_bytes as f64)
+        m.gauge("queued", "Payload bytes received and not yet written.", Some(Unit::Bytes), self.queued_bytes as f64)?;
+        m.gauge("converting", "Segment conversions running or waiting their turn.", None, self.converting as f64)
     }
 }
 
@@ -230,7 +244,7 @@ impl Job {
     }
 }
 
-/// A conversion running, or waiting to be retried.
+/// A conversion running, or waiting its turn (`retry` due now) or a retry.
 struct Conversion {
     task: Option<JoinHandle<std::result::Result<u64, (Job, String)>>>,
     retry: Option<(Job, Instant)>,
@@ -293,6 +307,8 @@ impl OpenLogs {
 struct Recording {
     logs: OpenLogs,
     converting: Vec<Conversion>,
+    /// At most this many conversions run at once.
+    max_running: usize,
     props: Arc<WriterProperties>,
     summary: RecordSummary,
     intake: Intake,
@@ -343,11 +359,34 @@ impl Recording {
         self.stalled.is_none()
     }
 
-    /// Fsyncs a log and converts it into its Parquet segment on a blocking thread.
-    fn close(&mut self, log: OpenLog) {
+    /// Queues a log to be fsynced and converted into its Parquet segment on a
+    /// blocking thread, at most `max_running` at once. Its buffered frames go
+    /// to the OS now, so a kill while it waits loses nothing.
+    fn close(&mut self, mut log: OpenLog) {
         self.summary.segments += 1;
-        let c = Conversion { task: Some(self.spawn(Job::Finish(log.wal))), retry: None, attempts: 1 };
-        self.converting.push(c);
+        if let Err(e) = log.wal.flush() {
+            // `finish` flushes again (and is retried) when its turn comes.
+            tracing::warn!(log = %log.wal.path().display(), "handing a rotated log to the OS failed: {e:#} (retried when it converts)");
+        }
+        self.converting.push(Conversion { task: None, retry: Some((Job::Finish(log.wal), Instant::now())), attempts: 0 });
+        self.start_due();
+    }
+
+    /// Starts waiting conversions whose time has come, earliest first, while
+    /// fewer than `max_running` run.
+    fn start_due(&mut self) {
+        let now = Instant::now();
+        let mut running = self.converting.iter().filter(|c| c.task.is_some()).count();
+        while running < self.max_running {
+            let next = (self.converting.iter().enumerate())
+                .filter_map(|(i, c)| c.retry.as_ref().filter(|(_, due)| *due <= now).map(|(_, due)| (*due, i)))
+                .min();
+            let Some((_, i)) = next else { break };
+            let (job, _) = self.converting[i].retry.take().expect("picked above");
+            self.converting[i].attempts += 1;
+            self.converting[i].task = Some(self.spawn(job));
+            running += 1;
+        }
     }
 
     fn spawn(&self, job: Job) -> JoinHandle<std::result::Result<u64, (Job, String)>> {
@@ -356,7 +395,7 @@ impl Recording {
     }
 
     /// Reaps finished conversions; failed ones are logged, counted and
-    /// scheduled again (backoff 1, 2, 4 … 60 s); due retries start.
+    /// scheduled again (backoff 1, 2, 4 … 60 s); due ones start (within the cap).
     async fn tend_conversions(&mut self) {
         let mut i = 0;
         while i < self.converting.len() {
@@ -385,66 +424,57 @@ impl Recording {
                     }
                 }
             }
-            let c = &mut self.converting[i];
-            if c.retry.as_ref().is_some_and(|(_, due)| Instant::now() >= *due) {
-                let (job, _) = c.retry.take().expect("checked");
-                c.attempts += 1;
-                let task = self.spawn(job);
-                self.converting[i].task = Some(task);
-            }
             i += 1;
         }
+        self.start_due();
     }
 
-    /// Shutdown: every conversion finished, failed ones tried `tries` more
-    /// times; returns how many logs are left unconverted.
+    /// Shutdown: every conversion finished (still at most `max_running` at
+    /// once), failed ones tried `tries` more times without waiting out their
+    /// backoff; returns how many logs are left unconverted.
     async fn finish_conversions(&mut self, tries: u32) -> u64 {
         let mut left = 0;
-        for mut c in std::mem::take(&mut self.converting) {
-            let mut job = match c.task.take() {
-                Some(t) => match t.await {
-                    Ok(Ok(q)) => {
-                        self.summary.quarantined += q;
+        let now = Instant::now();
+        for c in &mut self.converting {
+            c.attempts = 0;
+            if let Some((_, due)) = &mut c.retry {
+                *due = now;
+            }
+        }
+        loop {
+            self.start_due();
+            let Some(i) = self.converting.iter().position(|c| c.task.is_some()) else {
+                // Nothing running: wait for the earliest retry, or stop.
+                match self.converting.iter().filter_map(|c| c.retry.as_ref().map(|(_, due)| *due)).min() {
+                    Some(due) => {
+                        tokio::time::sleep_until(due.into()).await;
                         continue;
                     }
-                    Ok(Err((job, e))) => {
-                        self.summary.conversion_failures += 1;
-                        tracing::error!(log = %job.path().display(), "segment conversion failed: {e}");
-                        job
-                    }
-                    Err(e) => {
-                        tracing::error!("segment conversion task failed: {e}");
-                        left += 1;
-                        continue;
-                    }
-                },
-                None => match c.retry.take() {
-                    Some((job, _)) => job,
-                    None => continue,
-                },
+                    None => break,
+                }
             };
-            let mut done = false;
-            for _ in 0..tries {
-                match self.spawn(job).await {
-                    Ok(Ok(q)) => {
-                        self.summary.quarantined += q;
-                        done = true;
-                        break;
-                    }
-                    Ok(Err((j, e))) => {
-                        self.summary.conversion_failures += 1;
-                        tracing::error!(log = %j.path().display(), "segment conversion failed again: {e}");
-                        job = j;
-                        tokio::time::sleep(Duration::from_millis(500)).await;
-                    }
-                    Err(e) => {
-                        tracing::error!("segment conversion task failed: {e}");
-                        break;
+            let task = self.converting[i].task.take().expect("found above");
+            match task.await {
+                Ok(Ok(q)) => {
+                    self.summary.quarantined += q;
+                    self.converting.swap_remove(i);
+                }
+                Ok(Err((job, e))) => {
+                    self.summary.conversion_failures += 1;
+                    let c = &mut self.converting[i];
+                    tracing::error!(log = %job.path().display(), attempt = c.attempts, "segment conversion failed at shutdown: {e}");
+                    if c.attempts >= tries {
+                        left += 1;
+                        self.converting.swap_remove(i);
+                    } else {
+                        c.retry = Some((job, Instant::now() + Duration::from_millis(500)));
                     }
                 }
-            }
-            if !done {
-                left += 1;
+                Err(e) => {
+                    tracing::error!("segment conversion task failed: {e}; its log is left for recovery");
+                    left += 1;
+                    self.converting.swap_remove(i);
+                }
             }
         }
         left
@@ -488,6 +518,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
     let mut rec = Recording {
         logs: OpenLogs { root: root.clone(), logs: BTreeMap::new(), robots: BTreeSet::new(), rotate_bytes: cfg.rotate_bytes },
         converting: Vec::new(),
+        max_running: cfg.conversions,
         props: props.clone(),
         summary,
         intake: Intake::new("malformed payload"),
@@ -541,6 +572,7 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
                     now.malformed = rec.intake.dropped();
                     let (n, b) = rx.held();
                     (now.queued, now.queued_bytes) = (n as u64, b);
+                    now.converting = rec.converting.len() as u64;
                     report.set(&now);
                 }
             }

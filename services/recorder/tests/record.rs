@@ -100,6 +100,37 @@ async fn records_exactly_what_was_published_with_rotation() {
     assert_eq!(report.messages as usize, a.len() + b.len());
 }
 
+/// Every log rotating at once (tiny `rotate_bytes`) with one conversion at a
+/// time: the rest wait their turn, at shutdown too, and nothing is lost.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn rotations_wait_their_turn_with_one_conversion_at_a_time() {
+    let cfg = RecorderConfig { rotate_bytes: 16 * 1024, conversions: 1, ..Default::default() };
+    let rig = start(cfg).await;
+    let robots: Vec<(RobotId, Vec<Message>)> = (0..3).map(|i| (RobotId::new(format!("r{i}")).unwrap(), episodes(i, 1))).collect();
+    for (robot, msgs) in &robots {
+        publish_all(&rig.publisher_session, robot, msgs).await;
+    }
+    rig.trigger.trigger();
+    let summary = rig.recorder.await.unwrap().unwrap();
+    let total: usize = robots.iter().map(|(_, m)| m.len()).sum();
+    assert_eq!(summary.messages as usize, total);
+    assert_eq!((summary.conversion_failures, summary.unconverted_logs, summary.converting), (0, 0, 0), "{summary:?}");
+    let archive = Archive::open(&rig.out).unwrap();
+    let mut segments = 0;
+    for (robot, msgs) in &robots {
+        for s in Stream::ALL {
+            let want: Vec<&Message> = msgs.iter().filter(|m| m.stream() == s).collect();
+            let got = archive.read_stream(robot, s).unwrap();
+            assert!(got.len() == want.len() && got.iter().zip(&want).all(|(g, w)| g == *w), "{robot}/{s} differs");
+            segments += archive.segments(robot, s).unwrap().len();
+        }
+    }
+    assert_eq!(segments as u64, summary.segments);
+    assert!(summary.segments > 3 * Stream::ALL.len() as u64, "rotation by size made only {} segments", summary.segments);
+    let report = repair::check(&rig.out).unwrap();
+    assert!(report.findings.is_empty(), "{:?}", report.findings);
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn malformed_payloads_are_counted_and_never_written() {
     let rig = start(RecorderConfig::default()).await;
@@ -139,6 +170,7 @@ fn invalid_configs_are_refused() {
         (RecorderConfig { rotate_secs: 0.0, ..ok.clone() }, "rotate_secs"),
         (RecorderConfig { rotate_bytes: 10, ..ok.clone() }, "rotate_bytes"),
         (RecorderConfig { selectors: vec![], ..ok.clone() }, "selectors"),
+        (RecorderConfig { conversions: 0, ..ok.clone() }, "conversions"),
     ] {
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains(needle), "{e}");
