@@ -48,12 +48,6 @@ pub struct ReplayArgs {
     /// Wait up to SECONDS for subscribers before the first message.
     #[arg(long, value_name = "SECONDS")]
     pub await_subscribers: Option<f64>,
-    /// Send frames (messages of 16 KiB and more) from a Zenoh shared-memory pool.
-    #[arg(long)]
-    pub shm: bool,
-    /// Size of the shared-memory pool, MiB (default 64).
-    #[arg(long, value_name = "MIB")]
-    pub shm_pool_mb: Option<u64>,
     #[command(flatten)]
     pub zenoh: ZenohArgs,
 }
@@ -113,12 +107,6 @@ impl ReplayArgs {
         if let Some(w) = self.await_subscribers {
             cfg.await_subscribers_s = w;
         }
-        if self.shm {
-            cfg.shm = true;
-        }
-        if let Some(mb) = self.shm_pool_mb {
-            cfg.shm_pool_mb = mb;
-        }
         cfg.validate()?;
         Ok(cfg)
     }
@@ -136,16 +124,14 @@ pub fn main(args: ReplayArgs) -> Result<()> {
         (ctx, r)
     })?;
     println!(
-        "replayed {} messages ({:.1} MB payload, {:.1} s of archive time) in {:.2} s: {:.1}x real time; {} passes; {} publish errors; {} from shared memory, {} from the heap as the pool was full",
+        "replayed {} messages ({:.1} MB payload, {:.1} s of archive time) in {:.2} s: {:.1}x real time; {} passes; {} publish errors",
         summary.messages,
         summary.payload_bytes as f64 / 1e6,
         summary.archive_span_s,
         summary.wall_s,
         if summary.wall_s > 0.0 { summary.archive_span_s * summary.passes.max(1) as f64 / summary.wall_s } else { 0.0 },
         summary.passes,
-        summary.publish_errors,
-        summary.shm_messages,
-        summary.shm_fallbacks
+        summary.publish_errors
     );
     Ok(())
 }

@@ -72,8 +72,7 @@ use tokio::sync::mpsc;
 use tokio::time::Instant;
 
 use crate::merge::Feed;
-use crate::publish::{put_payload, Pacer};
-use temu_runtime::shm::ShmPool;
+use crate::publish::{put_message, Pacer};
 
 /// The service name (liveliness token `temu/v1/@service/replay/<instance>`).
 pub const SERVICE: &str = "replay";
@@ -114,15 +113,6 @@ pub struct ReplayConfig {
     /// Before the first message, wait up to this many seconds for every
     /// publisher to have a subscriber (0 = start at once).
     pub await_subscribers_s: f64,
-    /// Publish large messages (frames) from Zenoh shared memory: the reader
-    /// encodes each one straight into the pool, subscribers on this host read
-    /// it in place, others get the same bytes over the network. Off by
-    /// default: with JPEG frames of 100–300 kB it measured slower than the
-    /// socket on this machine (BENCHMARKS.md), unlike the windows.
-    pub shm: bool,
-    /// Size of that pool, MiB (the reader runs at most a few 4 MiB chunks
-    /// ahead; a full pool sends from the heap, counted).
-    pub shm_pool_mb: u64,
 }
 
 impl Default for ReplayConfig {
@@ -140,8 +130,6 @@ impl Default for ReplayConfig {
             remap: BTreeMap::new(),
             qos: QosProfile::Lossless,
             await_subscribers_s: 0.0,
-            shm: false,
-            shm_pool_mb: 64,
         }
     }
 }
@@ -167,9 +155,6 @@ impl ReplayConfig {
         }
         if !(self.await_subscribers_s.is_finite() && self.await_subscribers_s >= 0.0) {
             return bad("await_subscribers_s", format!("must be a finite number of seconds >= 0, got {}", self.await_subscribers_s));
-        }
-        if self.shm && !(1..=64 * 1024).contains(&self.shm_pool_mb) {
-            return bad("shm_pool_mb", format!("must be 1 to 65536 MiB, got {}", self.shm_pool_mb));
         }
         if !(self.start_s.is_finite() && self.start_s >= 0.0) {
             return bad("start_s", format!("must be a finite number of seconds >= 0, got {}", self.start_s));
@@ -217,12 +202,6 @@ pub struct ReplaySummary {
     /// Passes published completely (1 for a whole plain replay; a pass cut
     /// by shutdown does not count).
     pub passes: u64,
-    /// Messages sent from shared memory (`shm`), and those that went from the
-    /// heap because the pool was full.
-    #[serde(default)]
-    pub shm_messages: u64,
-    #[serde(default)]
-    pub shm_fallbacks: u64,
 }
 
 /// Replays `cfg.archive` on `ctx.session` until the end (or, with `loop`,
@@ -263,23 +242,14 @@ pub async fn run(cfg: ReplayConfig, ctx: &ServiceContext) -> Result<ReplaySummar
         "replay started"
     );
 
-    let payloads = Arc::new(merge::Payloads::new(if cfg.shm {
-        let pool = ShmPool::new(usize::try_from(cfg.shm_pool_mb << 20).unwrap_or(usize::MAX)).context("replay: `shm`")?;
-        tracing::info!(pool_bytes = pool.size(), min_message_bytes = merge::SHM_MIN_BYTES, "frames go out from shared memory");
-        Some(pool)
-    } else {
-        None
-    }));
     let (tx, mut rx) = mpsc::channel::<Feed>(FEED_CHUNKS);
     let looped = cfg.looped;
-    let reader = {
-        let payloads = Arc::clone(&payloads);
-        tokio::task::spawn_blocking(move || merge::feed(&plan, looped, &payloads, &tx))
-    };
+    let reader = tokio::task::spawn_blocking(move || merge::feed(&plan, looped, &tx));
 
     let drops = DropCounter::new("replay publish");
     let mut shutdown = ctx.shutdown.clone();
     let mut pacer = Pacer::new(cfg.rate, cfg.fast);
+    let mut buf = Vec::with_capacity(64 << 10);
     let published: Result<()> = async {
         'feed: loop {
             let feed = tokio::select! {
@@ -298,7 +268,7 @@ pub async fn run(cfg: ReplayConfig, ctx: &ServiceContext) -> Result<ReplaySummar
                         if shutdown.is_triggered() {
                             break 'feed;
                         }
-                        if let Some(due) = pacer.due(item.stamp_ns) {
+                        if let Some(due) = pacer.due(item.msg.header().stamp_ns) {
                             tokio::select! {
                                 biased;
                                 _ = shutdown.wait() => break 'feed,
@@ -306,9 +276,9 @@ pub async fn run(cfg: ReplayConfig, ctx: &ServiceContext) -> Result<ReplaySummar
                             }
                         }
                         let publisher = publishers.get(item.source).ok_or_else(|| anyhow!("replay: no publisher for source {} (bug)", item.source))?;
-                        if put_payload(&ctx.session, publisher, item.payload, &drops).await? {
+                        if let Some(n) = put_message(&ctx.session, publisher, &item.msg, &mut buf, &drops).await? {
                             summary.messages += 1;
-                            summary.payload_bytes += item.len as u64;
+                            summary.payload_bytes += n as u64;
                         }
                     }
                 }
@@ -324,7 +294,6 @@ pub async fn run(cfg: ReplayConfig, ctx: &ServiceContext) -> Result<ReplaySummar
     read.with_context(|| format!("replaying {}", cfg_path(&cfg)))?;
 
     summary.publish_errors = drops.total();
-    (summary.shm_messages, summary.shm_fallbacks) = payloads.counts();
     summary.wall_s = started.elapsed().as_secs_f64();
     tracing::info!(
         messages = summary.messages,

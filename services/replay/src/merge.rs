@@ -13,9 +13,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use temu_archive::{Archive, ArchiveError, SegmentReader};
 use temu_schemas::keys::RobotId;
 use temu_schemas::{wire, Message, Stream};
-use temu_runtime::shm::ShmPool;
 use tokio::sync::mpsc;
-use zenoh::bytes::ZBytes;
 
 use crate::ReplayConfig;
 
@@ -46,51 +44,11 @@ pub(crate) struct Plan {
     pub hi: i64,
 }
 
-/// A message of source `source`, already shifted for its pass and
-/// wire-encoded (on the reader thread, so that the publisher only puts).
+/// A message of source `source`, already shifted for its pass.
 #[derive(Debug)]
 pub(crate) struct Item {
     pub source: usize,
-    pub stamp_ns: i64,
-    pub payload: ZBytes,
-    /// The payload's length.
-    pub len: usize,
-}
-
-/// Messages at least this large (frames) go out from shared memory when there
-/// is a pool; smaller ones cost more to allocate there than to copy.
-pub(crate) const SHM_MIN_BYTES: usize = 16 << 10;
-
-/// Where the reader encodes messages: a shared-memory pool for the large
-/// ones, or the heap.
-#[derive(Debug)]
-pub(crate) struct Payloads {
-    pool: Option<ShmPool>,
-}
-
-impl Payloads {
-    pub fn new(pool: Option<ShmPool>) -> Payloads {
-        Payloads { pool }
-    }
-
-    /// `msg`'s wire bytes (exactly [`wire::encode`]'s), and their length.
-    fn encode(&self, msg: &Message) -> (ZBytes, usize) {
-        let len = wire::encoded_len(msg);
-        match &self.pool {
-            Some(pool) if len >= SHM_MIN_BYTES => {
-                let (payload, _) = pool.payload(len, |b| {
-                    wire::encode_into_slice(msg, b);
-                });
-                (payload, len)
-            }
-            _ => (ZBytes::from(wire::encode(msg)), len),
-        }
-    }
-
-    /// (messages sent from the pool, fallbacks to the heap).
-    pub fn counts(&self) -> (u64, u64) {
-        self.pool.as_ref().map_or((0, 0), |p| (p.allocated(), p.fallbacks()))
-    }
+    pub msg: Message,
 }
 
 /// What the reader thread sends.
@@ -289,7 +247,7 @@ impl<'a> Merge<'a> {
 /// with `looped`), or until the receiver is gone. Pass k ≥ 1 shifts stamps by
 /// k × (span + [`LOOP_GAP_NS`]) and each source's seqs by k × (its message
 /// count in the window), both learnt in pass 0.
-pub(crate) fn feed(plan: &Plan, looped: bool, payloads: &Payloads, tx: &mpsc::Sender<Feed>) -> Result<()> {
+pub(crate) fn feed(plan: &Plan, looped: bool, tx: &mpsc::Sender<Feed>) -> Result<()> {
     let n = plan.sources.len();
     let mut counts = vec![0u64; n];
     let mut span: Option<(i64, i64)> = None;
@@ -315,10 +273,8 @@ pub(crate) fn feed(plan: &Plan, looped: bool, payloads: &Payloads, tx: &mpsc::Se
                     .and_then(|s| h.seq.checked_add(s))
                     .ok_or_else(|| anyhow!("loop pass {pass}: seq overflows u64"))?;
             }
-            let stamp_ns = msg.header().stamp_ns;
-            let (payload, len) = payloads.encode(&msg);
-            chunk_bytes += len;
-            chunk.push(Item { source: i, stamp_ns, payload, len });
+            chunk_bytes += wire::encoded_len(&msg);
+            chunk.push(Item { source: i, msg });
             if chunk.len() >= CHUNK_MESSAGES || chunk_bytes >= CHUNK_BYTES {
                 chunk_bytes = 0;
                 let full = std::mem::replace(&mut chunk, Vec::with_capacity(CHUNK_MESSAGES));

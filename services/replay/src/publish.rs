@@ -12,7 +12,6 @@ use anyhow::{bail, Result};
 use temu_runtime::telemetry::DropCounter;
 use temu_schemas::{wire, Message};
 use tokio::time::Instant;
-use zenoh::bytes::ZBytes;
 use zenoh::pubsub::Publisher;
 use zenoh::Session;
 
@@ -75,23 +74,6 @@ pub async fn put_message(
             }
             drops.record(&format_args!("publishing on {} failed: {e}", publisher.key_expr()));
             Ok(None)
-        }
-    }
-}
-
-/// Puts an already encoded payload (moved, not copied) with the same error
-/// policy as [`put_message`]: `Ok(true)` when it went out, `Ok(false)` when
-/// the put failed and was counted in `drops`, an error only when the session
-/// is closed.
-pub async fn put_payload(session: &Session, publisher: &Publisher<'_>, payload: ZBytes, drops: &DropCounter) -> Result<bool> {
-    match publisher.put(payload).await {
-        Ok(()) => Ok(true),
-        Err(e) => {
-            if session.is_closed() {
-                bail!("zenoh session closed while publishing on {}: {e}", publisher.key_expr());
-            }
-            drops.record(&format_args!("publishing on {} failed: {e}", publisher.key_expr()));
-            Ok(false)
         }
     }
 }

@@ -239,8 +239,6 @@ fn bad_configs_are_refused_naming_the_field() {
     assert!(e.contains("`duration_s`"), "{e}");
     let e = err(ReplayConfig { archive: "".into(), ..ok.clone() });
     assert!(e.contains("`archive`"), "{e}");
-    let e = err(ReplayConfig { shm: true, shm_pool_mb: 0, ..ok.clone() });
-    assert!(e.contains("`shm_pool_mb`"), "{e}");
     let e = err(ReplayConfig {
         robots: vec![robot("r0")],
         remap: BTreeMap::from([(robot("r5"), robot("r6"))]),

@@ -121,13 +121,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
         anyhow::ensure!(span.1 > span.0, "{}: no episodes, so no span of time to compare with", path.display());
         let seconds = (span.1 - span.0) as f64 * 1e-9;
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-        let mut rows = Vec::new();
-        for (shm, how) in [(false, "frames over the socket (default)"), (true, "--shm: frames from shared memory")] {
-            let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds, shm))?;
-            let what = format!("replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes), {how}", path.display(), payload as f64 / 1e6);
-            rows.extend([(what.clone(), x, "× real time"), (what, mbs, "MB/s payload")]);
-        }
-        print!("{}", results_table(&rows));
+        let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds))?;
+        let what = format!("replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes)", path.display(), payload as f64 / 1e6);
+        print!("{}", results_table(&[(what.clone(), x, "× real time"), (what, mbs, "MB/s payload")]));
         return Ok(());
     }
     if args.recorder_only {
@@ -211,7 +207,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let jpeg = jpeg_costs(if args.quick { 20 } else { 100 })?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     let recorder = recorder_rows(&rt, &encoded_all, dir.path())?;
-    let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds, false))?;
+    let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds))?;
     drop(encoded_all);
 
     let rows: Vec<(String, f64, &str)> = vec![
@@ -453,7 +449,7 @@ async fn transport_floor(msgs: &[(Stream, Vec<u8>)], payload: u64) -> Result<f64
 
 /// Replay `--fast` of the bench archive to a subscriber in this process:
 /// (× real time, MB/s payload), timed until the subscriber has every message.
-async fn replay_speed(archive: &std::path::Path, total: u64, payload: u64, sim_seconds: f64, shm: bool) -> Result<(f64, f64)> {
+async fn replay_speed(archive: &std::path::Path, total: u64, payload: u64, sim_seconds: f64) -> Result<(f64, f64)> {
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::sync::Arc;
     use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
@@ -482,7 +478,6 @@ async fn replay_speed(archive: &std::path::Path, total: u64, payload: u64, sim_s
         archive: archive.to_path_buf(),
         fast: true,
         await_subscribers_s: 10.0,
-        shm,
         ..Default::default()
     };
     let t = Instant::now();
