@@ -174,111 +174,62 @@ pub fn encode(msg: &Message) -> Vec<u8> {
 /// (see the module docs).
 pub fn encode_into(msg: &Message, out: &mut Vec<u8>) {
     out.reserve(encoded_len(msg));
-    write(msg, out);
-}
-
-/// Writes the encoding of `msg` into `out` (a shared-memory chunk, say),
-/// which must be exactly [`encoded_len`] bytes long: the same bytes as
-/// [`encode`]. Returns `false`, with `out` zeroed, when its length is not that.
-pub fn encode_into_slice(msg: &Message, out: &mut [u8]) -> bool {
-    if out.len() != encoded_len(msg) {
-        out.fill(0);
-        return false;
-    }
-    let mut cursor = SliceOut { buf: out, at: 0 };
-    write(msg, &mut cursor);
-    cursor.at == cursor.buf.len()
-}
-
-/// Where [`write`] puts bytes.
-trait Out {
-    fn put(&mut self, bytes: &[u8]);
-    fn byte(&mut self, b: u8) {
-        self.put(&[b]);
-    }
-}
-
-impl Out for Vec<u8> {
-    fn put(&mut self, bytes: &[u8]) {
-        self.extend_from_slice(bytes);
-    }
-    fn byte(&mut self, b: u8) {
-        self.push(b);
-    }
-}
-
-/// A slice of the exact length, filled front to back.
-struct SliceOut<'a> {
-    buf: &'a mut [u8],
-    at: usize,
-}
-
-impl Out for SliceOut<'_> {
-    fn put(&mut self, bytes: &[u8]) {
-        // The length was checked against `encoded_len`; a shorter slice would only truncate.
-        let n = bytes.len().min(self.buf.len() - self.at);
-        self.buf[self.at..self.at + n].copy_from_slice(&bytes[..n]);
-        self.at += n;
-    }
-}
-
-fn write(msg: &Message, out: &mut impl Out) {
     let flags = if validate(msg).is_ok() { 0 } else { INVALID_FLAGS };
-    out.put(&MAGIC);
-    out.put(&SCHEMA_VERSION.to_le_bytes());
-    out.byte(msg.stream().tag());
-    out.byte(flags);
+    out.extend_from_slice(&MAGIC);
+    out.extend_from_slice(&SCHEMA_VERSION.to_le_bytes());
+    out.push(msg.stream().tag());
+    out.push(flags);
     let h = msg.header();
-    out.put(&h.stamp_ns.to_le_bytes());
-    out.put(&h.seq.to_le_bytes());
+    out.extend_from_slice(&h.stamp_ns.to_le_bytes());
+    out.extend_from_slice(&h.seq.to_le_bytes());
     match msg {
         Message::Tactile(m) | Message::Rgb(m) | Message::SideCam(m) | Message::TopCam(m) => {
-            out.put(&m.width.to_le_bytes());
-            out.put(&m.height.to_le_bytes());
-            out.byte(m.encoding.tag());
+            out.extend_from_slice(&m.width.to_le_bytes());
+            out.extend_from_slice(&m.height.to_le_bytes());
+            out.push(m.encoding.tag());
             // Saturating: a > 4 GiB frame is invalid anyway (flags say so).
             let len = u32::try_from(m.data.len()).unwrap_or(u32::MAX);
-            out.put(&len.to_le_bytes());
-            out.put(&m.data);
+            out.extend_from_slice(&len.to_le_bytes());
+            out.extend_from_slice(&m.data);
         }
         Message::ForceTorque(m) => put_f32s(out, m.force.iter().chain(&m.torque)),
         Message::Gripper(m) => put_f32s(out, [m.width_m, m.force_n, m.command_force_n].iter()),
         Message::Joints(m) => put_f32s(out, m.position.iter().chain(&m.velocity)),
         Message::Event(e) => {
-            out.put(&e.episode.to_le_bytes());
-            out.byte(u8::try_from(e.object.len()).unwrap_or(u8::MAX));
-            out.put(e.object.as_bytes());
-            out.put(&e.force_level_n.to_bits().to_le_bytes());
-            out.byte(e.pose);
+            out.extend_from_slice(&e.episode.to_le_bytes());
+            out.push(u8::try_from(e.object.len()).unwrap_or(u8::MAX));
+            out.extend_from_slice(e.object.as_bytes());
+            out.extend_from_slice(&e.force_level_n.to_bits().to_le_bytes());
+            out.push(e.pose);
             match e.kind {
                 EventKind::PhaseStart { phase } => {
-                    out.byte(KIND_PHASE_START);
-                    out.byte(phase.tag());
+                    out.push(KIND_PHASE_START);
+                    out.push(phase.tag());
                 }
                 EventKind::PhaseOutcome { phase, outcome } => {
-                    out.byte(KIND_PHASE_OUTCOME);
-                    out.byte(phase.tag());
-                    out.byte(outcome.tag());
+                    out.push(KIND_PHASE_OUTCOME);
+                    out.push(phase.tag());
+                    out.push(outcome.tag());
                 }
                 EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable } => {
-                    out.byte(KIND_GROUND_TRUTH);
-                    out.byte(match unstable {
+                    out.push(KIND_GROUND_TRUTH);
+                    out.push(match unstable {
                         Some(false) => 0,
                         Some(true) => 1,
                         None => GT_UNSTABLE_NONE,
                     });
                     match slip_onset_ns {
                         Some(t) => {
-                            out.byte(1);
-                            out.put(&t.to_le_bytes());
+                            out.push(1);
+                            out.extend_from_slice(&t.to_le_bytes());
                         }
-                        None => out.byte(0),
+                        None => out.push(0),
                     }
-                    out.byte(
+                    out.push(
                         oracle_p_unstable.map_or(0, |_| ORACLE_FULL) | observable_oracle_p_unstable.map_or(0, |_| ORACLE_OBSERVABLE),
                     );
                     for p in [oracle_p_unstable, observable_oracle_p_unstable].into_iter().flatten() {
-                        out.put(&p.to_bits().to_le_bytes());
+                        out.extend_from_slice(&p.to_bits().to_le_bytes());
                     }
                 }
             }
@@ -286,9 +237,9 @@ fn write(msg: &Message, out: &mut impl Out) {
     }
 }
 
-fn put_f32s<'a>(out: &mut impl Out, values: impl Iterator<Item = &'a f32>) {
+fn put_f32s<'a>(out: &mut Vec<u8>, values: impl Iterator<Item = &'a f32>) {
     for v in values {
-        out.put(&v.to_bits().to_le_bytes());
+        out.extend_from_slice(&v.to_bits().to_le_bytes());
     }
 }
 

@@ -450,21 +450,6 @@ proptest! {
         prop_assert!(back.as_ref().is_ok_and(|b| same(&m, b)), "{:?} -> {:?}", m, back);
     }
 
-    /// Encoding into a slice of the exact length (a shared-memory chunk)
-    /// writes the same bytes; any other length is refused and zeroed.
-    #[test]
-    fn prop_encode_into_slice_is_encode(m in message(), off in 1usize..3) {
-        let bytes = wire::encode(&m);
-        let mut out = vec![0xAAu8; bytes.len()];
-        prop_assert!(wire::encode_into_slice(&m, &mut out));
-        prop_assert_eq!(&out, &bytes);
-        for len in [bytes.len() - off.min(bytes.len()), bytes.len() + off] {
-            let mut wrong = vec![0xAAu8; len];
-            prop_assert!(!wire::encode_into_slice(&m, &mut wrong));
-            prop_assert!(wrong.iter().all(|&b| b == 0));
-        }
-    }
-
     #[test]
     fn prop_random_bytes_never_panic(bytes in prop::collection::vec(any::<u8>(), 0..256)) {
         check_decode(&bytes)?;

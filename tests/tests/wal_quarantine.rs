@@ -107,3 +107,46 @@ fn a_torn_tail_is_cut_off_as_before_and_nothing_is_quarantined() {
     let (scan, _) = convert_wal(&wal, &props).unwrap();
     assert_eq!((scan.frames, scan.quarantined, scan.tail_bytes), (39, 0, n as u64 - offsets[39]));
 }
+
+/// A crash after a conversion published its segment and before it deleted the log leaves both; the next
+/// conversion (the recorder's retry, or the salvage at its next start) finds the segment holds exactly the
+/// log's frames and deletes the log. A log whose index holds a segment with other frames is kept, refused.
+#[test]
+fn a_log_whose_segment_was_published_before_a_crash_is_deleted_and_a_foreign_segment_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, msgs, _) = log_of(dir.path(), None);
+    let copy = std::fs::read(&wal).unwrap();
+    let props = temu_archive::writer_properties(1, 8192).unwrap();
+    convert_wal(&wal, &props).unwrap();
+    let segment = dir.path().join(temu_schemas::archive::segment_name(0));
+    let published = std::fs::read(&segment).unwrap();
+    std::fs::write(&wal, &copy).unwrap(); // the log as the crash left it
+
+    let (scan, seg) = convert_wal(&wal, &props).unwrap();
+    assert_eq!((scan.frames, seg.as_deref()), (40, Some(segment.as_path())));
+    assert!(!wal.exists(), "the converted log is deleted");
+    assert_eq!(std::fs::read(&segment).unwrap(), published, "the segment is not rewritten");
+    assert_eq!(segment_messages(dir.path()), msgs);
+
+    // The same state salvaged by `recover` (what the recorder runs at start).
+    let root = tempfile::tempdir().unwrap();
+    let sdir = temu_schemas::archive::stream_dir(root.path(), &temu_tests::robot("r0"), Stream::Tactile);
+    std::fs::create_dir_all(&sdir).unwrap();
+    let (wal, _, offsets) = log_of(&sdir, None);
+    let copy = std::fs::read(&wal).unwrap();
+    convert_wal(&wal, &props).unwrap();
+    std::fs::write(&wal, &copy).unwrap();
+    let rep = temu_archive::repair::recover(root.path(), &props).unwrap();
+    assert_eq!((rep.logs_converted, rep.messages_salvaged), (1, 40), "{rep:?}");
+    assert!(!wal.exists());
+    assert_eq!(segment_messages(&sdir), msgs);
+
+    // A log with fewer frames than the segment at its index: not this log's segment; both kept.
+    let mut short = copy;
+    short.truncate(offsets[30] as usize);
+    std::fs::write(&wal, &short).unwrap();
+    let err = convert_wal(&wal, &props).unwrap_err();
+    assert!(matches!(err, temu_archive::ArchiveError::SegmentExists(_)), "{err}");
+    assert!(wal.exists(), "the log is kept");
+    assert_eq!(segment_messages(&sdir), msgs, "the segment is untouched");
+}

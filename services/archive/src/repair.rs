@@ -80,6 +80,9 @@ pub struct RecoverReport {
     pub frames_quarantined: u64,
     pub leftovers_removed: u64,
     pub episodes_added: u64,
+    /// Logs that could not be converted (kept on disk, untouched) and why;
+    /// recovery goes on with the others.
+    pub logs_failed: Vec<(PathBuf, String)>,
 }
 
 /// Robot partitions of `root`, sorted.
@@ -129,7 +132,7 @@ fn classify(dir: &Path) -> Result<DirFiles> {
 }
 
 /// Row count and payload bytes of a segment, from its footer alone.
-fn footer_counts(path: &Path) -> Result<(u64, u64)> {
+pub(crate) fn footer_counts(path: &Path) -> Result<(u64, u64)> {
     let file = File::open(path).map_err(io_err(path))?;
     let b = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|cause| ArchiveError::Parquet { path: path.to_path_buf(), cause })?;
@@ -320,7 +323,14 @@ pub fn recover(root: &Path, props: &WriterProperties) -> Result<RecoverReport> {
             let dir = archive::stream_dir(root, &robot, stream);
             let files = classify(&dir)?;
             for wal in &files.wals {
-                let (scan, _) = convert_wal(wal, props)?;
+                let scan = match convert_wal(wal, props) {
+                    Ok((scan, _)) => scan,
+                    Err(e) => {
+                        tracing::error!(log = %wal.display(), "write-ahead log not recovered (kept): {e}");
+                        rep.logs_failed.push((wal.clone(), e.to_string()));
+                        continue;
+                    }
+                };
                 rep.logs_converted += 1;
                 rep.messages_salvaged += scan.frames;
                 rep.tail_bytes_dropped += scan.tail_bytes;
@@ -328,7 +338,9 @@ pub fn recover(root: &Path, props: &WriterProperties) -> Result<RecoverReport> {
                 tracing::info!(log = %wal.display(), frames = scan.frames, tail_bytes = scan.tail_bytes, quarantined = scan.quarantined, "recovered write-ahead log");
             }
             // Temporaries without a log are half-written conversions or writes
-            // whose source is gone: nothing in them is readable.
+            // whose source is gone: nothing in them is readable. (Those of a
+            // log that failed are its own half-built conversion: also removed;
+            // the log itself is the truth and is kept.)
             for t in classify(&dir)?.temps {
                 std::fs::remove_file(&t).map_err(io_err(&t))?;
                 rep.leftovers_removed += 1;

@@ -314,6 +314,50 @@ fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
     Ok(n)
 }
 
+/// A conversion decodes a log this many payload bytes at a time into a record batch...
+const CONVERT_BATCH_BYTES: usize = 512 << 10;
+/// ...and closes the segment's row group once it holds this much. The
+/// recorder converts every (robot, stream) log of a rotation this way, a few at
+/// a time, for days: what a conversion holds in memory is what it costs. A log
+/// of a minute of 8-KiB tactile frames at ×4 is ~60 MB; held whole in one row
+/// group (the 8192-row limit) it made the recorder's memory swing by twice that
+/// (RELIABILITY.md). Row groups of a few MB cost little for image blobs
+/// (a footer entry each; readers stream them one after another).
+const CONVERT_ROW_GROUP_BYTES: usize = 2 << 20;
+
+/// A log whose segment already exists: a conversion published it and was
+/// stopped (a crash, a failed delete) before it deleted the log. When the
+/// segment holds exactly the log's valid frames (rows and payload bytes, read
+/// from its footer) the log is done and is deleted; anything else is a segment
+/// this log did not make, and is refused with [`ArchiveError::SegmentExists`].
+fn finish_converted(wal: &Path, index: u32, segment: &Path) -> Result<(WalScan, Option<PathBuf>)> {
+    let dir = wal.parent().unwrap_or(Path::new("."));
+    let mut payload = 0u64;
+    let mut scan = read_wal(wal, |_, len| {
+        payload += len as u64;
+        Ok(())
+    })?;
+    let (rows, seg_payload) = crate::repair::footer_counts(segment)?;
+    if rows != scan.frames || seg_payload != payload {
+        tracing::error!(
+            log = %wal.display(),
+            segment = %segment.display(),
+            log_frames = scan.frames,
+            segment_rows = rows,
+            "a segment with this log's index exists and does not hold the log's frames; the log is kept"
+        );
+        return Err(ArchiveError::SegmentExists(segment.to_path_buf()));
+    }
+    let qpath = quarantine_path(dir, index);
+    if qpath.exists() {
+        scan.quarantine_file = Some(qpath);
+    }
+    tracing::info!(log = %wal.display(), segment = %segment.display(), frames = rows, "the log's segment was already published; the log is deleted");
+    std::fs::remove_file(wal).map_err(io_err(wal))?;
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io_err(dir))?;
+    Ok((scan, Some(segment.to_path_buf())))
+}
+
 /// Converts a log into the Parquet segment of the same index in the same
 /// folder, publishes it, then deletes the log. A log with no valid frame is
 /// deleted without a segment. Returns the scan and the segment written.
@@ -325,7 +369,7 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
     let temp = dir.join(archive::temp_segment_name(index));
     let final_path = dir.join(archive::segment_name(index));
     if final_path.exists() {
-        return Err(ArchiveError::SegmentExists(final_path));
+        return finish_converted(wal, index, &final_path);
     }
     // A half-built conversion from an earlier crash: the log is the truth.
     if temp.exists() {
@@ -350,11 +394,13 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
                     .map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?,
             );
         }
-        writer
-            .as_mut()
-            .expect("created above")
-            .write(&batch)
-            .map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })
+        let w = writer.as_mut().expect("created above");
+        w.write(&batch).map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
+        // The row group is held in memory until it closes: closed by size, not only by row count.
+        if w.in_progress_size() >= CONVERT_ROW_GROUP_BYTES {
+            w.flush().map_err(|cause| ArchiveError::Parquet { path: temp.clone(), cause })?;
+        }
+        Ok(())
     };
     // Quarantined frames go to a side file, created on the first, kept whatever else fails.
     let qpath = quarantine_path(dir, index);
@@ -377,7 +423,7 @@ pub fn convert_wal(wal: &Path, props: &WriterProperties) -> Result<(WalScan, Opt
         payload_total += len as u64;
         buf_bytes += len;
         buf.push(msg);
-        if buf.len() >= 2048 || buf_bytes >= 8 << 20 {
+        if buf.len() >= 2048 || buf_bytes >= CONVERT_BATCH_BYTES {
             buf_bytes = 0;
             flush(&mut writer, &mut buf, stream)?;
         }

@@ -110,30 +110,12 @@ impl MetricsArgs {
 
 pub fn main(args: MetricsArgs) -> Result<()> {
     let cfg = args.to_config()?;
-    limit_malloc_arenas();
+    // Each Rerun file rotation frees the closed file's footer (the index of every chunk in it).
+    temu_runtime::malloc::tune_for_long_runs();
     let summary = run_service(crate::SERVICE, &cfg.zenoh.clone(), args.zenoh.instance.as_deref(), |ctx| async move {
         let r = crate::run(cfg, &ctx).await;
         (ctx, r)
     })?;
     println!("{}", crate::format_summary(&summary));
     Ok(())
-}
-
-/// glibc's malloc, tuned for a service that runs for days: each thread that
-/// allocates gets its own arena (up to 8 per core), and large blocks freed
-/// back into an arena are rarely returned to the OS. Every Rerun file
-/// rotation starts new encoder threads and frees the closed file's footer
-/// (the index of every chunk in it, megabytes of vectors), so without this
-/// the resident memory crept up by a few MB per rotation while the heap
-/// stayed flat (heaptrack; RELIABILITY.md). Two arenas, and blocks from
-/// 256 KiB up always in their own mappings (the threshold fixed, not raised
-/// by glibc as large blocks are freed), keep it flat; the service makes few
-/// such allocations (the footer's vectors, the batches of the Rerun file).
-fn limit_malloc_arenas() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: `mallopt` only sets allocator parameters; called before the service's threads start.
-    unsafe {
-        libc::mallopt(libc::M_ARENA_MAX, 2);
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 10);
-    }
 }

@@ -55,6 +55,8 @@ impl RecordArgs {
 /// Runs the recorder until SIGINT/SIGTERM; prints a summary line.
 pub fn main(args: RecordArgs) -> Result<()> {
     let cfg = args.to_config()?;
+    // Every rotation converts a burst of logs to Parquet.
+    temu_runtime::malloc::tune_for_long_runs();
     let summary = run_service("recorder", &cfg.zenoh.clone(), args.zenoh.instance.as_deref(), |ctx| async move {
         let r = crate::run(cfg, &ctx).await;
         (ctx, r)

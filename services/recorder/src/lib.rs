@@ -230,8 +230,6 @@ impl Job {
                 }
                 Ok(scan.quarantined)
             }
-            // Published (atomically) before a failure to delete the log: the log is done.
-            Err(temu_archive::ArchiveError::SegmentExists(_)) => std::fs::remove_file(&path).map(|_| 0).map_err(|e| (Job::Convert(path.clone()), e.to_string())),
             Err(e) => Err((Job::Convert(path), e.to_string())),
         }
     }
@@ -502,6 +500,10 @@ pub async fn run_with_progress(cfg: RecorderConfig, ctx: &ServiceContext, progre
         let rep = tokio::task::spawn_blocking(move || repair::recover(&r, &p)).await??;
         if rep.logs_converted > 0 {
             tracing::warn!(logs = rep.logs_converted, messages = rep.messages_salvaged, "recovered an interrupted recording");
+        }
+        // Recording goes on (new logs take the next free indices); what failed stays for `temu archive recover`.
+        if !rep.logs_failed.is_empty() {
+            tracing::error!(logs = rep.logs_failed.len(), "write-ahead logs of an interrupted recording could not be recovered; they are kept, and `temu archive check` reports them");
         }
         summary.recovered_at_start = rep.messages_salvaged;
     }

@@ -66,11 +66,7 @@ fn parse_remap(s: &str) -> Result<(RobotId, RobotId), String> {
 }
 
 pub fn parse_qos(s: &str) -> Result<QosProfile, String> {
-    match s {
-        "realtime" => Ok(QosProfile::Realtime),
-        "lossless" => Ok(QosProfile::Lossless),
-        _ => Err(format!("unknown QoS profile `{s}` (realtime or lossless)")),
-    }
+    QosProfile::ALL.into_iter().find(|q| q.name() == s).ok_or_else(|| format!("unknown QoS profile `{s}` (realtime or lossless)"))
 }
 
 impl ReplayArgs {

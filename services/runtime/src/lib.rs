@@ -13,6 +13,7 @@ pub mod cli;
 pub mod config;
 pub mod histogram;
 pub mod intake;
+pub mod malloc;
 pub mod qos;
 pub mod report;
 pub mod shm;

@@ -32,6 +32,18 @@ pub enum QosProfile {
     Lossless,
 }
 
+impl QosProfile {
+    pub const ALL: [QosProfile; 2] = [QosProfile::Realtime, QosProfile::Lossless];
+
+    /// Its name in configs and on the command line (`--qos lossless`).
+    pub fn name(self) -> &'static str {
+        match self {
+            QosProfile::Realtime => "realtime",
+            QosProfile::Lossless => "lossless",
+        }
+    }
+}
+
 /// Publisher settings of one stream.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct StreamQos {

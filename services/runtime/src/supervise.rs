@@ -8,6 +8,7 @@
 //! tail of the log.
 
 use std::path::{Path, PathBuf};
+use std::os::unix::process::CommandExt;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
@@ -41,6 +42,18 @@ impl Supervised {
         cmd.args(args).env("RUST_LOG", rust_log).stdin(Stdio::null()).stdout(f.try_clone()?).stderr(f);
         if let Some(d) = cwd {
             cmd.current_dir(d);
+        }
+        // The child stops on SIGINT/SIGTERM whatever this process inherited: a shell starting a
+        // background job without job control (`temu demo … &` in a script) ignores SIGINT in it, and
+        // an ignored signal stays ignored across exec (a shell script cannot even trap it then).
+        // SAFETY: between fork and exec only `sigaction` (async-signal-safe) runs.
+        unsafe {
+            cmd.pre_exec(|| {
+                for sig in [Signal::SIGINT, Signal::SIGTERM] {
+                    nix::sys::signal::signal(sig, nix::sys::signal::SigHandler::SigDfl).map_err(std::io::Error::from)?;
+                }
+                Ok(())
+            });
         }
         let child = cmd.spawn().with_context(|| format!("starting {name} ({})", exe.display()))?;
         Ok(Supervised { name: name.to_string(), child, log })
@@ -135,6 +148,8 @@ mod tests {
         let sh = Path::new("/bin/sh");
         // Exits 0 on SIGINT (as a service does), after saying so.
         // The signal must come after the script set its trap: it says "up" then.
+        // It waits in the `wait` builtin, which a trapped signal interrupts at
+        // once (POSIX); a loop of `sleep`s could miss one sent while it forks.
         let up = |p: &Supervised| {
             let deadline = Instant::now() + Duration::from_secs(10);
             while !p.log_text().contains("up") {
@@ -142,7 +157,7 @@ mod tests {
                 std::thread::sleep(Duration::from_millis(20));
             }
         };
-        let p = Supervised::spawn(sh, "svc", dir.path(), &["-c".into(), "trap 'echo bye; exit 0' INT; echo up; while :; do sleep 0.05; done".into()], None, "info").unwrap();
+        let p = Supervised::spawn(sh, "svc", dir.path(), &["-c".into(), "sleep 600 & p=$!; trap 'kill $p; echo bye; exit 0' INT; echo up; wait $p".into()], None, "info").unwrap();
         up(&p);
         let log = p.stop(Duration::from_secs(10)).unwrap();
         assert!(log.contains("bye"), "{log}");

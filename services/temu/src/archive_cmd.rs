@@ -68,5 +68,11 @@ pub fn recover(dir: &Path) -> Result<()> {
         rep.leftovers_removed,
         rep.episodes_added
     );
+    for (log, why) in &rep.logs_failed {
+        println!("not recovered (kept): {}: {why}", log.display());
+    }
+    if !rep.logs_failed.is_empty() {
+        anyhow::bail!("{} write-ahead logs could not be recovered; they are kept as they were", rep.logs_failed.len());
+    }
     Ok(())
 }

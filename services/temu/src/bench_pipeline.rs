@@ -11,9 +11,9 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use temu_runtime::report::read_summary;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
+use temu_runtime::report::read_summary;
 use temu_runtime::{free_port, zerr, Mode, TlsFiles, ZenohConfig};
 use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
 use temu_schemas::keys::{self, Topic};

@@ -141,15 +141,6 @@ pub(crate) type Proc = temu_runtime::supervise::Supervised;
 
 /// Starts this `temu` binary with `args` as the child `name`, its log in `<logs>/<name>.log`
 /// (`RUST_LOG` passed through, default `info,zenoh=warn`).
-/// The command-line spelling of a QoS profile (`parse_qos` reads it back).
-fn qos_name(q: temu_runtime::qos::QosProfile) -> String {
-    match q {
-        temu_runtime::qos::QosProfile::Realtime => "realtime",
-        temu_runtime::qos::QosProfile::Lossless => "lossless",
-    }
-    .to_string()
-}
-
 pub(crate) fn spawn(name: &str, logs: &Path, args: &[String]) -> Result<Proc> {
     let exe = std::env::current_exe().context("finding the temu binary")?;
     let rust_log = std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into());
@@ -303,7 +294,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             let source = if let Some(archive) = &args.replay {
                 println!("services up; replaying {} (rate ×{}, at most {} s) — slip and slipping alerts:", archive.display(), args.rate, args.duration);
                 let mut v = vec![s("replay"), p(archive), s("--rate"), args.rate.to_string(), s("--instance"), s("demo")];
-                v.extend(args.qos.map(|q| [s("--qos"), qos_name(q)]).into_iter().flatten());
+                v.extend(args.qos.map(|q| [s("--qos"), s(q.name())]).into_iter().flatten());
                 v
             } else {
                 println!("services up; simulating {} robots for {} s (rate ×{}) — slip and slipping alerts:", args.robots, args.duration, args.rate);
@@ -325,7 +316,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
             if let Some(q) = args.jpeg_quality {
                 ingest.extend([s("--jpeg-quality"), q.to_string()]);
             }
-            ingest.extend(args.qos.map(|q| [s("--qos"), qos_name(q)]).into_iter().flatten());
+            ingest.extend(args.qos.map(|q| [s("--qos"), s(q.name())]).into_iter().flatten());
             ingest.extend(summary_of("ingest"));
             let replaying = !source.is_empty();
             if replaying {
