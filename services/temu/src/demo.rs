@@ -74,20 +74,50 @@ pub struct DemoArgs {
     /// (every frame delivered, the publisher held back instead).
     #[arg(long, value_parser = temu_replay::cli::parse_qos, value_name = "PROFILE")]
     pub qos: Option<temu_runtime::qos::QosProfile>,
-    /// Sample every process's resident memory and CPU time every 10 s into
-    /// this CSV (`elapsed_s,process,rss_mb,cpu_s`), and print at the end
-    /// each one's growth after the warm-up (a soak: `--duration 1800
-    /// --rss-log F`).
+    /// Sample every process's resident memory (all of it, private, shared)
+    /// and CPU time every 10 s into this CSV
+    /// (`elapsed_s,process,rss_mb,private_mb,shmem_mb,cpu_s`), and print at
+    /// the end each one's growth and trend after the warm-up (a soak:
+    /// `--duration 1800 --rss-log F`).
     #[arg(long, value_name = "FILE")]
     pub rss_log: Option<PathBuf>,
 }
 
 /// Resident memory over a run, per process (`--rss-log`).
+///
+/// Besides the resident set it samples the private part (`RssAnon` of
+/// `/proc/<pid>/status`: the heap and stacks) and the shared part (`RssShmem`):
+/// the Zenoh shared-memory pool the windowing service allocates windows from is
+/// mapped by every process that receives them, each page counted in each one's
+/// resident set from the first time it is touched — it steps up when a backlog
+/// reaches further into the pool, bounded by the pool's size, and is no growth.
 struct RssLog {
     file: std::fs::File,
     started: Instant,
     last: Option<Instant>,
-    samples: Vec<(f64, String, f64)>,
+    samples: Vec<RssSample>,
+}
+
+struct RssSample {
+    t: f64,
+    name: String,
+    rss_mb: f64,
+    private_mb: f64,
+}
+
+/// Resident, private (anonymous) and shared-memory MB of `pid`.
+fn proc_memory(pid: u32) -> Option<(f64, f64, f64)> {
+    let st = procfs::process::Process::new(i32::try_from(pid).ok()?).ok()?.status().ok()?;
+    let mb = |kb: Option<u64>| kb.map(|k| k as f64 / 1024.0);
+    Some((mb(st.vmrss)?, mb(st.rssanon)?, mb(st.rssshmem)?))
+}
+
+/// Median of a non-empty slice.
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { (v[n / 2 - 1] + v[n / 2]) / 2.0 }
 }
 
 impl RssLog {
@@ -95,7 +125,7 @@ impl RssLog {
 
     fn create(path: &Path) -> Result<RssLog> {
         let mut file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        writeln!(file, "elapsed_s,process,rss_mb,cpu_s")?;
+        writeln!(file, "elapsed_s,process,rss_mb,private_mb,shmem_mb,cpu_s")?;
         Ok(RssLog { file, started: Instant::now(), last: None, samples: Vec::new() })
     }
 
@@ -107,30 +137,55 @@ impl RssLog {
         self.last = Some(Instant::now());
         let t = self.started.elapsed().as_secs_f64();
         for pr in procs {
-            if let Some((cpu_s, rss_mb)) = crate::bench_pipeline::proc_stat(pr.pid()) {
-                writeln!(self.file, "{t:.1},{},{rss_mb:.1},{cpu_s:.2}", pr.name)?;
-                self.samples.push((t, pr.name.clone(), rss_mb));
-            }
+            let (Some((cpu_s, _)), Some((rss_mb, private_mb, shmem_mb))) = (crate::bench_pipeline::proc_stat(pr.pid()), proc_memory(pr.pid())) else {
+                continue;
+            };
+            writeln!(self.file, "{t:.1},{},{rss_mb:.1},{private_mb:.1},{shmem_mb:.1},{cpu_s:.2}", pr.name)?;
+            self.samples.push(RssSample { t, name: pr.name.clone(), rss_mb, private_mb });
         }
         self.file.flush()?;
         Ok(())
     }
 
-    /// Per process: RSS at the end of the warm-up (the first sixth of the run, at least 60 s), the
-    /// largest after it, and the growth in percent.
+    /// Per process, after the warm-up (the first sixth of the run, at least
+    /// 60 s): the resident set at its end, its largest and smallest since and
+    /// the growth of the largest over it; the same for private memory; and the
+    /// trend — the median of the last fifth of the run against the median of
+    /// the first fifth after the warm-up, which a swing (a conversion, an
+    /// episode generated ahead) does not move and a leak does.
     fn report(&self) -> String {
-        let end = self.samples.last().map_or(0.0, |s| s.0);
+        let end = self.samples.last().map_or(0.0, |s| s.t);
         let warm = (end / 6.0).max(60.0);
-        let mut names: Vec<&String> = self.samples.iter().map(|s| &s.1).collect();
+        let span = (end - warm) / 5.0;
+        let mut names: Vec<&String> = self.samples.iter().map(|s| &s.name).collect();
         names.sort();
         names.dedup();
-        let mut out = format!("resident memory over {end:.0} s (warm-up: the first {warm:.0} s):\n| process | RSS after warm-up MB | max after MB | min after MB | growth % |\n|---|---:|---:|---:|---:|\n");
+        let mut out = format!(
+            "resident memory over {end:.0} s (warm-up: the first {warm:.0} s; trend: median of the last {span:.0} s vs the first {span:.0} s after warm-up):\n\
+             | process | RSS after warm-up MB | max after MB | min after MB | growth % | private after warm-up MB | private max MB | private growth % | private trend % |\n\
+             |---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        );
         for n in names {
-            let after: Vec<f64> = self.samples.iter().filter(|s| &s.1 == n && s.0 >= warm).map(|s| s.2).collect();
-            let Some(&first) = after.first() else { continue };
-            let max = after.iter().copied().fold(f64::MIN, f64::max);
-            let min = after.iter().copied().fold(f64::MAX, f64::min);
-            out.push_str(&format!("| {n} | {first:.1} | {max:.1} | {min:.1} | {:+.1} |\n", (max - first) / first * 100.0));
+            let after: Vec<&RssSample> = self.samples.iter().filter(|s| &s.name == n && s.t >= warm).collect();
+            let Some(first) = after.first() else { continue };
+            let max = after.iter().map(|s| s.rss_mb).fold(f64::MIN, f64::max);
+            let min = after.iter().map(|s| s.rss_mb).fold(f64::MAX, f64::min);
+            let pmax = after.iter().map(|s| s.private_mb).fold(f64::MIN, f64::max);
+            let early: Vec<f64> = after.iter().filter(|s| s.t < warm + span).map(|s| s.private_mb).collect();
+            let late: Vec<f64> = after.iter().filter(|s| s.t >= end - span).map(|s| s.private_mb).collect();
+            let trend = if early.is_empty() || late.is_empty() {
+                "n/a".to_string()
+            } else {
+                let (e, l) = (median(&early), median(&late));
+                format!("{:+.1}", (l - e) / e * 100.0)
+            };
+            out.push_str(&format!(
+                "| {n} | {:.1} | {max:.1} | {min:.1} | {:+.1} | {:.1} | {pmax:.1} | {:+.1} | {trend} |\n",
+                first.rss_mb,
+                (max - first.rss_mb) / first.rss_mb * 100.0,
+                first.private_mb,
+                (pmax - first.private_mb) / first.private_mb * 100.0,
+            ));
         }
         out
     }
