@@ -66,7 +66,10 @@ fn parse_remap(s: &str) -> Result<(RobotId, RobotId), String> {
 }
 
 pub fn parse_qos(s: &str) -> Result<QosProfile, String> {
-    QosProfile::ALL.into_iter().find(|q| q.name() == s).ok_or_else(|| format!("unknown QoS profile `{s}` (realtime or lossless)"))
+    QosProfile::ALL.into_iter().find(|q| q.name() == s).ok_or_else(|| {
+        let names: Vec<&str> = QosProfile::ALL.iter().map(|q| q.name()).collect();
+        format!("unknown QoS profile `{s}` ({})", names.join(" or "))
+    })
 }
 
 impl ReplayArgs {

@@ -35,7 +35,7 @@ pub enum QosProfile {
 impl QosProfile {
     pub const ALL: [QosProfile; 2] = [QosProfile::Realtime, QosProfile::Lossless];
 
-    /// Its name in configs and on the command line (`--qos lossless`).
+    /// Its name in configs (serde's snake_case, tested) and on the command line (`--qos lossless`).
     pub fn name(self) -> &'static str {
         match self {
             QosProfile::Realtime => "realtime",
@@ -114,4 +114,18 @@ pub async fn declare_stream_publisher(
         .express(q.express)
         .await
         .map_err(crate::zerr)
+}
+
+#[cfg(test)]
+mod name_tests {
+    use super::QosProfile;
+
+    /// `name` is what a config spells: the command line and the TOML accept the same words.
+    #[test]
+    fn names_are_the_config_spelling() {
+        for q in QosProfile::ALL {
+            let back: QosProfile = serde_json::from_value(serde_json::Value::String(q.name().into())).unwrap();
+            assert_eq!(back, q);
+        }
+    }
 }
