@@ -72,6 +72,10 @@ pub struct Viz {
     last_degraded: BTreeMap<String, Vec<String>>,
     /// Every `.rrd` file written so far.
     pub files: Vec<PathBuf>,
+    /// Rotated-out files still being flushed and closed, each on its own
+    /// thread so that the receive loop never waits for one (a stalled
+    /// subscriber holds its publishers' shared-memory buffers).
+    closing: Vec<std::thread::JoinHandle<()>>,
 }
 
 /// p_slip colours, one per robot in the order they appear (then again).
@@ -188,6 +192,7 @@ impl Viz {
             last_image: BTreeMap::new(),
             last_degraded: BTreeMap::new(),
             files,
+            closing: Vec::new(),
         })
     }
 
@@ -333,9 +338,20 @@ impl Viz {
             return;
         }
         let next = rotated_path(base, *index + 1);
+        self.closing.retain(|t| !t.is_finished());
         if let Some(rec) = self.rec.take() {
-            if let Err(e) = rec.flush_blocking() {
-                tracing::error!("flushing the Rerun recording {}: {e}", path.display());
+            let closed = path.clone();
+            let close = move || {
+                if let Err(e) = rec.flush_blocking() {
+                    tracing::error!("flushing the Rerun recording {}: {e}", closed.display());
+                }
+                drop(rec);
+                // The file's batches and footer index are freed now; give their pages back.
+                temu_runtime::malloc::release_free_memory();
+            };
+            match std::thread::Builder::new().name("rerun-close".into()).spawn(close) {
+                Ok(t) => self.closing.push(t),
+                Err(e) => tracing::error!("closing the Rerun recording {} on a thread: {e}", path.display()),
             }
         }
         match open_file(&next, self.flush) {
@@ -362,12 +378,25 @@ impl Viz {
         self.with(|rec| rec.log_static("summary", &rerun::TextDocument::from_markdown(text)));
     }
 
+    /// Flushes the current file and waits for the rotated ones still closing.
     pub fn close(&mut self) {
         if let Some(rec) = self.rec.take() {
             if let Err(e) = rec.flush_blocking() {
                 tracing::error!("flushing the Rerun recording: {e}");
             }
         }
+        for t in self.closing.drain(..) {
+            if t.join().is_err() {
+                tracing::error!("closing a rotated Rerun recording panicked");
+            }
+        }
+    }
+}
+
+impl Drop for Viz {
+    /// A service that ends early (an error) still leaves every file complete.
+    fn drop(&mut self) {
+        self.close();
     }
 }
 

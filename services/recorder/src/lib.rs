@@ -389,7 +389,12 @@ impl Recording {
 
     fn spawn(&self, job: Job) -> JoinHandle<std::result::Result<u64, (Job, String)>> {
         let props = self.props.clone();
-        tokio::task::spawn_blocking(move || job.run(&props))
+        tokio::task::spawn_blocking(move || {
+            let done = job.run(&props);
+            // A conversion's batches, row group and zstd buffers are freed now; give their pages back.
+            temu_runtime::malloc::release_free_memory();
+            done
+        })
     }
 
     /// Reaps finished conversions; failed ones are logged, counted and

@@ -21,3 +21,18 @@ pub fn tune_for_long_runs() {
         nix::libc::mallopt(nix::libc::M_MMAP_THRESHOLD, 256 << 10);
     }
 }
+
+/// Hands the pages of freed memory back to the OS (glibc's `malloc_trim`,
+/// which also releases free pages inside the arenas, not only at their top).
+/// For a service after a burst it has freed — a Rerun file closed at
+/// rotation, a conversion finished, a router's backlog drained — so that its
+/// resident set shows what it holds, not its high-water mark. It walks the
+/// free lists, so it is called after a burst or on a slow timer, never per
+/// message. A no-op off glibc.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `malloc_trim` only returns free pages to the OS; it is thread-safe.
+    unsafe {
+        nix::libc::malloc_trim(0);
+    }
+}

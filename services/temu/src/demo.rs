@@ -10,6 +10,7 @@
 //! SIGINT (each shuts down cleanly) and prints the metrics table. Logs of
 //! every process go to `<out>/logs/`.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -78,7 +79,8 @@ pub struct DemoArgs {
     /// and CPU time every 10 s into this CSV
     /// (`elapsed_s,process,rss_mb,private_mb,shmem_mb,cpu_s`), and print at
     /// the end each one's growth and trend after the warm-up (a soak:
-    /// `--duration 1800 --rss-log F`).
+    /// `--duration 1800 --rss-log F`); the Zenoh shared-memory segments each
+    /// process maps go into `FILE.shm.csv`.
     #[arg(long, value_name = "FILE")]
     pub rss_log: Option<PathBuf>,
 }
@@ -91,11 +93,21 @@ pub struct DemoArgs {
 /// mapped by every process that receives them, each page counted in each one's
 /// resident set from the first time it is touched — it steps up when a backlog
 /// reaches further into the pool, bounded by the pool's size, and is no growth.
+///
+/// Which segments those are it records apart: each Zenoh shared-memory
+/// segment (`/dev/shm/<id>.zenoh`) the first time a process is seen mapping
+/// it, in `<FILE>.shm.csv` (`elapsed_s,process,segment,size_mb`), and the
+/// report lists every segment with the processes that mapped it and when —
+/// a segment the publisher does not map and the router does was made by the
+/// router (Zenoh's transport pool, made on first use).
 struct RssLog {
     file: std::fs::File,
+    shm_file: std::fs::File,
     started: Instant,
     last: Option<Instant>,
     samples: Vec<RssSample>,
+    /// (process, segment) pairs seen, with when and the segment's size.
+    segments: BTreeMap<(String, String), (f64, f64)>,
 }
 
 struct RssSample {
@@ -112,6 +124,24 @@ fn proc_memory(pid: u32) -> Option<(f64, f64, f64)> {
     Some((mb(st.vmrss)?, mb(st.rssanon)?, mb(st.rssshmem)?))
 }
 
+/// The Zenoh shared-memory segments `pid` maps: (segment id, mapped MB).
+fn zenoh_segments(pid: u32) -> Vec<(String, f64)> {
+    let Some(maps) = i32::try_from(pid).ok().and_then(|p| procfs::process::Process::new(p).ok()).and_then(|p| p.maps().ok()) else {
+        return Vec::new();
+    };
+    let mut out: BTreeMap<String, f64> = BTreeMap::new();
+    for m in maps {
+        if let procfs::process::MMapPath::Path(path) = &m.pathname {
+            let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if path.starts_with("/dev/shm") && name.contains(".zenoh") {
+                let id = name.split(".zenoh").next().unwrap_or_default().to_string();
+                *out.entry(id).or_default() += (m.address.1 - m.address.0) as f64 / 1_048_576.0;
+            }
+        }
+    }
+    out.into_iter().collect()
+}
+
 /// Median of a non-empty slice.
 fn median(v: &[f64]) -> f64 {
     let mut v = v.to_vec();
@@ -126,7 +156,10 @@ impl RssLog {
     fn create(path: &Path) -> Result<RssLog> {
         let mut file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
         writeln!(file, "elapsed_s,process,rss_mb,private_mb,shmem_mb,cpu_s")?;
-        Ok(RssLog { file, started: Instant::now(), last: None, samples: Vec::new() })
+        let shm_path = PathBuf::from(format!("{}.shm.csv", path.display()));
+        let mut shm_file = std::fs::File::create(&shm_path).with_context(|| format!("creating {}", shm_path.display()))?;
+        writeln!(shm_file, "elapsed_s,process,segment,size_mb")?;
+        Ok(RssLog { file, shm_file, started: Instant::now(), last: None, samples: Vec::new(), segments: BTreeMap::new() })
     }
 
     /// Samples every process when the interval is up.
@@ -142,8 +175,15 @@ impl RssLog {
             };
             writeln!(self.file, "{t:.1},{},{rss_mb:.1},{private_mb:.1},{shmem_mb:.1},{cpu_s:.2}", pr.name)?;
             self.samples.push(RssSample { t, name: pr.name.clone(), rss_mb, private_mb });
+            for (seg, mb) in zenoh_segments(pr.pid()) {
+                if let std::collections::btree_map::Entry::Vacant(v) = self.segments.entry((pr.name.clone(), seg.clone())) {
+                    v.insert((t, mb));
+                    writeln!(self.shm_file, "{t:.1},{},{seg},{mb:.1}", pr.name)?;
+                }
+            }
         }
         self.file.flush()?;
+        self.shm_file.flush()?;
         Ok(())
     }
 
@@ -186,6 +226,25 @@ impl RssLog {
                 first.private_mb,
                 (pmax - first.private_mb) / first.private_mb * 100.0,
             ));
+        }
+        let mut by_segment: BTreeMap<&String, Vec<(f64, &String, f64)>> = BTreeMap::new();
+        for ((name, seg), (t, mb)) in &self.segments {
+            by_segment.entry(seg).or_default().push((*t, name, *mb));
+        }
+        let mut rows: Vec<(f64, String)> = by_segment
+            .into_iter()
+            .map(|(seg, mut seen)| {
+                seen.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(b.1)));
+                let who: Vec<String> = seen.iter().map(|(t, n, _)| format!("{n} {t:.0} s")).collect();
+                (seen[0].0, format!("| {seg} | {:.1} | {} |\n", seen[0].2, who.join(", ")))
+            })
+            .collect();
+        if !rows.is_empty() {
+            rows.sort_by(|a, b| a.0.total_cmp(&b.0));
+            out.push_str("\nZenoh shared-memory segments (first seen mapped, per process):\n| segment | MB | mapped by (first seen) |\n|---|---:|---|\n");
+            for (_, r) in rows {
+                out.push_str(&r);
+            }
         }
         out
     }

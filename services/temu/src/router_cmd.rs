@@ -29,6 +29,9 @@ pub struct RouterArgs {
     pub users: Option<PathBuf>,
 }
 
+/// How often the router hands the pages of drained queues back to the OS.
+const TRIM_EVERY: std::time::Duration = std::time::Duration::from_secs(30);
+
 pub fn run(args: RouterArgs) -> Result<()> {
     let tls = args.tls.files();
     let cfg = ZenohConfig {
@@ -48,12 +51,21 @@ pub fn run(args: RouterArgs) -> Result<()> {
         zc.insert_json5("transport/auth/usrpwd/dictionary_file", &serde_json::to_string(&users.display().to_string())?)
             .map_err(|e| anyhow::anyhow!("--users: {e}"))?;
     }
+    // Before the runtime's threads start: a router's heap is its queues, which
+    // fill while a subscriber is slow and drain after; see `release_free_memory`.
+    temu_runtime::malloc::tune_for_long_runs();
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(async {
         let mut shutdown = Shutdown::on_signals();
         let session = zenoh::open(zc).await.map_err(zerr)?;
         tracing::info!(zid = %session.zid(), listen = ?cfg.listen, "router running");
-        shutdown.wait().await;
+        let mut trim = tokio::time::interval(TRIM_EVERY);
+        loop {
+            tokio::select! {
+                _ = shutdown.wait() => break,
+                _ = trim.tick() => temu_runtime::malloc::release_free_memory(),
+            }
+        }
         session.close().await.map_err(zerr)?;
         Ok(())
     })
