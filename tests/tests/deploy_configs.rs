@@ -16,6 +16,18 @@ fn zenoh_configs_load() {
     }
 }
 
+/// Both shipped router configs keep the router from copying payloads that
+/// came as bytes into a shared-memory pool of its own (which every local
+/// subscriber would then map: the soak's one-time step, RELIABILITY.md).
+#[test]
+fn shipped_routers_do_not_promote_payloads_into_shared_memory() {
+    let (key, value) = temu_runtime::config::ROUTER_NO_SHM_PROMOTION;
+    for f in ["zenoh/router.json5", "secure/router.json5"] {
+        let c = zenoh::Config::from_file(deploy(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert_eq!(c.get_json(key).unwrap(), value, "{f}: `{key}`");
+    }
+}
+
 #[test]
 fn recorder_config_loads_and_validates() {
     let cfg: temu_recorder::RecorderConfig = temu_runtime::load_toml(&deploy("config/recorder.toml")).unwrap();

@@ -238,13 +238,17 @@ pub fn router_config(dir: &Path, acl: &serde_json::Value) -> serde_json::Value {
         "mode": "router",
         "listen": {"endpoints": ["quic/0.0.0.0:7447"]},
         "scouting": {"multicast": {"enabled": false}, "gossip": {"enabled": false}},
-        "transport": {"link": {"tls": {
-            "root_ca_certificate": abs(dir.join("ca.pem")),
-            "listen_certificate": abs(id.join("cert.pem")),
-            "listen_private_key": abs(id.join("key.pem")),
-            "enable_mtls": true,
-            "close_link_on_expiration": true,
-        }}},
+        "transport": {
+            "link": {"tls": {
+                "root_ca_certificate": abs(dir.join("ca.pem")),
+                "listen_certificate": abs(id.join("cert.pem")),
+                "listen_private_key": abs(id.join("key.pem")),
+                "enable_mtls": true,
+                "close_link_on_expiration": true,
+            }},
+            // The router forwards payloads as they come (`crate::config::ROUTER_NO_SHM_PROMOTION`).
+            "shared_memory": {"transport_optimization": {"enabled": false}},
+        },
         "access_control": acl,
     })
 }

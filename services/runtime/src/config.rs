@@ -57,6 +57,19 @@ impl Mode {
 /// scouting, no listen or connect endpoints. On a robot network, point
 /// services at a router (`mode = "client"`, `connect = ["tls/router-host:7447"]`)
 /// with scouting off, and give them their TLS identity; see `deploy/secure/`.
+/// The Zenoh setting a TEMU router runs with (`temu router`, the shipped
+/// `router.json5` files): no implicit promotion of payloads into shared memory.
+///
+/// With it on (Zenoh's default), a router that forwards a payload which came
+/// as bytes — because the publisher's own 16 MiB transport pool was full while
+/// a subscriber stalled, or because it came from another host — copies it into
+/// a pool of its own first, and every local subscriber then maps that pool
+/// too: +17 MB resident in each of them, once, from a stall onwards (measured:
+/// metrics SIGSTOPped for 8 s under 8 robots ×4, RELIABILITY.md). Off, the
+/// router sends such payloads on as bytes, as the publisher did; payloads that
+/// come in shared memory still go out as references.
+pub const ROUTER_NO_SHM_PROMOTION: (&str, &str) = ("transport/shared_memory/transport_optimization/enabled", "false");
+
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ZenohConfig {

@@ -20,6 +20,8 @@ pub struct RouterArgs {
     pub no_multicast: bool,
     /// A native Zenoh JSON5 config to start from, e.g. deploy/secure/router.json5 with its
     /// `access_control` section (the flags above override its mode, endpoints and scouting).
+    /// Without one the router forwards payloads as they come, never copying one into shared
+    /// memory of its own (`transport_optimization` off, as in the shipped router configs).
     #[arg(long, value_name = "FILE")]
     pub zenoh_config: Option<PathBuf>,
     #[command(flatten)]
@@ -44,6 +46,10 @@ pub fn run(args: RouterArgs) -> Result<()> {
         ..ZenohConfig::default()
     };
     let mut zc = cfg.to_zenoh()?;
+    if cfg.config_file.is_none() {
+        let (key, value) = temu_runtime::config::ROUTER_NO_SHM_PROMOTION;
+        zc.insert_json5(key, value).map_err(|e| anyhow::anyhow!("zenoh config `{key}`: {e}"))?;
+    }
     if let Some(users) = &args.users {
         if !users.is_file() {
             anyhow::bail!("--users {}: not a readable file", users.display());
