@@ -24,7 +24,7 @@ fn shipped_routers_do_not_promote_payloads_into_shared_memory() {
     let (key, value) = temu_runtime::config::ROUTER_NO_SHM_PROMOTION;
     for f in ["zenoh/router.json5", "secure/router.json5"] {
         let c = zenoh::Config::from_file(deploy(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
-        assert_eq!(c.get_json(key).unwrap(), value, "{f}: `{key}`");
+        assert_eq!(c.get_json(key).unwrap(), value.to_string(), "{f}: `{key}`");
     }
 }
 

@@ -234,7 +234,7 @@ pub fn make_fleet(req: &CertsRequest) -> Result<CertsReport> {
 pub fn router_config(dir: &Path, acl: &serde_json::Value) -> serde_json::Value {
     let abs = |p: PathBuf| std::fs::canonicalize(&p).unwrap_or(p).display().to_string();
     let id = dir.join(common_name("router"));
-    json!({
+    let mut router = json!({
         "mode": "router",
         "listen": {"endpoints": ["quic/0.0.0.0:7447"]},
         "scouting": {"multicast": {"enabled": false}, "gossip": {"enabled": false}},
@@ -246,11 +246,17 @@ pub fn router_config(dir: &Path, acl: &serde_json::Value) -> serde_json::Value {
                 "enable_mtls": true,
                 "close_link_on_expiration": true,
             }},
-            // The router forwards payloads as they come (`crate::config::ROUTER_NO_SHM_PROMOTION`).
-            "shared_memory": {"transport_optimization": {"enabled": false}},
         },
         "access_control": acl,
-    })
+    });
+    // The router forwards payloads as they come.
+    let (key, value) = crate::config::ROUTER_NO_SHM_PROMOTION;
+    let mut at = &mut router;
+    for part in key.split('/') {
+        at = at.as_object_mut().expect("objects all the way down").entry(part).or_insert_with(|| json!({}));
+    }
+    *at = json!(value);
+    router
 }
 
 /// One ACL rule: these messages, in this flow, on these keys, allowed.

@@ -48,15 +48,6 @@ impl Mode {
     }
 }
 
-/// The `[zenoh]` table of every service config.
-///
-/// Every field is optional, so that one precedence holds for each setting:
-/// **command-line flag > this table > `config_file` > TEMU's default**.
-/// TEMU's defaults (used only where neither the table nor a `config_file`
-/// says anything) work on one machine with no router: peer mode, multicast
-/// scouting, no listen or connect endpoints. On a robot network, point
-/// services at a router (`mode = "client"`, `connect = ["tls/router-host:7447"]`)
-/// with scouting off, and give them their TLS identity; see `deploy/secure/`.
 /// The Zenoh setting a TEMU router runs with (`temu router`, the shipped
 /// `router.json5` files): no implicit promotion of payloads into shared memory.
 ///
@@ -68,8 +59,17 @@ impl Mode {
 /// metrics SIGSTOPped for 8 s under 8 robots ×4, RELIABILITY.md). Off, the
 /// router sends such payloads on as bytes, as the publisher did; payloads that
 /// come in shared memory still go out as references.
-pub const ROUTER_NO_SHM_PROMOTION: (&str, &str) = ("transport/shared_memory/transport_optimization/enabled", "false");
+pub const ROUTER_NO_SHM_PROMOTION: (&str, bool) = ("transport/shared_memory/transport_optimization/enabled", false);
 
+/// The `[zenoh]` table of every service config.
+///
+/// Every field is optional, so that one precedence holds for each setting:
+/// **command-line flag > this table > `config_file` > TEMU's default**.
+/// TEMU's defaults (used only where neither the table nor a `config_file`
+/// says anything) work on one machine with no router: peer mode, multicast
+/// scouting, no listen or connect endpoints. On a robot network, point
+/// services at a router (`mode = "client"`, `connect = ["tls/router-host:7447"]`)
+/// with scouting off, and give them their TLS identity; see `deploy/secure/`.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ZenohConfig {

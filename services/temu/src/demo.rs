@@ -97,9 +97,9 @@ pub struct DemoArgs {
 /// Which segments those are it records apart: each Zenoh shared-memory
 /// segment (`/dev/shm/<id>.zenoh`) the first time a process is seen mapping
 /// it, in `<FILE>.shm.csv` (`elapsed_s,process,segment,size_mb`), and the
-/// report lists every segment with the processes that mapped it and when —
-/// a segment the publisher does not map and the router does was made by the
-/// router (Zenoh's transport pool, made on first use).
+/// report lists every segment with the processes that mapped it and when
+/// (the one that made it is among the first; which processes map it, and
+/// which do not, tell whose it is).
 struct RssLog {
     file: std::fs::File,
     shm_file: std::fs::File,

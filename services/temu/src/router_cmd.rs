@@ -48,7 +48,7 @@ pub fn run(args: RouterArgs) -> Result<()> {
     let mut zc = cfg.to_zenoh()?;
     if cfg.config_file.is_none() {
         let (key, value) = temu_runtime::config::ROUTER_NO_SHM_PROMOTION;
-        zc.insert_json5(key, value).map_err(|e| anyhow::anyhow!("zenoh config `{key}`: {e}"))?;
+        zc.insert_json5(key, &value.to_string()).map_err(|e| anyhow::anyhow!("zenoh config `{key}`: {e}"))?;
     }
     if let Some(users) = &args.users {
         if !users.is_file() {
