@@ -214,6 +214,9 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--split", choices=("random", "objects", "poses"), default=None, help="override train.split")
     o.add_argument("--after-ms", type=float, default=1000.0,
                    help="windows up to this long after the onset are positives; later ones are excluded")
+    o.add_argument("--labels", choices=("onset_window", "slip_state"), default="onset_window",
+                   help="onset_window: the second after the episode's onset is positive; slip_state: the simulator's "
+                        "slip state at each window's end (needs a dataset with `slipping`)")
     o.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     try:
@@ -355,17 +358,38 @@ def onset_model_card(out: Path, *, cfg: RunConfig, ds, metrics: dict, command: s
         "of the shake, whether the grasp will fail); this one detects the failure as it happens.",
         "",
         "## Labels",
-        f"A window's last instant is t = `end_ns` − 1; o = the episode's simulated `slip_onset_ns` (start of gross",
-        f"slip in the stability phase of an unstable episode); A = {after_ms:.0f} ms.",
-        "",
-        "| window | label |",
-        "|---|---|",
-        "| o known, 0 ≤ t − o < A, phase `stability` | 1 (slipping now) |",
-        "| o known, t − o ≥ A (slipping for long, or dropped) | excluded |",
-        "| o known, 0 ≤ t − o < A, phase after `stability` (retract/release) | excluded |",
-        "| unstable episode without a known onset | excluded |",
-        "| stable episodes everywhere; unstable episodes before o | 0 |",
-        "",
+    ]
+    if m.get("label_rule") == "slip_state":
+        gap_ms = m["gap_ns"] / 1e6
+        lines += [
+            "Rule `slip_state`: the simulator's own slip state. A window's last instant is t = `end_ns` − 1; the dataset's",
+            "`slipping` / `since_slip_ns` columns say whether the object slips in the hand at t (from the archive's",
+            f"`slip_state` events: gross slip at the contact, stick–slip included); G = {gap_ms:.0f} ms.",
+            "",
+            "| window | label |",
+            "|---|---|",
+            "| slipping at t (any episode, any phase) | 1 (slipping now) |",
+            "| not slipping, the latest slip ended less than G before t | excluded (it just stopped) |",
+            "| otherwise | 0 |",
+            "",
+            "o (below) is the episode's `slip_onset_ns`: the first slip of the stability phase of an unstable episode.",
+            "",
+        ]
+    else:
+        lines += [
+            f"Rule `onset_window`. A window's last instant is t = `end_ns` − 1; o = the episode's simulated `slip_onset_ns` (start of gross",
+            f"slip in the stability phase of an unstable episode); A = {after_ms:.0f} ms.",
+            "",
+            "| window | label |",
+            "|---|---|",
+            "| o known, 0 ≤ t − o < A, phase `stability` | 1 (slipping now) |",
+            "| o known, t − o ≥ A (slipping for long, or dropped) | excluded |",
+            "| o known, 0 ≤ t − o < A, phase after `stability` (retract/release) | excluded |",
+            "| unstable episode without a known onset | excluded |",
+            "| stable episodes everywhere; unstable episodes before o | 0 |",
+            "",
+        ]
+    lines += [
         "## Data",
         f"- Simulator archive: seed {src.get('seed')}, {src.get('robots')} robot(s) × {src.get('episodes_per_robot')} episodes.",
         f"- Dataset: `temu dataset build --sliding` with `models/onset/spec.json` (spec id `{ds.info.get('spec_id')}`),"
@@ -450,7 +474,7 @@ def _onset(a) -> int:
     ONNX export (`temu.task` = onset, `temu.alert_threshold`), `run.json`, `metrics.json`, `MODEL_CARD.md`."""
     from .export import export, format_threshold
     from .metrics import predict
-    from .onset import choose_threshold, event_metrics, onset_dataset, onset_labels, sigmoid, window_metrics
+    from .onset import DEFAULT_GAP_NS, choose_threshold, event_metrics, onset_dataset, onset_labels, sigmoid, window_metrics
     from .train import train
 
     out = Path(a.out)
@@ -472,9 +496,9 @@ def _onset(a) -> int:
     cfg.model.validate()  # before the (large) dataset is read
 
     full = data_mod.load(a.dataset, kinds=("sliding",))
-    _, keep = onset_labels(full, after_ns)
+    _, keep = onset_labels(full, after_ns, rule=a.labels)
     excluded = int((~keep).sum())
-    ds = onset_dataset(full, after_ns)
+    ds = onset_dataset(full, after_ns, rule=a.labels)
     del full
     rule = cfg.train.split
     ds = ds.for_split(rule)
@@ -503,6 +527,8 @@ def _onset(a) -> int:
     metrics: dict = {
         "task": "onset",
         "after_ns": after_ns,
+        "label_rule": a.labels,
+        "gap_ns": DEFAULT_GAP_NS,
         "threshold": choice,
         "split": rule,
         "data": {**{p: _onset_counts(ds, ds.splits[rule] == p) for p in ("train", "val", "test")}, "excluded": excluded},
@@ -529,11 +555,13 @@ def _onset(a) -> int:
         f"{src.get('seed', 0)} --out ARCHIVE\n"
         f"temu dataset build --archive ARCHIVE --spec models/onset/spec.json --out DATASET --sliding"
         f"{f' --stride {stride}' if stride and stride > 1 else ''}"
-        f"{f' --dense-near-onset-ms {dense_ms}' if dense_ms else ''} --seed {ds.info.get('seed', 0)}\n"
+        f"{f' --dense-near-onset-ms {dense_ms}' if dense_ms else ''}"
+        f"{' --slip-state' if a.labels == 'slip_state' else ''} --seed {ds.info.get('seed', 0)}\n"
         f"temu-models onset --dataset DATASET --out {a.out}"
         + (f" --iterations {a.iterations}" if a.iterations is not None else "")
         + (f" --split {a.split}" if a.split else "")
         + (f" --after-ms {a.after_ms:g}" if after_ns != 1_000_000_000 else "")
+        + (f" --labels {a.labels}" if a.labels != "onset_window" else "")
     )
     text = onset_model_card(out, cfg=cfg, ds=ds, metrics=metrics, command=command)
     print(text)

@@ -7,7 +7,7 @@ import json
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
-from . import INPUT_ORDER
+from . import IMAGE_INPUTS, INPUT_ORDER
 
 MODEL_KINDS = ("pool_mlp", "rnn_fusion", "transformer", "bottleneck")
 ENCODERS = ("cnn", "resnet50", "clip_vitl14", "t3")
@@ -28,6 +28,10 @@ class ModelConfig:
     # pretrained backbone loaded from a local weight file (never downloaded).
     encoder: str = "cnn"
     encoder_weights: str | None = None
+    # Image inputs whose frames also enter the encoder as their difference to the previous timestep's (motion:
+    # a slide of the contact under the gel moves the imprint, which a per-frame, translation-invariant encoder
+    # cannot see); the `cnn` encoder only.
+    motion: list[str] | None = None
     embed_dim: int = 128
     mlp_hidden: int = 128
     dropout: float = 0.3
@@ -67,6 +71,11 @@ class ModelConfig:
                 raise ConfigError(f"model.encoder_weights: encoder {self.encoder!r} needs a local weight file")
             if not Path(self.encoder_weights).is_file():
                 raise ConfigError(f"model.encoder_weights: {self.encoder_weights}: no such file")
+        for m in self.motion or []:
+            if m not in self.modalities or m not in IMAGE_INPUTS:
+                raise ConfigError(f"model.motion: {m!r} is not one of the model's image modalities")
+            if self.encoder != "cnn":
+                raise ConfigError("model.motion: needs the cnn encoder")
         if self.rnn not in ("lstm", "gru"):
             raise ConfigError(f"model.rnn: {self.rnn!r} is not lstm or gru")
         if self.projections is not None:

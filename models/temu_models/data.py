@@ -23,8 +23,9 @@ from . import INPUT_ORDER
 
 # Window columns loaded into `Dataset.meta` only when the dataset has them (older builds lack `phase`):
 # `phase` utf8, the episode's phase at the window's last nanosecond (`none`, `grasping`, `pose`, `stability`,
-# `retract`, `release`); `time_to_onset_ns` int64 (null), `slip_onset_ns - end_ns`.
-OPTIONAL_META = ("phase", "time_to_onset_ns", "observable_oracle_p_unstable")
+# `retract`, `release`); `time_to_onset_ns` int64 (null), `slip_onset_ns - end_ns`; `slipping` bool (null) and
+# `since_slip_ns` int64 (null), the simulator's slip state at the window's last nanosecond (objects, None = null).
+OPTIONAL_META = ("phase", "time_to_onset_ns", "observable_oracle_p_unstable", "slipping", "since_slip_ns")
 
 
 class DatasetError(ValueError):
@@ -108,13 +109,20 @@ class Dataset:
 
 def dataset_hash(root: Path) -> str:
     """sha256 over spec.json, dataset.json, the window files and (frames layout) the frame files (names and
-    bytes)."""
+    bytes) — dataset.json without its `archive` entry (the path the archive was read from, which says where a
+    build ran, not what it holds), so the same archive built into the same dataset hashes the same wherever
+    both lie (the report reuses finished runs by this hash)."""
     h = hashlib.sha256()
     files = ([root / "spec.json", root / "dataset.json"] + sorted((root / "specs").glob("*.json"))
              + sorted((root / "windows").glob("part-*.parquet")))
     files += sorted((root / "frames").glob("*/part-*.parquet"))
     for f in files:
         h.update(f.relative_to(root).as_posix().encode() if f.parent.parent.name == "frames" else f.name.encode())
+        if f == root / "dataset.json":
+            info = json.loads(f.read_text())
+            info.pop("archive", None)
+            h.update(json.dumps(info, sort_keys=True, separators=(",", ":")).encode())
+            continue
         with open(f, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 20), b""):
                 h.update(chunk)
@@ -219,7 +227,7 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     # Columns newer builders write (the onset task's): loaded when present, absent from `meta` otherwise.
     for c in OPTIONAL_META:
         if c in table.column_names:
-            meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c in ("phase", "observable_oracle_p_unstable") else None)
+            meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c in ("phase", "observable_oracle_p_unstable", "slipping", "since_slip_ns") else None)
     split_specs = {}
     for rule, spec_id in (info.get("split_specs") or {}).items():
         path = root / "specs" / f"{rule}.json"

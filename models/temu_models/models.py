@@ -68,7 +68,7 @@ def make_encoder(cfg: ModelConfig, name: str, shape: tuple[int, ...], flat_serie
     step = shape[1:]
     if name in IMAGE_INPUTS:
         if cfg.encoder == "cnn":
-            return ImageCNN(step[0], cfg.embed_dim)
+            return ImageCNN(step[0] * (2 if name in (cfg.motion or []) else 1), cfg.embed_dim)
         return FrameEncoder(FrozenBackbone(cfg.encoder, cfg.encoder_weights), step[0] // 3)
     if flat_series:
         n = 1
@@ -98,9 +98,19 @@ class SlipModel(nn.Module):
         self.timesteps = self.shapes[self.modalities[0]][0]
         self.encoders = nn.ModuleDict({m: make_encoder(cfg, m, self.shapes[m], flat_series) for m in self.modalities})
 
-    def encode(self, m: str, x: Tensor) -> Tensor:
-        """`[B, T, *step]` → `[B, T, D]` (T folded into the batch for the encoder)."""
+    def encode(self, m: str, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        """`[B, T, *step]` → `[B, T, D]` (T folded into the batch for the encoder). For an image input named in
+        `cfg.motion`, each timestep's frames get their difference to the previous timestep's as extra channels
+        (zero at the first timestep, and where either timestep is masked when `mask` [B, T] is given)."""
         step = self.shapes[m][1:]
+        if m in (self.cfg.motion or []):
+            prev = torch.cat([x[:, :1], x[:, :-1]], dim=1)
+            diff = x - prev
+            if mask is not None:
+                both = mask * torch.cat([mask[:, :1], mask[:, :-1]], dim=1)
+                diff = diff * both.reshape(*both.shape, *([1] * (x.dim() - 2)))
+            x = torch.cat([x, diff], dim=2)
+            step = (step[0] * 2, *step[1:])
         y = self.encoders[m](x.reshape(-1, *step))
         return y.reshape(-1, self.timesteps, y.shape[-1])
 
@@ -142,7 +152,7 @@ class PoolMLP(SlipModel):
 
     def forward(self, inputs, masks):
         m = self.modalities[0]
-        z = masked_mean(self.encode(m, inputs[m]), masks[m])
+        z = masked_mean(self.encode(m, inputs[m], masks[m]), masks[m])
         return self.head(z).squeeze(-1), self.probes[m](z)
 
 
@@ -167,7 +177,7 @@ class RNNFusion(SlipModel):
     def forward(self, inputs, masks):
         feats, probes = [], []
         for m in self.modalities:
-            f = self.encode(m, inputs[m])
+            f = self.encode(m, inputs[m], masks[m])
             if m in self.proj:
                 f = self.proj[m](f)
             k = masks[m].unsqueeze(-1)
@@ -202,8 +212,8 @@ class _TokenModel(SlipModel):
     def branch_parameters(self, m):
         return super().branch_parameters(m) + [p for p in self.tok[m].parameters() if p.requires_grad]
 
-    def tokens(self, m: str, x: Tensor) -> Tensor:
-        return self.tok[m](self.encode(m, x))
+    def tokens(self, m: str, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        return self.tok[m](self.encode(m, x, mask))
 
 
 class Transformer(_TokenModel):
@@ -221,7 +231,7 @@ class Transformer(_TokenModel):
     def forward(self, inputs, masks):
         toks, pads, probes = [], [], []
         for i, m in enumerate(self.modalities):
-            t = self.tokens(m, inputs[m])  # [B, T, d]
+            t = self.tokens(m, inputs[m], masks[m])  # [B, T, d]
             probes.append(self.probes[m](masked_mean(t, masks[m])))
             toks.append(t + self.time + self.modality[:, i])
             pads.append(_padding(masks[m]))
@@ -272,7 +282,7 @@ class Bottleneck(_TokenModel):
     def forward(self, inputs, masks):
         kvs, pads, probes = [], [], []
         for i, m in enumerate(self.modalities):
-            t = self.tokens(m, inputs[m]) + self.time
+            t = self.tokens(m, inputs[m], masks[m]) + self.time
             B = t.shape[0]
             x = torch.cat([self.cls[m].expand(B, -1, -1), t], dim=1)  # [CLS] first, never masked
             pad = torch.cat([torch.zeros_like(_padding(masks[m][:, :1])), _padding(masks[m])], dim=1)

@@ -11,8 +11,18 @@ Columns it needs (`data.load` puts them in `Dataset.meta`): `robot`, `episode`, 
 `kind`, `slip_onset_ns` (null: the simulator's start of gross slip in the stability phase of an unstable
 episode), `phase` (the phase at `end_ns - 1`), and `label` (`Dataset.labels`, 1 = unstable episode).
 
-Label rule (`onset_labels`). A window's last instant is t = end_ns − 1; o = the episode's `slip_onset_ns`;
-A = `after_ns` (1 s by default):
+Label rules (`onset_labels`). A window's last instant is t = end_ns − 1. Rule `slip_state` needs the slip
+ground truth of every window (columns `slipping` and `since_slip_ns`, written by `temu dataset build
+--slip-state` from the simulator's `slip_state` events); the label is the state itself; G = `gap_ns` (100 ms by default):
+
+| case | label |
+|---|---|
+| slipping at t | positive (1): slipping now |
+| not slipping, the latest slip ended less than G before t | excluded: it just stopped — the window still holds the slip's vibration |
+| otherwise (never slipped by t, or the latest slip ended ≥ G before t) | negative (0) |
+
+Rule `onset_window` (the default, and the shipped model's) needs only the episode's onset: o = the episode's
+`slip_onset_ns`; A = `after_ns` (1 s by default):
 
 | case | label |
 |---|---|
@@ -52,6 +62,7 @@ from .data import Dataset, DatasetError
 from .metrics import scores
 
 DEFAULT_AFTER_NS = 1_000_000_000
+DEFAULT_GAP_NS = 100_000_000
 HELD_PHASES = ("pose", "stability")
 DETECT_PHASE = "stability"
 MAX_FALSE_ALARM = 0.05
@@ -98,15 +109,42 @@ def _phase(ds: Dataset) -> np.ndarray:
 # ----------------------------------------------------------------------------- labels
 
 
-def onset_labels(ds: Dataset, after_ns: int = DEFAULT_AFTER_NS) -> tuple[np.ndarray, np.ndarray]:
-    """(labels float32 [N], keep bool [N]) of the slip-onset task — the rule in the module docstring:
-    positive when 0 ≤ t − onset < `after_ns` in phase `stability`; excluded when t − onset ≥ `after_ns`, when
-    the episode is slipping (t ≥ onset) outside `stability`, or when an unstable episode has no onset;
-    negative otherwise (stable episodes everywhere, unstable ones before the onset). Excluded rows have
-    label 0 and keep False."""
-    _require(ds, "end_ns", "slip_onset_ns", "phase")
+LABEL_RULES = ("onset_window", "slip_state")
+
+
+def has_slip_state(ds: Dataset) -> bool:
+    """Whether every window of `ds` carries the slip ground truth (`slipping` set) that rule `slip_state` needs."""
+    if "slipping" not in ds.meta or "since_slip_ns" not in ds.meta or len(ds) == 0:
+        return False
+    return all(v is not None for v in ds.meta["slipping"])
+
+
+def onset_labels(ds: Dataset, after_ns: int = DEFAULT_AFTER_NS, gap_ns: int = DEFAULT_GAP_NS,
+                 rule: str = "onset_window") -> tuple[np.ndarray, np.ndarray]:
+    """(labels float32 [N], keep bool [N]) of the slip-onset task — the rules in the module docstring.
+    `slip_state`: positive while slipping at t; excluded when the latest slip ended less than `gap_ns` before t;
+    negative otherwise. `onset_window`: positive when 0 ≤ t − onset < `after_ns` in phase `stability`; excluded
+    when t − onset ≥ `after_ns`, when the episode is slipping (t ≥ onset) outside `stability`, or when an
+    unstable episode has no onset; negative otherwise (stable episodes everywhere, unstable ones before the
+    onset). Excluded rows have label 0 and keep False."""
+    if rule not in LABEL_RULES:
+        raise ValueError(f"unknown label rule {rule!r} (one of {', '.join(LABEL_RULES)})")
     if after_ns < 1:
         raise ValueError("after_ns must be at least 1 ns")
+    if gap_ns < 0:
+        raise ValueError("gap_ns must not be negative")
+    if rule == "slip_state":
+        if not has_slip_state(ds):
+            raise DatasetError(
+                f"{ds.root}: label rule slip_state needs the slip ground truth of every window (columns `slipping`, "
+                f"`since_slip_ns`): rebuild it with `temu dataset build --slip-state`, from an archive whose events carry "
+                f"`slip_state` (the simulator's)"
+            )
+        slipping = np.array([bool(v) for v in ds.meta["slipping"]], dtype=bool)
+        since = np.array([-1 if v is None else int(v) for v in ds.meta["since_slip_ns"]], dtype=np.int64)
+        just_stopped = ~slipping & (since > 0) & (since < gap_ns)
+        return slipping.astype(np.float32), ~just_stopped
+    _require(ds, "end_ns", "slip_onset_ns", "phase")
     onset, known = _onsets(ds)
     t = last_instant(ds)
     since = t - onset  # meaningful where known
@@ -118,10 +156,11 @@ def onset_labels(ds: Dataset, after_ns: int = DEFAULT_AFTER_NS) -> tuple[np.ndar
     return labels, ~excluded
 
 
-def onset_dataset(ds: Dataset, after_ns: int = DEFAULT_AFTER_NS) -> Dataset:
+def onset_dataset(ds: Dataset, after_ns: int = DEFAULT_AFTER_NS, gap_ns: int = DEFAULT_GAP_NS,
+                  rule: str = "onset_window") -> Dataset:
     """`ds` without its excluded rows, its labels replaced by the onset labels (`onset_labels`). The
     episode label stays in `meta["episode_label"]`, which `event_metrics` uses."""
-    labels, keep = onset_labels(ds, after_ns)
+    labels, keep = onset_labels(ds, after_ns, gap_ns, rule)
     ds.meta["episode_label"] = ds.labels.copy()
     out = ds.select(keep)
     del ds.meta["episode_label"]

@@ -31,6 +31,7 @@ VARIANTS = {
     "rnn_lstm_projections": dict(kind="rnn_fusion", projections={"tactile": 5, "rgb": 5, "ft": 3, "proprio": 2}),
     "transformer": dict(kind="transformer"),
     "bottleneck": dict(kind="bottleneck"),
+    "bottleneck_motion": dict(kind="bottleneck", motion=["tactile", "rgb"]),
 }
 
 
@@ -201,6 +202,29 @@ def test_branch_parameters_are_disjoint(name):
         ids = {id(p) for p in model.branch_parameters(m)}
         assert ids and not ids & seen, m
         seen |= ids
+
+
+def test_motion_needs_an_image_modality_of_the_model_and_the_cnn():
+    for motion, why in ((["ft"], "image"), (["side_cam"], "image"), (["tactile"], None)):
+        cfg = tiny_cfg(kind="bottleneck", motion=motion)
+        if why is None:
+            cfg.validate()
+        else:
+            with pytest.raises(ConfigError, match="model.motion"):
+                cfg.validate()
+    # The motion channels are the frame-to-frame differences: a still clip and a moving one differ, two still clips
+    # at different frames do not differ more than the frames do.
+    model = build_model(tiny_cfg(kind="bottleneck", motion=["tactile"], modalities=["tactile"]), SHAPES).eval()
+    x = torch.rand(1, *SHAPES["tactile"])
+    still = x[:, :1].expand_as(x).clone()
+    mask = torch.ones(1, T)
+    with torch.no_grad():
+        e_still = model.encode("tactile", still, mask)
+        e_move = model.encode("tactile", x, mask)
+        plain = build_model(tiny_cfg(kind="bottleneck", modalities=["tactile"]), SHAPES).eval()
+    assert model.encoders["tactile"].features[0].in_channels == 2 * SHAPES["tactile"][1]
+    assert plain.encoders["tactile"].features[0].in_channels == SHAPES["tactile"][1]
+    assert torch.allclose(e_still[0, 0], e_still[0, 1]) and not torch.allclose(e_move[0, 1], e_still[0, 1])
 
 
 def test_build_model_rejects_unknown_or_absent_modality():

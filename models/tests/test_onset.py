@@ -21,6 +21,7 @@ from temu_models.onset import (
     average_precision,
     choose_threshold,
     event_metrics,
+    has_slip_state,
     onset_dataset,
     onset_labels,
 )
@@ -77,6 +78,38 @@ def test_onset_labels_at_the_rule_boundaries():
     assert len(sub) == int(keep.sum()) and sub.labels.tolist() == labels[keep].tolist()
     assert sub.meta["episode_label"].tolist() == ds.labels[keep].tolist()
     assert "episode_label" not in ds.meta
+
+
+def test_slip_state_labels_follow_the_simulators_slip_state():
+    # (episode, label, onset, t, phase), slipping, since_slip_ns → (label, keep)
+    cases = [
+        ((0, 0, None, O, "stability"), False, None, (0, True)),         # stable, never slipped
+        ((0, 0, None, O + 1, "pose"), True, 0, (1, True)),              # a stable episode's brief slip is still a slip
+        ((1, 1, O, O - 1, "stability"), False, None, (0, True)),        # before the onset
+        ((1, 1, O, O, "stability"), True, 0, (1, True)),                # at the onset
+        ((1, 1, O, O + 40 * MS, "stability"), False, 5 * MS, (0, False)),   # just stopped (< G): excluded
+        ((1, 1, O, O + 200 * MS, "stability"), False, 100 * MS, (0, True)), # stopped G ago: stuck again
+        ((1, 1, O, O + 3 * A, "stability"), True, 0, (1, True)),        # slipping long after the onset
+        ((1, 1, O, O + 5 * A, "release"), False, 2 * A, (0, True)),     # dropped long ago
+    ]
+    ds = rows([c for c, *_ in cases])
+    assert not has_slip_state(ds)
+    with pytest.raises(DatasetError, match="slip_state"):
+        onset_labels(ds, rule="slip_state")
+    ds.meta["slipping"] = np.array([c[1] for c in cases], dtype=object)
+    ds.meta["since_slip_ns"] = np.array([c[2] for c in cases], dtype=object)
+    assert has_slip_state(ds)
+    labels, keep = onset_labels(ds, rule="slip_state")
+    assert [(int(y), bool(k)) for y, k in zip(labels, keep)] == [c[3] for c in cases]
+    labels, keep = onset_labels(ds, gap_ns=0, rule="slip_state")
+    assert keep.all(), "no gap: nothing excluded"
+    # The default rule ignores the slip state.
+    assert onset_labels(ds)[0].tolist() == onset_labels(rows([c for c, *_ in cases]))[0].tolist()
+    # One window without the ground truth (an archive that lacks it): the rule cannot be used.
+    ds.meta["slipping"][0] = None
+    assert not has_slip_state(ds)
+    with pytest.raises(ValueError, match="unknown label rule"):
+        onset_labels(ds, rule="slipping")
 
 
 def test_onset_labels_need_the_phase_column():

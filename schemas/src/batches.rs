@@ -40,13 +40,14 @@
 //!   fixed_size_list<float32 not null>[6], joint 0 first.
 //! - `events`: `episode` uint64, `object` utf8, `force_level_n` float32 (N),
 //!   `pose` uint8, `kind` utf8 (`phase_start` | `phase_outcome` |
-//!   `ground_truth`), then nullable columns, set only for the kinds listed:
+//!   `ground_truth` | `slip_state`), then nullable columns, set only for the kinds listed:
 //!   `phase` utf8 (`grasping` `pose` `stability` `retract` `release` `done`;
 //!   phase_start, phase_outcome), `outcome` utf8 (`pass` `slip` `drop`;
 //!   phase_outcome), `unstable` bool, `slip_onset_ns` int64,
 //!   `oracle_p_unstable` float32 and `observable_oracle_p_unstable` float32
 //!   (ground_truth; each null when unknown; the last may be absent, as in
-//!   archives written before the observable oracle).
+//!   archives written before the observable oracle), `slipping` bool
+//!   (slip_state; absent in archives written before it).
 //!   A value in a column its kind does not use is rejected.
 #![forbid(unsafe_code)]
 
@@ -77,6 +78,7 @@ pub const JOINTS: usize = 6;
 const KIND_PHASE_START: &str = "phase_start";
 const KIND_PHASE_OUTCOME: &str = "phase_outcome";
 const KIND_GROUND_TRUTH: &str = "ground_truth";
+const KIND_SLIP_STATE: &str = "slip_state";
 
 /// Why messages cannot become a batch, or a batch cannot become messages.
 #[derive(Debug, thiserror::Error)]
@@ -148,6 +150,7 @@ fn build_schema(stream: Stream) -> Schema {
             Field::new("slip_onset_ns", DataType::Int64, true),
             Field::new("oracle_p_unstable", DataType::Float32, true),
             Field::new("observable_oracle_p_unstable", DataType::Float32, true),
+            Field::new("slipping", DataType::Boolean, true),
         ]),
     }
     let metadata = HashMap::from([
@@ -273,7 +276,7 @@ fn event_columns(events: &[&EpisodeEvent], columns: &mut Vec<ArrayRef>) -> Resul
     columns.push(Arc::new(StringArray::from_iter_values(events.iter().map(|e| kind_name(&e.kind)))));
     let phase = |k: &EventKind| match *k {
         EventKind::PhaseStart { phase } | EventKind::PhaseOutcome { phase, .. } => Some(phase.name()),
-        EventKind::GroundTruth { .. } => None,
+        EventKind::GroundTruth { .. } | EventKind::SlipState { .. } => None,
     };
     columns.push(Arc::new(events.iter().map(|e| phase(&e.kind)).collect::<StringArray>()));
     let outcome = |k: &EventKind| match *k {
@@ -291,6 +294,11 @@ fn event_columns(events: &[&EpisodeEvent], columns: &mut Vec<ArrayRef>) -> Resul
     columns.push(Arc::new(events.iter().map(|e| gt(e).1).collect::<Int64Array>()));
     columns.push(Arc::new(events.iter().map(|e| gt(e).2).collect::<Float32Array>()));
     columns.push(Arc::new(events.iter().map(|e| gt(e).3).collect::<Float32Array>()));
+    let slipping = |e: &&EpisodeEvent| match e.kind {
+        EventKind::SlipState { slipping } => Some(slipping),
+        _ => None,
+    };
+    columns.push(Arc::new(events.iter().map(slipping).collect::<BooleanArray>()));
     Ok(())
 }
 
@@ -299,6 +307,7 @@ fn kind_name(k: &EventKind) -> &'static str {
         EventKind::PhaseStart { .. } => KIND_PHASE_START,
         EventKind::PhaseOutcome { .. } => KIND_PHASE_OUTCOME,
         EventKind::GroundTruth { .. } => KIND_GROUND_TRUTH,
+        EventKind::SlipState { .. } => KIND_SLIP_STATE,
     }
 }
 
@@ -509,6 +518,8 @@ fn events_from(cols: &Columns<'_>, n: usize, header: impl Fn(usize) -> Header) -
     let oracle = cols.typed::<Float32Array>("oracle_p_unstable", &DataType::Float32)?;
     let none = Float32Array::new_null(n);
     let observable = cols.optional::<Float32Array>("observable_oracle_p_unstable", &DataType::Float32)?.unwrap_or(&none);
+    let no_state = BooleanArray::new_null(n);
+    let slipping = cols.optional::<BooleanArray>("slipping", &DataType::Boolean)?.unwrap_or(&no_state);
 
     let phase_at = |i: usize| -> Result<Phase, BatchError> {
         let s = required(phase, "phase", i)?;
@@ -538,6 +549,7 @@ fn events_from(cols: &Columns<'_>, n: usize, header: impl Fn(usize) -> Header) -
                         (slip, "slip_onset_ns"),
                         (oracle, "oracle_p_unstable"),
                         (observable, "observable_oracle_p_unstable"),
+                        (slipping, "slipping"),
                     ] {
                         unused(col, name, i, k)?;
                     }
@@ -549,6 +561,7 @@ fn events_from(cols: &Columns<'_>, n: usize, header: impl Fn(usize) -> Header) -
                         (slip, "slip_onset_ns"),
                         (oracle, "oracle_p_unstable"),
                         (observable, "observable_oracle_p_unstable"),
+                        (slipping, "slipping"),
                     ] {
                         unused(col, name, i, k)?;
                     }
@@ -559,12 +572,29 @@ fn events_from(cols: &Columns<'_>, n: usize, header: impl Fn(usize) -> Header) -
                 KIND_GROUND_TRUTH => {
                     unused(phase, "phase", i, k)?;
                     unused(outcome, "outcome", i, k)?;
+                    unused(slipping, "slipping", i, k)?;
                     EventKind::GroundTruth {
                         unstable: unstable.is_valid(i).then(|| unstable.value(i)),
                         slip_onset_ns: slip.is_valid(i).then(|| slip.value(i)),
                         oracle_p_unstable: oracle.is_valid(i).then(|| oracle.value(i)),
                         observable_oracle_p_unstable: observable.is_valid(i).then(|| observable.value(i)),
                     }
+                }
+                KIND_SLIP_STATE => {
+                    for (col, name) in [
+                        (phase as &dyn Array, "phase"),
+                        (outcome, "outcome"),
+                        (unstable, "unstable"),
+                        (slip, "slip_onset_ns"),
+                        (oracle, "oracle_p_unstable"),
+                        (observable, "observable_oracle_p_unstable"),
+                    ] {
+                        unused(col, name, i, k)?;
+                    }
+                    if slipping.is_null(i) {
+                        return Err(BatchError::UnexpectedNull { column: "slipping".into(), row: i });
+                    }
+                    EventKind::SlipState { slipping: slipping.value(i) }
                 }
                 other => return Err(invalid("kind", i, other)),
             };

@@ -22,15 +22,16 @@
 //! | `oracle_p_unstable` | float32, null | P(unstable \| hidden physics) from the simulator's full-information oracle |
 //! | `observable_oracle_p_unstable` | float32, null | P(unstable \| what sensors observe) from the simulator's observable oracle |
 //! | `mass_kg`, `friction`, `lever_arm_m`, `shake_accel_mps2`, `actual_force_n` | float32, null | hidden physics (simulator only) |
+//! | `slip_starts_ns`, `slip_ends_ns` | list<int64>, null | the intervals `[start, end)` in which the object slipped in the hand, from `slip_state` events (simulator only; null: not reported, empty: never slipped) |
 //!
-//! `observable_oracle_p_unstable` and `actual_force_n` came later: a table
-//! written without them reads with both unknown.
+//! `observable_oracle_p_unstable`, `actual_force_n` and the slip intervals
+//! came later: a table written without them reads with them unknown.
 
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, BooleanArray, BooleanBuilder, Float32Array, Float32Builder, Int64Array, Int64Builder,
-    RecordBatch, StringArray, StringBuilder, UInt64Array, UInt64Builder, UInt8Array, UInt8Builder,
+    Array, ArrayRef, BooleanArray, BooleanBuilder, Float32Array, Float32Builder, Int64Array, Int64Builder, ListArray,
+    ListBuilder, RecordBatch, StringArray, StringBuilder, UInt64Array, UInt64Builder, UInt8Array, UInt8Builder,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use arrow::error::ArrowError;
@@ -76,6 +77,66 @@ pub struct EpisodeRecord {
     pub oracle_p_unstable: Option<f32>,
     pub observable_oracle_p_unstable: Option<f32>,
     pub hidden: Option<HiddenPhysics>,
+    /// When the object slipped in the hand (`slip_state` events); `None`
+    /// when the source does not report it.
+    pub slips: Option<Vec<SlipInterval>>,
+}
+
+/// An interval `[start_ns, end_ns)` in which the object slipped in the hand.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SlipInterval {
+    pub start_ns: i64,
+    pub end_ns: i64,
+}
+
+impl EpisodeRecord {
+    /// Whether the object was slipping at `t` (`None`: not reported).
+    pub fn slipping_at(&self, t: i64) -> Option<bool> {
+        self.slips.as_ref().map(|s| s.iter().any(|i| i.start_ns <= t && t < i.end_ns))
+    }
+
+    /// How long before `t` the object last slipped: 0 while slipping at `t`,
+    /// `t − end` of the latest interval that ended at or before `t`; `None`
+    /// when not reported or when it had not slipped by `t`.
+    pub fn since_slip_ns(&self, t: i64) -> Option<i64> {
+        let slips = self.slips.as_ref()?;
+        let mut best: Option<i64> = None;
+        for i in slips {
+            if i.start_ns > t {
+                continue;
+            }
+            let since = if t < i.end_ns { 0 } else { t - i.end_ns };
+            best = Some(best.map_or(since, |b| b.min(since)));
+        }
+        best
+    }
+}
+
+/// Slip intervals from `(stamp, slipping)` states in any order: a `true`
+/// opens an interval, the next `false` closes it, and one still open at the
+/// episode's last event closes there. Equal stamps keep their given order.
+fn slip_intervals(mut states: Vec<(i64, bool)>, end_ns: i64) -> Vec<SlipInterval> {
+    states.sort_by_key(|s| s.0);
+    let mut out = Vec::new();
+    let mut open: Option<i64> = None;
+    for (t, slipping) in states {
+        match (slipping, open) {
+            (true, None) => open = Some(t),
+            (false, Some(start)) => {
+                if t > start {
+                    out.push(SlipInterval { start_ns: start, end_ns: t });
+                }
+                open = None;
+            }
+            _ => {}
+        }
+    }
+    if let Some(start) = open {
+        if end_ns > start {
+            out.push(SlipInterval { start_ns: start, end_ns });
+        }
+    }
+    out
 }
 
 /// Why events could not be summarised into a record.
@@ -117,8 +178,10 @@ impl EpisodeRecord {
             oracle_p_unstable: None,
             observable_oracle_p_unstable: None,
             hidden: None,
+            slips: None,
         };
         let mut truth_seen = false;
+        let mut slip_states: Option<Vec<(i64, bool)>> = None;
         for ev in events {
             if ev.episode != rec.episode {
                 return Err(EpisodeError::MixedEpisodes(rec.episode, ev.episode));
@@ -143,8 +206,12 @@ impl EpisodeRecord {
                     rec.oracle_p_unstable = oracle_p_unstable;
                     rec.observable_oracle_p_unstable = observable_oracle_p_unstable;
                 }
+                EventKind::SlipState { slipping } => {
+                    slip_states.get_or_insert_with(Vec::new).push((ev.header.stamp_ns, slipping));
+                }
             }
         }
+        rec.slips = slip_states.map(|s| slip_intervals(s, rec.end_ns));
         if !truth_seen {
             rec.unstable = rec.outcome(Phase::Stability).map(Outcome::is_unstable);
         }
@@ -182,12 +249,18 @@ pub fn episodes_schema() -> SchemaRef {
         Field::new("lever_arm_m", DataType::Float32, true),
         Field::new("shake_accel_mps2", DataType::Float32, true),
         Field::new("actual_force_n", DataType::Float32, true),
+        Field::new("slip_starts_ns", slip_list_type(), true),
+        Field::new("slip_ends_ns", slip_list_type(), true),
     ]);
     let meta = [
         ("temu.table".to_string(), "episodes".to_string()),
         ("temu.schema_version".to_string(), EPISODES_SCHEMA_VERSION.to_string()),
     ];
     Arc::new(Schema::new(fields).with_metadata(meta.into_iter().collect()))
+}
+
+fn slip_list_type() -> DataType {
+    DataType::List(Arc::new(Field::new("item", DataType::Int64, false)))
 }
 
 /// Episodes → one RecordBatch.
@@ -207,7 +280,22 @@ pub fn episodes_to_batch(recs: &[EpisodeRecord]) -> Result<RecordBatch, ArrowErr
     let mut observable = Float32Builder::with_capacity(n);
     let mut actual_force = Float32Builder::with_capacity(n);
     let mut hidden: Vec<Float32Builder> = (0..4).map(|_| Float32Builder::with_capacity(n)).collect();
+    let item = Arc::new(Field::new("item", DataType::Int64, false));
+    let mut slip_starts = ListBuilder::new(Int64Builder::new()).with_field(item.clone());
+    let mut slip_ends = ListBuilder::new(Int64Builder::new()).with_field(item);
     for r in recs {
+        match &r.slips {
+            Some(slips) => {
+                slip_starts.values().append_slice(&slips.iter().map(|s| s.start_ns).collect::<Vec<_>>());
+                slip_ends.values().append_slice(&slips.iter().map(|s| s.end_ns).collect::<Vec<_>>());
+                slip_starts.append(true);
+                slip_ends.append(true);
+            }
+            None => {
+                slip_starts.append_null();
+                slip_ends.append_null();
+            }
+        }
         episode.append_value(r.episode);
         object.append_value(&r.object);
         force.append_value(r.force_level_n);
@@ -246,6 +334,8 @@ pub fn episodes_to_batch(recs: &[EpisodeRecord]) -> Result<RecordBatch, ArrowErr
     cols.push(Arc::new(observable.finish()));
     cols.extend(hidden.iter_mut().map(|b| Arc::new(b.finish()) as ArrayRef));
     cols.push(Arc::new(actual_force.finish()));
+    cols.push(Arc::new(slip_starts.finish()));
+    cols.push(Arc::new(slip_ends.finish()));
     RecordBatch::try_new(episodes_schema(), cols)
 }
 
@@ -292,6 +382,8 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, Ba
     let oracle: &Float32Array = col(batch, "oracle_p_unstable")?;
     let observable: Option<&Float32Array> = optional_col(batch, "observable_oracle_p_unstable")?;
     let actual_force: Option<&Float32Array> = optional_col(batch, "actual_force_n")?;
+    let slip_starts: Option<&ListArray> = optional_col(batch, "slip_starts_ns")?;
+    let slip_ends: Option<&ListArray> = optional_col(batch, "slip_ends_ns")?;
     let hidden_names = ["mass_kg", "friction", "lever_arm_m", "shake_accel_mps2"];
     let hidden: Vec<&Float32Array> = hidden_names.iter().map(|n| col(batch, n)).collect::<Result<_, _>>()?;
 
@@ -333,6 +425,7 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, Ba
             }
             _ => None,
         };
+        let slips = slips_at(slip_starts, slip_ends, i)?;
         out.push(EpisodeRecord {
             episode: episode.value(i),
             object: object.value(i).to_string(),
@@ -347,7 +440,52 @@ pub fn episodes_from_batch(batch: &RecordBatch) -> Result<Vec<EpisodeRecord>, Ba
             oracle_p_unstable: opt_f32(oracle, i),
             observable_oracle_p_unstable: observable.and_then(|a| opt_f32(a, i)),
             hidden,
+            slips,
         });
     }
     Ok(out)
+}
+
+/// The slip intervals of row `i`: both lists null (or both columns absent)
+/// is unknown; otherwise both must be set, of equal length, each interval
+/// non-empty and the intervals in order without overlap.
+fn slips_at(starts: Option<&ListArray>, ends: Option<&ListArray>, i: usize) -> Result<Option<Vec<SlipInterval>>, BatchError> {
+    let bad = |detail: String| BatchError::InvalidValue { column: "slip_starts_ns".into(), row: i, detail };
+    let (starts, ends) = match (starts, ends) {
+        (None, None) => return Ok(None),
+        (Some(s), Some(e)) => (s, e),
+        _ => return Err(bad("slip_starts_ns and slip_ends_ns come together".into())),
+    };
+    match (starts.is_null(i), ends.is_null(i)) {
+        (true, true) => return Ok(None),
+        (false, false) => {}
+        _ => return Err(bad("one of slip_starts_ns / slip_ends_ns is null".into())),
+    }
+    let (s, e) = (starts.value(i), ends.value(i));
+    let as_i64 = |a: &ArrayRef, name: &str| -> Result<Int64Array, BatchError> {
+        let v = a.as_any().downcast_ref::<Int64Array>().ok_or_else(|| BatchError::ColumnType {
+            column: name.into(),
+            expected: slip_list_type(),
+            found: a.data_type().clone(),
+        })?;
+        if v.null_count() > 0 {
+            return Err(BatchError::UnexpectedNull { column: name.into(), row: i });
+        }
+        Ok(v.clone())
+    };
+    let (s, e) = (as_i64(&s, "slip_starts_ns")?, as_i64(&e, "slip_ends_ns")?);
+    if s.len() != e.len() {
+        return Err(bad(format!("{} starts but {} ends", s.len(), e.len())));
+    }
+    let mut out = Vec::with_capacity(s.len());
+    let mut last_end = i64::MIN;
+    for k in 0..s.len() {
+        let (a, b) = (s.value(k), e.value(k));
+        if a >= b || a < last_end {
+            return Err(bad(format!("interval {k} [{a}, {b}) is empty or overlaps the one before")));
+        }
+        last_end = b;
+        out.push(SlipInterval { start_ns: a, end_ns: b });
+    }
+    Ok(Some(out))
 }

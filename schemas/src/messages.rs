@@ -331,6 +331,14 @@ pub enum EventKind {
         /// redrawn from their priors in each rollout).
         observable_oracle_p_unstable: Option<f32>,
     },
+    /// Ground truth of the object's slip in the hand: from `header.stamp_ns`
+    /// on, the object is slipping (`true`: gross slip at the contact, the
+    /// load beyond what friction holds) or not (`false`: stuck, dropped, or
+    /// not held). A source that knows it (the simulator) reports the state
+    /// when the episode starts and at every change, in real time; the
+    /// episodes table summarises the changes as slip intervals. A real robot
+    /// has no such sensor and sends none.
+    SlipState { slipping: bool },
 }
 
 /// An episode event. Every event repeats the episode's identity so a consumer

@@ -62,6 +62,9 @@
 //!                            bit 1 observable oracle (no other bits), then
 //!                            one f32 per set bit, full first (flags 0 and 1
 //!                            are the encoding before the observable oracle)
+//!       4 slip state       slipping u8 (0 false, 1 true; added after 1–3,
+//!                          under the same schema version: an older decoder
+//!                          rejects it as an unknown kind)
 //! ```
 //!
 //! Fixed sizes: prefix 6, header 16, ft body 24, gripper body 12, joints body
@@ -95,6 +98,7 @@ const GT_UNSTABLE_NONE: u8 = 255;
 const KIND_PHASE_START: u8 = 1;
 const KIND_PHASE_OUTCOME: u8 = 2;
 const KIND_GROUND_TRUTH: u8 = 3;
+const KIND_SLIP_STATE: u8 = 4;
 
 /// Why bytes are not a valid encoding (or, from [`validate`], why a message
 /// has no valid encoding). Cheap to build and compare: no allocation.
@@ -155,6 +159,7 @@ pub fn encoded_len(msg: &Message) -> usize {
                             + if oracle_p_unstable.is_some() { 4 } else { 0 }
                             + if observable_oracle_p_unstable.is_some() { 4 } else { 0 }
                     }
+                    EventKind::SlipState { .. } => 1,
                 };
                 8 + 1 + e.object.len() + 4 + 1 + 1 + kind
             }
@@ -231,6 +236,10 @@ pub fn encode_into(msg: &Message, out: &mut Vec<u8>) {
                     for p in [oracle_p_unstable, observable_oracle_p_unstable].into_iter().flatten() {
                         out.extend_from_slice(&p.to_bits().to_le_bytes());
                     }
+                }
+                EventKind::SlipState { slipping } => {
+                    out.push(KIND_SLIP_STATE);
+                    out.push(u8::from(slipping));
                 }
             }
         }
@@ -536,6 +545,7 @@ fn read_event(r: &mut Reader<'_>, header: Header) -> Result<EpisodeEvent, Decode
             };
             EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable }
         }
+        KIND_SLIP_STATE => EventKind::SlipState { slipping: r.tag("event.slipping", flag)? },
         value => return Err(DecodeError::InvalidEnum { field: "event.kind", value }),
     };
     Ok(EpisodeEvent { header, episode, object, force_level_n, pose, kind })

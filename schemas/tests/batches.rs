@@ -68,7 +68,7 @@ fn schemas_have_the_documented_columns() {
     assert_eq!(
         names(Stream::Events),
         "stamp_ns seq episode object force_level_n pose kind phase outcome unstable slip_onset_ns oracle_p_unstable \
-         observable_oracle_p_unstable"
+         observable_oracle_p_unstable slipping"
     );
 }
 
@@ -84,7 +84,7 @@ fn schema_types_nullability_and_metadata() {
         let nullable: Vec<&str> =
             schema.fields().iter().filter(|f| f.is_nullable()).map(|f| f.name().as_str()).collect();
         let want: &[&str] = if s == Stream::Events {
-            &["phase", "outcome", "unstable", "slip_onset_ns", "oracle_p_unstable", "observable_oracle_p_unstable"]
+            &["phase", "outcome", "unstable", "slip_onset_ns", "oracle_p_unstable", "observable_oracle_p_unstable", "slipping"]
         } else {
             &[]
         };
@@ -284,8 +284,8 @@ fn missing_columns_are_rejected() {
     for s in Stream::ALL {
         let batch = sample_batch(s);
         for name in column_names(s) {
-            if name == "observable_oracle_p_unstable" {
-                continue; // optional: see the next test
+            if name == "observable_oracle_p_unstable" || name == "slipping" {
+                continue; // optional: see the next test and slip_state_events_use_only_their_column
             }
             match back(s, &without(&batch, &name)) {
                 Err(BatchError::MissingColumn(c)) => assert_eq!(c, name),
@@ -321,6 +321,52 @@ fn events_written_before_the_observable_oracle_still_read() {
         }
     }
     assert!(saw_one, "the sample has an observable oracle to lose");
+}
+
+#[test]
+fn slip_state_events_use_only_their_column() {
+    let ev = |t: i64, kind: EventKind| {
+        Message::Event(EpisodeEvent {
+            header: Header { stamp_ns: t, seq: t as u64 },
+            episode: 3,
+            object: "mug".into(),
+            force_level_n: 15.0,
+            pose: 2,
+            kind,
+        })
+    };
+    let msgs = vec![
+        ev(0, EventKind::SlipState { slipping: false }),
+        ev(1, EventKind::PhaseStart { phase: Phase::Stability }),
+        ev(2, EventKind::SlipState { slipping: true }),
+    ];
+    let batch = batches::to_record_batch(Stream::Events, &msgs).unwrap();
+    let kinds = batch.column_by_name("kind").unwrap().as_any().downcast_ref::<StringArray>().unwrap();
+    assert_eq!(kinds.value(2), "slip_state");
+    assert_eq!(back(Stream::Events, &batch).unwrap(), msgs);
+    // Null on a slip_state row, set on another kind's row, another kind's column set on a slip_state row.
+    let slipping = |v: Vec<Option<bool>>| Arc::new(BooleanArray::from(v)) as ArrayRef;
+    assert!(matches!(
+        back(Stream::Events, &replace(&batch, "slipping", slipping(vec![Some(false), None, None]))),
+        Err(BatchError::UnexpectedNull { column, row: 2 }) if column == "slipping"
+    ));
+    assert!(matches!(
+        back(Stream::Events, &replace(&batch, "slipping", slipping(vec![Some(false), Some(true), Some(true)]))),
+        Err(BatchError::InvalidValue { column, row: 1, .. }) if column == "slipping"
+    ));
+    let unstable = Arc::new(BooleanArray::from(vec![Some(true), None, None]));
+    assert!(matches!(
+        back(Stream::Events, &replace(&batch, "unstable", unstable)),
+        Err(BatchError::InvalidValue { column, row: 0, .. }) if column == "unstable"
+    ));
+    // Archives written before the column read as before; a slip_state row cannot be read without it.
+    let old = sample_batch(Stream::Events);
+    let bytes = |m: Vec<Message>| m.iter().map(temu_schemas::wire::encode).collect::<Vec<_>>(); // NaN oracles: compare bits
+    assert_eq!(bytes(back(Stream::Events, &without(&old, "slipping")).unwrap()), bytes(back(Stream::Events, &old).unwrap()));
+    assert!(matches!(
+        back(Stream::Events, &without(&batch, "slipping")),
+        Err(BatchError::UnexpectedNull { column, row: 0 }) if column == "slipping"
+    ));
 }
 
 #[test]

@@ -3,9 +3,9 @@
 
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, RecordBatch, StringArray};
+use arrow::array::{ArrayRef, Int64Builder, ListBuilder, RecordBatch, StringArray};
 use temu_schemas::batches::BatchError;
-use temu_schemas::episodes::{episodes_from_batch, episodes_schema, episodes_to_batch, EpisodeRecord, HiddenPhysics};
+use temu_schemas::episodes::{episodes_from_batch, episodes_schema, episodes_to_batch, EpisodeRecord, HiddenPhysics, SlipInterval};
 use temu_schemas::{EpisodeEvent, EventKind, Header, Outcome, Phase};
 
 fn ev(t: i64, kind: EventKind) -> EpisodeEvent {
@@ -76,4 +76,92 @@ fn bad_tables_are_rejected() {
     assert!(matches!(episodes_from_batch(&bad), Err(BatchError::InvalidValue { ref column, .. }) if column == "stability_outcome"));
     let no_label = batch.project(&(0..batch.num_columns()).filter(|c| *c != 0).collect::<Vec<_>>()).unwrap();
     assert!(matches!(episodes_from_batch(&no_label), Err(BatchError::MissingColumn(ref c)) if c == "episode"));
+}
+
+fn slip(slipping: bool) -> EventKind {
+    EventKind::SlipState { slipping }
+}
+
+fn iv(start_ns: i64, end_ns: i64) -> SlipInterval {
+    SlipInterval { start_ns, end_ns }
+}
+
+#[test]
+fn slip_states_become_intervals() {
+    // Without slip_state events the intervals are unknown, not empty.
+    let r = EpisodeRecord::from_events(&events(Some(Outcome::Slip), true)).unwrap();
+    assert_eq!(r.slips, None);
+    assert_eq!((r.slipping_at(25), r.since_slip_ns(25)), (None, None));
+
+    // The state at the start, changes in any order, one still open at the end (30, the last event).
+    let mut v = events(Some(Outcome::Slip), false);
+    v.extend([ev(26, slip(false)), ev(0, slip(false)), ev(22, slip(true)), ev(28, slip(true)), ev(29, slip(true))]);
+    let r = EpisodeRecord::from_events(&v).unwrap();
+    assert_eq!(r.slips, Some(vec![iv(22, 26), iv(28, 30)]));
+    assert_eq!(r.slipping_at(21), Some(false));
+    assert_eq!(r.slipping_at(22), Some(true), "intervals include their start");
+    assert_eq!(r.slipping_at(26), Some(false), "and exclude their end");
+    assert_eq!(r.since_slip_ns(21), None, "no slip yet");
+    assert_eq!(r.since_slip_ns(24), Some(0));
+    assert_eq!(r.since_slip_ns(27), Some(1), "the latest slip ended at 26");
+    assert_eq!(r.since_slip_ns(29), Some(0));
+
+    // Reported, never slipped: known and empty.
+    let mut v = events(Some(Outcome::Pass), false);
+    v.push(ev(0, slip(false)));
+    let r = EpisodeRecord::from_events(&v).unwrap();
+    assert_eq!(r.slips, Some(vec![]));
+    assert_eq!((r.slipping_at(25), r.since_slip_ns(25)), (Some(false), None));
+}
+
+#[test]
+fn slip_intervals_round_trip_and_older_tables_read_without_them() {
+    let mut a = EpisodeRecord::from_events(&events(Some(Outcome::Slip), true)).unwrap();
+    a.slips = Some(vec![iv(21, 23), iv(25, 29)]);
+    let mut b = a.clone();
+    b.slips = Some(vec![]);
+    let c = EpisodeRecord::from_events(&events(None, false)).unwrap();
+    let batch = episodes_to_batch(&[a.clone(), b.clone(), c.clone()]).unwrap();
+    assert_eq!(episodes_from_batch(&batch).unwrap(), vec![a.clone(), b, c]);
+
+    let keep: Vec<usize> = (0..batch.num_columns())
+        .filter(|&i| !batch.schema().field(i).name().starts_with("slip_") || batch.schema().field(i).name() == "slip_onset_ns")
+        .collect();
+    let old = batch.project(&keep).unwrap();
+    assert!(old.column_by_name("slip_starts_ns").is_none());
+    assert!(episodes_from_batch(&old).unwrap().iter().all(|r| r.slips.is_none()));
+
+    // Lists that disagree, or intervals out of order, are refused.
+    let lists = |rows: &[Option<Vec<i64>>]| -> ArrayRef {
+        let mut b = ListBuilder::new(Int64Builder::new())
+            .with_field(Arc::new(arrow::datatypes::Field::new("item", arrow::datatypes::DataType::Int64, false)));
+        for r in rows {
+            match r {
+                Some(v) => {
+                    b.values().append_slice(v);
+                    b.append(true);
+                }
+                None => b.append_null(),
+            }
+        }
+        Arc::new(b.finish())
+    };
+    let one = episodes_to_batch(&[a]).unwrap();
+    let with = |starts: Option<Vec<i64>>, ends: Option<Vec<i64>>| {
+        let mut cols: Vec<ArrayRef> = one.columns().to_vec();
+        cols[one.schema().index_of("slip_starts_ns").unwrap()] = lists(&[starts]);
+        cols[one.schema().index_of("slip_ends_ns").unwrap()] = lists(&[ends]);
+        episodes_from_batch(&RecordBatch::try_new(one.schema(), cols).unwrap())
+    };
+    assert_eq!(with(None, None).unwrap()[0].slips, None);
+    assert_eq!(with(Some(vec![1]), Some(vec![2])).unwrap()[0].slips, Some(vec![iv(1, 2)]));
+    for (starts, ends) in [
+        (Some(vec![1]), None),
+        (Some(vec![1, 5]), Some(vec![2])),
+        (Some(vec![3]), Some(vec![3])),
+        (Some(vec![1, 2]), Some(vec![4, 6])),
+    ] {
+        let r = with(starts.clone(), ends.clone());
+        assert!(matches!(r, Err(BatchError::InvalidValue { ref column, .. }) if column == "slip_starts_ns"), "{starts:?} {ends:?}: {r:?}");
+    }
 }

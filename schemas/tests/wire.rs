@@ -156,6 +156,18 @@ fn event_layout_is_as_documented() {
     bad[at] = 6;
     assert!(matches!(wire::decode(&bad), Err(DecodeError::InvalidEnum { field: "event.oracle_flags", value: 6 })));
 
+    // Slip state: kind 4, then 0 or 1; anything else is refused.
+    for (slipping, byte) in [(false, 0u8), (true, 1)] {
+        let m = event_msg("", EventKind::SlipState { slipping });
+        let bytes = wire::encode(&m);
+        assert_eq!(bytes.len(), wire::encoded_len(&m));
+        assert_eq!(&bytes[bytes.len() - 2..], &[4, byte]);
+        assert_eq!(wire::decode(&bytes).unwrap(), m);
+    }
+    let mut bad = wire::encode(&event_msg("", EventKind::SlipState { slipping: true }));
+    *bad.last_mut().unwrap() = 2;
+    assert!(matches!(wire::decode(&bad), Err(DecodeError::InvalidEnum { field: "event.slipping", value: 2 })));
+
     let po = event_msg("", EventKind::PhaseOutcome { phase: Phase::Stability, outcome: Outcome::Drop });
     let bytes = wire::encode(&po);
     // episode, empty name, force 5.0, pose 6, kind 2, phase 3 (stability), outcome 2 (drop)
@@ -322,7 +334,8 @@ fn event_tags_and_flags_are_strict() {
     };
     let bad = |field, value| Err(DecodeError::InvalidEnum { field, value });
     assert_eq!(with(0, &[]), bad("event.kind", 0));
-    assert_eq!(with(4, &[]), bad("event.kind", 4));
+    assert_eq!(with(5, &[]), bad("event.kind", 5));
+    assert_eq!(with(4, &[2]), bad("event.slipping", 2));
     assert_eq!(with(1, &[0]), bad("event.phase", 0));
     assert_eq!(with(1, &[7]), bad("event.phase", 7));
     assert_eq!(with(2, &[1, 3]), bad("event.outcome", 3));

@@ -62,6 +62,19 @@ def test_joint_states_and_events_columns(archive: Path):
     assert joints.schema.field("position").type.list_size == 6
     events = ds.dataset(archive / "robot=r0" / "stream=events", format="parquet").to_table()
     kinds = set(events["kind"].to_pylist())
-    assert kinds == {"phase_start", "phase_outcome", "ground_truth"}
+    assert kinds == {"phase_start", "phase_outcome", "ground_truth", "slip_state"}
     truth = events.filter(pc.equal(events["kind"], "ground_truth"))
     assert truth.num_rows == 3
+    # The slip state: once at each episode's start (not slipping), then at every change; `slipping` set on
+    # exactly those rows.
+    slips = events.filter(pc.equal(events["kind"], "slip_state"))
+    assert slips["slipping"].null_count == 0
+    assert events.filter(pc.not_equal(events["kind"], "slip_state"))["slipping"].null_count == events.num_rows - slips.num_rows
+    per_episode = {}
+    for r in slips.to_pylist():
+        per_episode.setdefault(r["episode"], []).append((r["stamp_ns"], r["slipping"]))
+    assert len(per_episode) == 3
+    for states in per_episode.values():
+        states.sort()
+        assert states[0][1] is False
+        assert all(a[1] != b[1] for a, b in zip(states, states[1:])), "each event is a change"

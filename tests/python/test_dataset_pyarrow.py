@@ -142,6 +142,35 @@ def test_one_decision_window_per_labelled_episode(built):
     assert info["summary"]["episodes_excluded"] == len(eps) - len(labelled)
 
 
+def test_window_slip_state_follows_the_archives_slip_intervals(tmp_path):
+    # The simulator's slip ground truth, read with pyarrow alone: the episodes table's intervals, and each window's
+    # state at its last nanosecond. (Seed 2's first six episodes: three unstable.)
+    archive, out = tmp_path / "archive", tmp_path / "dataset"
+    subprocess.run([TEMU, "sim", "--episodes", "6", "--seed", "2", "--out", str(archive)], check=True)
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(out), "--seed", "1", "--sliding", "--slip-state"], check=True)
+    eps = ds.dataset(archive / "episodes", format="parquet", partitioning="hive").to_table().to_pylist()
+    slips = {e["episode"]: list(zip(e["slip_starts_ns"], e["slip_ends_ns"])) for e in eps}
+    assert all(e["slip_starts_ns"] is not None for e in eps), "the simulator reports every episode's slips"
+    assert any(slips.values()), "six episodes hold a slip"
+    rows = pq.read_table(out / "windows", columns=["episode", "end_ns", "slipping", "since_slip_ns"]).to_pylist()
+    seen = {True: 0, False: 0}
+    for r in rows:
+        t = r["end_ns"] - 1
+        inside = [a <= t < b for a, b in slips[r["episode"]]]
+        ended = [t - b for a, b in slips[r["episode"]] if b <= t]
+        assert r["slipping"] == any(inside)
+        assert r["since_slip_ns"] == (0 if any(inside) else min(ended) if ended else None)
+        seen[r["slipping"]] += 1
+    assert seen[True] > 0 and seen[False] > 0
+    assert json.loads((out / "dataset.json").read_text())["slip_state"] is True
+    # Without --slip-state the columns are not there (and the dataset's bytes are what they were before them).
+    plain = tmp_path / "plain"
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(plain), "--seed", "1", "--sliding"], check=True)
+    names = pq.read_schema(next((plain / "windows").glob("*.parquet"))).names
+    assert "slipping" not in names and "since_slip_ns" not in names
+    assert "slip_state" not in json.loads((plain / "dataset.json").read_text())
+
+
 def test_each_split_rule_gets_the_statistics_of_its_own_training_windows(frames):
     """No leakage: the spec a model trained on a split embeds standardises with that split's training windows
     only (the leave-objects-out test objects never enter the objects split's statistics)."""
@@ -181,3 +210,23 @@ def test_each_split_rule_gets_the_statistics_of_its_own_training_windows(frames)
     cfg = default_run_config(1)
     with pytest.raises(ConfigError, match="for_split"):
         train(ds, cfg, out / "never")
+
+
+def test_the_dataset_hash_does_not_depend_on_where_the_archive_and_dataset_lie(built, tmp_path):
+    # The report reuses finished runs by the dataset's hash: a rebuild of the same archive elsewhere must match.
+    import shutil
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "models"))
+    from temu_models.data import dataset_hash
+
+    archive, _ = built
+    moved = tmp_path / "elsewhere" / "archive"
+    shutil.copytree(archive, moved)
+    a, b, c = tmp_path / "a", tmp_path / "b" / "dataset", tmp_path / "c"
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(a), "--seed", "1"], check=True)
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(moved), "--out", str(b), "--seed", "1"], check=True)
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(moved), "--out", str(c), "--seed", "2"], check=True)
+    assert json.loads((a / "dataset.json").read_text())["archive"] != json.loads((b / "dataset.json").read_text())["archive"]
+    assert dataset_hash(a) == dataset_hash(b)
+    assert dataset_hash(a) != dataset_hash(c), "another split seed is another dataset"

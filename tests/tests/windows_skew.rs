@@ -208,7 +208,24 @@ async fn builder_equals_live(jpeg: Option<u8>, onset: bool) {
     for (key, want) in &offline {
         match live.get(key) {
             Some(got) => {
-                assert!(got == want, "window {key:?} differs between builder and live service");
+                if got != want {
+                    let what: Vec<String> = want
+                        .0
+                        .iter()
+                        .filter_map(|(name, (v, m))| match got.0.get(name) {
+                            None => Some(format!("{name}: absent live")),
+                            Some((_, gm)) if gm != m => Some(format!("{name}: mask live {gm:?} offline {m:?}")),
+                            Some((gv, _)) if gv != v => {
+                                Some(format!("{name}: {} of {} values differ", gv.iter().zip(v).filter(|(a, b)| a != b).count(), v.len()))
+                            }
+                            _ => None,
+                        })
+                        .collect();
+                    panic!(
+                        "window {key:?} differs between builder and live service: {what:?}; reference found live {} offline {}",
+                        got.1, want.1
+                    );
+                }
                 compared += 1;
             }
             None => missing.push(key.clone()),

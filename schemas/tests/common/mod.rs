@@ -91,6 +91,7 @@ pub fn event_kind() -> impl Strategy<Value = EventKind> {
             .prop_map(|(unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable)| {
                 EventKind::GroundTruth { unstable, slip_onset_ns, oracle_p_unstable, observable_oracle_p_unstable }
             }),
+        any::<bool>().prop_map(|slipping| EventKind::SlipState { slipping }),
     ]
 }
 

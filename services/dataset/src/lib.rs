@@ -54,7 +54,11 @@
 //! `time_to_onset_ns` int64 (null: `slip_onset_ns - end_ns`), `phase` utf8
 //! (the phase the episode is in at the window's last nanosecond, `none`
 //! before the first), `oracle_p_unstable` and `observable_oracle_p_unstable`
-//! float32 (null: the simulator's two oracles),
+//! float32 (null: the simulator's two oracles), with `--slip-state` `slipping` bool (null: whether
+//! the object slips in the hand at the window's last nanosecond, from the
+//! episode's slip intervals; null when the archive does not report them),
+//! `since_slip_ns` int64 (null: 0 while slipping, else how long before the
+//! last nanosecond the latest slip ended; null also before the first slip),
 //! `split_random`, `split_objects`, `split_poses` utf8 (`train` | `val` |
 //! `test`), `reference_found` bool, `dropped_non_finite` uint32, and per input:
 //!
@@ -111,6 +115,11 @@ pub struct BuildOptions {
     /// or after), so a training set thinned away from the onsets keeps every
     /// frame around them. 0: none.
     pub dense_near_onset_ns: i64,
+    /// Add the columns `slipping` and `since_slip_ns` (the archive's slip
+    /// ground truth at each window's end; the slip-onset task's labels). Off
+    /// by default: a dataset without them is written as the builds before
+    /// they existed wrote it.
+    pub slip_state: bool,
     /// How the windows are stored.
     pub layout: Layout,
     /// Worker threads (0: one per core). The output does not depend on it.
@@ -132,6 +141,7 @@ impl BuildOptions {
             sliding: false,
             stride: 1,
             dense_near_onset_ns: 0,
+            slip_state: false,
             layout: Layout::Frames,
             threads: 0,
             chunk_episodes: 0,
@@ -830,6 +840,10 @@ struct Rows {
     phase: StringBuilder,
     oracle: Float32Builder,
     observable_oracle: Float32Builder,
+    /// `slipping` / `since_slip_ns` are written ([`BuildOptions::slip_state`]).
+    slip_state: bool,
+    slipping: BooleanBuilder,
+    since_slip: Int64Builder,
     splits: [StringBuilder; 3],
     reference: BooleanBuilder,
     non_finite: UInt32Builder,
@@ -840,7 +854,7 @@ struct Rows {
     len: usize,
 }
 
-fn table_schema(spec: &WindowSpec, layout: Layout) -> SchemaRef {
+fn table_schema(spec: &WindowSpec, layout: Layout, slip_state: bool) -> SchemaRef {
     let mut fields = vec![
         Field::new("robot", DataType::Utf8, false),
         Field::new("episode", DataType::UInt64, false),
@@ -855,12 +869,18 @@ fn table_schema(spec: &WindowSpec, layout: Layout) -> SchemaRef {
         Field::new("phase", DataType::Utf8, false),
         Field::new("oracle_p_unstable", DataType::Float32, true),
         Field::new("observable_oracle_p_unstable", DataType::Float32, true),
+    ];
+    if slip_state {
+        fields.push(Field::new("slipping", DataType::Boolean, true));
+        fields.push(Field::new("since_slip_ns", DataType::Int64, true));
+    }
+    fields.extend([
         Field::new("split_random", DataType::Utf8, false),
         Field::new("split_objects", DataType::Utf8, false),
         Field::new("split_poses", DataType::Utf8, false),
         Field::new("reference_found", DataType::Boolean, false),
         Field::new("dropped_non_finite", DataType::UInt32, false),
-    ];
+    ]);
     let image_names: Vec<&str> = image_streams(spec).iter().map(|s| s.name()).collect();
     for name in spec.input_names() {
         let shape = spec.input_shape(name).expect("named by the spec");
@@ -901,7 +921,7 @@ fn table_schema(spec: &WindowSpec, layout: Layout) -> SchemaRef {
 }
 
 impl Rows {
-    fn new(spec: &WindowSpec, layout: Layout) -> Rows {
+    fn new(spec: &WindowSpec, layout: Layout, slip_state: bool) -> Rows {
         let names: Vec<String> = spec.input_names().into_iter().map(String::from).collect();
         let images: Vec<&str> = image_streams(spec).iter().map(|s| s.name()).collect();
         let image_of: Vec<Option<usize>> = names.iter().map(|n| images.iter().position(|i| i == n)).collect();
@@ -930,7 +950,8 @@ impl Rows {
             })
             .collect();
         Rows {
-            schema: table_schema(spec, layout),
+            schema: table_schema(spec, layout, slip_state),
+            slip_state,
             references: images.iter().map(|_| Int64Builder::new()).collect(),
             names,
             image_of,
@@ -947,6 +968,8 @@ impl Rows {
             phase: StringBuilder::new(),
             oracle: Float32Builder::new(),
             observable_oracle: Float32Builder::new(),
+            slipping: BooleanBuilder::new(),
+            since_slip: Int64Builder::new(),
             splits: [StringBuilder::new(), StringBuilder::new(), StringBuilder::new()],
             reference: BooleanBuilder::new(),
             non_finite: UInt32Builder::new(),
@@ -975,6 +998,10 @@ impl Rows {
         self.phase.append_value(phase_at(e, end_ns - 1));
         self.oracle.append_option(e.oracle_p_unstable);
         self.observable_oracle.append_option(e.observable_oracle_p_unstable);
+        if self.slip_state {
+            self.slipping.append_option(e.slipping_at(end_ns - 1));
+            self.since_slip.append_option(e.since_slip_ns(end_ns - 1));
+        }
         for (b, split) in self.splits.iter_mut().zip([s.random, s.objects, s.poses]) {
             b.append_value(split.name());
         }
@@ -1034,6 +1061,10 @@ impl Rows {
             Arc::new(self.oracle.finish()),
             Arc::new(self.observable_oracle.finish()),
         ];
+        if self.slip_state {
+            cols.push(Arc::new(self.slipping.finish()));
+            cols.push(Arc::new(self.since_slip.finish()));
+        }
         for b in &mut self.splits {
             cols.push(Arc::new(b.finish()));
         }
@@ -1078,6 +1109,9 @@ struct DatasetInfo<'a> {
     /// The build's thinning of sliding windows (`--stride`, `--dense-near-onset-ms`).
     stride: u32,
     dense_near_onset_ns: i64,
+    /// `--slip-state`: the windows carry `slipping` / `since_slip_ns` (absent when off).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    slip_state: bool,
     spec_id: String,
     inputs: BTreeMap<&'static str, Vec<u32>>,
     /// Frames layout: rows of each `frames/<input>/` table, and how `ft` /
@@ -1216,7 +1250,7 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
         }
         frame_rows = Some(vec![0; images.len()]);
     }
-    let mut rows = Rows::new(&spec, opts.layout);
+    let mut rows = Rows::new(&spec, opts.layout, opts.slip_state);
     let mut writer = ArrowWriter::try_new(File::create(&temp)?, rows.schema.clone(), Some(props))?;
     let mut summary = BuildSummary { spec_id: spec.id(), episodes_excluded: plan.excluded, ..Default::default() };
     let mut split_counts: BTreeMap<String, BTreeMap<&'static str, u64>> = BTreeMap::new();
@@ -1327,6 +1361,7 @@ pub fn build(opts: &BuildOptions, mut progress: impl FnMut(u64, u64)) -> Result<
         seed: opts.seed,
         stride: opts.stride,
         dense_near_onset_ns: opts.dense_near_onset_ns,
+        slip_state: opts.slip_state,
         spec_id: spec.id(),
         inputs: spec.input_names().into_iter().map(|n| (n, spec.input_shape(n).expect("named by the spec"))).collect(),
         values: (opts.layout == Layout::Frames)

@@ -201,13 +201,20 @@ async fn services_talk_through_a_router_in_client_mode() {
     let announced = publisher.liveliness().declare_subscriber(selector.clone()).history(true).await.unwrap();
     let first = tokio::time::timeout(std::time::Duration::from_secs(20), announced.recv_async()).await.expect("the token through the router").unwrap();
     assert_eq!(first.key_expr().as_str(), keys::liveliness_key("recorder", "via-router").unwrap());
-    // … then as the only one a query finds.
-    let tokens = publisher.liveliness().get(selector).await.unwrap();
+    // … then as the only one a query finds (a query can still reach the router before the token's
+    // declaration has been processed there: ask again until it answers, a bounded number of times).
     let mut seen = Vec::new();
-    while let Ok(reply) = tokens.recv_async().await {
-        if let Ok(s) = reply.result() {
-            seen.push(s.key_expr().as_str().to_string());
+    for _ in 0..50 {
+        let tokens = publisher.liveliness().get(selector.clone()).await.unwrap();
+        while let Ok(reply) = tokens.recv_async().await {
+            if let Ok(s) = reply.result() {
+                seen.push(s.key_expr().as_str().to_string());
+            }
         }
+        if !seen.is_empty() {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     }
     assert_eq!(seen, vec![keys::liveliness_key("recorder", "via-router").unwrap()]);
     let robot = RobotId::new("r2").unwrap();

@@ -203,6 +203,17 @@ impl Simulator {
             }
             push(t.phase_start_ns(i), EventKind::PhaseStart { phase });
         }
+        // Slip ground truth: the state from the episode's start, then every
+        // change, at the physics sample where it happens.
+        let mut slipping = false;
+        push(t.start_ns, EventKind::SlipState { slipping });
+        for (i, s) in traj.samples.iter().enumerate() {
+            let now = s.slip.slipping && !s.slip.dropped && !s.kin.released;
+            if now != slipping {
+                slipping = now;
+                push(t.start_ns + i as i64 * physics::DT_NS, EventKind::SlipState { slipping });
+            }
+        }
         let last = t.end_ns() - physics::DT_NS;
         push(last, EventKind::PhaseStart { phase: Phase::Done });
         let stability = traj.tallies[2].outcome(p);

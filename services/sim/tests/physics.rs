@@ -120,6 +120,44 @@ fn slip_onsets_only_in_unstable_episodes_and_within_the_shake() {
 }
 
 #[test]
+fn slip_state_events_give_the_slip_intervals_and_the_onset() {
+    let eps = episodes(60, 21);
+    let (mut unstable_slipping_ms, mut stable_slipping_ms, mut stable) = (0i64, 0i64, 0);
+    for e in &eps {
+        let r = &e.record;
+        let slips = r.slips.as_ref().expect("the simulator reports the slip state");
+        let first = e.messages.iter().find_map(|m| match m {
+            temu_schemas::Message::Event(ev) if matches!(ev.kind, EventKind::SlipState { .. }) => Some(ev),
+            _ => None,
+        });
+        let first = first.expect("a slip_state event");
+        assert_eq!((first.header.stamp_ns, first.kind), (r.start_ns, EventKind::SlipState { slipping: false }));
+        let Some(start) = r.phase_start(Phase::Stability) else { continue };
+        let end = r.phase_start(Phase::Retract).unwrap();
+        let in_shake: i64 = slips.iter().map(|i| (i.end_ns.min(end) - i.start_ns.max(start)).max(0)).sum::<i64>() / 1_000_000;
+        match r.unstable {
+            Some(true) => {
+                // The onset is the first slip of the shake.
+                let onset = r.slip_onset_ns.unwrap();
+                // (A slip carried over from the pose phase counts from the shake's start when no new one begins.)
+                let first_in_shake = slips.iter().find(|i| i.start_ns >= start).map_or(start, |i| i.start_ns);
+                assert_eq!(first_in_shake, onset, "episode {}", r.episode);
+                assert_eq!(r.slipping_at(onset), Some(true));
+                unstable_slipping_ms += in_shake;
+            }
+            Some(false) => {
+                stable += 1;
+                stable_slipping_ms += in_shake;
+            }
+            None => {}
+        }
+    }
+    // Unstable grasps slip for a good part of the shake (stick–slip), stable ones hardly ever.
+    assert!(unstable_slipping_ms > 20 * stable_slipping_ms.max(1), "{unstable_slipping_ms} vs {stable_slipping_ms} ms");
+    assert!(stable > 20);
+}
+
+#[test]
 fn oracle_accuracy_is_informative_but_not_perfect() {
     let eps = episodes(150, 31);
     let stats = LabelStats::of(&eps.iter().map(|e| e.record.clone()).collect::<Vec<_>>());

@@ -40,6 +40,11 @@ pub enum DatasetCommand {
         /// within this many ms of its episode's slip onset (ground truth).
         #[arg(long, value_name = "MS", default_value_t = 0)]
         dense_near_onset_ms: u32,
+        /// Add the columns `slipping` and `since_slip_ns`: the archive's slip
+        /// ground truth at each window's end (the simulator's `slip_state`
+        /// events; null where the archive has none), for the slip-onset task.
+        #[arg(long)]
+        slip_state: bool,
         /// How windows are stored: `frames` (each prepared frame once, windows
         /// as frame indices; dataset version 2) or `rows` (every window as the
         /// model's f32 tensors; version 1). README "The dataset builder".
@@ -62,7 +67,19 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
             println!("{}", WindowSpec::seeds_default().to_json());
             Ok(())
         }
-        DatasetCommand::Build { archive, spec, out, seed, sliding, stride, dense_near_onset_ms, layout, threads, chunk_episodes } => {
+        DatasetCommand::Build {
+            archive,
+            spec,
+            out,
+            seed,
+            sliding,
+            stride,
+            dense_near_onset_ms,
+            slip_state,
+            layout,
+            threads,
+            chunk_episodes,
+        } => {
             let spec = match spec {
                 Some(p) => load_spec(&p)?,
                 None => WindowSpec::seeds_default(),
@@ -78,6 +95,7 @@ pub fn run(cmd: DatasetCommand) -> Result<()> {
                 sliding,
                 stride,
                 dense_near_onset_ns: i64::from(dense_near_onset_ms) * 1_000_000,
+                slip_state,
                 layout,
                 threads,
                 chunk_episodes,

@@ -61,7 +61,8 @@ fn a_restarted_stream_resets_and_loses_nothing() {
 #[test]
 fn one_sample_an_hour_ahead_is_refused_and_changes_nothing() {
     let want = streamed(messages());
-    let mid = messages().len() / 2;
+    // A sensor sample half way through (events are not the windows' to refuse).
+    let mid = (messages().len() / 2..).find(|&i| !matches!(messages()[i], Message::Event(_))).unwrap();
     let mut wild = messages()[mid].clone();
     let s_wild = wild.stream();
     wild.header_mut().stamp_ns += 3_600 * S;
