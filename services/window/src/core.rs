@@ -130,12 +130,28 @@ impl Counters {
 /// (`pixel / 255`; 0 when empty). The `f32` arithmetic of the frames'
 /// model values, in order, so the contact rule decides as it did when the
 /// core kept `f32` frames.
-fn mean_abs_diff(a: &[u8], b: &[u8]) -> f32 {
+/// Mean absolute difference of two frames' pixels as a fraction of full scale
+/// (0..=1): exactly Σ|a − b| / (255 · n), the sum taken in integers.
+///
+/// The tactile contact rule computes it for every frame of a window's
+/// reference history (30 s of frames, for every window: 0.8 ms a window at
+/// the onset spec's 16×16 when it was summed in f32, a dependent chain of
+/// additions; two thirds of the onset windowing service's CPU). Summed as
+/// integers it vectorises (a few µs). For 16×16 frames the decisions are
+/// those of the f32 sum it replaced: d is k / 65,280 for an integer k, the
+/// nearest such values lie ≥ 3·10⁻⁶ from 0.02 and 0.01 (the shipped onset
+/// spec's `change` and half of it), and the f32 sum erred by < 5·10⁻⁷.
+fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
     if a.is_empty() || a.len() != b.len() {
         return 0.0;
     }
-    let sum: f32 = a.iter().zip(b).map(|(&x, &y)| (f32::from(x) / 255.0 - f32::from(y) / 255.0).abs()).sum();
-    sum / a.len() as f32
+    // 2^24 pixels × 255 fits a u32: chunks keep the inner sum in u32 (what vectorises), whatever the frame size.
+    let sum: u64 = a
+        .chunks(1 << 24)
+        .zip(b.chunks(1 << 24))
+        .map(|(x, y)| u64::from(x.iter().zip(y).map(|(&p, &q)| u32::from(p.abs_diff(q))).sum::<u32>()))
+        .sum();
+    sum as f64 / (255.0 * a.len() as f64)
 }
 
 fn stream_index(s: Stream) -> usize {
@@ -619,6 +635,7 @@ impl Assembler {
                     let f = e.value.as_slice();
                     let b = *baseline.get_or_insert(f);
                     let d = mean_abs_diff(f, b);
+                    let change = f64::from(change);
                     if touching {
                         if d < change / 2.0 {
                             touching = false;
@@ -860,6 +877,24 @@ fn admit_values<const N: usize>(b: &mut Buffer<[f32; N]>, stamp: i64, seq: u64, 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mean_abs_diff_is_exact_and_does_not_overflow() {
+        assert_eq!(mean_abs_diff(&[0, 255, 10, 10], &[255, 255, 0, 20]), (255.0 + 0.0 + 10.0 + 10.0) / (255.0 * 4.0));
+        assert_eq!(mean_abs_diff(&[], &[]), 0.0);
+        assert_eq!(mean_abs_diff(&[1, 2], &[1]), 0.0, "frames of different sizes are never compared");
+        // More than 2^24 pixels at full difference: the chunked sum must not wrap.
+        let n = (1 << 24) + 3;
+        assert_eq!(mean_abs_diff(&vec![255u8; n], &vec![0u8; n]), 1.0);
+        // 16×16 frames: Σ|a − b| = 1306 is the least sum at or above the onset spec's 0.02, 1305 the largest below.
+        let a = [0u8; 256];
+        let mut b = [0u8; 256];
+        b[..5].fill(255);
+        b[5] = 31; // 5 × 255 + 31 = 1306
+        assert!(mean_abs_diff(&a, &b) >= f64::from(0.02f32));
+        b[5] -= 1;
+        assert!(mean_abs_diff(&a, &b) < f64::from(0.02f32));
+    }
 
     #[test]
     fn targets_are_slot_centres_inside_the_timestep() {
