@@ -59,7 +59,26 @@ impl Mode {
 /// metrics SIGSTOPped for 8 s under 8 robots ×4, RELIABILITY.md). Off, the
 /// router sends such payloads on as bytes, as the publisher did; payloads that
 /// come in shared memory still go out as references.
-pub const ROUTER_NO_SHM_PROMOTION: (&str, bool) = ("transport/shared_memory/transport_optimization/enabled", false);
+pub const ROUTER_NO_SHM_PROMOTION: (&str, bool) = NO_SHM_PROMOTION;
+
+/// Every session TEMU opens ([`ZenohConfig::to_zenoh`]) has Zenoh's implicit
+/// shared-memory pool (*transport optimization*: each payload ≥ 3 KB sent from
+/// the heap copied into a 16 MiB pool of the session) turned off, whatever a
+/// config file says. Zenoh 1.10 allocates in that pool with its *unsafe*
+/// garbage collection (`zenoh-transport` `common/shm/interop.rs`:
+/// `GarbageCollect<…, ConstBool<false>>`), which also reclaims chunks whose
+/// watchdog lapsed — no holder confirmed them within the 100-ms validation
+/// period, as happens to a reader starved of CPU — while a reader still holds
+/// them, and a chunk's generation is never advanced, so the reader cannot tell:
+/// it reads the next payload written there (read off Zenoh's source: the one
+/// allocation in it that can reuse a chunk a reader holds). Seen at 32 robots with both models
+/// on 2 cores (BENCHMARKS.md, 2026-12-22): the windowing service's pool full,
+/// its windows sent from the heap through that pool, and the inference service
+/// got windows that did not decode (`bad magic`) and windows of other ends
+/// (`jumped back in time`). Payloads TEMU puts in its own pools
+/// ([`crate::shm::ShmPool`], safe collection: only chunks no one holds) still
+/// cross in shared memory; everything else crosses as bytes.
+pub const NO_SHM_PROMOTION: (&str, bool) = ("transport/shared_memory/transport_optimization/enabled", false);
 
 /// The `[zenoh]` table of every service config.
 ///
@@ -161,6 +180,9 @@ impl ZenohConfig {
         if let Some(b) = self.shared_memory {
             set(&mut c, "transport/shared_memory/enabled", b.to_string())?;
         }
+        // Always, config file or not: see [`NO_SHM_PROMOTION`].
+        let (key, value) = NO_SHM_PROMOTION;
+        set(&mut c, key, value.to_string())?;
         if let Some(t) = &self.tls {
             for (what, p) in [("tls.ca", &t.ca), ("tls.cert", &t.cert), ("tls.key", &t.key)] {
                 if !p.is_file() {
@@ -317,6 +339,22 @@ mod tests {
         z.apply(&ZenohOverrides { mode: Some(Mode::Client), connect: vec!["tcp/10.3.3.3:7447".into()], no_multicast: true, ..Default::default() });
         assert_eq!((get(&z, "mode"), get(&z, "scouting/multicast/enabled")), ("\"client\"".into(), "false".into()));
         assert_eq!(get(&z, "connect/endpoints"), r#"["tcp/10.3.3.3:7447"]"#);
+    }
+
+    /// Zenoh's implicit pool (unsafe reclamation, [`NO_SHM_PROMOTION`]) is off in every session, even where a
+    /// config file turns it on; shared memory itself stays on unless `shared_memory = false`.
+    #[test]
+    fn the_implicit_shared_memory_pool_is_always_off() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("z.json5");
+        std::fs::write(&file, r#"{ transport: { shared_memory: { enabled: true, transport_optimization: { enabled: true } } } }"#).unwrap();
+        let (key, value) = NO_SHM_PROMOTION;
+        assert!(!value);
+        for z in [ZenohConfig::default(), ZenohConfig { config_file: Some(file), ..Default::default() }] {
+            let c = z.to_zenoh().unwrap();
+            assert_eq!(c.get_json(key).unwrap(), "false", "{z:?}");
+            assert_eq!(c.get_json("transport/shared_memory/enabled").unwrap(), "true", "{z:?}");
+        }
     }
 
     #[test]
