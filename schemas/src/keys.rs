@@ -516,18 +516,6 @@ pub fn all_streams(robot: Option<&RobotId>) -> Vec<String> {
     vec![format!("{ROOT}/{VERSION}/{r}/sensor/*"), format!("{ROOT}/{VERSION}/{r}/episode/events")]
 }
 
-/// Selectors of exactly these sensor streams: one per (robot, stream), or one
-/// per stream for every robot when `robots` is empty
-/// (`temu/v1/*/sensor/tactile`, …). What a consumer that uses only some
-/// streams subscribes to, so the others never cross the network to it.
-pub fn stream_selectors(robots: &[RobotId], streams: &[Stream]) -> Vec<String> {
-    if robots.is_empty() {
-        streams.iter().map(|s| topic_selector(None, Topic::Stream(*s))).collect()
-    } else {
-        robots.iter().flat_map(|r| streams.iter().map(move |s| stream_key(r, *s))).collect()
-    }
-}
-
 /// Selector of one topic of one robot, or of every robot with `None`
 /// (e.g. `temu/v1/*/prediction`).
 pub fn topic_selector(robot: Option<&RobotId>, topic: Topic) -> String {

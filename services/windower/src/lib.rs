@@ -1,8 +1,7 @@
 //! # temu-windower: the windowing service
 //!
-//! Subscribes to the sensor keys of the streams its spec uses, of one robot,
-//! several, or all (`temu/v1/<robot|*>/sensor/<stream>`: the streams the spec
-//! does not use never reach it), keeps one [`temu_window::Streamer`] per
+//! Subscribes to the sensor keys of one robot, several, or all
+//! (`temu/v1/<robot|*>/sensor/*`), keeps one [`temu_window::Streamer`] per
 //! robot — the same core and emit policy the offline dataset builder uses —
 //! and publishes every final window on `temu/v1/<robot>/window`
 //! ([`temu_schemas::window::encode_window`]; `window/onset` with
@@ -44,7 +43,6 @@ use temu_runtime::report::{by_robot_and_topic, Exposition, Metrics, Report, Unit
 use temu_runtime::{zerr, Intake, ServiceContext, ZenohConfig};
 use temu_schemas::inference::{encode_window_timing, unix_now_ns, WindowTiming};
 use temu_schemas::keys::{self, RobotId, Task};
-use temu_schemas::Stream;
 use temu_runtime::shm::ShmPool;
 use temu_schemas::window::{encode_window, encode_window_into, encoded_window_len, Window, WindowSpec};
 use zenoh::bytes::ZBytes;
@@ -276,11 +274,11 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         },
         full: DropCounter::new("shared-memory pool full"),
     };
-    // Only the streams the spec uses: the others (and the episode events) would change no window, and at a
-    // fleet's rates they are most of the messages (the onset spec uses 130 of a simulated robot's 330 a second).
-    let used: Vec<Stream> =
-        temu_window::Assembler::new(spec.clone()).map_err(|e| anyhow::anyhow!("window spec: {e}"))?.used_streams().collect();
-    let selectors = keys::stream_selectors(&cfg.robots, &used);
+    let selectors: Vec<String> = if cfg.robots.is_empty() {
+        keys::all_streams(None)
+    } else {
+        cfg.robots.iter().flat_map(|r| keys::all_streams(Some(r))).collect()
+    };
     // The spec queryable: one per served robot, or one for all.
     let spec_keys: Vec<String> = if cfg.robots.is_empty() {
         vec![keys::topic_selector(None, cfg.task.spec_topic())]
@@ -366,8 +364,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         let st = robots.get_mut(&robot).expect("inserted above");
         st.last_rx = std::time::Instant::now();
         match st.streamer.push(&msg, &mut windows) {
-            // `Unused` cannot come: the streams the spec does not use are not subscribed to, and the intake refuses a
-            // message of another stream on a used key. The assembler counts it if it ever did.
+            // Events (subscribed with the sensor keys) and streams the spec does not use.
             Push::Accepted | Push::Unused => {}
             Push::Ahead => intake.reject(&format_args!(
                 "{key} seq {}: stamped {} ns, more than {} ms ahead of the robot's other samples (refused)",

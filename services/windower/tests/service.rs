@@ -204,30 +204,3 @@ async fn jpeg_frames_are_decoded_and_a_corrupt_one_is_counted_and_masked() {
     assert!(around_bad >= 3, "{around_bad} windows span the corrupt frame");
     hub.close().await.unwrap();
 }
-
-/// The service subscribes to the streams its spec uses and to no other: a
-/// publisher of a used stream finds it, one of an unused stream (the side and
-/// top cameras, the episode events for the seeds' spec) does not, so those
-/// messages never cross the network to it.
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn only_the_streams_the_spec_uses_are_subscribed_to() {
-    let Running { hub, windows: _w, trigger, service, spec, _dir } = start().await;
-    let used: Vec<Stream> = temu_window::Assembler::new(spec.clone()).unwrap().used_streams().collect();
-    assert_eq!(used, vec![Stream::Tactile, Stream::Rgb, Stream::ForceTorque, Stream::Gripper, Stream::Joints]);
-    let robot = keys::RobotId::new("r5").unwrap();
-    let pubs = publishers(&hub, &robot, Stream::Tactile).await;
-    // Every used stream's subscription is declared before the service's loop starts, the unused ones never.
-    for s in &used {
-        let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
-        while !pubs[s].matching_status().await.unwrap().matching() {
-            assert!(tokio::time::Instant::now() < deadline, "no subscriber for the used stream {s}");
-            tokio::time::sleep(Duration::from_millis(10)).await;
-        }
-    }
-    for s in Stream::ALL.into_iter().filter(|s| !used.contains(s)) {
-        assert!(!pubs[&s].matching_status().await.unwrap().matching(), "the service subscribes to {s}, which its spec does not use");
-    }
-    trigger.trigger();
-    service.await.unwrap().unwrap();
-    hub.close().await.unwrap();
-}
