@@ -126,12 +126,9 @@ impl Counters {
     }
 }
 
-/// Mean absolute difference of two frames of one size in model units
-/// (`pixel / 255`; 0 when empty). The `f32` arithmetic of the frames'
-/// model values, in order, so the contact rule decides as it did when the
-/// core kept `f32` frames.
 /// Mean absolute difference of two frames' pixels as a fraction of full scale
-/// (0..=1): exactly Σ|a − b| / (255 · n), the sum taken in integers.
+/// (0..=1; 0 when empty or of different sizes): exactly Σ|a − b| / (255 · n),
+/// the sum taken in integers.
 ///
 /// The tactile contact rule computes it for every frame of a window's
 /// reference history (30 s of frames, for every window: 0.8 ms a window at
