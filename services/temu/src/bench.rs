@@ -17,7 +17,7 @@ pub struct BenchArgs {
     /// Episodes to simulate for the measurements.
     #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u64).range(1..=100_000))]
     pub episodes: u64,
-    /// A short run (8 episodes, 2 capacity steps of 8 s) for a quick look: under a minute.
+    /// A short run (8 episodes, 2 capacity steps of 8 s, short slip-onset and both-models steps) for a quick look: about two minutes.
     #[arg(long)]
     pub quick: bool,
     /// Write the results as BENCH.md and bench.json into this folder.

@@ -101,6 +101,22 @@ pub struct PipelineBench {
     pub secure_step: Option<Step>,
     /// The slip-onset model's run (its own windowing and inference services), when the model is shipped.
     pub onset: Option<OnsetBench>,
+    /// Both models at once, each with its own windowing and inference service (what `temu demo` runs).
+    pub both: Option<BothBench>,
+}
+
+/// Both models served at once on one router — the predictive model and the slip-onset model, each with its own
+/// windowing and inference service, as `temu demo` runs them — simulated robots in real time: issue 16's
+/// "32 robots with both models and a one-frame hop" capacity figure.
+#[derive(Debug, Clone, Serialize)]
+pub struct BothBench {
+    pub robots: u64,
+    pub seconds: f64,
+    /// Per model (`predictive`, `onset`): windows, predictions, lost, queue drops, windower input drops, end to
+    /// end; each step's own `load` is empty (the processes are in `load`).
+    pub models: Vec<(String, Step)>,
+    /// Mean CPU and peak RSS of every process: ingest, window, window-onset, infer, infer-onset, router.
+    pub load: Vec<ServiceLoad>,
 }
 
 /// The slip-onset model through its own pipeline (`temu window --task onset`, `temu infer` with the onset
@@ -489,6 +505,124 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
     Ok((st, Dist::of(alert_e2e), scorer.summary()))
 }
 
+/// Both models at once: the predictive pipeline of [`start_pipeline`] plus the slip-onset model's own windowing
+/// and inference services on the same router, `robots` simulated robots in real time for `seconds`.
+async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, onset_model: &Path, robots: u64, seconds: f64) -> Result<BothBench> {
+    use temu_schemas::keys::Task;
+    let mut p = start_pipeline(dir, spec, model, None).await?;
+    let ep = endpoint(p.port, None);
+    let args = |v: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = v.iter().map(|s| s.to_string()).collect();
+        v.extend(["--mode", "client", "--connect", &ep, "--no-multicast"].iter().map(|s| s.to_string()));
+        v
+    };
+    let summary = |name: &str| p.logs.join(format!("{name}.summary.json")).display().to_string();
+    let (os, om) = (onset_spec.display().to_string(), onset_model.display().to_string());
+    let window_args = args(&["window", "--spec", &os, "--task", Task::Onset.name(), "--instance", "bench-onset", "--summary", &summary("window-onset")]);
+    let mut window_onset = crate::demo::spawn("window-onset", &p.logs, &window_args)?;
+    let mut infer_onset = crate::demo::spawn("infer-onset", &p.logs, &args(&["infer", "--model", &om, "--instance", "bench-onset", "--summary", &summary("infer-onset")]))?;
+    let session = open_retrying(&run_client(p.port, None, "temu-operator"), Duration::from_secs(20)).await?;
+    let fifo = || zenoh::handlers::FifoChannel::new(1 << 16);
+    let tasks = [Task::Predictive, Task::Onset];
+    let mut subs = Vec::new();
+    for t in tasks {
+        subs.push(session.declare_subscriber(keys::topic_selector(None, t.prediction_topic())).with(fifo()).await.map_err(zerr)?);
+    }
+    crate::demo::wait_services(&session, &["window", "infer", "window", "infer"], &mut [], &p.logs, Duration::from_secs(60)).await?;
+    let ingest_args = args(&["ingest", "--robots", &robots.to_string(), "--seed", "3"]);
+    let mut ingest = crate::demo::spawn("ingest", &p.logs, &ingest_args)?;
+    let pids = [
+        ("ingest", ingest.pid()),
+        ("window", p.window.pid()),
+        ("window-onset", window_onset.pid()),
+        ("infer", p.infer.pid()),
+        ("infer-onset", infer_onset.pid()),
+        ("router", p.router.pid()),
+    ];
+    let start_stats: Vec<Option<(f64, f64)>> = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
+    let mut peak_rss = vec![0f64; pids.len()];
+    // Per model: predictions, the sum of their batch sizes, end to end (ms).
+    let mut got: Vec<(u64, f64, Vec<f64>)> = vec![(0, 0.0, Vec::new()); tasks.len()];
+    let mut take = |i: usize, s: zenoh::sample::Sample| -> Result<()> {
+        let rx = unix_now_ns();
+        let pr = Prediction::from_json(&s.payload().to_bytes())?;
+        got[i].0 += 1;
+        got[i].1 += f64::from(pr.timing.batch_size);
+        if let Some(t) = pr.timing.sample_rx_unix_ns {
+            got[i].2.push((rx - t) as f64 / 1e6);
+        }
+        Ok(())
+    };
+    let end = Instant::now() + Duration::from_secs_f64(seconds);
+    let mut next_sample = Instant::now();
+    let mut cpu_end: Vec<Option<(f64, f64)>> = vec![None; pids.len()];
+    let mut drain_until: Option<Instant> = None;
+    loop {
+        let now = Instant::now();
+        if now >= next_sample {
+            for (i, (_, pid)) in pids.iter().enumerate() {
+                if let Some((_, rss)) = proc_stat(*pid) {
+                    peak_rss[i] = peak_rss[i].max(rss);
+                }
+            }
+            next_sample = now + Duration::from_millis(500);
+        }
+        if now >= end && drain_until.is_none() {
+            cpu_end = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
+            ingest.interrupt();
+            ingest.wait(Duration::from_secs(30))?;
+            // What is in flight (windows emitted, predictions queued) still counts.
+            drain_until = Some(Instant::now() + Duration::from_secs(2));
+        }
+        if drain_until.is_some_and(|d| Instant::now() >= d) {
+            break;
+        }
+        tokio::select! {
+            s = subs[0].recv_async() => take(0, s.map_err(|e| anyhow!("{e}"))?)?,
+            s = subs[1].recv_async() => take(1, s.map_err(|e| anyhow!("{e}"))?)?,
+            _ = tokio::time::sleep(Duration::from_millis(50)) => {}
+        }
+    }
+    // The predictions the services publish while they stop (the windowing services first) still count.
+    window_onset.interrupt();
+    window_onset.wait(Duration::from_secs(30))?;
+    p.window.interrupt();
+    p.window.wait(Duration::from_secs(30))?;
+    infer_onset.interrupt();
+    infer_onset.wait(Duration::from_secs(30))?;
+    let (ws, is) = stop_pipeline(&mut p)?;
+    for (i, sub) in subs.iter().enumerate() {
+        while let Ok(Some(s)) = sub.try_recv() {
+            take(i, s)?;
+        }
+    }
+    drop(subs);
+    session.close().await.map_err(zerr)?;
+    let (ows, ois): (temu_windower::WindowerSummary, temu_infer::InferSummary) =
+        (read_summary(&p.logs.join("window-onset.summary.json"))?, read_summary(&p.logs.join("infer-onset.summary.json"))?);
+    let load = service_load(&pids, &start_stats, &cpu_end, &peak_rss, seconds);
+    let models = [("predictive", ws, is), ("onset", ows, ois)]
+        .into_iter()
+        .zip(got)
+        .map(|((name, w, inf), (n, batch_sum, e2e))| {
+            let step = Step {
+                robots,
+                seconds,
+                windows: w.windows,
+                predictions: n,
+                windows_lost: w.windows.saturating_sub(n),
+                queue_dropped: inf.queue_dropped,
+                window_input_dropped: w.dropped + w.input_dropped.values().sum::<u64>(),
+                e2e_ms: Dist::of(e2e),
+                mean_batch: if n == 0 { 0.0 } else { batch_sum / n as f64 },
+                load: Vec::new(),
+            };
+            (name.to_string(), step)
+        })
+        .collect();
+    Ok(BothBench { robots, seconds, models, load })
+}
+
 /// A window of `spec` from one simulated episode (the `nth` it emits), for payload sizes and in-process costs.
 fn sample_window(spec: &temu_schemas::window::WindowSpec, nth: usize) -> Result<temu_schemas::window::Window> {
     let sim = temu_sim::Simulator::new(temu_sim::SimConfig::default(), 0, 0)?;
@@ -551,14 +685,14 @@ fn service_load(
         .collect()
 }
 
-/// Stops the pipeline's services in order (inference, windowing, router); their logs (window, infer).
 /// Stops the pipeline; the windowing and inference services' summary files
 /// (a summary that is missing, or lacks a figure, is an error: never a 0).
 fn stop_pipeline(p: &mut Pipeline) -> Result<(temu_windower::WindowerSummary, temu_infer::InferSummary)> {
-    p.infer.interrupt();
-    p.infer.wait(Duration::from_secs(30))?;
+    // Upstream first: a window put while the windowing service stops still finds its inference service.
     p.window.interrupt();
     p.window.wait(Duration::from_secs(30))?;
+    p.infer.interrupt();
+    p.infer.wait(Duration::from_secs(30))?;
     p.router.interrupt();
     let _ = p.router.wait(Duration::from_secs(10));
     Ok((read_summary(&p.logs.join("window.summary.json"))?, read_summary(&p.logs.join("infer.summary.json"))?))
@@ -729,9 +863,21 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         }
     }
     let onset = onset_part(dir, quick).await?;
+    let both = match &onset {
+        None => None,
+        Some(_) => {
+            let (robots, secs) = if quick { (8, 8.0) } else { (32, 60.0) };
+            let b = both_step(&dir.join(format!("both-{robots}")), &spec, &model_path, &dir.join("onset-spec.json"), Path::new(temu_infer::ONSET_MODEL), robots, secs).await?;
+            for (name, st) in &b.models {
+                eprintln!("both models: {robots} robots: {name}: {} windows, {} predictions, {} lost, {} queue dropped", st.windows, st.predictions, st.windows_lost, st.queue_dropped);
+            }
+            Some(b)
+        }
+    };
     Ok(PipelineBench {
         floors,
         onset,
+        both,
         ort_us: ort,
         ort_cadence_us: ort_cadence,
         ort_cadence_ms: cadence.as_secs_f64() * 1e3,
@@ -911,6 +1057,25 @@ pub fn markdown(b: &PipelineBench) -> String {
             s.window_input_dropped,
             s.load.iter().map(|l| format!("{:.0}", l.cpu_pct)).collect::<Vec<_>>().join(" / "),
         );
+    }
+    if let Some(both) = &b.both {
+        let _ = writeln!(
+            o,
+            "\n### Both models at once ({} robots, real time, {:.0} s; each model its own windowing and inference service, as `temu demo` runs them)\n\n\
+             | model | windows | predictions | lost | queue dropped | windower input drops | e2e p50 ms | e2e p99 ms | mean batch |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+            both.robots, both.seconds
+        );
+        for (name, s) in &both.models {
+            let _ = writeln!(
+                o,
+                "| {name} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.2} |",
+                s.windows, s.predictions, s.windows_lost, s.queue_dropped, s.window_input_dropped, s.e2e_ms.p50, s.e2e_ms.p99, s.mean_batch
+            );
+        }
+        let names: Vec<&str> = both.load.iter().map(|l| l.service.as_str()).collect();
+        let cpu: Vec<String> = both.load.iter().map(|l| format!("{:.0}", l.cpu_pct)).collect();
+        let rss: Vec<String> = both.load.iter().map(|l| format!("{:.0}", l.rss_mb)).collect();
+        let _ = writeln!(o, "\nCPU % ({}): {}; peak RSS MB: {}.", names.join(" / "), cpu.join(" / "), rss.join(" / "));
     }
     let _ = writeln!(
         o,

@@ -512,24 +512,21 @@ pub fn run(args: DemoArgs) -> Result<()> {
             anyhow::Ok(())
         })
     })();
-    // Stop the services in pipeline order (router last), whatever happened.
+    // Stop the services in pipeline order, whatever happened: the source (if
+    // it is still running), the windowing services, inference, then the
+    // recorder and the metrics service, the router last — so that a window
+    // emitted while its windowing service stops still finds its inference
+    // service, and every prediction reaches the metrics service.
     let mut stop_err = None;
-    while let Some(mut pr) = procs.pop() {
-        if pr.name == "router" {
-            procs.insert(0, pr);
-            if procs.len() == 1 {
-                break;
-            }
-            continue;
-        }
+    procs.sort_by_key(|pr| stop_rank(&pr.name));
+    for mut pr in procs {
         pr.interrupt();
-        if let Err(e) = pr.wait(Duration::from_secs(30)) {
-            stop_err.get_or_insert(e);
+        let grace = if pr.name == "router" { 10 } else { 30 };
+        if let Err(e) = pr.wait(Duration::from_secs(grace)) {
+            if pr.name != "router" {
+                stop_err.get_or_insert(e);
+            }
         }
-    }
-    if let Some(mut router) = procs.pop() {
-        router.interrupt();
-        let _ = router.wait(Duration::from_secs(10));
     }
     result?;
     if let Some(e) = stop_err {
@@ -555,6 +552,18 @@ pub fn run(args: DemoArgs) -> Result<()> {
     }
     println!("logs: {}", logs.display());
     Ok(())
+}
+
+/// Where a process of the demo comes in the stopping order (see `run`):
+/// upstream first, the router last.
+fn stop_rank(name: &str) -> u8 {
+    match name {
+        "window" | "window-onset" => 1,
+        "infer" | "infer-onset" => 2,
+        "record" | "metrics" => 3,
+        "router" => 4,
+        _ => 0, // the source: ingest or replay
+    }
 }
 
 /// What the services said of themselves at shutdown (their `--summary`
