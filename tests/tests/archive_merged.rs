@@ -51,3 +51,36 @@ fn a_time_slice_is_exactly_the_messages_stamped_in_it_and_skips_row_groups() {
     let middle = scanned(archive.stream_reader_between(robot, Stream::Tactile, first + third, first + 2 * third).unwrap());
     assert!(middle > 0 && middle < whole / 2, "a third of the stream decoded {middle} of {whole} rows");
 }
+
+#[test]
+fn a_streams_first_stamp_comes_from_the_footers_or_from_its_rows_where_they_have_no_statistics() {
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+    use parquet::arrow::ArrowWriter;
+    use parquet::file::properties::{EnabledStatistics, WriterProperties};
+    let dir = tempfile::tempdir().unwrap();
+    let opts = WriterOptions { batch_rows: 16, row_group_rows: 16, max_segment_bytes: 64 * 1024, ..Default::default() };
+    let all = temu_tests::write_archive(&dir.path().join("a"), 2, 2, opts);
+    let archive = Archive::open(dir.path().join("a")).unwrap();
+    let earliest = |robot: &temu_schemas::keys::RobotId, s: Stream| all[robot].iter().filter(|m| m.stream() == s).map(|m| m.header().stamp_ns).min();
+    for robot in all.keys() {
+        for s in Stream::ALL {
+            assert_eq!(archive.first_stamp(robot, s).unwrap(), earliest(robot, s), "robot {robot}, stream {s}");
+        }
+    }
+    // Rewrite the first tactile segment without statistics: its rows are read instead.
+    let robot = all.keys().next().unwrap();
+    let seg = archive.segments(robot, Stream::Tactile).unwrap().remove(0);
+    let reader = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&seg).unwrap()).unwrap().build().unwrap();
+    let batches: Vec<_> = reader.map(|b| b.unwrap()).collect();
+    let props = WriterProperties::builder().set_statistics_enabled(EnabledStatistics::None).build();
+    let tmp = seg.with_extension("rewritten");
+    let mut w = ArrowWriter::try_new(std::fs::File::create(&tmp).unwrap(), batches[0].schema(), Some(props)).unwrap();
+    for b in &batches {
+        w.write(b).unwrap();
+    }
+    w.close().unwrap();
+    std::fs::rename(&tmp, &seg).unwrap();
+    let meta = ParquetRecordBatchReaderBuilder::try_new(std::fs::File::open(&seg).unwrap()).unwrap().metadata().clone();
+    assert!(meta.row_groups().iter().all(|rg| rg.columns().iter().all(|c| c.statistics().is_none())), "the rewrite kept statistics");
+    assert_eq!(archive.first_stamp(robot, Stream::Tactile).unwrap(), earliest(robot, Stream::Tactile));
+}

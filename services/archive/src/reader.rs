@@ -193,6 +193,48 @@ impl Archive {
         })
     }
 
+    /// The earliest stamp of one (robot, stream), `None` when it holds no
+    /// message: from the `stamp_ns` column's statistics in the segments'
+    /// footers, without decoding a row; a segment whose row groups lack them
+    /// is read (its rows decoded) instead.
+    pub fn first_stamp(&self, robot: &RobotId, stream: Stream) -> Result<Option<i64>> {
+        use parquet::file::reader::FileReader;
+        use parquet::file::statistics::Statistics;
+        let mut first: Option<i64> = None;
+        for path in self.segments(robot, stream)? {
+            let file = File::open(&path).map_err(io_err(&path))?;
+            let reader = parquet::file::serialized_reader::SerializedFileReader::new(file)
+                .map_err(|cause| ArchiveError::Parquet { path: path.clone(), cause })?;
+            let meta = reader.metadata();
+            let col = meta.file_metadata().schema_descr().columns().iter().position(|c| c.name() == "stamp_ns");
+            let mut mins = Vec::new();
+            let mut complete = col.is_some();
+            for rg in meta.row_groups().iter().filter(|rg| rg.num_rows() > 0) {
+                match col.and_then(|c| rg.column(c).statistics()) {
+                    Some(Statistics::Int64(st)) if st.min_opt().is_some() => mins.extend(st.min_opt().copied()),
+                    _ => complete = false,
+                }
+            }
+            let seg_min = if complete {
+                mins.into_iter().min()
+            } else {
+                let rows = SegmentReader { stream, segments: vec![path.clone()].into(), current: None, batch_rows: 1024, between: None, scanned: 0 };
+                let mut m: Option<i64> = None;
+                for batch in rows {
+                    for msg in batch? {
+                        let t = msg.header().stamp_ns;
+                        m = Some(m.map_or(t, |m| m.min(t)));
+                    }
+                }
+                m
+            };
+            if let Some(t) = seg_min {
+                first = Some(first.map_or(t, |f| f.min(t)));
+            }
+        }
+        Ok(first)
+    }
+
     /// Reads one (robot, stream) whole.
     pub fn read_stream(&self, robot: &RobotId, stream: Stream) -> Result<Vec<Message>> {
         read_stream_dir(&archive::stream_dir(&self.root, robot, stream), stream)

@@ -433,7 +433,6 @@ impl RobotTask {
         };
         let mut pending = next_episode(&mut issued);
         let mut seqs = EventSeq::default();
-        let mut buf = Vec::with_capacity(64 << 10);
         'episodes: while let Some(handle) = pending.take() {
             let mut episode = tokio::select! {
                 biased;
@@ -459,7 +458,7 @@ impl RobotTask {
                     continue;
                 }
                 let publisher = &self.publishers[usize::from(msg.stream().tag()) - 1];
-                match put_message(&self.session, publisher, msg, &mut buf, &self.drops).await? {
+                match put_message(&self.session, publisher, msg, &self.drops).await? {
                     Some(n) => self.report.update(|s| {
                         s.messages += 1;
                         s.payload_bytes += n as u64;

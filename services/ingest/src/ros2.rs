@@ -67,7 +67,6 @@ pub async fn run_ros2(
     let drops = DropCounter::new("publish failed");
     let mut summary = IngestSummary::default();
     let mut out: Vec<Message> = Vec::new();
-    let mut buf = Vec::new();
     let mut shutdown = ctx.shutdown.clone();
     let mut refresh = tokio::time::interval(temu_runtime::report::REFRESH);
     refresh.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -90,7 +89,7 @@ pub async fn run_ros2(
                 temu_window::image::encode_message(&mut msg, q);
             }
             let publisher = &publishers[&(s.robot.clone(), msg.stream())];
-            match put_message(&ctx.session, publisher, &msg, &mut buf, &drops).await? {
+            match put_message(&ctx.session, publisher, &msg, &drops).await? {
                 Some(n) => {
                     summary.messages += 1;
                     summary.payload_bytes += n as u64;

@@ -249,7 +249,6 @@ pub async fn run(cfg: ReplayConfig, ctx: &ServiceContext) -> Result<ReplaySummar
     let drops = DropCounter::new("replay publish");
     let mut shutdown = ctx.shutdown.clone();
     let mut pacer = Pacer::new(cfg.rate, cfg.fast);
-    let mut buf = Vec::with_capacity(64 << 10);
     let published: Result<()> = async {
         'feed: loop {
             let feed = tokio::select! {
@@ -276,7 +275,7 @@ pub async fn run(cfg: ReplayConfig, ctx: &ServiceContext) -> Result<ReplaySummar
                             }
                         }
                         let publisher = publishers.get(item.source).ok_or_else(|| anyhow!("replay: no publisher for source {} (bug)", item.source))?;
-                        if let Some(n) = put_message(&ctx.session, publisher, &item.msg, &mut buf, &drops).await? {
+                        if let Some(n) = put_message(&ctx.session, publisher, &item.msg, &drops).await? {
                             summary.messages += 1;
                             summary.payload_bytes += n as u64;
                         }

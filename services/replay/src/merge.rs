@@ -113,20 +113,12 @@ pub(crate) fn plan(cfg: &ReplayConfig) -> Result<Option<Plan>> {
 
     // Time origin: the first stamp of the selected robots, over all their
     // streams (replayed or not), so that a stream filter does not move the
-    // window. Rows are in source order, so a stream's first row is its first stamp.
+    // window; read from the segments' statistics, not their rows.
     let mut origin: Option<i64> = None;
     for r in &robots {
         for s in archive.streams(r) {
-            let first = archive
-                .stream_reader(r, s)
-                .map_err(archive_err)
-                .with_context(|| format!("robot {r}, stream {s}"))?
-                .find_map(|batch| match batch {
-                    Ok(b) => b.first().map(|m| Ok(m.header().stamp_ns)),
-                    Err(e) => Some(Err(e)),
-                });
+            let first = archive.first_stamp(r, s).map_err(archive_err).with_context(|| format!("reading robot {r}, stream {s}"))?;
             if let Some(first) = first {
-                let first = first.map_err(archive_err).with_context(|| format!("reading robot {r}, stream {s}"))?;
                 origin = Some(origin.map_or(first, |o| o.min(first)));
             }
         }

@@ -54,20 +54,16 @@ impl Pacer {
     }
 }
 
-/// Encodes `msg` into `buf` (cleared first, so one buffer serves every put)
-/// and puts it. Returns the payload size, or `None` when the put failed and
-/// was counted in `drops`; an error only when the session is closed.
-pub async fn put_message(
-    session: &Session,
-    publisher: &Publisher<'_>,
-    msg: &Message,
-    buf: &mut Vec<u8>,
-    drops: &DropCounter,
-) -> Result<Option<usize>> {
-    buf.clear();
-    wire::encode_into(msg, buf);
-    match publisher.put(buf.as_slice()).await {
-        Ok(()) => Ok(Some(buf.len())),
+/// Encodes `msg` into a buffer of its own and puts it: Zenoh takes the
+/// buffer as it is (a borrowed slice would be copied into a new one). Returns
+/// the payload size, or `None` when the put failed and was counted in
+/// `drops`; an error only when the session is closed.
+pub async fn put_message(session: &Session, publisher: &Publisher<'_>, msg: &Message, drops: &DropCounter) -> Result<Option<usize>> {
+    let mut buf = Vec::with_capacity(wire::encoded_len(msg));
+    wire::encode_into(msg, &mut buf);
+    let n = buf.len();
+    match publisher.put(buf).await {
+        Ok(()) => Ok(Some(n)),
         Err(e) => {
             if session.is_closed() {
                 bail!("zenoh session closed while publishing on {}: {e}", publisher.key_expr());

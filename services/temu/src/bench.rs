@@ -20,7 +20,8 @@ pub struct BenchArgs {
     /// A short run (8 episodes, 2 capacity steps of 8 s, short slip-onset and both-models steps) for a quick look: about two minutes.
     #[arg(long)]
     pub quick: bool,
-    /// Write the results as BENCH.md and bench.json into this folder.
+    /// Write the results as BENCH.md and bench.json into this folder (and the pipeline steps' service logs
+    /// and summaries into its `pipeline/`).
     #[arg(long)]
     pub out: Option<std::path::PathBuf>,
     /// Skip the serving pipeline (floors, latency, capacity).
@@ -33,6 +34,10 @@ pub struct BenchArgs {
     /// archive's span of episodes, MB/s payload) and stop.
     #[arg(long, value_name = "ARCHIVE")]
     pub replay_archive: Option<std::path::PathBuf>,
+    /// Run only the both-models step (the predictive and slip-onset pipelines on one router, 32 robots, 60 s;
+    /// with `--quick` 8 robots, 8 s) and stop; with `--out`, the services' logs stay in `OUT/both-N/logs`.
+    #[arg(long)]
+    pub both_models_only: bool,
     /// Replace the generated block of this Markdown file (between `<!-- BEGIN temu bench -->` and
     /// `<!-- END temu bench -->`, e.g. BENCHMARKS.md) with this run's tables; the text around it is kept.
     #[arg(long, value_name = "FILE")]
@@ -124,6 +129,15 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds))?;
         let what = format!("replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes)", path.display(), payload as f64 / 1e6);
         print!("{}", results_table(&[(what.clone(), x, "× real time"), (what, mbs, "MB/s payload")]));
+        return Ok(());
+    }
+    if args.both_models_only {
+        let keep = args.out.clone();
+        let tmp = tempfile::tempdir()?;
+        let dir = keep.unwrap_or_else(|| tmp.path().to_path_buf());
+        let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+        let b = rt.block_on(crate::bench_pipeline::both_models(&dir, args.quick))?;
+        print!("{}", crate::bench_pipeline::both_markdown(&b));
         return Ok(());
     }
     if args.recorder_only {
@@ -248,7 +262,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let pipeline = if args.no_pipeline {
         None
     } else {
-        let b = rt.block_on(crate::bench_pipeline::run(&dir.path().join("pipeline"), args.quick))?;
+        // With `--out`, the services' logs and summaries stay in OUT/pipeline (a step that loses something can be read back).
+        let pipeline_dir = args.out.as_ref().map_or_else(|| dir.path().join("pipeline"), |o| o.join("pipeline"));
+        let b = rt.block_on(crate::bench_pipeline::run(&pipeline_dir, args.quick))?;
         let text = crate::bench_pipeline::markdown(&b);
         println!("\n{text}");
         md.push('\n');

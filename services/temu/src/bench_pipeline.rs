@@ -605,6 +605,7 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
         .into_iter()
         .zip(got)
         .map(|((name, w, inf), (n, batch_sum, e2e))| {
+            eprintln!("both models: {name}: {} windows put, {} inferred, {} predictions published, {n} received here", w.windows, inf.windows, inf.predictions);
             let step = Step {
                 robots,
                 seconds,
@@ -865,14 +866,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     let onset = onset_part(dir, quick).await?;
     let both = match &onset {
         None => None,
-        Some(_) => {
-            let (robots, secs) = if quick { (8, 8.0) } else { (32, 60.0) };
-            let b = both_step(&dir.join(format!("both-{robots}")), &spec, &model_path, &dir.join("onset-spec.json"), Path::new(temu_infer::ONSET_MODEL), robots, secs).await?;
-            for (name, st) in &b.models {
-                eprintln!("both models: {robots} robots: {name}: {} windows, {} predictions, {} lost, {} queue dropped", st.windows, st.predictions, st.windows_lost, st.queue_dropped);
-            }
-            Some(b)
-        }
+        Some(_) => Some(both_models(dir, quick).await?),
     };
     Ok(PipelineBench {
         floors,
@@ -889,6 +883,27 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         steps,
         secure_step,
     })
+}
+
+/// The both-models step (32 robots, 60 s; `quick`: 8 robots, 8 s), the services' logs under `dir/both-N/logs`.
+pub async fn both_models(dir: &Path, quick: bool) -> Result<BothBench> {
+    let (model_path, onset_path) = (PathBuf::from(temu_infer::DEFAULT_MODEL), PathBuf::from(temu_infer::ONSET_MODEL));
+    for m in [&model_path, &onset_path] {
+        anyhow::ensure!(m.is_file(), "{} not found: run `temu bench` from the repository root", m.display());
+    }
+    temu_infer::ortlib::init(None)?;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let (spec, onset_spec) = (dir.join("spec.json"), dir.join("onset-spec.json"));
+    for (m, path) in [(&model_path, &spec), (&onset_path, &onset_spec)] {
+        let info = temu_infer::model::Model::load(m, 1)?.info;
+        std::fs::write(path, info.spec.to_json())?;
+    }
+    let (robots, secs) = if quick { (8, 8.0) } else { (32, 60.0) };
+    let b = both_step(&dir.join(format!("both-{robots}")), &spec, &model_path, &onset_spec, &onset_path, robots, secs).await?;
+    for (name, st) in &b.models {
+        eprintln!("both models: {robots} robots: {name}: {} windows, {} predictions, {} lost, {} queue dropped", st.windows, st.predictions, st.windows_lost, st.queue_dropped);
+    }
+    Ok(b)
 }
 
 /// The slip-onset model's part: its floors (bare ORT, raw Zenoh at its window's and prediction's sizes) and
@@ -1059,23 +1074,7 @@ pub fn markdown(b: &PipelineBench) -> String {
         );
     }
     if let Some(both) = &b.both {
-        let _ = writeln!(
-            o,
-            "\n### Both models at once ({} robots, real time, {:.0} s; each model its own windowing and inference service, as `temu demo` runs them)\n\n\
-             | model | windows | predictions | lost | queue dropped | windower input drops | e2e p50 ms | e2e p99 ms | mean batch |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-            both.robots, both.seconds
-        );
-        for (name, s) in &both.models {
-            let _ = writeln!(
-                o,
-                "| {name} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.2} |",
-                s.windows, s.predictions, s.windows_lost, s.queue_dropped, s.window_input_dropped, s.e2e_ms.p50, s.e2e_ms.p99, s.mean_batch
-            );
-        }
-        let names: Vec<&str> = both.load.iter().map(|l| l.service.as_str()).collect();
-        let cpu: Vec<String> = both.load.iter().map(|l| format!("{:.0}", l.cpu_pct)).collect();
-        let rss: Vec<String> = both.load.iter().map(|l| format!("{:.0}", l.rss_mb)).collect();
-        let _ = writeln!(o, "\nCPU % ({}): {}; peak RSS MB: {}.", names.join(" / "), cpu.join(" / "), rss.join(" / "));
+        o.push_str(&both_markdown(both));
     }
     let _ = writeln!(
         o,
@@ -1101,5 +1100,29 @@ pub fn markdown(b: &PipelineBench) -> String {
             rss.join(" / ")
         );
     }
+    o
+}
+
+/// Markdown for the both-models step.
+pub fn both_markdown(both: &BothBench) -> String {
+    use std::fmt::Write;
+    let mut o = String::new();
+    let _ = writeln!(
+        o,
+        "\n### Both models at once ({} robots, real time, {:.0} s; each model its own windowing and inference service, as `temu demo` runs them)\n\n\
+         | model | windows | predictions | lost | queue dropped | windower input drops | e2e p50 ms | e2e p99 ms | mean batch |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        both.robots, both.seconds
+    );
+    for (name, s) in &both.models {
+        let _ = writeln!(
+            o,
+            "| {name} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.2} |",
+            s.windows, s.predictions, s.windows_lost, s.queue_dropped, s.window_input_dropped, s.e2e_ms.p50, s.e2e_ms.p99, s.mean_batch
+        );
+    }
+    let names: Vec<&str> = both.load.iter().map(|l| l.service.as_str()).collect();
+    let cpu: Vec<String> = both.load.iter().map(|l| format!("{:.0}", l.cpu_pct)).collect();
+    let rss: Vec<String> = both.load.iter().map(|l| format!("{:.0}", l.rss_mb)).collect();
+    let _ = writeln!(o, "\nCPU % ({}): {}; peak RSS MB: {}.", names.join(" / "), cpu.join(" / "), rss.join(" / "));
     o
 }
