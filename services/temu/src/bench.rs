@@ -31,7 +31,7 @@ pub struct BenchArgs {
     #[arg(long)]
     pub recorder_only: bool,
     /// Measure only `replay --fast` of this archive to a counting subscriber (× real time over the
-    /// archive's span of episodes, MB/s payload) and stop.
+    /// archive's span of episodes, MB/s payload) and, as its floor, the same messages put from memory; then stop.
     #[arg(long, value_name = "ARCHIVE")]
     pub replay_archive: Option<std::path::PathBuf>,
     /// Run only the both-models step (the predictive and slip-onset pipelines on one router, 32 robots, 60 s;
@@ -128,7 +128,22 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds))?;
         let what = format!("replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes)", path.display(), payload as f64 / 1e6);
-        print!("{}", results_table(&[(what.clone(), x, "× real time"), (what, mbs, "MB/s payload")]));
+        // The floor of the same run: the archive's messages already wire-encoded in memory, put by one session
+        // to the same kind of counting subscriber — what Zenoh over loopback TCP carries of this mix here.
+        let mut msgs: Vec<(Stream, Vec<u8>)> = Vec::with_capacity(usize::try_from(total).unwrap_or(0));
+        for robot in archive.robots()? {
+            for s in archive.streams(&robot) {
+                msgs.extend(archive.read_stream(&robot, s)?.iter().map(|m| (s, wire::encode(m))));
+            }
+        }
+        let floor_payload: u64 = msgs.iter().map(|(_, b)| b.len() as u64).sum();
+        let floor = rt.block_on(transport_floor(&msgs, floor_payload))?;
+        let floor_what = "the same messages wire-encoded in memory, put to a counting subscriber (the transport's floor)".to_string();
+        let floor_x = seconds / (floor_payload as f64 / 1e6 / floor);
+        print!(
+            "{}",
+            results_table(&[(what.clone(), x, "× real time"), (what, mbs, "MB/s payload"), (floor_what.clone(), floor_x, "× real time"), (floor_what, floor, "MB/s payload")])
+        );
         return Ok(());
     }
     if args.both_models_only {
