@@ -543,7 +543,7 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
     let mut peak_rss = vec![0f64; pids.len()];
     // Per model: predictions, the sum of their batch sizes, end to end (ms).
     let mut got: Vec<(u64, f64, Vec<f64>)> = vec![(0, 0.0, Vec::new()); tasks.len()];
-    let mut take = |i: usize, s: zenoh::sample::Sample| -> Result<()> {
+    let take = |got: &mut Vec<(u64, f64, Vec<f64>)>, i: usize, s: zenoh::sample::Sample| -> Result<()> {
         let rx = unix_now_ns();
         let pr = Prediction::from_json(&s.payload().to_bytes())?;
         got[i].0 += 1;
@@ -556,7 +556,6 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
     let end = Instant::now() + Duration::from_secs_f64(seconds);
     let mut next_sample = Instant::now();
     let mut cpu_end: Vec<Option<(f64, f64)>> = vec![None; pids.len()];
-    let mut drain_until: Option<Instant> = None;
     loop {
         let now = Instant::now();
         if now >= next_sample {
@@ -567,33 +566,44 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
             }
             next_sample = now + Duration::from_millis(500);
         }
-        if now >= end && drain_until.is_none() {
-            cpu_end = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
-            ingest.interrupt();
-            ingest.wait(Duration::from_secs(30))?;
-            // What is in flight (windows emitted, predictions queued) still counts.
-            drain_until = Some(Instant::now() + Duration::from_secs(2));
-        }
-        if drain_until.is_some_and(|d| Instant::now() >= d) {
+        if now >= end {
             break;
         }
         tokio::select! {
-            s = subs[0].recv_async() => take(0, s.map_err(|e| anyhow!("{e}"))?)?,
-            s = subs[1].recv_async() => take(1, s.map_err(|e| anyhow!("{e}"))?)?,
+            s = subs[0].recv_async() => take(&mut got, 0, s.map_err(|e| anyhow!("{e}"))?)?,
+            s = subs[1].recv_async() => take(&mut got, 1, s.map_err(|e| anyhow!("{e}"))?)?,
             _ = tokio::time::sleep(Duration::from_millis(50)) => {}
         }
     }
-    // The predictions the services publish while they stop (the windowing services first) still count.
+    cpu_end = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
+    // Stop the source, then the windowing services (they put what they hold), and wait for the prediction of
+    // every window they put — under this load the pipeline can run seconds behind — until none has come for
+    // `QUIET`: what is still missing then is lost, not late.
+    const QUIET: Duration = Duration::from_secs(15);
+    ingest.interrupt();
+    ingest.wait(Duration::from_secs(30))?;
     window_onset.interrupt();
     window_onset.wait(Duration::from_secs(30))?;
     p.window.interrupt();
     p.window.wait(Duration::from_secs(30))?;
+    let put: [u64; 2] = [
+        read_summary::<temu_windower::WindowerSummary>(&p.logs.join("window.summary.json"))?.windows,
+        read_summary::<temu_windower::WindowerSummary>(&p.logs.join("window-onset.summary.json"))?.windows,
+    ];
+    let mut last_rx = Instant::now();
+    while (got[0].0 < put[0] || got[1].0 < put[1]) && last_rx.elapsed() < QUIET {
+        tokio::select! {
+            s = subs[0].recv_async() => { take(&mut got, 0, s.map_err(|e| anyhow!("{e}"))?)?; last_rx = Instant::now(); }
+            s = subs[1].recv_async() => { take(&mut got, 1, s.map_err(|e| anyhow!("{e}"))?)?; last_rx = Instant::now(); }
+            _ = tokio::time::sleep(Duration::from_millis(100)) => {}
+        }
+    }
     infer_onset.interrupt();
     infer_onset.wait(Duration::from_secs(30))?;
     let (ws, is) = stop_pipeline(&mut p)?;
     for (i, sub) in subs.iter().enumerate() {
         while let Ok(Some(s)) = sub.try_recv() {
-            take(i, s)?;
+            take(&mut got, i, s)?;
         }
     }
     drop(subs);
