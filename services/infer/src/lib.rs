@@ -274,6 +274,9 @@ pub struct InferSummary {
     pub reloads_rejected: u64,
     /// The model being served (`name@version#hash`).
     pub model: String,
+    /// Zenoh transports of the service's session that closed during the run: windows in flight on one are
+    /// lost (see `temu_runtime::ServiceContext::transports_closed`).
+    pub transports_closed: u64,
     /// Windows (and their bytes) queued when the summary was taken (0 at shutdown).
     #[serde(default)]
     pub queued: u64,
@@ -295,6 +298,7 @@ impl Exposition for InferSummary {
         m.counter("stream_restarts", "Robots whose windows or events jumped back in time (alert state reset).", self.stream_restarts)?;
         m.counter("evicted", "Robots forgotten after idle_evict_s without a window.", self.evicted)?;
         m.counter("put_failed", "Prediction or alert puts that failed.", self.put_failed)?;
+        m.counter("transports_closed", "Zenoh transports of the session that closed (what was in flight on them is lost).", self.transports_closed)?;
         m.counter("reloads", "Model reloads that took effect.", self.reloads)?;
         m.counter("reloads_rejected", "Model reloads refused (the old model kept serving).", self.reloads_rejected)?;
         m.gauge("queued", "Windows queued for the model now.", None, self.queued as f64)?;
@@ -564,6 +568,7 @@ pub async fn run(cfg: InferConfig, ctx: &ServiceContext) -> Result<InferSummary>
     result?;
     let summary = counters.summary.update(|s| {
         (s.queued, s.queued_bytes) = (0, 0);
+        s.transports_closed = ctx.transports_closed();
         s.clone()
     });
     counters.summary.finish(exposed, &summary, cfg.summary.as_deref())?;
@@ -730,6 +735,7 @@ async fn publish_outputs(
     let mut ros2 = cfg.ros2_alerts.enabled.then(|| Ros2Alerts::new(cfg.ros2_alerts.clone(), &ctx.session));
     let mut shutdown = ctx.shutdown.clone();
     let mut stopping = false;
+    let mut seen_closed = 0u64;
     loop {
         let out = tokio::select! {
             biased;
@@ -791,6 +797,11 @@ async fn publish_outputs(
         if let Err(e) = publisher.put(json).await {
             counters.add(|s| s.put_failed += 1);
             put_failed.record(&format_args!("{} {}: not published: {e}", out_robot, if is_alert { "alert" } else { "prediction" }));
+        }
+        let closed = ctx.transports_closed();
+        if closed != seen_closed {
+            seen_closed = closed;
+            counters.add(|s| s.transports_closed = closed);
         }
     }
     Ok(())

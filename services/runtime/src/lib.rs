@@ -43,6 +43,7 @@ pub struct ServiceContext {
     pub service: String,
     pub instance: String,
     _token: LivelinessToken,
+    transports_closed: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
 
 impl ServiceContext {
@@ -54,7 +55,16 @@ impl ServiceContext {
         let token = session.liveliness().declare_token(key.clone()).await.map_err(zerr).context("declaring liveliness token")?;
         tracing::info!(service, instance = %instance, zid = %session.zid(), "service started");
         warn_if_alone(&session, zenoh, service);
-        Ok(ServiceContext { session, shutdown, service: service.to_string(), instance, _token: token })
+        let transports_closed = count_closed_transports(&session, service).await?;
+        Ok(ServiceContext { session, shutdown, service: service.to_string(), instance, _token: token, transports_closed })
+    }
+
+    /// Zenoh transports of this session that closed while it was open (a
+    /// router or peer gone, restarted, or a link Zenoh closed itself when a
+    /// `Block` message could not be queued for `wait_before_close`): what was
+    /// in flight on such a transport is lost, though a client reconnects.
+    pub fn transports_closed(&self) -> u64 {
+        self.transports_closed.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// Undeclares the liveliness token and closes the session.
@@ -65,6 +75,37 @@ impl ServiceContext {
         tracing::info!(service, "service stopped");
         Ok(())
     }
+}
+
+/// Counts (and logs) every transport of `session` that closes, for
+/// [`ServiceContext::transports_closed`]. Under load on 2 cores, Zenoh 1.10
+/// closed a service's transport to its router (`Unable to push non droppable
+/// network message … Closing transport!`) and the windows in flight were lost
+/// with nothing counting them (BENCHMARKS.md, 2026-12-22): counted here, a loss
+/// like that shows in the service's summary and metrics.
+async fn count_closed_transports(session: &Session, service: &str) -> Result<std::sync::Arc<std::sync::atomic::AtomicU64>> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let closed = std::sync::Arc::new(AtomicU64::new(0));
+    let (count, service) = (closed.clone(), service.to_string());
+    session
+        .info()
+        .transport_events_listener()
+        .callback(move |ev| {
+            if ev.kind() == zenoh::sample::SampleKind::Delete {
+                let n = count.fetch_add(1, Ordering::Relaxed) + 1;
+                tracing::warn!(
+                    service = %service,
+                    peer = %ev.transport().zid(),
+                    closed = n,
+                    "a Zenoh transport of this session closed: messages in flight on it, if any, are lost (a client reconnects to its router)"
+                );
+            }
+        })
+        .background()
+        .await
+        .map_err(zerr)
+        .context("listening for the session's transport events")?;
+    Ok(closed)
 }
 
 /// How long a service may have found no peer or router before it says so.
@@ -233,4 +274,35 @@ where
     F: Fn(usize, &zenoh::sample::Sample) -> T + Clone + Send + Sync + 'static,
 {
     subscribe_bounded(session, selectors, Bounds::messages(queue), item).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::{Duration, Instant};
+
+    async fn until(what: &str, mut ok: impl FnMut() -> bool) {
+        let deadline = Instant::now() + Duration::from_secs(15);
+        while !ok() {
+            assert!(Instant::now() < deadline, "timed out waiting for {what}");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// A service's session counts the transports that close under it: its router going away is one.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_service_counts_the_transports_that_close_under_it() {
+        let port = free_port().unwrap();
+        let router = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router).open().await.unwrap();
+        let (_trigger, shutdown) = Shutdown::new();
+        let client = ZenohConfig::loopback(None, &[port]).with_mode(Mode::Client);
+        let ctx = ServiceContext::start("test", Some("transports"), &client, shutdown).await.unwrap();
+        let session = ctx.session.clone();
+        let connected = || zenoh::Wait::wait(session.info().routers_zid()).count() == 1;
+        until("the router", connected).await;
+        assert_eq!(ctx.transports_closed(), 0, "nothing closed yet");
+        router.close().await.unwrap();
+        until("the closed transport to be counted", || ctx.transports_closed() == 1).await;
+        ctx.close().await.unwrap();
+    }
 }

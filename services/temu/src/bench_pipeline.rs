@@ -615,7 +615,10 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
         .into_iter()
         .zip(got)
         .map(|((name, w, inf), (n, batch_sum, e2e))| {
-            eprintln!("both models: {name}: {} windows put, {} inferred, {} predictions published, {n} received here", w.windows, inf.windows, inf.predictions);
+            eprintln!(
+                "both models: {name}: {} windows put, {} inferred, {} predictions published, {n} received here; transports closed: windowing {}, inference {}",
+                w.windows, inf.windows, inf.predictions, w.transports_closed, inf.transports_closed
+            );
             let step = Step {
                 robots,
                 seconds,

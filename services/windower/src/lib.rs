@@ -188,6 +188,9 @@ pub struct WindowerSummary {
     pub shm_fallbacks: u64,
     /// Encoded bytes of the last window (the spec fixes the size).
     pub window_bytes: u64,
+    /// Zenoh transports of the service's session that closed during the run: samples and windows in flight on
+    /// one are lost (see `temu_runtime::ServiceContext::transports_closed`).
+    pub transports_closed: u64,
     /// Samples (and their payload bytes) in the input lanes when the
     /// summary was taken (0 at shutdown).
     pub queued: u64,
@@ -328,6 +331,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
             biased;
             _ = shutdown.wait() => break,
             _ = refresh.tick() => {
+                summary.transports_closed = ctx.transports_closed();
                 report.set(&current(&summary, &robots, &seen, &intake, &rx, &out));
                 continue;
             }
@@ -386,6 +390,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     for q in &queryables {
         q.abort();
     }
+    summary.transports_closed = ctx.transports_closed();
     let summary = current(&summary, &robots, &seen, &intake, &rx, &out);
     report.finish(exposed, &summary, cfg.summary.as_deref())?;
     tracing::info!(
@@ -400,6 +405,7 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
         input_dropped = ?summary.input_dropped,
         shm_windows = summary.shm_windows,
         shm_fallbacks = summary.shm_fallbacks,
+        transports_closed = summary.transports_closed,
         "windowing stopped"
     );
     Ok(summary)
@@ -437,6 +443,7 @@ impl Exposition for WindowerSummary {
         m.counter("after_emit", "Samples accepted after a window holding their stamp had gone out.", self.after_emit)?;
         m.counter("evicted", "Robots evicted after idle_evict_s without a sample.", self.evicted)?;
         m.counter("put_failed", "Window puts that failed.", self.put_failed)?;
+        m.counter("transports_closed", "Zenoh transports of the session that closed (what was in flight on them is lost).", self.transports_closed)?;
         m.counters("input_dropped", "Samples dropped because their robot's input lane was full, per robot and topic.", by_robot_and_topic(&self.input_dropped))?;
         m.counter("shm_windows", "Windows put from shared memory.", self.shm_windows)?;
         m.counter("shm_fallbacks", "Windows put from the heap (pool full, or shared memory off).", self.shm_fallbacks)?;
