@@ -752,20 +752,11 @@ async fn publish_outputs(
             Out::Slipping(a) => (a.robot.clone(), true),
         };
         if !pubs.contains_key(&(robot.clone(), is_alert)) {
-            // A robot's prediction and alert publishers are declared together, on its first output: a
-            // declaration is a round trip with the router (its interest, then DeclareFinal) and, made
-            // on the first alert — seconds into a busy run, while windows queue towards this session —
-            // it stalled that link until Zenoh closed the transport (`wait_before_close`, 5 s) and the
-            // windows in flight were lost (32 robots, both models, BENCHMARKS.md 2026-12-22).
             let rid = RobotId::new(robot.clone()).map_err(|e| anyhow!("{e}"))?;
-            for (alert, key, output) in
-                [(false, keys::key(&rid, prediction_topic), Output::Prediction), (true, keys::key(&rid, alert_topic), Output::SlipAlert)]
-            {
-                if !pubs.contains_key(&(robot.clone(), alert)) {
-                    let p = declare_output_publisher(&ctx.session, key, output).await?;
-                    pubs.insert((robot.clone(), alert), p);
-                }
-            }
+            let (key, output) =
+                if is_alert { (keys::key(&rid, alert_topic), Output::SlipAlert) } else { (keys::key(&rid, prediction_topic), Output::Prediction) };
+            let p = declare_output_publisher(&ctx.session, key, output).await?;
+            pubs.insert((robot.clone(), is_alert), p);
         }
         let publisher = &pubs[&(robot.clone(), is_alert)];
         let out_robot = robot;

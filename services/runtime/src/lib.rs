@@ -87,18 +87,31 @@ async fn count_closed_transports(session: &Session, service: &str) -> Result<std
     use std::sync::atomic::{AtomicU64, Ordering};
     let closed = std::sync::Arc::new(AtomicU64::new(0));
     let (count, service) = (closed.clone(), service.to_string());
+    // Zenoh can report one closure twice (seen: two events 5 ms apart for one peer): a closure counts
+    // only for a transport this listener saw open (`history`: those open when it was declared too).
+    let open: std::sync::Mutex<std::collections::HashSet<String>> = Default::default();
     session
         .info()
         .transport_events_listener()
+        .history(true)
         .callback(move |ev| {
-            if ev.kind() == zenoh::sample::SampleKind::Delete {
-                let n = count.fetch_add(1, Ordering::Relaxed) + 1;
-                tracing::warn!(
-                    service = %service,
-                    peer = %ev.transport().zid(),
-                    closed = n,
-                    "a Zenoh transport of this session closed: messages in flight on it, if any, are lost (a client reconnects to its router)"
-                );
+            let peer = ev.transport().zid().to_string();
+            let mut open = open.lock().unwrap_or_else(|p| p.into_inner());
+            match ev.kind() {
+                zenoh::sample::SampleKind::Put => {
+                    open.insert(peer);
+                }
+                zenoh::sample::SampleKind::Delete => {
+                    if open.remove(&peer) {
+                        let n = count.fetch_add(1, Ordering::Relaxed) + 1;
+                        tracing::warn!(
+                            service = %service,
+                            peer = %peer,
+                            closed = n,
+                            "a Zenoh transport of this session closed: messages in flight on it, if any, are lost (a client reconnects to its router)"
+                        );
+                    }
+                }
             }
         })
         .background()
@@ -289,20 +302,29 @@ mod tests {
         }
     }
 
-    /// A service's session counts the transports that close under it: its router going away is one.
+    /// A service's session counts the transports that close under it, once each: its router going away is
+    /// one; the router back (the client reconnects) and gone again is a second.
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_service_counts_the_transports_that_close_under_it() {
         let port = free_port().unwrap();
-        let router = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router).open().await.unwrap();
+        let router_cfg = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router);
+        let router = router_cfg.open().await.unwrap();
         let (_trigger, shutdown) = Shutdown::new();
         let client = ZenohConfig::loopback(None, &[port]).with_mode(Mode::Client);
         let ctx = ServiceContext::start("test", Some("transports"), &client, shutdown).await.unwrap();
         let session = ctx.session.clone();
-        let connected = || zenoh::Wait::wait(session.info().routers_zid()).count() == 1;
-        until("the router", connected).await;
+        let routers = || zenoh::Wait::wait(session.info().routers_zid()).count();
+        until("the router", || routers() == 1).await;
         assert_eq!(ctx.transports_closed(), 0, "nothing closed yet");
         router.close().await.unwrap();
-        until("the closed transport to be counted", || ctx.transports_closed() == 1).await;
+        until("the closed transport to be counted", || ctx.transports_closed() >= 1).await;
+        let router = router_cfg.open().await.unwrap();
+        until("the client to reconnect", || routers() == 1).await;
+        assert_eq!(ctx.transports_closed(), 1, "one closure, counted once");
+        router.close().await.unwrap();
+        until("the second closure to be counted", || ctx.transports_closed() >= 2).await;
+        let n = ctx.transports_closed();
         ctx.close().await.unwrap();
+        assert_eq!(n, 2, "two closures, each counted once");
     }
 }
