@@ -343,11 +343,7 @@ async fn step(
     loop {
         let now = Instant::now();
         if now >= next_sample {
-            for (i, (_, pid)) in pids.iter().enumerate() {
-                if let Some((_, rss)) = proc_stat(*pid) {
-                    peak_rss[i] = peak_rss[i].max(rss);
-                }
-            }
+            sample_peak_rss(&pids, &mut peak_rss);
             next_sample = now + Duration::from_millis(500);
         }
         if now >= end {
@@ -436,11 +432,7 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
     loop {
         let now = Instant::now();
         if now >= next_sample {
-            for (i, (_, pid)) in pids.iter().enumerate() {
-                if let Some((_, rss)) = proc_stat(*pid) {
-                    peak_rss[i] = peak_rss[i].max(rss);
-                }
-            }
+            sample_peak_rss(&pids, &mut peak_rss);
             next_sample = now + Duration::from_millis(500);
         }
         if now >= end && !stopped {
@@ -559,11 +551,7 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
     loop {
         let now = Instant::now();
         if now >= next_sample {
-            for (i, (_, pid)) in pids.iter().enumerate() {
-                if let Some((_, rss)) = proc_stat(*pid) {
-                    peak_rss[i] = peak_rss[i].max(rss);
-                }
-            }
+            sample_peak_rss(&pids, &mut peak_rss);
             next_sample = now + Duration::from_millis(500);
         }
         if now >= end {
@@ -677,6 +665,15 @@ fn ort_at_cadence_us(model: &mut temu_infer::model::Model, prepared: &temu_infer
         }
     }
     Ok(Dist::of(ort))
+}
+
+/// Each process's resident memory now, into its running peak (MB).
+fn sample_peak_rss(pids: &[(&str, u32)], peak_rss: &mut [f64]) {
+    for (i, (_, pid)) in pids.iter().enumerate() {
+        if let Some((_, rss)) = proc_stat(*pid) {
+            peak_rss[i] = peak_rss[i].max(rss);
+        }
+    }
 }
 
 /// Mean CPU over the step (from the processes' CPU times at its start and end) and peak RSS per process.
