@@ -367,7 +367,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         procs.push(spawn("window", &logs, &client("temu-window", with(vec![s("window"), s("--spec"), p(&spec_path), s("--instance"), s("demo")], "window")))?);
         if let Some(spec) = &onset_spec {
             let args = vec![s("window"), s("--spec"), p(spec), s("--task"), s("onset"), s("--instance"), s("demo-onset")];
-            procs.push(spawn("window-onset", &logs, &client("temu-window", args))?);
+            procs.push(spawn("window-onset", &logs, &client("temu-window", with(args, "window-onset")))?);
         }
         let mut metrics = vec![s("metrics"), s("--summary"), p(&out.join("summary.json")), s("--episodes"), p(&out.join("episodes.jsonl")), s("--prometheus"), s("127.0.0.1:0"), s("--instance"), s("demo")];
         match &args.rerun_connect {
@@ -382,7 +382,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         procs.push(spawn("infer", &logs, &client("temu-infer", with(vec![s("infer"), s("--model"), p(&args.model), s("--instance"), s("demo")], "infer")))?);
         if onset_spec.is_some() {
             let a = vec![s("infer"), s("--model"), p(&args.onset_model), s("--instance"), s("demo-onset")];
-            procs.push(spawn("infer-onset", &logs, &client("temu-infer", a))?);
+            procs.push(spawn("infer-onset", &logs, &client("temu-infer", with(a, "infer-onset")))?);
         }
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         rt.block_on(async {
@@ -537,6 +537,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
     let summary: temu_metrics::core::Summary = serde_json::from_str(&text)?;
     println!("\n{}", temu_metrics::format_summary(&summary));
     println!("{}", pipeline_line(&logs, args.replay.is_none(), !args.no_record)?);
+    if onset_spec.is_some() {
+        println!("{}", onset_pipeline_line(&logs)?);
+    }
     println!(
         "Rerun recording: {}",
         if args.no_rerun {
@@ -577,20 +580,41 @@ fn pipeline_line(logs: &Path, simulated: bool, recorded: bool) -> Result<String>
         let g: temu_ingest::IngestSummary = read_summary(&logs.join("ingest.summary.json"))?;
         line += &format!(" ingest published {} messages ({} failed);", g.messages, g.publish_errors);
     }
-    line += &format!(
-        " window {} samples → {} windows ({} refused, {} lost to full lanes, {} clock resets);",
-        w.samples,
-        w.windows,
-        w.dropped,
-        w.input_dropped.values().sum::<u64>(),
-        w.clock_resets
-    );
-    line += &format!(" infer {} predictions, {} alerts ({} windows dropped by the queue, {} refused)", i.predictions, i.alerts, i.queue_dropped, i.refused);
+    line += &window_infer_part(&w, &i);
     if recorded {
         let r: temu_recorder::RecordSummary = read_summary(&logs.join("record.summary.json"))?;
         line += &format!("; recorder {} messages ({} malformed, {} unwritten)", r.messages, r.malformed, r.unwritten);
     }
     Ok(line)
+}
+
+/// The windowing → inference part of a pipeline line: what went in, came out, was dropped, and the Zenoh
+/// transports each service's session lost under it (what was in flight on one is lost).
+fn window_infer_part(w: &temu_windower::WindowerSummary, i: &temu_infer::InferSummary) -> String {
+    format!(
+        " window {} samples → {} windows ({} refused, {} lost to full lanes, {} clock resets, {} transports closed); \
+         infer {} windows → {} predictions, {} alerts ({} windows dropped by the queue, {} refused, {} transports closed)",
+        w.samples,
+        w.windows,
+        w.dropped,
+        w.input_dropped.values().sum::<u64>(),
+        w.clock_resets,
+        w.transports_closed,
+        i.windows,
+        i.predictions,
+        i.alerts,
+        i.queue_dropped,
+        i.refused,
+        i.transports_closed
+    )
+}
+
+/// The slip-onset model's own windowing and inference services, from their summaries.
+fn onset_pipeline_line(logs: &Path) -> Result<String> {
+    use temu_runtime::report::read_summary;
+    let w: temu_windower::WindowerSummary = read_summary(&logs.join("window-onset.summary.json"))?;
+    let i: temu_infer::InferSummary = read_summary(&logs.join("infer-onset.summary.json"))?;
+    Ok(format!("slip-onset pipeline:{}", window_infer_part(&w, &i)))
 }
 
 pub(crate) fn wait_port(port: u16, timeout: Duration) -> Result<()> {
