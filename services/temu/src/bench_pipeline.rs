@@ -547,7 +547,6 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
     };
     let end = Instant::now() + Duration::from_secs_f64(seconds);
     let mut next_sample = Instant::now();
-    let mut cpu_end: Vec<Option<(f64, f64)>> = vec![None; pids.len()];
     loop {
         let now = Instant::now();
         if now >= next_sample {
@@ -563,7 +562,7 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
             _ = tokio::time::sleep(Duration::from_millis(50)) => {}
         }
     }
-    cpu_end = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
+    let cpu_end: Vec<Option<(f64, f64)>> = pids.iter().map(|(_, pid)| proc_stat(*pid)).collect();
     // Stop the source, then the windowing services (they put what they hold), and wait for the prediction of
     // every window they put — under this load the pipeline can run seconds behind — until none has come for
     // `QUIET`: what is still missing then is lost, not late.
