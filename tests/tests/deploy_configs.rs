@@ -21,7 +21,7 @@ fn zenoh_configs_load() {
 /// subscriber would then map: the soak's one-time step, RELIABILITY.md).
 #[test]
 fn shipped_routers_do_not_promote_payloads_into_shared_memory() {
-    let (key, value) = temu_runtime::config::ROUTER_NO_SHM_PROMOTION;
+    let (key, value) = temu_runtime::config::NO_SHM_PROMOTION;
     for f in ["zenoh/router.json5", "secure/router.json5"] {
         let c = zenoh::Config::from_file(deploy(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
         assert_eq!(c.get_json(key).unwrap(), value.to_string(), "{f}: `{key}`");

@@ -175,7 +175,7 @@ impl Archive {
 
     /// Reads one (robot, stream) batch by batch.
     pub fn stream_reader(&self, robot: &RobotId, stream: Stream) -> Result<SegmentReader> {
-        Ok(SegmentReader { stream, segments: self.segments(robot, stream)?.into(), current: None, batch_rows: 1024, between: None, scanned: 0 })
+        Ok(SegmentReader::whole(stream, self.segments(robot, stream)?))
     }
 
     /// Reads the messages of one (robot, stream) stamped in `[from_ns,
@@ -207,26 +207,28 @@ impl Archive {
                 .map_err(|cause| ArchiveError::Parquet { path: path.clone(), cause })?;
             let meta = reader.metadata();
             let col = meta.file_metadata().schema_descr().columns().iter().position(|c| c.name() == "stamp_ns");
-            let mut mins = Vec::new();
-            let mut complete = col.is_some();
-            for rg in meta.row_groups().iter().filter(|rg| rg.num_rows() > 0) {
-                match col.and_then(|c| rg.column(c).statistics()) {
-                    Some(Statistics::Int64(st)) if st.min_opt().is_some() => mins.extend(st.min_opt().copied()),
-                    _ => complete = false,
-                }
-            }
-            let seg_min = if complete {
-                mins.into_iter().min()
-            } else {
-                let rows = SegmentReader { stream, segments: vec![path.clone()].into(), current: None, batch_rows: 1024, between: None, scanned: 0 };
-                let mut m: Option<i64> = None;
-                for batch in rows {
-                    for msg in batch? {
-                        let t = msg.header().stamp_ns;
-                        m = Some(m.map_or(t, |m| m.min(t)));
+            // Every non-empty row group's minimum, or `None` when one of them has no statistic.
+            let mins: Option<Vec<i64>> = meta
+                .row_groups()
+                .iter()
+                .filter(|rg| rg.num_rows() > 0)
+                .map(|rg| match col.and_then(|c| rg.column(c).statistics()) {
+                    Some(Statistics::Int64(st)) => st.min_opt().copied(),
+                    _ => None,
+                })
+                .collect();
+            let seg_min = match mins {
+                Some(mins) => mins.into_iter().min(),
+                None => {
+                    let mut m: Option<i64> = None;
+                    for batch in SegmentReader::whole(stream, vec![path.clone()]) {
+                        for msg in batch? {
+                            let t = msg.header().stamp_ns;
+                            m = Some(m.map_or(t, |m| m.min(t)));
+                        }
                     }
+                    m
                 }
-                m
             };
             if let Some(t) = seg_min {
                 first = Some(first.map_or(t, |f| f.min(t)));
@@ -250,7 +252,7 @@ impl Archive {
 /// manifest needed: recovery reads archives that have none yet).
 pub(crate) fn read_stream_dir(dir: &Path, stream: Stream) -> Result<Vec<Message>> {
     let mut out = Vec::new();
-    let reader = SegmentReader { stream, segments: list_segments(dir)?.into(), current: None, batch_rows: 1024, between: None, scanned: 0 };
+    let reader = SegmentReader::whole(stream, list_segments(dir)?);
     for batch in reader {
         out.extend(batch?);
     }
@@ -285,6 +287,11 @@ pub struct SegmentReader {
 }
 
 impl SegmentReader {
+    /// Every row of `segments`, in order.
+    fn whole(stream: Stream, segments: Vec<PathBuf>) -> SegmentReader {
+        SegmentReader { stream, segments: segments.into(), current: None, batch_rows: 1024, between: None, scanned: 0 }
+    }
+
     /// Rows decoded so far, before a time slice's filter: what reading cost.
     pub fn rows_scanned(&self) -> u64 {
         self.scanned

@@ -250,7 +250,7 @@ pub fn router_config(dir: &Path, acl: &serde_json::Value) -> serde_json::Value {
         "access_control": acl,
     });
     // The router forwards payloads as they come.
-    let (key, value) = crate::config::ROUTER_NO_SHM_PROMOTION;
+    let (key, value) = crate::config::NO_SHM_PROMOTION;
     let mut at = &mut router;
     for part in key.split('/') {
         at = at.as_object_mut().expect("objects all the way down").entry(part).or_insert_with(|| json!({}));

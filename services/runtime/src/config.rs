@@ -48,19 +48,6 @@ impl Mode {
     }
 }
 
-/// The Zenoh setting a TEMU router runs with (`temu router`, the shipped
-/// `router.json5` files): no implicit promotion of payloads into shared memory.
-///
-/// With it on (Zenoh's default), a router that forwards a payload which came
-/// as bytes — because the publisher's own 16 MiB transport pool was full while
-/// a subscriber stalled, or because it came from another host — copies it into
-/// a pool of its own first, and every local subscriber then maps that pool
-/// too: +17 MB resident in each of them, once, from a stall onwards (measured:
-/// metrics SIGSTOPped for 8 s under 8 robots ×4, RELIABILITY.md). Off, the
-/// router sends such payloads on as bytes, as the publisher did; payloads that
-/// come in shared memory still go out as references.
-pub const ROUTER_NO_SHM_PROMOTION: (&str, bool) = NO_SHM_PROMOTION;
-
 /// Every session TEMU opens ([`ZenohConfig::to_zenoh`]) has Zenoh's implicit
 /// shared-memory pool (*transport optimization*: each payload ≥ 3 KB sent from
 /// the heap copied into a 16 MiB pool of the session) turned off, whatever a
@@ -78,6 +65,14 @@ pub const ROUTER_NO_SHM_PROMOTION: (&str, bool) = NO_SHM_PROMOTION;
 /// (`jumped back in time`). Payloads TEMU puts in its own pools
 /// ([`crate::shm::ShmPool`], safe collection: only chunks no one holds) still
 /// cross in shared memory; everything else crosses as bytes.
+///
+/// In a router (`temu router`, and the shipped `router.json5` files, which
+/// say so for a router started from them) it matters a second way: with it
+/// on, a router that forwards a payload which came as bytes — from another
+/// host, or from a publisher whose pool was full — copies it into a pool of
+/// its own first, and every local subscriber then maps that pool too: +17 MB
+/// resident in each of them, once, from a stall onwards (measured: metrics
+/// SIGSTOPped for 8 s under 8 robots ×4, RELIABILITY.md).
 pub const NO_SHM_PROMOTION: (&str, bool) = ("transport/shared_memory/transport_optimization/enabled", false);
 
 /// The `[zenoh]` table of every service config.

@@ -68,9 +68,12 @@ impl Supervised {
         send_signal(self.child.id(), signal).with_context(|| format!("stopping {}", self.name))
     }
 
-    /// SIGINT, ignoring a process that has already gone.
-    pub fn interrupt(&self) {
-        let _ = self.signal(Signal::SIGINT);
+    /// SIGINT, unless the process has already exited (once reaped, its pid may
+    /// belong to another process).
+    pub fn interrupt(&mut self) {
+        if self.alive() {
+            let _ = self.signal(Signal::SIGINT);
+        }
     }
 
     pub fn log_text(&self) -> String {

@@ -45,11 +45,8 @@ pub fn run(args: RouterArgs) -> Result<()> {
         tls,
         ..ZenohConfig::default()
     };
+    // `to_zenoh` turns the implicit shared-memory pool off (`NO_SHM_PROMOTION`), config file or not.
     let mut zc = cfg.to_zenoh()?;
-    if cfg.config_file.is_none() {
-        let (key, value) = temu_runtime::config::ROUTER_NO_SHM_PROMOTION;
-        zc.insert_json5(key, &value.to_string()).map_err(|e| anyhow::anyhow!("zenoh config `{key}`: {e}"))?;
-    }
     if let Some(users) = &args.users {
         if !users.is_file() {
             anyhow::bail!("--users {}: not a readable file", users.display());
