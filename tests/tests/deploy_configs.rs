@@ -133,3 +133,38 @@ fn secure_systemd_units_verify() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "systemd-analyze verify failed:\n{err}");
 }
+
+/// The shipped router unit listens on the Unix socket that every service config of its host connects to (and
+/// on TCP for the robots); the zenohd config listens on the same two.
+#[test]
+fn services_on_the_routers_host_connect_to_the_socket_it_listens_on() {
+    let unit = std::fs::read_to_string(deploy("systemd/temu-router.service")).unwrap();
+    let exec = unit.lines().find_map(|l| l.strip_prefix("ExecStart=")).expect("ExecStart");
+    let args: Vec<&str> = exec.split_whitespace().collect();
+    let listen: Vec<&str> = args.windows(2).filter(|w| w[0] == "--listen").map(|w| w[1]).collect();
+    let unix = *listen.iter().find(|e| e.starts_with("unixsock-stream/")).expect("a Unix socket listener");
+    assert!(listen.iter().any(|e| e.starts_with("tcp/")), "a TCP listener for the robots: {listen:?}");
+    let dir = unix.trim_start_matches("unixsock-stream/").rsplit_once('/').unwrap().0;
+    assert_eq!(dir, "/run/temu");
+    assert!(unit.lines().any(|l| l == "RuntimeDirectory=temu"), "the unit makes {dir}");
+    let z = zenoh::Config::from_file(deploy("zenoh/router.json5")).unwrap();
+    let zl = z.get_json("listen/endpoints").unwrap();
+    assert!(zl.contains(unix) && zl.contains("tcp/0.0.0.0:7447"), "zenohd listens on {zl}");
+    let connects = |z: &temu_runtime::ZenohConfig| z.connect.clone().unwrap_or_default();
+    let w: temu_windower::WindowerConfig = temu_runtime::load_toml(&deploy("config/window.toml")).unwrap();
+    let wo: temu_windower::WindowerConfig = temu_runtime::load_toml(&deploy("config/window-onset.toml")).unwrap();
+    let i: temu_infer::InferConfig = temu_runtime::load_toml(&deploy("config/infer.toml")).unwrap();
+    let io: temu_infer::InferConfig = temu_runtime::load_toml(&deploy("config/infer-onset.toml")).unwrap();
+    let m: temu_metrics::MetricsConfig = temu_runtime::load_toml(&deploy("config/metrics.toml")).unwrap();
+    let r: temu_recorder::RecorderConfig = temu_runtime::load_toml(&deploy("config/recorder.toml")).unwrap();
+    for (name, c) in [
+        ("window", connects(&w.zenoh)),
+        ("window-onset", connects(&wo.zenoh)),
+        ("infer", connects(&i.zenoh)),
+        ("infer-onset", connects(&io.zenoh)),
+        ("metrics", connects(&m.zenoh)),
+        ("recorder", connects(&r.zenoh)),
+    ] {
+        assert_eq!(c, vec![unix.to_string()], "{name}");
+    }
+}

@@ -1,7 +1,7 @@
 //! The services as real processes over Zenoh on loopback TCP (multicast off,
-//! free ports): a live simulation recorded equals `temu sim` offline with the
-//! same seed, message for message; an archive replayed and recorded comes
-//! back the same.
+//! free ports) and a router's Unix socket: a live simulation recorded equals
+//! `temu sim` offline with the same seed, message for message; an archive
+//! replayed and recorded comes back the same.
 
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
@@ -111,6 +111,38 @@ fn recorded_equals_offline(extra: &[&str]) {
     }
     let report = repair::check(&live).unwrap();
     assert!(report.findings.is_empty(), "{:?}", report.findings);
+}
+
+/// The shipped layout (deploy/systemd/temu-router.service): a router listening on TCP for robots and on a
+/// Unix socket for the services on its own host. A robot's ingest over TCP, the recorder over the Unix
+/// socket: every message arrives, as `temu sim` writes it offline.
+#[test]
+fn services_on_the_routers_host_connect_over_its_unix_socket() {
+    let tmp = tempfile::tempdir().unwrap();
+    let offline = tmp.path().join("offline");
+    let live = tmp.path().join("live");
+    let o = temu(&["sim", "--episodes", "2", "--robots", "2", "--seed", "7", "--out", offline.to_str().unwrap()]);
+    assert!(o.status.success());
+    let sock = tmp.path().join("router.sock");
+    let unix = format!("unixsock-stream/{}", sock.display());
+    let port = free_port().unwrap();
+    let tcp = format!("tcp/127.0.0.1:{port}");
+    let router = spawn(&["router", "--listen", &tcp, "--listen", &unix, "--no-multicast"]);
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while std::os::unix::net::UnixStream::connect(&sock).is_err() || std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "the router never listened on {unix} and {tcp}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let rec = spawn(&["record", "--out", live.to_str().unwrap(), "--mode", "client", "--connect", &unix, "--no-multicast"]);
+    let ingest = spawn(&[
+        "ingest", "--robots", "2", "--seed", "7", "--episodes", "2", "--fast", "--qos", "lossless",
+        "--await-subscribers", "20", "--mode", "client", "--connect", &tcp, "--no-multicast",
+    ]);
+    let out = run_to_end(ingest, "temu ingest");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("4 episodes"), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(stop(rec).status.success(), "recorder exit");
+    assert!(stop(router).status.success(), "router exit");
+    assert_same_archive(&offline, &live);
 }
 
 #[test]

@@ -38,6 +38,10 @@ pub struct BenchArgs {
     /// with `--quick` 8 robots, 8 s) and stop; with `--out`, the services' logs stay in `OUT/both-N/logs`.
     #[arg(long)]
     pub both_models_only: bool,
+    /// How the pipeline's processes and the floors' clients reach the router: `unix` (a Unix-domain socket, as
+    /// services on the router's host should connect) or `tcp` (loopback TCP). The secure step is QUIC either way.
+    #[arg(long, value_enum, default_value_t = crate::demo::Transport::Unix)]
+    pub transport: crate::demo::Transport,
     /// Replace the generated block of this Markdown file (between `<!-- BEGIN temu bench -->` and
     /// `<!-- END temu bench -->`, e.g. BENCHMARKS.md) with this run's tables; the text around it is kept.
     #[arg(long, value_name = "FILE")]
@@ -151,7 +155,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let tmp = tempfile::tempdir()?;
         let dir = keep.unwrap_or_else(|| tmp.path().to_path_buf());
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-        let b = rt.block_on(crate::bench_pipeline::both_models(&dir, args.quick))?;
+        let b = rt.block_on(crate::bench_pipeline::both_models(&dir, args.quick, args.transport))?;
         print!("{}", crate::bench_pipeline::both_markdown(&b));
         return Ok(());
     }
@@ -279,7 +283,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     } else {
         // With `--out`, the services' logs and summaries stay in OUT/pipeline (a step that loses something can be read back).
         let pipeline_dir = args.out.as_ref().map_or_else(|| dir.path().join("pipeline"), |o| o.join("pipeline"));
-        let b = rt.block_on(crate::bench_pipeline::run(&pipeline_dir, args.quick))?;
+        let b = rt.block_on(crate::bench_pipeline::run(&pipeline_dir, args.quick, args.transport))?;
         let text = crate::bench_pipeline::markdown(&b);
         println!("\n{text}");
         md.push('\n');

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 use temu_runtime::report::read_summary;
+use crate::demo::{RouterAddr, Transport};
 use temu_runtime::{free_port, zerr, Mode, TlsFiles, ZenohConfig};
 use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
 use temu_schemas::keys::{self, Topic};
@@ -81,6 +82,8 @@ pub struct Step {
 
 #[derive(Debug, Clone, Serialize)]
 pub struct PipelineBench {
+    /// How every process, and the floors' clients, reached the router (the secure step: mTLS over QUIC).
+    pub transport: Transport,
     pub floors: Vec<Floor>,
     /// Bare ONNX Runtime, default model, one window, batch 1, one thread, µs.
     pub ort_us: Dist,
@@ -112,6 +115,8 @@ pub struct PipelineBench {
 pub struct BothBench {
     pub robots: u64,
     pub seconds: f64,
+    /// How every process reached the router.
+    pub transport: Transport,
     /// Per model (`predictive`, `onset`): windows, predictions, lost, queue drops, windower input drops, end to
     /// end; each step's own `load` is empty (the processes are in `load`).
     pub models: Vec<(String, Step)>,
@@ -137,10 +142,8 @@ pub struct OnsetBench {
     pub slipping_alerts: u64,
 }
 
-fn client(port: u16) -> ZenohConfig {
-    let mut c = ZenohConfig::loopback(None, &[port]);
-    c.mode = Some(Mode::Client);
-    c
+fn client(addr: &RouterAddr) -> ZenohConfig {
+    addr.client()
 }
 
 /// A floor's payload: its name, its size, and whether it is allocated in a
@@ -215,7 +218,7 @@ pub(crate) fn proc_stat(pid: u32) -> Option<(f64, f64)> {
 }
 
 struct Pipeline {
-    port: u16,
+    addr: RouterAddr,
     logs: PathBuf,
     router: Proc,
     window: Proc,
@@ -251,36 +254,42 @@ impl Secure {
     }
 }
 
-/// The endpoint of the router on `port` for a run with or without the secure profile.
-fn endpoint(port: u16, secure: Option<&Secure>) -> String {
-    if secure.is_some() { format!("quic/127.0.0.1:{port}") } else { format!("tcp/127.0.0.1:{port}") }
+/// The endpoint of the router at `addr` for a run with or without the secure profile (mTLS over QUIC: a
+/// secure run's router has a port).
+fn endpoint(addr: &RouterAddr, secure: Option<&Secure>) -> String {
+    match addr {
+        RouterAddr::Tcp(port) if secure.is_some() => format!("quic/127.0.0.1:{port}"),
+        a => a.endpoint(),
+    }
 }
 
 /// A client session config of the run, as `cn` in the secure profile.
-fn run_client(port: u16, secure: Option<&Secure>, cn: &str) -> ZenohConfig {
-    let mut c = client(port);
+fn run_client(addr: &RouterAddr, secure: Option<&Secure>, cn: &str) -> ZenohConfig {
+    let mut c = client(addr);
     if let Some(s) = secure {
-        c.connect = Some(vec![endpoint(port, secure)]);
+        c.connect = Some(vec![endpoint(addr, secure)]);
         c.tls = Some(s.identity(cn));
     }
     c
 }
 
-async fn start_pipeline(dir: &Path, spec: &Path, model: &Path, secure: Option<&Secure>) -> Result<Pipeline> {
-    start_pipeline_for(dir, spec, model, secure, temu_schemas::keys::Task::Predictive).await
+async fn start_pipeline(dir: &Path, spec: &Path, model: &Path, transport: Transport, secure: Option<&Secure>) -> Result<Pipeline> {
+    start_pipeline_for(dir, spec, model, transport, secure, temu_schemas::keys::Task::Predictive).await
 }
 
 async fn start_pipeline_for(
     dir: &Path,
     spec: &Path,
     model: &Path,
+    transport: Transport,
     secure: Option<&Secure>,
     task: temu_schemas::keys::Task,
 ) -> Result<Pipeline> {
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs)?;
-    let port = free_port()?;
-    let ep = endpoint(port, secure);
+    // A secure run's router is on an mTLS QUIC port, whatever `transport` says.
+    let addr = if secure.is_some() { RouterAddr::Tcp(free_port()?) } else { RouterAddr::new(transport, dir)? };
+    let ep = endpoint(&addr, secure);
     let c = |cn: &str, v: &[&str]| {
         let mut v: Vec<String> = v.iter().map(|s| s.to_string()).collect();
         v.extend(["--mode", "client", "--connect", &ep, "--no-multicast"].iter().map(|s| s.to_string()));
@@ -295,7 +304,7 @@ async fn start_pipeline_for(
     }
     let router = crate::demo::spawn("router", &logs, &r)?;
     if secure.is_none() {
-        crate::demo::wait_port(port, Duration::from_secs(10))?;
+        addr.wait_listening(Duration::from_secs(10))?;
     }
     let summary = |name: &str| logs.join(format!("{name}.summary.json")).display().to_string();
     let window = crate::demo::spawn(
@@ -304,7 +313,7 @@ async fn start_pipeline_for(
         &c("temu-window", &["window", "--spec", &spec.display().to_string(), "--task", task.name(), "--summary", &summary("window")]),
     )?;
     let infer = crate::demo::spawn("infer", &logs, &c("temu-infer", &["infer", "--model", &model.display().to_string(), "--summary", &summary("infer")]))?;
-    Ok(Pipeline { port, logs, router, window, infer })
+    Ok(Pipeline { addr, logs, router, window, infer })
 }
 
 /// One capacity step: `robots` simulated robots in real time for `seconds`.
@@ -314,14 +323,15 @@ async fn step(
     model: &Path,
     robots: u64,
     seconds: f64,
+    transport: Transport,
     secure: Option<&Secure>,
 ) -> Result<(Step, Vec<Prediction>, Vec<(SlipAlert, i64)>, Vec<i64>)> {
-    let mut p = start_pipeline(dir, spec, model, secure).await?;
-    let session = open_retrying(&run_client(p.port, secure, "temu-operator"), Duration::from_secs(20)).await?;
+    let mut p = start_pipeline(dir, spec, model, transport, secure).await?;
+    let session = open_retrying(&run_client(&p.addr, secure, "temu-operator"), Duration::from_secs(20)).await?;
     let preds = session.declare_subscriber(keys::topic_selector(None, Topic::Prediction)).await.map_err(zerr)?;
     let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
     crate::demo::wait_services(&session, &["window", "infer"], &mut [], &p.logs, Duration::from_secs(60)).await?;
-    let ep = endpoint(p.port, secure);
+    let ep = endpoint(&p.addr, secure);
     let mut ingest_args: Vec<String> = ["ingest", "--robots", &robots.to_string(), "--seed", "1", "--mode", "client", "--connect", &ep, "--no-multicast"]
         .iter()
         .map(|s| s.to_string())
@@ -401,16 +411,16 @@ async fn step(
 
 /// The slip-onset run: `robots` simulated robots in real time for `seconds` through the onset model's own
 /// windowing and inference services; slipping alerts and episode events scored as the metrics service does.
-async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds: f64) -> Result<(Step, Dist, temu_metrics::core::Summary)> {
+async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds: f64, transport: Transport) -> Result<(Step, Dist, temu_metrics::core::Summary)> {
     let task = temu_schemas::keys::Task::Onset;
-    let mut p = start_pipeline_for(dir, spec, model, None, task).await?;
-    let session = open_retrying(&run_client(p.port, None, "temu-operator"), Duration::from_secs(20)).await?;
+    let mut p = start_pipeline_for(dir, spec, model, transport, None, task).await?;
+    let session = open_retrying(&run_client(&p.addr, None, "temu-operator"), Duration::from_secs(20)).await?;
     let fifo = || zenoh::handlers::FifoChannel::new(1 << 16);
     let preds = session.declare_subscriber(keys::topic_selector(None, task.prediction_topic())).with(fifo()).await.map_err(zerr)?;
     let alerts = session.declare_subscriber(keys::topic_selector(None, task.alert_topic())).with(fifo()).await.map_err(zerr)?;
     let events = session.declare_subscriber(keys::topic_selector(None, Topic::Stream(temu_schemas::Stream::Events))).with(fifo()).await.map_err(zerr)?;
     crate::demo::wait_services(&session, &["window", "infer"], &mut [], &p.logs, Duration::from_secs(60)).await?;
-    let ep = endpoint(p.port, None);
+    let ep = endpoint(&p.addr, None);
     let ingest_args: Vec<String> = ["ingest", "--robots", &robots.to_string(), "--seed", "5", "--mode", "client", "--connect", &ep, "--no-multicast"]
         .iter()
         .map(|s| s.to_string())
@@ -499,10 +509,19 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
 
 /// Both models at once: the predictive pipeline of [`start_pipeline`] plus the slip-onset model's own windowing
 /// and inference services on the same router, `robots` simulated robots in real time for `seconds`.
-async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, onset_model: &Path, robots: u64, seconds: f64) -> Result<BothBench> {
+async fn both_step(
+    dir: &Path,
+    spec: &Path,
+    model: &Path,
+    onset_spec: &Path,
+    onset_model: &Path,
+    robots: u64,
+    seconds: f64,
+    transport: Transport,
+) -> Result<BothBench> {
     use temu_schemas::keys::Task;
-    let mut p = start_pipeline(dir, spec, model, None).await?;
-    let ep = endpoint(p.port, None);
+    let mut p = start_pipeline(dir, spec, model, transport, None).await?;
+    let ep = endpoint(&p.addr, None);
     let args = |v: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = v.iter().map(|s| s.to_string()).collect();
         v.extend(["--mode", "client", "--connect", &ep, "--no-multicast"].iter().map(|s| s.to_string()));
@@ -513,7 +532,7 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
     let window_args = args(&["window", "--spec", &os, "--task", Task::Onset.name(), "--instance", "bench-onset", "--summary", &summary("window-onset")]);
     let mut window_onset = crate::demo::spawn("window-onset", &p.logs, &window_args)?;
     let mut infer_onset = crate::demo::spawn("infer-onset", &p.logs, &args(&["infer", "--model", &om, "--instance", "bench-onset", "--summary", &summary("infer-onset")]))?;
-    let session = open_retrying(&run_client(p.port, None, "temu-operator"), Duration::from_secs(20)).await?;
+    let session = open_retrying(&run_client(&p.addr, None, "temu-operator"), Duration::from_secs(20)).await?;
     let fifo = || zenoh::handlers::FifoChannel::new(1 << 16);
     let tasks = [Task::Predictive, Task::Onset];
     let mut subs = Vec::new();
@@ -621,7 +640,7 @@ async fn both_step(dir: &Path, spec: &Path, model: &Path, onset_spec: &Path, ons
             (name.to_string(), step)
         })
         .collect();
-    Ok(BothBench { robots, seconds, models, load })
+    Ok(BothBench { robots, seconds, transport, models, load })
 }
 
 /// A window of `spec` from one simulated episode (the `nth` it emits), for payload sizes and in-process costs.
@@ -721,7 +740,7 @@ async fn open_retrying(cfg: &ZenohConfig, timeout: Duration) -> Result<zenoh::Se
 }
 
 /// Runs the whole pipeline part.
-pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
+pub async fn run(dir: &Path, quick: bool, transport: Transport) -> Result<PipelineBench> {
     let model_path = PathBuf::from(temu_infer::DEFAULT_MODEL);
     anyhow::ensure!(model_path.is_file(), "{} not found: run `temu bench` from the repository root", model_path.display());
     temu_infer::ortlib::init(None)?;
@@ -774,11 +793,9 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     .len();
     drop(model);
 
-    // Floors through a router in this process.
-    let port = free_port()?;
-    let router = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router)
-        .open()
-        .await?;
+    // Floors through a router in this process, over the pipeline's transport.
+    let addr = RouterAddr::new(transport, dir)?;
+    let router = addr.router().open().await?;
     // Payload sizes as the pipeline's own encoders produce them.
     use temu_schemas::{wire::encoded_len, ImageEncoding, ImageFrame, Message};
     let ft_batch = 10 * encoded_len(&Message::ForceTorque(Default::default()));
@@ -792,20 +809,20 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         ("prediction (JSON)", prediction, false),
     ];
     let rounds = if quick { 50 } else { 300 };
-    let mut floors = zenoh_floors(&client(port), &client(port), &sizes, rounds).await?;
+    let mut floors = zenoh_floors(&client(&addr), &client(&addr), &sizes, rounds).await?;
     // The window over the socket (both clients with shared memory off: what a subscriber on another host
     // gets), as u8 and at its f32 size (window encoding version 1), for the same-run comparison.
-    let no_shm = || ZenohConfig { shared_memory: Some(false), ..client(port) };
+    let no_shm = || ZenohConfig { shared_memory: Some(false), ..client(&addr) };
     let f32_len = temu_schemas::window::encode_window(&window.to_f32()).len();
     let tcp = [("window (default model), shared memory off", wbytes.len(), false), ("window as f32 (encoding version 1), shared memory off", f32_len, false)];
     floors.extend(zenoh_floors(&no_shm(), &no_shm(), &tcp, rounds).await?);
     router.close().await.map_err(zerr)?;
     // The same floors with mTLS over QUIC (the secure profile's links; no access control here).
     let secure = Secure::make(dir, 4)?;
-    let qport = free_port()?;
+    let qaddr = RouterAddr::Tcp(free_port()?);
     let router = ZenohConfig {
         mode: Some(Mode::Router),
-        listen: Some(vec![endpoint(qport, Some(&secure))]),
+        listen: Some(vec![endpoint(&qaddr, Some(&secure))]),
         connect: Some(vec![]),
         multicast_scouting: Some(false),
         tls: Some(secure.identity("temu-router")),
@@ -813,7 +830,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     }
     .open()
     .await?;
-    let (a, b) = (run_client(qport, Some(&secure), "temu-window"), run_client(qport, Some(&secure), "temu-infer"));
+    let (a, b) = (run_client(&qaddr, Some(&secure), "temu-window"), run_client(&qaddr, Some(&secure), "temu-infer"));
     drop(open_retrying(&a, Duration::from_secs(20)).await?.close().await);
     for mut f in zenoh_floors(&a, &b, &sizes, rounds).await? {
         f.what = format!("{} (mTLS, QUIC)", f.what);
@@ -830,7 +847,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
     let mut n_alerts = 0;
     let mut secure_step = None;
     for (i, &robots) in counts.iter().enumerate() {
-        let (st, preds, alerts, rx) = step(&dir.join(format!("step-{robots}")), &spec, &model_path, robots, secs, None).await?;
+        let (st, preds, alerts, rx) = step(&dir.join(format!("step-{robots}")), &spec, &model_path, robots, secs, transport, None).await?;
         eprintln!(
             "capacity: {robots} robots: {} windows, {} predictions, {} lost, e2e p99 {:.1} ms",
             st.windows, st.predictions, st.windows_lost, st.e2e_ms.p99
@@ -864,7 +881,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
         steps.push(st);
         if i == 0 {
             // The latency run again under the secure profile (mTLS over QUIC + the fleet's access control).
-            let (sst, _, _, _) = step(&dir.join(format!("step-{robots}-secure")), &spec, &model_path, robots, secs, Some(&secure)).await?;
+            let (sst, _, _, _) = step(&dir.join(format!("step-{robots}-secure")), &spec, &model_path, robots, secs, transport, Some(&secure)).await?;
             eprintln!("secure profile: {robots} robots: {} predictions, e2e p99 {:.1} ms", sst.predictions, sst.e2e_ms.p99);
             secure_step = Some(sst);
         }
@@ -872,12 +889,13 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
             break; // past the knee
         }
     }
-    let onset = onset_part(dir, quick).await?;
+    let onset = onset_part(dir, quick, transport).await?;
     let both = match &onset {
         None => None,
-        Some(_) => Some(both_models(dir, quick).await?),
+        Some(_) => Some(both_models(dir, quick, transport).await?),
     };
     Ok(PipelineBench {
+        transport,
         floors,
         onset,
         both,
@@ -895,7 +913,7 @@ pub async fn run(dir: &Path, quick: bool) -> Result<PipelineBench> {
 }
 
 /// The both-models step (32 robots, 60 s; `quick`: 8 robots, 8 s), the services' logs under `dir/both-N/logs`.
-pub async fn both_models(dir: &Path, quick: bool) -> Result<BothBench> {
+pub async fn both_models(dir: &Path, quick: bool, transport: Transport) -> Result<BothBench> {
     let (model_path, onset_path) = (PathBuf::from(temu_infer::DEFAULT_MODEL), PathBuf::from(temu_infer::ONSET_MODEL));
     for m in [&model_path, &onset_path] {
         anyhow::ensure!(m.is_file(), "{} not found: run `temu bench` from the repository root", m.display());
@@ -908,7 +926,7 @@ pub async fn both_models(dir: &Path, quick: bool) -> Result<BothBench> {
         std::fs::write(path, info.spec.to_json())?;
     }
     let (robots, secs) = if quick { (8, 8.0) } else { (32, 60.0) };
-    let b = both_step(&dir.join(format!("both-{robots}")), &spec, &model_path, &onset_spec, &onset_path, robots, secs).await?;
+    let b = both_step(&dir.join(format!("both-{robots}")), &spec, &model_path, &onset_spec, &onset_path, robots, secs, transport).await?;
     for (name, st) in &b.models {
         eprintln!("both models: {robots} robots: {name}: {} windows, {} predictions, {} lost, {} queue dropped", st.windows, st.predictions, st.windows_lost, st.queue_dropped);
     }
@@ -917,7 +935,7 @@ pub async fn both_models(dir: &Path, quick: bool) -> Result<BothBench> {
 
 /// The slip-onset model's part: its floors (bare ORT, raw Zenoh at its window's and prediction's sizes) and
 /// its pipeline run. `None` when the model is not shipped.
-async fn onset_part(dir: &Path, quick: bool) -> Result<Option<OnsetBench>> {
+async fn onset_part(dir: &Path, quick: bool, transport: Transport) -> Result<Option<OnsetBench>> {
     let model_path = PathBuf::from(temu_infer::ONSET_MODEL);
     if !model_path.is_file() {
         eprintln!("{} not found: no slip-onset rows", model_path.display());
@@ -931,13 +949,13 @@ async fn onset_part(dir: &Path, quick: bool) -> Result<Option<OnsetBench>> {
     let (prepared, _) = temu_infer::prepare::prepare(&model.info, &window).map_err(|e| anyhow!("{e}"))?;
     let ort = bare_ort_us(&mut model, &prepared, quick)?;
     drop(model);
-    let port = free_port()?;
-    let router = ZenohConfig::loopback(Some(port), &[]).with_mode(Mode::Router).open().await?;
+    let addr = RouterAddr::new(transport, dir)?;
+    let router = addr.router().open().await?;
     let sizes = [("onset window", wbytes, true), ("onset prediction (JSON)", 700, false)];
-    let floors = zenoh_floors(&client(port), &client(port), &sizes, if quick { 50 } else { 300 }).await?;
+    let floors = zenoh_floors(&client(&addr), &client(&addr), &sizes, if quick { 50 } else { 300 }).await?;
     router.close().await.map_err(zerr)?;
     let (robots, secs) = if quick { (4, 30.0) } else { (16, 60.0) };
-    let (step, alert_e2e, summary) = onset_step(&dir.join(format!("onset-{robots}")), &spec, &model_path, robots, secs).await?;
+    let (step, alert_e2e, summary) = onset_step(&dir.join(format!("onset-{robots}")), &spec, &model_path, robots, secs, transport).await?;
     eprintln!(
         "onset: {robots} robots: {} windows, {} predictions, {} lost, {} slipping alerts",
         step.windows, step.predictions, step.windows_lost, summary.slipping_alerts
@@ -958,7 +976,11 @@ async fn onset_part(dir: &Path, quick: bool) -> Result<Option<OnsetBench>> {
 pub fn markdown(b: &PipelineBench) -> String {
     use std::fmt::Write;
     let mut o = String::new();
-    let _ = writeln!(o, "### Floors (measured in this run)\n\n| floor | bytes | p50 | p99 | max |\n|---|---:|---:|---:|---:|");
+    let _ = writeln!(
+        o,
+        "Every process reached the router over {} (the secure rows: mTLS over QUIC).\n\n### Floors (measured in this run)\n\n| floor | bytes | p50 | p99 | max |\n|---|---:|---:|---:|---:|",
+        b.transport.describe()
+    );
     for f in &b.floors {
         let d = f.half_rtt_us;
         let _ = writeln!(o, "| raw Zenoh half round trip via the router: {} | {} | {:.0} µs | {:.0} µs | {:.0} µs |", f.what, f.bytes, d.p50, d.p99, d.max);
@@ -1118,9 +1140,11 @@ pub fn both_markdown(both: &BothBench) -> String {
     let mut o = String::new();
     let _ = writeln!(
         o,
-        "\n### Both models at once ({} robots, real time, {:.0} s; each model its own windowing and inference service, as `temu demo` runs them)\n\n\
+        "\n### Both models at once ({} robots, real time, {:.0} s, over {}; each model its own windowing and inference service, as `temu demo` runs them)\n\n\
          | model | windows | predictions | lost | queue dropped | windower input drops | e2e p50 ms | e2e p99 ms | mean batch |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|",
-        both.robots, both.seconds
+        both.robots,
+        both.seconds,
+        both.transport.describe()
     );
     for (name, s) in &both.models {
         let _ = writeln!(

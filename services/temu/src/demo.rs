@@ -61,6 +61,11 @@ pub struct DemoArgs {
     /// listener with the fleet's access control, every process joining with its own identity.
     #[arg(long)]
     pub secure: bool,
+    /// How the processes reach the router on this machine: `unix` (a Unix-domain socket in `<out>`, as services
+    /// on a router's own host should connect) or `tcp` (loopback TCP, as a service on another host would;
+    /// loopback's 64 KiB segments can stall a busy link, README "On a robot network"). `--secure` is QUIC.
+    #[arg(long, value_enum, default_value_t = Transport::Unix)]
+    pub transport: Transport,
     /// Publish (and record) the simulated frames as JPEG at this quality (1..=100).
     #[arg(long, value_name = "QUALITY", value_parser = clap::value_parser!(u8).range(1..=100))]
     pub jpeg_quality: Option<u8>,
@@ -309,9 +314,12 @@ pub fn run(args: DemoArgs) -> Result<()> {
         Some(path)
     };
 
-    let port = free_port()?;
+    let addr = if args.secure { RouterAddr::Tcp(free_port()?) } else { RouterAddr::new(args.transport, &out)? };
     let fleet = out.join("fleet");
-    let endpoint = if args.secure { format!("quic/127.0.0.1:{port}") } else { format!("tcp/127.0.0.1:{port}") };
+    let endpoint = match &addr {
+        RouterAddr::Tcp(port) if args.secure => format!("quic/127.0.0.1:{port}"),
+        a => a.endpoint(),
+    };
     if args.secure {
         let robots = (0..args.robots).map(crate::sim_cmd::robot_id).collect();
         temu_runtime::certs::make_fleet(&temu_runtime::certs::CertsRequest {
@@ -339,7 +347,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         v
     };
     let observer = {
-        let mut cfg = ZenohConfig::loopback(None, &[port]).with_mode(Mode::Client);
+        let mut cfg = addr.client();
         if args.secure {
             cfg.connect = Some(vec![endpoint.clone()]);
             cfg.tls = Some(identity("temu-operator"));
@@ -356,7 +364,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         }
         procs.push(spawn("router", &logs, &router)?);
         if !args.secure {
-            wait_port(port, Duration::from_secs(10))?;
+            addr.wait_listening(Duration::from_secs(10))?;
         }
         // Every service's figures at shutdown, read back for the closing lines.
         let summary_of = |name: &str| [s("--summary"), p(&logs.join(format!("{name}.summary.json")))];
@@ -617,15 +625,100 @@ fn onset_pipeline_line(logs: &Path) -> Result<String> {
     Ok(format!("slip-onset pipeline:{}", window_infer_part(&w, &i)))
 }
 
-pub(crate) fn wait_port(port: u16, timeout: Duration) -> Result<()> {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
-            return Ok(());
+/// How the processes of a demo or benchmark reach their router on this machine.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// A Unix-domain socket (Zenoh `unixsock-stream`) in the run's folder: how services on the router's own
+    /// host should connect.
+    Unix,
+    /// Loopback TCP: what a service on another host uses, without the network in between. Loopback's MTU is
+    /// 64 KiB, so a busy link whose receive window has shrunk under one segment can send nothing for seconds
+    /// (BENCHMARKS.md, "Why Zenoh closed a transport at 32 robots").
+    Tcp,
+}
+
+impl Transport {
+    /// In words, for reports.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Transport::Unix => "a Unix-domain socket",
+            Transport::Tcp => "loopback TCP",
         }
-        std::thread::sleep(Duration::from_millis(50));
     }
-    Err(anyhow!("the router did not listen on port {port} within {timeout:?}"))
+}
+
+/// Where the router of a demo or benchmark run listens: a loopback TCP port or a Unix socket.
+#[derive(Clone, Debug)]
+pub(crate) enum RouterAddr {
+    Tcp(u16),
+    Unix(PathBuf),
+}
+
+impl RouterAddr {
+    /// A free address of `transport`: a free port, or `router.sock` in `dir` (in the temporary folder where
+    /// that path is longer than a socket address holds).
+    pub(crate) fn new(transport: Transport, dir: &Path) -> Result<RouterAddr> {
+        Ok(match transport {
+            Transport::Tcp => RouterAddr::Tcp(free_port()?),
+            Transport::Unix => {
+                static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+                let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+                let mut path = std::path::absolute(dir.join(format!("router-{n}.sock")))?;
+                // sun_path holds 108 bytes on Linux, 104 elsewhere, with its terminating NUL.
+                if path.as_os_str().len() >= 100 {
+                    path = std::env::temp_dir().join(format!("temu-{}-{n}.sock", std::process::id()));
+                }
+                match std::fs::remove_file(&path) {
+                    Ok(()) => {}
+                    Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                    Err(e) => return Err(e).with_context(|| format!("removing the stale socket {}", path.display())),
+                }
+                RouterAddr::Unix(path)
+            }
+        })
+    }
+
+    /// The Zenoh endpoint: `tcp/127.0.0.1:PORT` or `unixsock-stream//PATH`.
+    pub(crate) fn endpoint(&self) -> String {
+        match self {
+            RouterAddr::Tcp(port) => format!("tcp/127.0.0.1:{port}"),
+            RouterAddr::Unix(path) => format!("unixsock-stream/{}", path.display()),
+        }
+    }
+
+    /// A client session of this router (multicast scouting off).
+    pub(crate) fn client(&self) -> ZenohConfig {
+        ZenohConfig {
+            mode: Some(Mode::Client),
+            connect: Some(vec![self.endpoint()]),
+            listen: Some(vec![]),
+            multicast_scouting: Some(false),
+            ..ZenohConfig::default()
+        }
+    }
+
+    /// An in-process router listening here.
+    pub(crate) fn router(&self) -> ZenohConfig {
+        ZenohConfig { mode: Some(Mode::Router), listen: Some(vec![self.endpoint()]), connect: Some(vec![]), ..self.client() }
+    }
+
+    /// Waits until a router accepts connections here.
+    pub(crate) fn wait_listening(&self, timeout: Duration) -> Result<()> {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            let up = match self {
+                RouterAddr::Tcp(port) => std::net::TcpStream::connect(("127.0.0.1", *port)).is_ok(),
+                RouterAddr::Unix(path) => std::os::unix::net::UnixStream::connect(path).is_ok(),
+            };
+            if up {
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        Err(anyhow!("the router did not listen on {} within {timeout:?}", self.endpoint()))
+    }
 }
 
 pub(crate) async fn wait_services(session: &zenoh::Session, wanted: &[&str], procs: &mut [Proc], logs: &Path, timeout: Duration) -> Result<()> {
