@@ -134,8 +134,8 @@ fn secure_systemd_units_verify() {
     assert!(out.status.success(), "systemd-analyze verify failed:\n{err}");
 }
 
-/// The shipped router unit listens on the Unix socket that every service config of its host connects to (and
-/// on TCP for the robots); the zenohd config listens on the same two.
+/// The shipped router unit listens on the Unix socket that the serving services' configs connect to (and on TCP
+/// for the robots and the recorder); the zenohd config listens on the same two.
 #[test]
 fn services_on_the_routers_host_connect_to_the_socket_it_listens_on() {
     let unit = std::fs::read_to_string(deploy("systemd/temu-router.service")).unwrap();
@@ -163,8 +163,9 @@ fn services_on_the_routers_host_connect_to_the_socket_it_listens_on() {
         ("infer", connects(&i.zenoh)),
         ("infer-onset", connects(&io.zenoh)),
         ("metrics", connects(&m.zenoh)),
-        ("recorder", connects(&r.zenoh)),
     ] {
         assert_eq!(c, vec![unix.to_string()], "{name}");
     }
+    // The recorder takes bulk, which loopback TCP carries faster (BENCHMARKS.md): it connects over TCP.
+    assert!(connects(&r.zenoh).iter().all(|e| e.starts_with("tcp/")), "recorder: {:?}", r.zenoh.connect);
 }

@@ -114,8 +114,8 @@ fn recorded_equals_offline(extra: &[&str]) {
 }
 
 /// The shipped layout (deploy/systemd/temu-router.service): a router listening on TCP for robots and on a
-/// Unix socket for the services on its own host. A robot's ingest over TCP, the recorder over the Unix
-/// socket: every message arrives, as `temu sim` writes it offline.
+/// Unix socket for the services on its own host. A robot's ingest over TCP, a service over the Unix socket
+/// (the recorder, which shows every message): every message arrives, as `temu sim` writes it offline.
 #[test]
 fn services_on_the_routers_host_connect_over_its_unix_socket() {
     let tmp = tempfile::tempdir().unwrap();

@@ -271,6 +271,19 @@ pub(crate) fn fair_channel<T>(bounds: FairBounds, what: &'static str) -> (Arc<Fa
     (shared.clone(), FairInbox { shared })
 }
 
+/// Pops the next item of the lane after the cursor (wrapping), one lane after another.
+fn next_in_turn<T>(g: &mut FairState<T>) -> Option<T> {
+    let lane = match &g.cursor {
+        Some(c) => g.lanes.range::<String, _>((std::ops::Bound::Excluded(c), std::ops::Bound::Unbounded)).next(),
+        None => None,
+    }
+    .or_else(|| g.lanes.iter().next())
+    .map(|(l, _)| l.clone())?;
+    let it = pop_lane(g, &lane).expect("lanes are never empty");
+    g.cursor = Some(lane);
+    Some(it.item)
+}
+
 impl<T> FairInbox<T> {
     /// The next item, one lane after another; `None` once closed and empty.
     pub async fn recv(&mut self) -> Option<T> {
@@ -278,16 +291,8 @@ impl<T> FairInbox<T> {
             let ready = self.shared.ready.notified();
             {
                 let mut g = self.shared.lock();
-                let next = match &g.cursor {
-                    Some(c) => g.lanes.range::<String, _>((std::ops::Bound::Excluded(c), std::ops::Bound::Unbounded)).next(),
-                    None => None,
-                }
-                .or_else(|| g.lanes.iter().next())
-                .map(|(l, _)| l.clone());
-                if let Some(lane) = next {
-                    let it = pop_lane(&mut g, &lane).expect("lanes are never empty");
-                    g.cursor = Some(lane);
-                    return Some(it.item);
+                if let Some(it) = next_in_turn(&mut g) {
+                    return Some(it);
                 }
                 if g.closed {
                     return None;
@@ -295,6 +300,12 @@ impl<T> FairInbox<T> {
             }
             ready.await;
         }
+    }
+
+    /// The next item if one is queued now (the same turn as [`recv`](Self::recv)), without waiting: what a
+    /// service drains at shutdown once its subscriptions have stopped.
+    pub fn try_recv(&mut self) -> Option<T> {
+        next_in_turn(&mut self.shared.lock())
     }
 
     /// (messages, bytes) queued now, over all lanes.
@@ -353,5 +364,24 @@ mod fair_tests {
         assert!(all.contains(&99));
         assert_eq!(inbox.dropped().get("f"), Some(&1));
         drop(shared);
+    }
+
+    /// `try_recv` serves the same turn as `recv` and returns `None` at once when nothing is queued (the shutdown
+    /// drain), leaving nothing behind.
+    #[test]
+    fn try_recv_drains_what_is_queued_in_turn_without_waiting() {
+        let (shared, mut inbox) = fair_channel::<u32>(FairBounds { per_lane: Bounds { messages: 10, bytes: 1000 }, total_bytes: 1000 }, "test drop");
+        assert_eq!(inbox.try_recv(), None);
+        for i in 0..3 {
+            shared.push("a", "a", i, 1);
+            shared.push("b", "b", 10 + i, 1);
+        }
+        let mut got = Vec::new();
+        while let Some(x) = inbox.try_recv() {
+            got.push(x);
+        }
+        assert_eq!(got, vec![0, 10, 1, 11, 2, 12]);
+        assert_eq!(inbox.held(), (0, 0));
+        assert_eq!(inbox.try_recv(), None);
     }
 }

@@ -4,10 +4,14 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-/// tracing to stderr, filtered by `RUST_LOG` (default `info,zenoh=warn`:
-/// TEMU's own events, and only Zenoh's warnings). Safe to call twice.
+/// The log filter without `RUST_LOG`: TEMU's own events, and only Zenoh's warnings — but not the warning
+/// Zenoh 1.10's Unix-socket link logs at every client connection (a client's socket has no path name,
+/// `zenoh-link-unixsock_stream` `unicast.rs`), after which it connects; its real failures are errors.
+pub const DEFAULT_LOG: &str = "info,zenoh=warn,zenoh_link_unixsock_stream=error";
+
+/// tracing to stderr, filtered by `RUST_LOG` (default [`DEFAULT_LOG`]). Safe to call twice.
 pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into());
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| DEFAULT_LOG.into());
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 

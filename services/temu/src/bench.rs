@@ -12,6 +12,8 @@ use temu_archive::{Archive, ArchiveWriter, WriterOptions};
 use temu_schemas::{wire, Message, Stream};
 use temu_sim::{EventSeq, SimConfig, Simulator};
 
+use crate::demo::{RouterAddr, Transport};
+
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     /// Episodes to simulate for the measurements.
@@ -38,10 +40,11 @@ pub struct BenchArgs {
     /// with `--quick` 8 robots, 8 s) and stop; with `--out`, the services' logs stay in `OUT/both-N/logs`.
     #[arg(long)]
     pub both_models_only: bool,
-    /// How the pipeline's processes and the floors' clients reach the router: `unix` (a Unix-domain socket, as
-    /// services on the router's host should connect) or `tcp` (loopback TCP). The secure step is QUIC either way.
-    #[arg(long, value_enum, default_value_t = crate::demo::Transport::Unix)]
-    pub transport: crate::demo::Transport,
+    /// How the processes and sessions of every measurement over Zenoh reach each other (the pipeline and its
+    /// router, the recorder, replay and their floors): `unix` (a Unix-domain socket, as services on the router's
+    /// host should connect) or `tcp` (loopback TCP). The secure step is QUIC either way.
+    #[arg(long, value_enum, default_value_t = Transport::Unix)]
+    pub transport: Transport,
     /// Replace the generated block of this Markdown file (between `<!-- BEGIN temu bench -->` and
     /// `<!-- END temu bench -->`, e.g. BENCHMARKS.md) with this run's tables; the text around it is kept.
     #[arg(long, value_name = "FILE")]
@@ -81,14 +84,19 @@ fn results_table(rows: &[(String, f64, &str)]) -> String {
 /// the default 32×32 mix of `default` episodes and for one short episode at
 /// PoseIt's resolutions (tactile and side/top cameras 640×480, main camera
 /// 1280×720, raw rgb8).
-fn recorder_rows(rt: &tokio::runtime::Runtime, default: &[(Stream, Vec<u8>)], dir: &std::path::Path) -> Result<Vec<(String, f64, &'static str)>> {
+fn recorder_rows(
+    rt: &tokio::runtime::Runtime,
+    default: &[(Stream, Vec<u8>)],
+    dir: &std::path::Path,
+    transport: Transport,
+) -> Result<Vec<(String, f64, &'static str)>> {
     let payload: u64 = default.iter().map(|(_, b)| b.len() as u64).sum();
-    let small = rt.block_on(recorder_throughput(default, payload, &dir.join("recorded-default")))?;
+    let small = rt.block_on(recorder_throughput(default, payload, &dir.join("recorded-default"), transport))?;
     let full = full_resolution_mix()?;
     let full_payload: u64 = full.iter().map(|(_, b)| b.len() as u64).sum();
-    let big = rt.block_on(recorder_throughput(&full, full_payload, &dir.join("recorded-full")))?;
-    let small_floor = rt.block_on(transport_floor(default, payload))?;
-    let big_floor = rt.block_on(transport_floor(&full, full_payload))?;
+    let big = rt.block_on(recorder_throughput(&full, full_payload, &dir.join("recorded-full"), transport))?;
+    let small_floor = rt.block_on(transport_floor(default, payload, dir, transport))?;
+    let big_floor = rt.block_on(transport_floor(&full, full_payload, dir, transport))?;
     let mb = |b: u64| b as f64 / 1e6;
     Ok(vec![
         ("floor: the same puts to a counting subscriber, default 32×32 mix".into(), small_floor, "MB/s payload"),
@@ -130,10 +138,16 @@ pub fn run(args: BenchArgs) -> Result<()> {
         anyhow::ensure!(span.1 > span.0, "{}: no episodes, so no span of time to compare with", path.display());
         let seconds = (span.1 - span.0) as f64 * 1e-9;
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-        let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds))?;
-        let what = format!("replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes)", path.display(), payload as f64 / 1e6);
+        let sockets = tempfile::tempdir()?;
+        let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds, sockets.path(), args.transport))?;
+        let what = format!(
+            "replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes) over {}",
+            path.display(),
+            payload as f64 / 1e6,
+            args.transport.describe()
+        );
         // The floor of the same run: the archive's messages already wire-encoded in memory, put by one session
-        // to the same kind of counting subscriber — what Zenoh over loopback TCP carries of this mix here.
+        // to the same kind of counting subscriber — what Zenoh over this transport carries of this mix here.
         let mut msgs: Vec<(Stream, Vec<u8>)> = Vec::with_capacity(usize::try_from(total).unwrap_or(0));
         for robot in archive.robots()? {
             for s in archive.streams(&robot) {
@@ -141,7 +155,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
         }
         let floor_payload: u64 = msgs.iter().map(|(_, b)| b.len() as u64).sum();
-        let floor = rt.block_on(transport_floor(&msgs, floor_payload))?;
+        let floor = rt.block_on(transport_floor(&msgs, floor_payload, sockets.path(), args.transport))?;
         let floor_what = "the same messages wire-encoded in memory, put to a counting subscriber (the transport's floor)".to_string();
         let floor_x = seconds / (floor_payload as f64 / 1e6 / floor);
         print!(
@@ -166,7 +180,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             plans.par_iter().flat_map_iter(|p| sim.generate(p).messages).map(|m| (m.stream(), wire::encode(&m))).collect();
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         let dir = tempfile::tempdir()?;
-        print!("{}", results_table(&recorder_rows(&rt, &msgs, dir.path())?));
+        print!("{}", results_table(&recorder_rows(&rt, &msgs, dir.path(), args.transport)?));
         return Ok(());
     }
     let cfg = SimConfig::default();
@@ -239,8 +253,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let (dataset, emit_p50_us, emit_p99_us) = window_costs(&root, &dir.path().join("dataset"))?;
     let jpeg = jpeg_costs(if args.quick { 20 } else { 100 })?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    let recorder = recorder_rows(&rt, &encoded_all, dir.path())?;
-    let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds))?;
+    let recorder = recorder_rows(&rt, &encoded_all, dir.path(), args.transport)?;
+    let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds, dir.path(), args.transport))?;
     drop(encoded_all);
 
     let rows: Vec<(String, f64, &str)> = vec![
@@ -252,7 +266,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("archive write (Parquet zstd-1, 1 thread)".into(), payload as f64 / 1e6 / write_s, "MB/s payload"),
         ("archive read".into(), payload as f64 / 1e6 / read_s, "MB/s payload"),
         ("archive size".into(), disk as f64 / payload as f64, "bytes on disk per payload byte"),
-        ("replay --fast over Zenoh loopback TCP (archive → subscriber)".into(), replay_x, "× real time"),
+        (format!("replay --fast over Zenoh, {} (archive → subscriber)", args.transport.describe()), replay_x, "× real time"),
         ("replay --fast".into(), replay_mbs, "MB/s payload"),
         (format!("dataset build, frames layout (seeds' spec, decision + sliding windows, {threads} threads)"), dataset.frames_per_s, "windows/s"),
         ("dataset size, frames layout".into(), dataset.frames_kb, "kB per window"),
@@ -268,7 +282,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("JPEG q90 size of a 640×480 tactile frame".into(), jpeg.ratio * 100.0, "% of rgb8"),
         ("payload".into(), payload as f64 / 1e6 / n as f64, "MB per episode"),
     ];
-    // After the archive rows: the recorder over Zenoh loopback TCP, both mixes.
+    // After the archive rows: the recorder over Zenoh (the run's transport), both mixes.
     let at = rows.iter().position(|r| r.0.starts_with("replay --fast over")).unwrap_or(rows.len());
     let mut rows = rows;
     for (i, r) in recorder.into_iter().enumerate() {
@@ -276,7 +290,10 @@ pub fn run(args: BenchArgs) -> Result<()> {
     }
     let mut md = String::new();
     md.push_str(&results_table(&rows));
-    md.push_str(&format!("\n{n} episodes ({sim_seconds:.0} s of simulated time), {threads} CPU threads\n"));
+    md.push_str(&format!(
+        "\n{n} episodes ({sim_seconds:.0} s of simulated time), {threads} CPU threads; recorder and replay over Zenoh, {}\n",
+        args.transport.describe()
+    ));
     print!("{md}");
     let pipeline = if args.no_pipeline {
         None
@@ -387,20 +404,20 @@ fn walk_size(dir: &std::path::Path) -> u64 {
 
 /// Payload MB/s the recorder sustains: one publisher session pushes every
 /// message (lossless QoS, so it is paced by the recorder's backpressure) to a
-/// recorder in this process over loopback TCP; timed from the first put until
+/// recorder in this process over `transport`; timed from the first put until
 /// the recorder has taken the last message.
 struct RecorderRate {
     taken_mbs: f64,
     durable_mbs: f64,
 }
 
-async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std::path::Path) -> Result<RecorderRate> {
+async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std::path::Path, transport: Transport) -> Result<RecorderRate> {
     use std::sync::atomic::AtomicU64;
     use std::sync::Arc;
-    use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
+    use temu_runtime::{ServiceContext, Shutdown};
 
-    let port = free_port()?;
-    let zenoh = ZenohConfig::loopback(Some(port), &[]);
+    let addr = RouterAddr::new(transport, out.parent().unwrap_or(out))?;
+    let zenoh = addr.peer_listening();
     // Nothing is in flight once the last message is taken: a short drain, so that "durable" is the conversion.
     let cfg = temu_recorder::RecorderConfig { zenoh: zenoh.clone(), out: out.to_path_buf(), drain_ms: 20, ..Default::default() };
     let (trigger, shutdown) = Shutdown::new();
@@ -412,7 +429,7 @@ async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std
         let _ = ctx.close().await;
         r
     });
-    let (session, t) = publish_all(port, msgs, &progress, "the recorder").await?;
+    let (session, t) = publish_all(&addr, msgs, &progress, "the recorder").await?;
     let secs = t.elapsed().as_secs_f64();
     trigger.trigger();
     let summary = recorder.await??;
@@ -422,17 +439,17 @@ async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std
     Ok(RecorderRate { taken_mbs: payload as f64 / 1e6 / secs, durable_mbs: payload as f64 / 1e6 / durable })
 }
 
-/// One session connected to `port` puts every message (one lossless stream
+/// One session connected to `addr` puts every message (one lossless stream
 /// publisher per stream, once each has a subscriber) and waits until `taken`
 /// has counted them all; returns the session and when the first put went out.
 async fn publish_all(
-    port: u16,
+    addr: &RouterAddr,
     msgs: &[(Stream, Vec<u8>)],
     taken: &std::sync::atomic::AtomicU64,
     who: &str,
 ) -> Result<(zenoh::Session, Instant)> {
     use temu_runtime::qos::{declare_stream_publisher, QosProfile};
-    let session = temu_runtime::ZenohConfig::loopback(None, &[port]).open().await?;
+    let session = addr.peer_connecting().open().await?;
     let robot = crate::sim_cmd::robot_id(0);
     let mut pubs = std::collections::BTreeMap::new();
     for s in Stream::ALL {
@@ -458,14 +475,13 @@ async fn publish_all(
 
 /// The recorder's floor: the same publisher loop (one session, lossless QoS,
 /// one put per message) into a session that only counts what arrives — what
-/// Zenoh over loopback TCP carries of this mix on this machine. MB/s payload.
-async fn transport_floor(msgs: &[(Stream, Vec<u8>)], payload: u64) -> Result<f64> {
+/// Zenoh over `transport` carries of this mix on this machine (its socket, if one, in `dir`). MB/s payload.
+async fn transport_floor(msgs: &[(Stream, Vec<u8>)], payload: u64, dir: &std::path::Path, transport: Transport) -> Result<f64> {
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::sync::Arc;
-    use temu_runtime::{free_port, ZenohConfig};
 
-    let port = free_port()?;
-    let sink = ZenohConfig::loopback(Some(port), &[]).open().await?;
+    let addr = RouterAddr::new(transport, dir)?;
+    let sink = addr.peer_listening().open().await?;
     let got = Arc::new(AtomicU64::new(0));
     let mut subs = Vec::new();
     for sel in temu_schemas::keys::all_streams(None) {
@@ -474,7 +490,7 @@ async fn transport_floor(msgs: &[(Stream, Vec<u8>)], payload: u64) -> Result<f64
             g.fetch_add(1, Ordering::Relaxed);
         }).await.map_err(temu_runtime::zerr)?);
     }
-    let (session, t) = publish_all(port, msgs, &got, "the counting subscriber").await?;
+    let (session, t) = publish_all(&addr, msgs, &got, "the counting subscriber").await?;
     let secs = t.elapsed().as_secs_f64();
     drop(subs);
     session.close().await.map_err(temu_runtime::zerr)?;
@@ -484,13 +500,20 @@ async fn transport_floor(msgs: &[(Stream, Vec<u8>)], payload: u64) -> Result<f64
 
 /// Replay `--fast` of the bench archive to a subscriber in this process:
 /// (× real time, MB/s payload), timed until the subscriber has every message.
-async fn replay_speed(archive: &std::path::Path, total: u64, payload: u64, sim_seconds: f64) -> Result<(f64, f64)> {
+async fn replay_speed(
+    archive: &std::path::Path,
+    total: u64,
+    payload: u64,
+    sim_seconds: f64,
+    dir: &std::path::Path,
+    transport: Transport,
+) -> Result<(f64, f64)> {
     use std::sync::atomic::{AtomicU64, Ordering};
     use std::sync::Arc;
-    use temu_runtime::{free_port, ServiceContext, Shutdown, ZenohConfig};
+    use temu_runtime::{ServiceContext, Shutdown};
 
-    let port = free_port()?;
-    let sub_session = ZenohConfig::loopback(Some(port), &[]).open().await?;
+    let addr = RouterAddr::new(transport, dir)?;
+    let sub_session = addr.peer_listening().open().await?;
     let got = Arc::new(AtomicU64::new(0));
     let mut subs = Vec::new();
     for sel in temu_schemas::keys::all_streams(None) {
@@ -505,7 +528,7 @@ async fn replay_speed(archive: &std::path::Path, total: u64, payload: u64, sim_s
                 .map_err(temu_runtime::zerr)?,
         );
     }
-    let zenoh = ZenohConfig::loopback(None, &[port]);
+    let zenoh = addr.peer_connecting();
     let (_trigger, shutdown) = Shutdown::new();
     let ctx = ServiceContext::start("replay", Some("bench"), &zenoh, shutdown).await?;
     let cfg = temu_replay::ReplayConfig {

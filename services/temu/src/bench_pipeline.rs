@@ -1032,7 +1032,7 @@ pub fn markdown(b: &PipelineBench) -> String {
         let _ = writeln!(
             o,
             "\nSecure profile (mTLS over QUIC, the fleet's access control), {} robots, {:.0} s: {} predictions ({} windows, {} lost); \
-             end to end p50 {:.2} ms, p99 {:.2} ms vs {:.2} / {:.2} ms over plain TCP in the same run ({:+.0} % at p50, {:+.0} % at p99).",
+             end to end p50 {:.2} ms, p99 {:.2} ms vs {:.2} / {:.2} ms over {} in the same run ({:+.0} % at p50, {:+.0} % at p99).",
             sec.robots,
             sec.seconds,
             sec.predictions,
@@ -1042,6 +1042,7 @@ pub fn markdown(b: &PipelineBench) -> String {
             c.p99,
             a.p50,
             a.p99,
+            b.transport.describe(),
             100.0 * (c.p50 / a.p50 - 1.0),
             100.0 * (c.p99 / a.p99 - 1.0)
         );

@@ -259,10 +259,10 @@ impl RssLog {
 pub(crate) type Proc = temu_runtime::supervise::Supervised;
 
 /// Starts this `temu` binary with `args` as the child `name`, its log in `<logs>/<name>.log`
-/// (`RUST_LOG` passed through, default `info,zenoh=warn`).
+/// (`RUST_LOG` passed through, default `temu_runtime::telemetry::DEFAULT_LOG`).
 pub(crate) fn spawn(name: &str, logs: &Path, args: &[String]) -> Result<Proc> {
     let exe = std::env::current_exe().context("finding the temu binary")?;
-    let rust_log = std::env::var("RUST_LOG").unwrap_or_else(|_| "info,zenoh=warn".into());
+    let rust_log = std::env::var("RUST_LOG").unwrap_or_else(|_| temu_runtime::telemetry::DEFAULT_LOG.into());
     Proc::spawn(&exe, name, logs, args, None, &rust_log)
 }
 
@@ -702,6 +702,16 @@ impl RouterAddr {
     /// An in-process router listening here.
     pub(crate) fn router(&self) -> ZenohConfig {
         ZenohConfig { mode: Some(Mode::Router), listen: Some(vec![self.endpoint()]), connect: Some(vec![]), ..self.client() }
+    }
+
+    /// A peer session listening here (the receiving end of a peer-to-peer measurement).
+    pub(crate) fn peer_listening(&self) -> ZenohConfig {
+        ZenohConfig { mode: Some(Mode::Peer), ..self.router() }
+    }
+
+    /// A peer session connecting to the one listening here.
+    pub(crate) fn peer_connecting(&self) -> ZenohConfig {
+        ZenohConfig { mode: Some(Mode::Peer), ..self.client() }
     }
 
     /// Waits until a router accepts connections here.

@@ -255,7 +255,11 @@ async fn publish(st: &RobotState, robot: &RobotId, windows: &mut Vec<Window>, ti
     }
 }
 
-/// Runs until `ctx.shutdown`.
+/// How long a stopping windowing service goes on windowing the samples already in its input lanes.
+const SHUTDOWN_DRAIN: std::time::Duration = std::time::Duration::from_secs(5);
+
+/// Runs until `ctx.shutdown`, then windows (and puts) what its input lanes already hold, for at most
+/// [`SHUTDOWN_DRAIN`].
 pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSummary> {
     cfg.validate()?;
     let spec = cfg.load_spec()?;
@@ -326,29 +330,44 @@ pub async fn run(cfg: WindowerConfig, ctx: &ServiceContext) -> Result<WindowerSu
     let idle_after = std::time::Duration::from_secs_f64(cfg.idle_evict_s);
     let mut sweep = tokio::time::interval(idle_after.min(std::time::Duration::from_secs(1)));
     sweep.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    // Set at shutdown: the input has stopped, and what it delivered is windowed until then.
+    let mut drain_until: Option<std::time::Instant> = None;
     loop {
-        let (key, payload) = tokio::select! {
-            biased;
-            _ = shutdown.wait() => break,
-            _ = refresh.tick() => {
-                summary.transports_closed = ctx.transports_closed();
-                report.set(&current(&summary, &robots, &seen, &intake, &rx, &out));
-                continue;
+        let (key, payload) = if let Some(until) = drain_until {
+            match rx.try_recv() {
+                Some(m) if std::time::Instant::now() < until => m,
+                _ => break,
             }
-            m = rx.recv() => match m { Some(m) => m, None => break },
-            _ = sweep.tick() => {
-                let idle: Vec<RobotId> = robots.iter().filter(|(_, st)| st.last_rx.elapsed() >= idle_after).map(|(r, _)| r.clone()).collect();
-                for robot in idle {
-                    let mut st = robots.remove(&robot).expect("listed above");
-                    st.streamer.flush(&mut windows);
-                    let timing = WindowTiming { sample_rx_unix_ns: unix_now_ns(), window_tx_unix_ns: 0, sample_stamp_ns: st.streamer.assembler().watermark().unwrap_or(0) };
-                    publish(&st, &robot, &mut windows, timing, &out, &mut summary, &failed).await;
-                    summary.ahead += st.streamer.assembler().counters().total().ahead;
-                    summary.after_emit += st.streamer.assembler().counters().total().after_emit;
-                    summary.evicted += 1;
-                    tracing::info!(%robot, idle_s = cfg.idle_evict_s, "robot evicted (idle)");
+        } else {
+            tokio::select! {
+                biased;
+                _ = shutdown.wait() => {
+                    // A sample received before the stop still makes its windows (bounded by SHUTDOWN_DRAIN); what is
+                    // left at the deadline is the summary's `queued`.
+                    subscriptions.stop();
+                    drain_until = Some(std::time::Instant::now() + SHUTDOWN_DRAIN);
+                    continue;
                 }
-                continue;
+                _ = refresh.tick() => {
+                    summary.transports_closed = ctx.transports_closed();
+                    report.set(&current(&summary, &robots, &seen, &intake, &rx, &out));
+                    continue;
+                }
+                m = rx.recv() => match m { Some(m) => m, None => break },
+                _ = sweep.tick() => {
+                    let idle: Vec<RobotId> = robots.iter().filter(|(_, st)| st.last_rx.elapsed() >= idle_after).map(|(r, _)| r.clone()).collect();
+                    for robot in idle {
+                        let mut st = robots.remove(&robot).expect("listed above");
+                        st.streamer.flush(&mut windows);
+                        let timing = WindowTiming { sample_rx_unix_ns: unix_now_ns(), window_tx_unix_ns: 0, sample_stamp_ns: st.streamer.assembler().watermark().unwrap_or(0) };
+                        publish(&st, &robot, &mut windows, timing, &out, &mut summary, &failed).await;
+                        summary.ahead += st.streamer.assembler().counters().total().ahead;
+                        summary.after_emit += st.streamer.assembler().counters().total().after_emit;
+                        summary.evicted += 1;
+                        tracing::info!(%robot, idle_s = cfg.idle_evict_s, "robot evicted (idle)");
+                    }
+                    continue;
+                }
             }
         };
         summary.samples += 1;
