@@ -40,11 +40,11 @@ pub struct BenchArgs {
     /// with `--quick` 8 robots, 8 s) and stop; with `--out`, the services' logs stay in `OUT/both-N/logs`.
     #[arg(long)]
     pub both_models_only: bool,
-    /// How the processes and sessions of every measurement over Zenoh reach each other (the pipeline and its
-    /// router, the recorder, replay and their floors): `unix` (a Unix-domain socket, as services on the router's
-    /// host should connect) or `tcp` (loopback TCP). The secure step is QUIC either way.
-    #[arg(long, value_enum, default_value_t = Transport::Unix)]
-    pub transport: Transport,
+    /// One transport for every measurement over Zenoh (the pipeline and its router, the recorder, replay and
+    /// their floors): `unix` (a Unix-domain socket) or `tcp` (loopback TCP). Default: as deployed — the pipeline
+    /// over a Unix socket, the recorder and replay (bulk) over loopback TCP. The secure step is QUIC either way.
+    #[arg(long, value_enum)]
+    pub transport: Option<Transport>,
     /// Replace the generated block of this Markdown file (between `<!-- BEGIN temu bench -->` and
     /// `<!-- END temu bench -->`, e.g. BENCHMARKS.md) with this run's tables; the text around it is kept.
     #[arg(long, value_name = "FILE")]
@@ -57,6 +57,18 @@ pub const DOC_END: &str = "<!-- END temu bench -->";
 
 /// `doc` with the text between [`DOC_BEGIN`] and [`DOC_END`] replaced by
 /// `generated`; an error when the markers are missing, repeated or out of order.
+impl BenchArgs {
+    /// The serving pipeline's transport (and its floors').
+    pub fn pipeline_transport(&self) -> Transport {
+        self.transport.unwrap_or(Transport::Unix)
+    }
+
+    /// The recorder's and replay's transport (and their floors').
+    pub fn bulk_transport(&self) -> Transport {
+        self.transport.unwrap_or(Transport::Tcp)
+    }
+}
+
 pub fn splice_doc(doc: &str, generated: &str) -> Result<String> {
     let (Some(b), Some(e)) = (doc.find(DOC_BEGIN), doc.find(DOC_END)) else {
         bail!("the file has no generated block: put {DOC_BEGIN} and {DOC_END} on their own lines where the tables go");
@@ -139,12 +151,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let seconds = (span.1 - span.0) as f64 * 1e-9;
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         let sockets = tempfile::tempdir()?;
-        let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds, sockets.path(), args.transport))?;
+        let (x, mbs) = rt.block_on(replay_speed(path, total, payload, seconds, sockets.path(), args.bulk_transport()))?;
         let what = format!(
             "replay --fast of {} ({total} messages, {:.0} MB, {seconds:.1} s of episodes) over {}",
             path.display(),
             payload as f64 / 1e6,
-            args.transport.describe()
+            args.bulk_transport().describe()
         );
         // The floor of the same run: the archive's messages already wire-encoded in memory, put by one session
         // to the same kind of counting subscriber — what Zenoh over this transport carries of this mix here.
@@ -155,7 +167,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             }
         }
         let floor_payload: u64 = msgs.iter().map(|(_, b)| b.len() as u64).sum();
-        let floor = rt.block_on(transport_floor(&msgs, floor_payload, sockets.path(), args.transport))?;
+        let floor = rt.block_on(transport_floor(&msgs, floor_payload, sockets.path(), args.bulk_transport()))?;
         let floor_what = "the same messages wire-encoded in memory, put to a counting subscriber (the transport's floor)".to_string();
         let floor_x = seconds / (floor_payload as f64 / 1e6 / floor);
         print!(
@@ -169,7 +181,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let tmp = tempfile::tempdir()?;
         let dir = keep.unwrap_or_else(|| tmp.path().to_path_buf());
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-        let b = rt.block_on(crate::bench_pipeline::both_models(&dir, args.quick, args.transport))?;
+        let b = rt.block_on(crate::bench_pipeline::both_models(&dir, args.quick, args.pipeline_transport()))?;
         print!("{}", crate::bench_pipeline::both_markdown(&b));
         return Ok(());
     }
@@ -180,7 +192,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
             plans.par_iter().flat_map_iter(|p| sim.generate(p).messages).map(|m| (m.stream(), wire::encode(&m))).collect();
         let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
         let dir = tempfile::tempdir()?;
-        print!("{}", results_table(&recorder_rows(&rt, &msgs, dir.path(), args.transport)?));
+        print!("{}", results_table(&recorder_rows(&rt, &msgs, dir.path(), args.bulk_transport())?));
         return Ok(());
     }
     let cfg = SimConfig::default();
@@ -253,8 +265,8 @@ pub fn run(args: BenchArgs) -> Result<()> {
     let (dataset, emit_p50_us, emit_p99_us) = window_costs(&root, &dir.path().join("dataset"))?;
     let jpeg = jpeg_costs(if args.quick { 20 } else { 100 })?;
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
-    let recorder = recorder_rows(&rt, &encoded_all, dir.path(), args.transport)?;
-    let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds, dir.path(), args.transport))?;
+    let recorder = recorder_rows(&rt, &encoded_all, dir.path(), args.bulk_transport())?;
+    let (replay_x, replay_mbs) = rt.block_on(replay_speed(&root, messages_total, payload, sim_seconds, dir.path(), args.bulk_transport()))?;
     drop(encoded_all);
 
     let rows: Vec<(String, f64, &str)> = vec![
@@ -266,7 +278,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("archive write (Parquet zstd-1, 1 thread)".into(), payload as f64 / 1e6 / write_s, "MB/s payload"),
         ("archive read".into(), payload as f64 / 1e6 / read_s, "MB/s payload"),
         ("archive size".into(), disk as f64 / payload as f64, "bytes on disk per payload byte"),
-        (format!("replay --fast over Zenoh, {} (archive → subscriber)", args.transport.describe()), replay_x, "× real time"),
+        (format!("replay --fast over Zenoh, {} (archive → subscriber)", args.bulk_transport().describe()), replay_x, "× real time"),
         ("replay --fast".into(), replay_mbs, "MB/s payload"),
         (format!("dataset build, frames layout (seeds' spec, decision + sliding windows, {threads} threads)"), dataset.frames_per_s, "windows/s"),
         ("dataset size, frames layout".into(), dataset.frames_kb, "kB per window"),
@@ -292,7 +304,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     md.push_str(&results_table(&rows));
     md.push_str(&format!(
         "\n{n} episodes ({sim_seconds:.0} s of simulated time), {threads} CPU threads; recorder and replay over Zenoh, {}\n",
-        args.transport.describe()
+        args.bulk_transport().describe()
     ));
     print!("{md}");
     let pipeline = if args.no_pipeline {
@@ -300,7 +312,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     } else {
         // With `--out`, the services' logs and summaries stay in OUT/pipeline (a step that loses something can be read back).
         let pipeline_dir = args.out.as_ref().map_or_else(|| dir.path().join("pipeline"), |o| o.join("pipeline"));
-        let b = rt.block_on(crate::bench_pipeline::run(&pipeline_dir, args.quick, args.transport))?;
+        let b = rt.block_on(crate::bench_pipeline::run(&pipeline_dir, args.quick, args.pipeline_transport()))?;
         let text = crate::bench_pipeline::markdown(&b);
         println!("\n{text}");
         md.push('\n');

@@ -146,6 +146,9 @@ fn client(addr: &RouterAddr) -> ZenohConfig {
     addr.client()
 }
 
+/// How the floors measured at the latency run's cadence are named (the suffix of their `what`).
+const CADENCE_NOTE: &str = "paced as the latency run's windows come, idle in between";
+
 /// A floor's payload: its name, its size, and whether it is allocated in a
 /// shared-memory pool each round, as the windowing service sends windows
 /// (the others are heap payloads, as the other services send theirs; Zenoh
@@ -153,8 +156,10 @@ fn client(addr: &RouterAddr) -> ZenohConfig {
 type FloorSize<'a> = (&'a str, usize, bool);
 
 /// Raw Zenoh half round trips through the router at each payload size,
-/// between two clients opened with `ping` and `pong`.
-async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[FloorSize<'_>], rounds: usize) -> Result<Vec<Floor>> {
+/// between two clients opened with `ping` and `pong`: back to back, or with
+/// both sides idle for `gap` before each round (as a service's messages come
+/// at a fleet's cadence).
+async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[FloorSize<'_>], rounds: usize, gap: Option<Duration>) -> Result<Vec<Floor>> {
     let ping = ping.open().await?;
     let pong = pong.open().await?;
     let echo_pub = pong.declare_publisher("temu/bench/pong").express(true).await.map_err(zerr)?;
@@ -187,6 +192,9 @@ async fn zenoh_floors(ping: &ZenohConfig, pong: &ZenohConfig, sizes: &[FloorSize
         let payload = vec![0x5au8; bytes];
         let mut half = Vec::with_capacity(rounds);
         for i in 0..rounds + 5 {
+            if let Some(gap) = gap {
+                tokio::time::sleep(gap).await;
+            }
             let t = Instant::now();
             let z = match (&pool, shm) {
                 // Allocated and written each round, as the windowing service does.
@@ -809,13 +817,19 @@ pub async fn run(dir: &Path, quick: bool, transport: Transport) -> Result<Pipeli
         ("prediction (JSON)", prediction, false),
     ];
     let rounds = if quick { 50 } else { 300 };
-    let mut floors = zenoh_floors(&client(&addr), &client(&addr), &sizes, rounds).await?;
+    let mut floors = zenoh_floors(&client(&addr), &client(&addr), &sizes, rounds, None).await?;
+    // The latency run's two hops with both sides idle in between, one round per `cadence` (as ORT at cadence).
+    let at_cadence = [("window (default model)", wbytes.len(), true), ("prediction (JSON)", prediction, false)];
+    for mut f in zenoh_floors(&client(&addr), &client(&addr), &at_cadence, if quick { 30 } else { 100 }, Some(cadence)).await? {
+        f.what = format!("{}, {CADENCE_NOTE}", f.what);
+        floors.push(f);
+    }
     // The window over the socket (both clients with shared memory off: what a subscriber on another host
     // gets), as u8 and at its f32 size (window encoding version 1), for the same-run comparison.
     let no_shm = || ZenohConfig { shared_memory: Some(false), ..client(&addr) };
     let f32_len = temu_schemas::window::encode_window(&window.to_f32()).len();
     let tcp = [("window (default model), shared memory off", wbytes.len(), false), ("window as f32 (encoding version 1), shared memory off", f32_len, false)];
-    floors.extend(zenoh_floors(&no_shm(), &no_shm(), &tcp, rounds).await?);
+    floors.extend(zenoh_floors(&no_shm(), &no_shm(), &tcp, rounds, None).await?);
     router.close().await.map_err(zerr)?;
     // The same floors with mTLS over QUIC (the secure profile's links; no access control here).
     let secure = Secure::make(dir, 4)?;
@@ -832,7 +846,7 @@ pub async fn run(dir: &Path, quick: bool, transport: Transport) -> Result<Pipeli
     .await?;
     let (a, b) = (run_client(&qaddr, Some(&secure), "temu-window"), run_client(&qaddr, Some(&secure), "temu-infer"));
     drop(open_retrying(&a, Duration::from_secs(20)).await?.close().await);
-    for mut f in zenoh_floors(&a, &b, &sizes, rounds).await? {
+    for mut f in zenoh_floors(&a, &b, &sizes, rounds, None).await? {
         f.what = format!("{} (mTLS, QUIC)", f.what);
         floors.push(f);
     }
@@ -952,7 +966,7 @@ async fn onset_part(dir: &Path, quick: bool, transport: Transport) -> Result<Opt
     let addr = RouterAddr::new(transport, dir)?;
     let router = addr.router().open().await?;
     let sizes = [("onset window", wbytes, true), ("onset prediction (JSON)", 700, false)];
-    let floors = zenoh_floors(&client(&addr), &client(&addr), &sizes, if quick { 50 } else { 300 }).await?;
+    let floors = zenoh_floors(&client(&addr), &client(&addr), &sizes, if quick { 50 } else { 300 }, None).await?;
     router.close().await.map_err(zerr)?;
     let (robots, secs) = if quick { (4, 30.0) } else { (16, 60.0) };
     let (step, alert_e2e, summary) = onset_step(&dir.join(format!("onset-{robots}")), &spec, &model_path, robots, secs, transport).await?;
@@ -1001,6 +1015,7 @@ pub fn markdown(b: &PipelineBench) -> String {
     let _ = writeln!(o, "| prediction JSON encode (in-process) | {} | {:.4} | {:.4} | {:.4} |", b.encode_prediction_us.n, b.encode_prediction_us.p50 / 1e3, b.encode_prediction_us.p99 / 1e3, b.encode_prediction_us.max / 1e3);
     // Ratio: pipeline end to end vs the floors it cannot beat: the window hop, the prediction hop, ORT.
     let floor = |what: &str| b.floors.iter().find(|f| f.what.starts_with(what)).map(|f| f.half_rtt_us);
+    let floor_at_cadence = |what: &str| b.floors.iter().find(|f| f.what.starts_with(what) && f.what.ends_with(CADENCE_NOTE)).map(|f| f.half_rtt_us);
     if let (Some(w), Some(p)) = (floor("window"), floor("prediction")) {
         let e2e = b.stages_ms.iter().find(|(n, _)| n == "prediction end to end").map(|(_, d)| *d).unwrap_or_default();
         let f50 = (w.p50 + p.p50 + b.ort_us.p50) / 1e3;
@@ -1026,6 +1041,18 @@ pub fn markdown(b: &PipelineBench) -> String {
             100.0 * (e2e.p50 / c50 - 1.0),
             100.0 * (e2e.p99 / c99 - 1.0)
         );
+        if let (Some(wc), Some(pc)) = (floor_at_cadence("window"), floor_at_cadence("prediction")) {
+            let (k50, k99) = ((wc.p50 + pc.p50 + b.ort_cadence_us.p50) / 1e3, (wc.p99 + pc.p99 + b.ort_cadence_us.p99) / 1e3);
+            let _ = writeln!(
+                o,
+                "\nAgainst the floor with the two hops and ORT all at the service's cadence (each one round every {:.1} ms, both sides \
+                 idle in between, as the latency run's messages come): p50 {k50:.2} ms, p99 {k99:.2} ms → the pipeline adds {:.0} % at \
+                 p50, {:.0} % at p99.",
+                b.ort_cadence_ms,
+                100.0 * (e2e.p50 / k50 - 1.0),
+                100.0 * (e2e.p99 / k99 - 1.0)
+            );
+        }
     }
     if let (Some(sec), Some(plain)) = (&b.secure_step, b.steps.first()) {
         let (a, c) = (plain.e2e_ms, sec.e2e_ms);
