@@ -384,11 +384,18 @@ async fn step(
     let elapsed = t0.elapsed().as_secs_f64();
     ingest.interrupt();
     ingest.wait(Duration::from_secs(30))?;
-    // Drain what is in flight (the windower's lateness, inference).
-    let drain = tokio::time::Instant::now() + Duration::from_secs(2);
-    while let Ok(Ok(s)) = tokio::time::timeout_at(drain, preds.recv_async()).await {
-        rx_ns.push(unix_now_ns());
-        got_preds.push(Prediction::from_json(&s.payload().to_bytes())?);
+    // Stop the windowing service (it puts what it holds) and wait for the prediction of every window it put, or
+    // `QUIET` without one: what is missing then is lost, not late (a window put as the service stopped, after a
+    // fixed drain, was counted lost here).
+    let put = stop_windowing(&mut p.window, &p.logs.join("window.summary.json"))?;
+    let mut last_rx = Instant::now();
+    while (got_preds.len() as u64) < put && last_rx.elapsed() < QUIET {
+        if let Ok(s) = tokio::time::timeout(Duration::from_millis(100), preds.recv_async()).await {
+            let s = s.map_err(|e| anyhow!("{e}"))?;
+            rx_ns.push(unix_now_ns());
+            got_preds.push(Prediction::from_json(&s.payload().to_bytes())?);
+            last_rx = Instant::now();
+        }
     }
     drop(preds);
     drop(alerts);
@@ -446,7 +453,9 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
     let mut next_sample = Instant::now();
     let mut cpu_end: Vec<Option<(f64, f64)>> = vec![None; pids.len()];
     let mut stopped = false;
-    let mut drain_until = None;
+    // Once stopped: the windows the windowing service put, and when the last prediction came.
+    let mut put: Option<u64> = None;
+    let mut last_rx = Instant::now();
     loop {
         let now = Instant::now();
         if now >= next_sample {
@@ -458,9 +467,11 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
             ingest.interrupt();
             ingest.wait(Duration::from_secs(30))?;
             stopped = true;
-            drain_until = Some(Instant::now() + Duration::from_secs(2));
+            // The windowing service puts what it holds; then every window's prediction, or `QUIET` without one.
+            put = Some(stop_windowing(&mut p.window, &p.logs.join("window.summary.json"))?);
+            last_rx = Instant::now();
         }
-        if drain_until.is_some_and(|d| Instant::now() >= d) {
+        if put.is_some_and(|put| n_preds >= put || last_rx.elapsed() >= QUIET) {
             break;
         }
         tokio::select! {
@@ -469,6 +480,7 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
                 let rx = unix_now_ns();
                 let pr = Prediction::from_json(&s.payload().to_bytes())?;
                 n_preds += 1;
+                last_rx = Instant::now();
                 batch_sum += f64::from(pr.timing.batch_size);
                 if let Some(t) = pr.timing.sample_rx_unix_ns {
                     e2e.push((rx - t) as f64 / 1e6);
@@ -593,17 +605,10 @@ async fn both_step(
     // Stop the source, then the windowing services (they put what they hold), and wait for the prediction of
     // every window they put — under this load the pipeline can run seconds behind — until none has come for
     // `QUIET`: what is still missing then is lost, not late.
-    const QUIET: Duration = Duration::from_secs(15);
     ingest.interrupt();
     ingest.wait(Duration::from_secs(30))?;
-    window_onset.interrupt();
-    window_onset.wait(Duration::from_secs(30))?;
-    p.window.interrupt();
-    p.window.wait(Duration::from_secs(30))?;
-    let put: [u64; 2] = [
-        read_summary::<temu_windower::WindowerSummary>(&p.logs.join("window.summary.json"))?.windows,
-        read_summary::<temu_windower::WindowerSummary>(&p.logs.join("window-onset.summary.json"))?.windows,
-    ];
+    let onset_put = stop_windowing(&mut window_onset, &p.logs.join("window-onset.summary.json"))?;
+    let put: [u64; 2] = [stop_windowing(&mut p.window, &p.logs.join("window.summary.json"))?, onset_put];
     let mut last_rx = Instant::now();
     while (got[0].0 < put[0] || got[1].0 < put[1]) && last_rx.elapsed() < QUIET {
         tokio::select! {
@@ -720,6 +725,17 @@ fn service_load(
             ServiceLoad { service: name.to_string(), cpu_pct: cpu, rss_mb: peak_rss[i] }
         })
         .collect()
+}
+
+/// How long a step waits, after the source and the windowing services have stopped, for a prediction before what
+/// is still missing counts as lost: under load the pipeline runs seconds behind.
+const QUIET: Duration = Duration::from_secs(15);
+
+/// Stops a windowing service (it puts the windows of what it holds) and reads how many windows it put.
+fn stop_windowing(window: &mut Proc, summary: &Path) -> Result<u64> {
+    window.interrupt();
+    window.wait(Duration::from_secs(30))?;
+    Ok(read_summary::<temu_windower::WindowerSummary>(summary)?.windows)
 }
 
 /// Stops the pipeline; the windowing and inference services' summary files
