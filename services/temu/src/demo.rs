@@ -648,7 +648,8 @@ impl Transport {
     }
 }
 
-/// Where the router of a demo or benchmark run listens: a loopback TCP port or a Unix socket.
+/// Where the router of a demo or benchmark run (or the listening peer of a peer-to-peer measurement) listens: a
+/// loopback TCP port or a Unix socket.
 #[derive(Clone, Debug)]
 pub(crate) enum RouterAddr {
     Tcp(u16),
@@ -656,8 +657,8 @@ pub(crate) enum RouterAddr {
 }
 
 impl RouterAddr {
-    /// A free address of `transport`: a free port, or `router.sock` in `dir` (in the temporary folder where
-    /// that path is longer than a socket address holds).
+    /// A free address of `transport`: a free port, or `router-N.sock` in `dir` (N counts this process's
+    /// sockets; in the temporary folder where that path is longer than a socket address holds).
     pub(crate) fn new(transport: Transport, dir: &Path) -> Result<RouterAddr> {
         Ok(match transport {
             Transport::Tcp => RouterAddr::Tcp(free_port()?),
