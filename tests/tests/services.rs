@@ -80,26 +80,33 @@ fn live_jpeg_frames_are_recorded_byte_for_byte() {
     recorded_equals_offline(&["--jpeg-quality", "90"]);
 }
 
+/// `temu sim` of 2 robots × 2 episodes with `seed` (and `extra` flags) into `out`.
+fn sim_offline(out: &Path, seed: &str, extra: &[&str]) {
+    let mut args = vec!["sim", "--episodes", "2", "--robots", "2", "--seed", seed, "--out", out.to_str().unwrap()];
+    args.extend(extra);
+    assert!(temu(&args).status.success());
+}
+
+/// The same 2 × 2 episodes published live, lossless and as fast as the subscribers take them (once one is there),
+/// with the Zenoh flags `zenoh` (and `extra`), run to the end.
+fn ingest_to_end(seed: &str, zenoh: &[&str], extra: &[&str]) {
+    let mut args = vec!["ingest", "--robots", "2", "--seed", seed, "--episodes", "2", "--fast", "--qos", "lossless", "--await-subscribers", "20"];
+    args.extend(zenoh);
+    args.extend(extra);
+    let out = run_to_end(spawn(&args), "temu ingest");
+    assert!(String::from_utf8_lossy(&out.stdout).contains("4 episodes"), "{}", String::from_utf8_lossy(&out.stdout));
+}
+
 fn recorded_equals_offline(extra: &[&str]) {
     let tmp = tempfile::tempdir().unwrap();
     let offline = tmp.path().join("offline");
     let live = tmp.path().join("live");
-    let mut args = vec!["sim", "--episodes", "2", "--robots", "2", "--seed", "5", "--out", offline.to_str().unwrap()];
-    args.extend(extra);
-    let o = temu(&args);
-    assert!(o.status.success());
+    sim_offline(&offline, "5", extra);
 
     let port = free_port().unwrap();
     let rec = recorder(&live, port);
     let connect = format!("tcp/127.0.0.1:{port}");
-    let mut args = vec![
-        "ingest", "--robots", "2", "--seed", "5", "--episodes", "2", "--fast", "--qos", "lossless",
-        "--await-subscribers", "20", "--connect", &connect, "--no-multicast",
-    ];
-    args.extend(extra);
-    let ingest = spawn(&args);
-    let out = run_to_end(ingest, "temu ingest");
-    assert!(String::from_utf8_lossy(&out.stdout).contains("4 episodes"), "{}", String::from_utf8_lossy(&out.stdout));
+    ingest_to_end("5", &["--connect", &connect, "--no-multicast"], extra);
     let out = stop(rec);
     assert!(out.status.success(), "recorder exit");
     assert_same_archive(&offline, &live);
@@ -121,8 +128,7 @@ fn services_on_the_routers_host_connect_over_its_unix_socket() {
     let tmp = tempfile::tempdir().unwrap();
     let offline = tmp.path().join("offline");
     let live = tmp.path().join("live");
-    let o = temu(&["sim", "--episodes", "2", "--robots", "2", "--seed", "7", "--out", offline.to_str().unwrap()]);
-    assert!(o.status.success());
+    sim_offline(&offline, "7", &[]);
     let sock = tmp.path().join("router.sock");
     let unix = format!("unixsock-stream/{}", sock.display());
     let port = free_port().unwrap();
@@ -134,12 +140,7 @@ fn services_on_the_routers_host_connect_over_its_unix_socket() {
         std::thread::sleep(Duration::from_millis(50));
     }
     let rec = spawn(&["record", "--out", live.to_str().unwrap(), "--mode", "client", "--connect", &unix, "--no-multicast"]);
-    let ingest = spawn(&[
-        "ingest", "--robots", "2", "--seed", "7", "--episodes", "2", "--fast", "--qos", "lossless",
-        "--await-subscribers", "20", "--mode", "client", "--connect", &tcp, "--no-multicast",
-    ]);
-    let out = run_to_end(ingest, "temu ingest");
-    assert!(String::from_utf8_lossy(&out.stdout).contains("4 episodes"), "{}", String::from_utf8_lossy(&out.stdout));
+    ingest_to_end("7", &["--mode", "client", "--connect", &tcp, "--no-multicast"], &[]);
     assert!(stop(rec).status.success(), "recorder exit");
     assert!(stop(router).status.success(), "router exit");
     assert_same_archive(&offline, &live);
@@ -150,8 +151,7 @@ fn archive_replayed_and_recorded_comes_back_the_same() {
     let tmp = tempfile::tempdir().unwrap();
     let original = tmp.path().join("original");
     let again = tmp.path().join("again");
-    let o = temu(&["sim", "--episodes", "2", "--robots", "2", "--seed", "6", "--out", original.to_str().unwrap()]);
-    assert!(o.status.success());
+    sim_offline(&original, "6", &[]);
     let port = free_port().unwrap();
     let rec = recorder(&again, port);
     let connect = format!("tcp/127.0.0.1:{port}");

@@ -103,10 +103,10 @@ fn recorder_rows(
     transport: Transport,
 ) -> Result<Vec<(String, f64, &'static str)>> {
     let payload: u64 = default.iter().map(|(_, b)| b.len() as u64).sum();
-    let small = rt.block_on(recorder_throughput(default, payload, &dir.join("recorded-default"), transport))?;
+    let small = rt.block_on(recorder_throughput(default, payload, &dir.join("recorded-default"), dir, transport))?;
     let full = full_resolution_mix()?;
     let full_payload: u64 = full.iter().map(|(_, b)| b.len() as u64).sum();
-    let big = rt.block_on(recorder_throughput(&full, full_payload, &dir.join("recorded-full"), transport))?;
+    let big = rt.block_on(recorder_throughput(&full, full_payload, &dir.join("recorded-full"), dir, transport))?;
     let small_floor = rt.block_on(transport_floor(default, payload, dir, transport))?;
     let big_floor = rt.block_on(transport_floor(&full, full_payload, dir, transport))?;
     let mb = |b: u64| b as f64 / 1e6;
@@ -294,7 +294,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         ("JPEG q90 size of a 640×480 tactile frame".into(), jpeg.ratio * 100.0, "% of rgb8"),
         ("payload".into(), payload as f64 / 1e6 / n as f64, "MB per episode"),
     ];
-    // After the archive rows: the recorder over Zenoh (the run's transport), both mixes.
+    // After the archive rows: the recorder over Zenoh (the bulk transport), both mixes.
     let at = rows.iter().position(|r| r.0.starts_with("replay --fast over")).unwrap_or(rows.len());
     let mut rows = rows;
     for (i, r) in recorder.into_iter().enumerate() {
@@ -416,19 +416,25 @@ fn walk_size(dir: &std::path::Path) -> u64 {
 
 /// Payload MB/s the recorder sustains: one publisher session pushes every
 /// message (lossless QoS, so it is paced by the recorder's backpressure) to a
-/// recorder in this process over `transport`; timed from the first put until
+/// recorder in this process over `transport` (its socket, if one, in `dir`); timed from the first put until
 /// the recorder has taken the last message.
 struct RecorderRate {
     taken_mbs: f64,
     durable_mbs: f64,
 }
 
-async fn recorder_throughput(msgs: &[(Stream, Vec<u8>)], payload: u64, out: &std::path::Path, transport: Transport) -> Result<RecorderRate> {
+async fn recorder_throughput(
+    msgs: &[(Stream, Vec<u8>)],
+    payload: u64,
+    out: &std::path::Path,
+    dir: &std::path::Path,
+    transport: Transport,
+) -> Result<RecorderRate> {
     use std::sync::atomic::AtomicU64;
     use std::sync::Arc;
     use temu_runtime::{ServiceContext, Shutdown};
 
-    let addr = RouterAddr::new(transport, out.parent().unwrap_or(out))?;
+    let addr = RouterAddr::new(transport, dir)?;
     let zenoh = addr.peer_listening();
     // Nothing is in flight once the last message is taken: a short drain, so that "durable" is the conversion.
     let cfg = temu_recorder::RecorderConfig { zenoh: zenoh.clone(), out: out.to_path_buf(), drain_ms: 20, ..Default::default() };

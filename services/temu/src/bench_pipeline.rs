@@ -15,7 +15,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use serde::Serialize;
 use temu_runtime::report::read_summary;
 use crate::demo::{RouterAddr, Transport};
-use temu_runtime::{free_port, zerr, Mode, TlsFiles, ZenohConfig};
+use temu_runtime::{free_port, zerr, TlsFiles, ZenohConfig};
 use temu_schemas::inference::{unix_now_ns, Prediction, SlipAlert};
 use temu_schemas::keys::{self, Topic};
 
@@ -142,10 +142,6 @@ pub struct OnsetBench {
     pub slipping_alerts: u64,
 }
 
-fn client(addr: &RouterAddr) -> ZenohConfig {
-    addr.client()
-}
-
 /// How the floors measured at the latency run's cadence are named (the suffix of their `what`).
 const CADENCE_NOTE: &str = "paced as the latency run's windows come, idle in between";
 
@@ -262,23 +258,9 @@ impl Secure {
     }
 }
 
-/// The endpoint of the router at `addr` for a run with or without the secure profile (mTLS over QUIC: a
-/// secure run's router has a port).
-fn endpoint(addr: &RouterAddr, secure: Option<&Secure>) -> String {
-    match addr {
-        RouterAddr::Tcp(port) if secure.is_some() => format!("quic/127.0.0.1:{port}"),
-        a => a.endpoint(),
-    }
-}
-
 /// A client session config of the run, as `cn` in the secure profile.
 fn run_client(addr: &RouterAddr, secure: Option<&Secure>, cn: &str) -> ZenohConfig {
-    let mut c = client(addr);
-    if let Some(s) = secure {
-        c.connect = Some(vec![endpoint(addr, secure)]);
-        c.tls = Some(s.identity(cn));
-    }
-    c
+    ZenohConfig { tls: secure.map(|s| s.identity(cn)), ..addr.client() }
 }
 
 async fn start_pipeline(dir: &Path, spec: &Path, model: &Path, transport: Transport, secure: Option<&Secure>) -> Result<Pipeline> {
@@ -295,9 +277,8 @@ async fn start_pipeline_for(
 ) -> Result<Pipeline> {
     let logs = dir.join("logs");
     std::fs::create_dir_all(&logs)?;
-    // A secure run's router is on an mTLS QUIC port, whatever `transport` says.
-    let addr = if secure.is_some() { RouterAddr::Tcp(free_port()?) } else { RouterAddr::new(transport, dir)? };
-    let ep = endpoint(&addr, secure);
+    let addr = RouterAddr::for_run(transport, secure.is_some(), dir)?;
+    let ep = addr.endpoint();
     let c = |cn: &str, v: &[&str]| {
         let mut v: Vec<String> = v.iter().map(|s| s.to_string()).collect();
         v.extend(["--mode", "client", "--connect", &ep, "--no-multicast"].iter().map(|s| s.to_string()));
@@ -339,7 +320,7 @@ async fn step(
     let preds = session.declare_subscriber(keys::topic_selector(None, Topic::Prediction)).await.map_err(zerr)?;
     let alerts = session.declare_subscriber(keys::topic_selector(None, Topic::SlipAlert)).await.map_err(zerr)?;
     crate::demo::wait_services(&session, &["window", "infer"], &mut [], &p.logs, Duration::from_secs(60)).await?;
-    let ep = endpoint(&p.addr, secure);
+    let ep = p.addr.endpoint();
     let mut ingest_args: Vec<String> = ["ingest", "--robots", &robots.to_string(), "--seed", "1", "--mode", "client", "--connect", &ep, "--no-multicast"]
         .iter()
         .map(|s| s.to_string())
@@ -435,7 +416,7 @@ async fn onset_step(dir: &Path, spec: &Path, model: &Path, robots: u64, seconds:
     let alerts = session.declare_subscriber(keys::topic_selector(None, task.alert_topic())).with(fifo()).await.map_err(zerr)?;
     let events = session.declare_subscriber(keys::topic_selector(None, Topic::Stream(temu_schemas::Stream::Events))).with(fifo()).await.map_err(zerr)?;
     crate::demo::wait_services(&session, &["window", "infer"], &mut [], &p.logs, Duration::from_secs(60)).await?;
-    let ep = endpoint(&p.addr, None);
+    let ep = p.addr.endpoint();
     let ingest_args: Vec<String> = ["ingest", "--robots", &robots.to_string(), "--seed", "5", "--mode", "client", "--connect", &ep, "--no-multicast"]
         .iter()
         .map(|s| s.to_string())
@@ -541,7 +522,7 @@ async fn both_step(
 ) -> Result<BothBench> {
     use temu_schemas::keys::Task;
     let mut p = start_pipeline(dir, spec, model, transport, None).await?;
-    let ep = endpoint(&p.addr, None);
+    let ep = p.addr.endpoint();
     let args = |v: &[&str]| -> Vec<String> {
         let mut v: Vec<String> = v.iter().map(|s| s.to_string()).collect();
         v.extend(["--mode", "client", "--connect", &ep, "--no-multicast"].iter().map(|s| s.to_string()));
@@ -833,33 +814,24 @@ pub async fn run(dir: &Path, quick: bool, transport: Transport) -> Result<Pipeli
         ("prediction (JSON)", prediction, false),
     ];
     let rounds = if quick { 50 } else { 300 };
-    let mut floors = zenoh_floors(&client(&addr), &client(&addr), &sizes, rounds, None).await?;
+    let mut floors = zenoh_floors(&addr.client(), &addr.client(), &sizes, rounds, None).await?;
     // The latency run's two hops with both sides idle in between, one round per `cadence` (as ORT at cadence).
     let at_cadence = [("window (default model)", wbytes.len(), true), ("prediction (JSON)", prediction, false)];
-    for mut f in zenoh_floors(&client(&addr), &client(&addr), &at_cadence, if quick { 30 } else { 100 }, Some(cadence)).await? {
+    for mut f in zenoh_floors(&addr.client(), &addr.client(), &at_cadence, if quick { 30 } else { 100 }, Some(cadence)).await? {
         f.what = format!("{}, {CADENCE_NOTE}", f.what);
         floors.push(f);
     }
     // The window over the socket (both clients with shared memory off: what a subscriber on another host
     // gets), as u8 and at its f32 size (window encoding version 1), for the same-run comparison.
-    let no_shm = || ZenohConfig { shared_memory: Some(false), ..client(&addr) };
+    let no_shm = || ZenohConfig { shared_memory: Some(false), ..addr.client() };
     let f32_len = temu_schemas::window::encode_window(&window.to_f32()).len();
     let tcp = [("window (default model), shared memory off", wbytes.len(), false), ("window as f32 (encoding version 1), shared memory off", f32_len, false)];
     floors.extend(zenoh_floors(&no_shm(), &no_shm(), &tcp, rounds, None).await?);
     router.close().await.map_err(zerr)?;
     // The same floors with mTLS over QUIC (the secure profile's links; no access control here).
     let secure = Secure::make(dir, 4)?;
-    let qaddr = RouterAddr::Tcp(free_port()?);
-    let router = ZenohConfig {
-        mode: Some(Mode::Router),
-        listen: Some(vec![endpoint(&qaddr, Some(&secure))]),
-        connect: Some(vec![]),
-        multicast_scouting: Some(false),
-        tls: Some(secure.identity("temu-router")),
-        ..ZenohConfig::default()
-    }
-    .open()
-    .await?;
+    let qaddr = RouterAddr::Quic(free_port()?);
+    let router = ZenohConfig { tls: Some(secure.identity("temu-router")), ..qaddr.router() }.open().await?;
     let (a, b) = (run_client(&qaddr, Some(&secure), "temu-window"), run_client(&qaddr, Some(&secure), "temu-infer"));
     drop(open_retrying(&a, Duration::from_secs(20)).await?.close().await);
     for mut f in zenoh_floors(&a, &b, &sizes, rounds, None).await? {
@@ -982,7 +954,7 @@ async fn onset_part(dir: &Path, quick: bool, transport: Transport) -> Result<Opt
     let addr = RouterAddr::new(transport, dir)?;
     let router = addr.router().open().await?;
     let sizes = [("onset window", wbytes, true), ("onset prediction (JSON)", 700, false)];
-    let floors = zenoh_floors(&client(&addr), &client(&addr), &sizes, if quick { 50 } else { 300 }, None).await?;
+    let floors = zenoh_floors(&addr.client(), &addr.client(), &sizes, if quick { 50 } else { 300 }, None).await?;
     router.close().await.map_err(zerr)?;
     let (robots, secs) = if quick { (4, 30.0) } else { (16, 60.0) };
     let (step, alert_e2e, summary) = onset_step(&dir.join(format!("onset-{robots}")), &spec, &model_path, robots, secs, transport).await?;

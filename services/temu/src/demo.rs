@@ -314,12 +314,9 @@ pub fn run(args: DemoArgs) -> Result<()> {
         Some(path)
     };
 
-    let addr = if args.secure { RouterAddr::Tcp(free_port()?) } else { RouterAddr::new(args.transport, &out)? };
+    let addr = RouterAddr::for_run(args.transport, args.secure, &out)?;
     let fleet = out.join("fleet");
-    let endpoint = match &addr {
-        RouterAddr::Tcp(port) if args.secure => format!("quic/127.0.0.1:{port}"),
-        a => a.endpoint(),
-    };
+    let endpoint = addr.endpoint();
     if args.secure {
         let robots = (0..args.robots).map(crate::sim_cmd::robot_id).collect();
         temu_runtime::certs::make_fleet(&temu_runtime::certs::CertsRequest {
@@ -346,14 +343,7 @@ pub fn run(args: DemoArgs) -> Result<()> {
         }
         v
     };
-    let observer = {
-        let mut cfg = addr.client();
-        if args.secure {
-            cfg.connect = Some(vec![endpoint.clone()]);
-            cfg.tls = Some(identity("temu-operator"));
-        }
-        cfg
-    };
+    let observer = ZenohConfig { tls: args.secure.then(|| identity("temu-operator")), ..addr.client() };
     let s = |x: &str| x.to_string();
     let p = |x: &Path| x.display().to_string();
     let mut procs: Vec<Proc> = Vec::new();
@@ -649,14 +639,25 @@ impl Transport {
 }
 
 /// Where the router of a demo or benchmark run (or the listening peer of a peer-to-peer measurement) listens: a
-/// loopback TCP port or a Unix socket.
+/// loopback TCP port, a Unix socket, or (the secure profile) a loopback UDP port for mTLS over QUIC.
 #[derive(Clone, Debug)]
 pub(crate) enum RouterAddr {
     Tcp(u16),
     Unix(PathBuf),
+    Quic(u16),
 }
 
 impl RouterAddr {
+    /// A run's router: over `transport`, or over QUIC for the secure profile (mTLS needs it) whatever
+    /// `transport` says.
+    pub(crate) fn for_run(transport: Transport, secure: bool, dir: &Path) -> Result<RouterAddr> {
+        if secure {
+            Ok(RouterAddr::Quic(free_port()?))
+        } else {
+            RouterAddr::new(transport, dir)
+        }
+    }
+
     /// A free address of `transport`: a free port, or `router-N.sock` in `dir` (N counts this process's
     /// sockets; in the temporary folder where that path is longer than a socket address holds).
     pub(crate) fn new(transport: Transport, dir: &Path) -> Result<RouterAddr> {
@@ -681,11 +682,12 @@ impl RouterAddr {
         })
     }
 
-    /// The Zenoh endpoint: `tcp/127.0.0.1:PORT` or `unixsock-stream//PATH`.
+    /// The Zenoh endpoint: `tcp/127.0.0.1:PORT`, `unixsock-stream//PATH` or `quic/127.0.0.1:PORT`.
     pub(crate) fn endpoint(&self) -> String {
         match self {
             RouterAddr::Tcp(port) => format!("tcp/127.0.0.1:{port}"),
             RouterAddr::Unix(path) => format!("unixsock-stream/{}", path.display()),
+            RouterAddr::Quic(port) => format!("quic/127.0.0.1:{port}"),
         }
     }
 
@@ -715,13 +717,15 @@ impl RouterAddr {
         ZenohConfig { mode: Some(Mode::Peer), ..self.client() }
     }
 
-    /// Waits until a router accepts connections here.
+    /// Waits until a router accepts connections here (a QUIC listener has no stream to probe: open its sessions
+    /// with retries instead).
     pub(crate) fn wait_listening(&self, timeout: Duration) -> Result<()> {
         let deadline = Instant::now() + timeout;
         while Instant::now() < deadline {
             let up = match self {
                 RouterAddr::Tcp(port) => std::net::TcpStream::connect(("127.0.0.1", *port)).is_ok(),
                 RouterAddr::Unix(path) => std::os::unix::net::UnixStream::connect(path).is_ok(),
+                RouterAddr::Quic(_) => bail!("{}: a QUIC listener cannot be probed", self.endpoint()),
             };
             if up {
                 return Ok(());
