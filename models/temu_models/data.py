@@ -215,10 +215,11 @@ def load_for(root: str | Path, cfg) -> Dataset:
 
 
 def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bool = True,
-         pre_decision_ns: int = 0) -> Dataset:
+         pre_decision_ns: int = 0, robots: tuple[str, ...] | None = None) -> Dataset:
     """Loads the windows of the given kinds (`decision`, `sliding`). With `pre_decision_ns` > 0 (a dataset built
     with `--sliding`; `kinds` is then not used): the decision windows and, as extra training rows, the sliding
-    windows ending less than that many ns before their episode's decision point (`Dataset.pre_decision_ns`)."""
+    windows ending less than that many ns before their episode's decision point (`Dataset.pre_decision_ns`).
+    `robots`: only those robots' windows (a large sliding dataset scored robot by robot, within memory)."""
     root = Path(root)
     for f in ("spec.json", "dataset.json"):
         if not (root / f).is_file():
@@ -229,6 +230,8 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     if not parts:
         raise DatasetError(f"{root / 'windows'}: no window files")
     table = pq.read_table(parts)
+    if robots is not None:
+        table = table.filter(np.isin(np.asarray(table["robot"].to_pylist(), dtype=object), list(robots)))
     if pre_decision_ns < 0:
         raise DatasetError(f"pre_decision_ns must be >= 0, not {pre_decision_ns}")
     kind = np.asarray(table["kind"].to_pylist(), dtype=object)

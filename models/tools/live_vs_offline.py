@@ -107,14 +107,30 @@ def compare(archive: Path, live_path: Path, model: Path, work: Path, temu: str, 
                            "flipped": sum(k in earlier for k in flipped)},
         "missing": reasons,
         "alerts": {"stable": len(stable), "stable_alerted": sum(bool(live[k].get("alerted")) for k in stable),
-                   "unstable": len(unstable), "unstable_alerted": sum(bool(live[k].get("alerted")) for k in unstable)},
+                   "unstable": len(unstable), "unstable_alerted": sum(bool(live[k].get("alerted")) for k in unstable),
+                   "lead_time_s": _lead_times([live[k].get("lead_time_s") for k in unstable if live[k].get("alerted")])},
     }
+
+
+def _lead_times(leads: list) -> dict:
+    """Of the alerted unstable episodes: how many have a slip onset (lead time = onset - first alert), how many
+    of those were alerted before it, and the lead times' median and 10th percentile."""
+    x = np.asarray([v for v in leads if v is not None], float)
+    return {"alerted": len(leads), "with_onset": len(x), "before_onset": int((x > 0).sum()),
+            "median": float(np.median(x)) if len(x) else None, "p10": float(np.quantile(x, 0.1)) if len(x) else None}
 
 
 def _fmt(v, digits: int | None = None) -> str:
     if v is None:
         return "—"
     return f"{v:.{digits}f}" if digits is not None else f"{v:.2e}"
+
+
+def _lead_sentence(lt: dict | None) -> str:
+    if not lt or not lt["with_onset"]:
+        return ""
+    return (f" Of the {lt['with_onset']} alerted unstable episodes with a slip onset, {lt['before_onset']} were alerted"
+            f" before it; lead time (onset − first alert) median {lt['median']:.2f} s, 10th percentile {lt['p10']:.2f} s.")
 
 
 def markdown(r: dict) -> str:
@@ -139,7 +155,8 @@ def markdown(r: dict) -> str:
         f" {r['earlier_window']['flipped']} of the {len(r['flipped'])} decisions that differ.",
         f"Live predictive alerts: {a['stable_alerted']} of {a['stable']} stable episodes"
         f" ({pct(a['stable_alerted'] / a['stable'] if a['stable'] else None)}), {a['unstable_alerted']} of"
-        f" {a['unstable']} unstable ({pct(a['unstable_alerted'] / a['unstable'] if a['unstable'] else None)}).",
+        f" {a['unstable']} unstable ({pct(a['unstable_alerted'] / a['unstable'] if a['unstable'] else None)})."
+        + _lead_sentence(a.get("lead_time_s")),
     ]
     if r["missing"]:
         lines += ["", "Scored offline only:"] + [f"- {k}: {why}" for k, why in list(r["missing"].items())[:20]]

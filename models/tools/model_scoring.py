@@ -15,9 +15,10 @@ from temu_models import data  # noqa: E402
 from temu_models.export import read_metadata  # noqa: E402
 
 
-def model_dataset(archive: Path, model: Path, work: Path, temu: str, sliding: bool) -> "data.Dataset":
+def model_dataset(archive: Path, model: Path, work: Path, temu: str, sliding: bool, load: bool = True):
     """`archive`'s windows (decision, plus sliding when asked) built under `work/dataset` with the model's spec
-    (`temu model spec`, its normalisation included), reused when already there."""
+    (`temu model spec`, its normalisation included), reused when already there; loaded (the sliding windows when
+    asked, else the decision ones) unless `load` is false."""
     work.mkdir(parents=True, exist_ok=True)
     spec = work / "spec.json"
     spec.write_text(subprocess.run([temu, "model", "spec", str(model)], check=True, capture_output=True, text=True).stdout)
@@ -25,6 +26,8 @@ def model_dataset(archive: Path, model: Path, work: Path, temu: str, sliding: bo
     if not (ds_dir / "dataset.json").is_file():
         cmd = [temu, "dataset", "build", "--archive", str(archive), "--spec", str(spec), "--out", str(ds_dir), "--seed", "0"]
         subprocess.run(cmd + (["--sliding"] if sliding else []), check=True)
+    if not load:
+        return None
     return data.load(ds_dir, kinds=("sliding",) if sliding else ("decision",))
 
 

@@ -42,7 +42,7 @@ fn serving_configs_load_and_validate() {
     w.validate().unwrap();
     let i: temu_infer::InferConfig = temu_runtime::load_toml(&deploy("config/infer.toml")).unwrap();
     i.validate().unwrap();
-    assert_eq!(i.policy().for_robot("r7").threshold, 0.8);
+    assert_eq!(i.policy().for_robot("r7").threshold, 0.4);
     assert_eq!(i.policy().for_robot("r0"), &temu_infer::alert::PolicySettings::default());
     // The slip-onset model's pair: its windows on window/onset, its own policy.
     let wo: temu_windower::WindowerConfig = temu_runtime::load_toml(&deploy("config/window-onset.toml")).unwrap();

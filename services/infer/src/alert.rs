@@ -5,11 +5,14 @@
 //! A robot's policy sees its predictions in window order and fires when
 //!
 //! 1. the window is **armed**: with episode events known for the robot, the
-//!    phase at the window's end is one of `arm_phases` (default: pose and
-//!    stability — the grasp is held and the arm moves or shakes it; before
-//!    the grasp or after retract there is nothing to re-grip); without
-//!    events (`arm_without_events`), whenever the window found the
-//!    pre-contact reference (a grasp is established);
+//!    phase at the window's end is one of `arm_phases` (default: pose — the
+//!    grasp is held and the arm moves it into the pose where it will be
+//!    shaken; the predictive model was trained on windows ending where the
+//!    shake starts, and its p separates the outcomes in pose and no longer
+//!    once the shake is in its window, where the slip-onset model's
+//!    `alert/slipping` watches; before the grasp or after retract there is
+//!    nothing to re-grip); without events (`arm_without_events`), whenever
+//!    the window found the pre-contact reference (a grasp is established);
 //! 2. `p_slip ≥ threshold` for `consecutive` armed windows in a row;
 //! 3. the policy is not latched: after firing it stays latched until
 //!    `p_slip < threshold − hysteresis` (one alert per excursion, not one
@@ -48,20 +51,23 @@ pub struct PolicySettings {
 
 impl Default for PolicySettings {
     /// Chosen on validation episodes that no test or report scores
-    /// (`temu sim --robots 4 --episodes 72 --seed 7`, every sliding window of
+    /// (`temu sim --robots 8 --episodes 72 --seed 7`, every sliding window of
     /// the shipped model; `models/tools/alert_policy.py`): the most unstable
     /// episodes alerted with at most 10 % of the stable ones — for the model
-    /// shipped on 2026-12-23, threshold 0.8 and a single window alert on 55
-    /// of 96 unstable episodes and 16 of 160 stable (the model before it
-    /// needed 0.85 and 4 windows, chosen on 30 episodes per robot; the policy
-    /// is re-chosen with every shipped model).
+    /// shipped on 2026-12-23, armed in pose, threshold 0.25 and 3 windows
+    /// alert on 150 of 197 unstable episodes and 29 of 323 stable; armed in
+    /// pose and stability the best was 114 of 197 (0.65 × 2, 29 stable): the
+    /// model's p separates the outcomes in the last windows before the shake
+    /// (AUC 0.92–0.93) and not once the shake is in its window (0.81 at the
+    /// first, 0.62–0.69 after). The policy is re-chosen with every shipped
+    /// model.
     fn default() -> Self {
         PolicySettings {
-            threshold: 0.8,
-            consecutive: 1,
+            threshold: 0.25,
+            consecutive: 3,
             hysteresis: 0.1,
             cooldown_ms: 5_000,
-            arm_phases: vec![Phase::Pose, Phase::Stability],
+            arm_phases: vec![Phase::Pose],
             arm_without_events: true,
             restart_back_ms: 2_000,
         }
@@ -252,9 +258,15 @@ mod tests {
 
     const HOP: i64 = 250_000_000;
 
-    /// The policy these tests were written for (3 windows over 0.7), whatever the shipped defaults are.
+    /// The policy these tests were written for (3 windows over 0.7, armed in pose and stability), whatever the
+    /// shipped defaults are.
     fn base() -> PolicySettings {
-        PolicySettings { threshold: 0.7, consecutive: 3, ..PolicySettings::default() }
+        PolicySettings {
+            threshold: 0.7,
+            consecutive: 3,
+            arm_phases: vec![Phase::Pose, Phase::Stability],
+            ..PolicySettings::default()
+        }
     }
 
     fn obs(i: i64, p: f32) -> Observation {
