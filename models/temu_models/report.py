@@ -12,6 +12,9 @@ GradCAM example.
 Resumable run by run: each finished run leaves `runs/<split>/<name>/result.json` (its metrics, history and
 analyses, with the dataset hash and config it came from); a rerun into the same folder reuses every result
 whose dataset and config still match and trains only the rest, so a CPU report (hours) survives being stopped.
+A run stopped in the middle (its `checkpoint.pt`, written every `train.log_every` iterations, of the same dataset
+and config) continues from its last checkpoint — exactly as if it had not stopped (`train(..., resume=True)`) —
+so a 6-layer run of 1,200 iterations on CPU need not fit in one sitting.
 """
 
 from __future__ import annotations
@@ -91,6 +94,29 @@ def _cached(run_dir: Path, ds: Dataset, cfg: RunConfig) -> dict | None:
     if r.get("dataset_hash") != ds.hash or not same_config(r.get("config"), cfg):
         return None
     return r
+
+
+def _resume_point(run_dir: Path, ds: Dataset, cfg: RunConfig) -> int | None:
+    """The iteration an unfinished run in `run_dir` stopped at (its last checkpoint: a report killed in the middle
+    of a run), when that checkpoint is this dataset's and this config's — the run then continues from there
+    instead of starting over; None when there is nothing to continue (no checkpoint, an unreadable one, or one of
+    another dataset or config, which the new run replaces)."""
+    from .config import ConfigError
+    from .train import CHECKPOINT, _check_resume
+
+    path = run_dir / CHECKPOINT
+    if not path.is_file():
+        return None
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+        _check_resume(ck, ds, cfg, path)
+    except ConfigError as e:
+        print(f"report: {path}: not continued, trained again ({e})", flush=True)
+        return None
+    except Exception as e:  # noqa: BLE001 — a damaged checkpoint (killed while written) is trained again
+        print(f"report: {path}: unreadable, trained again ({e})", flush=True)
+        return None
+    return int(ck["iteration"])
 
 
 def same_config(stored, cfg: RunConfig) -> bool:
@@ -221,13 +247,18 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
                 print(f"report: {split} / {name}: reused {run_dir / 'result.json'}", flush=True)
                 continue
             t0 = time.time()
-            res = train(ds, cfg, run_dir, progress=False)
+            resumed = _resume_point(run_dir, ds, cfg)
+            if resumed is not None:
+                print(f"report: {split} / {name}: continuing from iteration {resumed} of {cfg.train.iterations}", flush=True)
+            res = train(ds, cfg, run_dir, progress=False, resume=resumed is not None)
             model = res.model.eval()
             metrics = evaluate(model, test)
             rho = confidence_and_rho(model, test) if len(mcfg.modalities) > 1 else None
             tables[split].append(_row(name, metrics, rho))
             run = {"split": split, "name": name, "config": asdict(cfg), "test": metrics, "rho": rho,
                    "seconds": time.time() - t0}
+            if resumed is not None:
+                run["resumed_at_iteration"] = resumed  # `seconds` counts from there
             if split == "random":
                 histories[name] = res.history
             if name == "Multimodal bottleneck transformer":

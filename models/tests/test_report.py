@@ -76,3 +76,53 @@ def test_a_finished_run_from_before_an_option_existed_is_reused_while_the_option
     stored["train"]["retired_option"] = 1  # a key the configs no longer have
     assert not same_config(stored, cfg)
     assert not same_config(None, cfg)
+
+
+def test_a_report_stopped_in_the_middle_of_a_run_continues_it_from_its_last_checkpoint(tmp_path, capsys, monkeypatch):
+    """A report killed while training (here: interrupted at its second validation, after the first checkpoint)
+    continues that run from the checkpoint on the next start and ends with exactly the result of a report that
+    never stopped; a checkpoint of another config is trained again from the start."""
+    import pytest
+
+    from temu_models import train as train_mod
+
+    ds = image_dataset(n=40)
+    ds.splits = {r: np.array(["train"] * 24 + ["val"] * 8 + ["test"] * 8) for r in ("random", "objects")}
+    ds.info["inputs"]["ft"] = [3, 4, 6]
+    exps = []
+    for n, m, over in experiments():
+        if n == "Tactile Only (CNN + MLP)":
+            m.rnn_hidden = 8
+            m.embed_dim = 8
+            exps.append((n, m, {**over, "log_every": 3}))
+    whole = run_report(ds, tmp_path / "whole", iterations=12, splits=("random",), exps=exps)
+    want = json.loads((whole.parent / "results.json").read_text())["runs"][0]
+
+    real, calls = train_mod._validate, []
+
+    def stop_at_the_second(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # the report is stopped between two checkpoints
+        return real(*a, **k)
+
+    monkeypatch.setattr(train_mod, "_validate", stop_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        run_report(ds, tmp_path / "stopped", iterations=12, splits=("random",), exps=exps)
+    monkeypatch.setattr(train_mod, "_validate", real)
+    run_dir = next((tmp_path / "stopped" / "runs" / "random").iterdir())
+    assert (run_dir / "checkpoint.pt").is_file() and not (run_dir / "result.json").exists()
+    capsys.readouterr()
+    run_report(ds, tmp_path / "stopped", iterations=12, splits=("random",), exps=exps)
+    assert "continuing from iteration 3 of 12" in capsys.readouterr().out
+    got = json.loads((tmp_path / "stopped" / "results.json").read_text())["runs"][0]
+    assert got["resumed_at_iteration"] == 3 and "resumed_at_iteration" not in want
+    assert got["test"] == want["test"] and got["config"] == want["config"]
+    assert [h["loss"] for h in json.loads((run_dir / "history.json").read_text())] == \
+        [h["loss"] for h in json.loads((whole.parent / "runs" / "random" / run_dir.name / "history.json").read_text())]
+    # The checkpoint of a 12-iteration run is not continued by a 9-iteration report: another config.
+    (run_dir / "result.json").unlink()
+    capsys.readouterr()
+    run_report(ds, tmp_path / "stopped", iterations=9, splits=("random",), exps=exps)
+    out = capsys.readouterr().out
+    assert "not continued, trained again" in out and "continuing" not in out
