@@ -25,7 +25,7 @@ from . import INPUT_ORDER
 # `phase` utf8, the episode's phase at the window's last nanosecond (`none`, `grasping`, `pose`, `stability`,
 # `retract`, `release`); `time_to_onset_ns` int64 (null), `slip_onset_ns - end_ns`; `slipping` bool (null) and
 # `since_slip_ns` int64 (null), the simulator's slip state at the window's last nanosecond (objects, None = null).
-OPTIONAL_META = ("phase", "time_to_onset_ns", "observable_oracle_p_unstable", "slipping", "since_slip_ns")
+OPTIONAL_META = ("phase", "time_to_onset_ns", "observable_oracle_p_unstable", "slipping", "since_slip_ns", "reference_found")
 
 
 class DatasetError(ValueError):
@@ -229,9 +229,10 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     parts = sorted((root / "windows").glob("part-*.parquet"))
     if not parts:
         raise DatasetError(f"{root / 'windows'}: no window files")
-    table = pq.read_table(parts)
-    if robots is not None:
-        table = table.filter(np.isin(np.asarray(table["robot"].to_pylist(), dtype=object), list(robots)))
+    if isinstance(robots, str):
+        raise TypeError("robots: a tuple of robot ids, not one string")
+    # Only those robots' rows are read (the frames are still read whole: the windows index them).
+    table = pq.read_table(parts, filters=[("robot", "in", list(robots))] if robots is not None else None)
     if pre_decision_ns < 0:
         raise DatasetError(f"pre_decision_ns must be >= 0, not {pre_decision_ns}")
     kind = np.asarray(table["kind"].to_pylist(), dtype=object)

@@ -23,6 +23,8 @@ def model_dataset(archive: Path, model: Path, work: Path, temu: str, sliding: bo
     spec = work / "spec.json"
     spec.write_text(subprocess.run([temu, "model", "spec", str(model)], check=True, capture_output=True, text=True).stdout)
     ds_dir = work / "dataset"
+    if (ds_dir / "dataset.json").is_file() and json.loads((ds_dir / "spec.json").read_text()) != json.loads(spec.read_text()):
+        raise SystemExit(f"{ds_dir} was built with another window spec than {model}'s: remove it (or use another --out)")
     if not (ds_dir / "dataset.json").is_file():
         cmd = [temu, "dataset", "build", "--archive", str(archive), "--spec", str(spec), "--out", str(ds_dir), "--seed", "0"]
         subprocess.run(cmd + (["--sliding"] if sliding else []), check=True)

@@ -42,8 +42,9 @@ fn serving_configs_load_and_validate() {
     w.validate().unwrap();
     let i: temu_infer::InferConfig = temu_runtime::load_toml(&deploy("config/infer.toml")).unwrap();
     i.validate().unwrap();
-    assert_eq!(i.policy().for_robot("r7").threshold, 0.4);
-    assert_eq!(i.policy().for_robot("r0"), &temu_infer::alert::PolicySettings::default());
+    assert_eq!(i.policy().for_robot("r7", true).threshold, 0.4);
+    assert_eq!(i.policy().for_robot("r0", true), &temu_infer::alert::PolicySettings::default());
+    assert_eq!(i.policy().for_robot("r0", false), &temu_infer::alert::without_events_default());
     // The slip-onset model's pair: its windows on window/onset, its own policy.
     let wo: temu_windower::WindowerConfig = temu_runtime::load_toml(&deploy("config/window-onset.toml")).unwrap();
     wo.validate().unwrap();

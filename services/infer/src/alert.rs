@@ -12,7 +12,9 @@
 //!    once the shake is in its window, where the slip-onset model's
 //!    `alert/slipping` watches; before the grasp or after retract there is
 //!    nothing to re-grip); without events (`arm_without_events`), whenever
-//!    the window found the pre-contact reference (a grasp is established);
+//!    the window found the pre-contact reference (a grasp is established) —
+//!    robots without events get their own defaults
+//!    ([`without_events_default`]: p must clear a higher bar there);
 //! 2. `p_slip ≥ threshold` for `consecutive` armed windows in a row;
 //! 3. the policy is not latched: after firing it stays latched until
 //!    `p_slip < threshold − hysteresis` (one alert per excursion, not one
@@ -50,7 +52,7 @@ pub struct PolicySettings {
 }
 
 impl Default for PolicySettings {
-    /// Chosen on validation episodes that no test or report scores
+    /// Chosen on validation episodes that no reported figure comes from
     /// (`temu sim --robots 8 --episodes 72 --seed 7`, every sliding window of
     /// the shipped model; `models/tools/alert_policy.py`): the most unstable
     /// episodes alerted with at most 10 % of the stable ones — for the model
@@ -149,25 +151,50 @@ impl SlippingSettings {
     }
 }
 
-/// The policy of the fleet: defaults plus per-robot overrides (whole
-/// settings blocks: `[alert]` and `[alert_robots.r3]` in the TOML config).
-#[derive(Debug, Clone, PartialEq, Default)]
+/// The defaults for robots that publish no episode events (`[alert_without_events]`): armed wherever the window
+/// found its pre-contact reference — grasp, shake, retract and release alike, where the predictive model's p
+/// separates the outcomes much less than in pose — so they need a stricter rule than [`PolicySettings::default`]:
+/// chosen by the same tool on the same validation episodes (its "without events" rows), threshold 0.65 and 2
+/// windows alert on 114 of 197 unstable episodes and 30 of 323 stable; the robots-with-events defaults, applied
+/// without events, would alert on 127 of the 323 stable ones.
+pub fn without_events_default() -> PolicySettings {
+    PolicySettings { threshold: 0.65, consecutive: 2, ..PolicySettings::default() }
+}
+
+/// The policy of the fleet: defaults for robots with episode events, defaults for robots without, and per-robot
+/// overrides (whole settings blocks: `[alert]`, `[alert_without_events]` and `[alert_robots.r3]` in the TOML
+/// config).
+#[derive(Debug, Clone, PartialEq)]
 pub struct AlertPolicy {
     pub default: PolicySettings,
+    pub without_events: PolicySettings,
     pub robots: BTreeMap<String, PolicySettings>,
 }
 
+impl Default for AlertPolicy {
+    fn default() -> Self {
+        AlertPolicy { default: PolicySettings::default(), without_events: without_events_default(), robots: BTreeMap::new() }
+    }
+}
+
 impl AlertPolicy {
+    /// One settings block for every robot, with or without events (the slip-onset model's policy).
+    pub fn uniform(settings: PolicySettings) -> Self {
+        AlertPolicy { without_events: settings.clone(), default: settings, robots: BTreeMap::new() }
+    }
+
     pub fn validate(&self) -> Result<()> {
         self.default.validate("alert")?;
+        self.without_events.validate("alert_without_events")?;
         for (r, s) in &self.robots {
             s.validate(&format!("alert_robots.{r}"))?;
         }
         Ok(())
     }
 
-    pub fn for_robot(&self, robot: &str) -> &PolicySettings {
-        self.robots.get(robot).unwrap_or(&self.default)
+    /// The robot's own block if it has one, else the defaults for robots with or without episode events.
+    pub fn for_robot(&self, robot: &str, events_known: bool) -> &PolicySettings {
+        self.robots.get(robot).unwrap_or(if events_known { &self.default } else { &self.without_events })
     }
 }
 
@@ -387,6 +414,40 @@ mod tests {
     }
 
     #[test]
+    fn the_defaults_arm_in_pose_and_robots_without_events_get_their_own() {
+        let p = AlertPolicy::default();
+        p.validate().unwrap();
+        let s = p.for_robot("r0", true);
+        let mut st = AlertState::default();
+        let mut fired = Vec::new();
+        for (i, phase) in [Phase::Pose, Phase::Pose, Phase::Pose, Phase::Stability, Phase::Stability, Phase::Stability].into_iter().enumerate() {
+            let mut o = obs(i as i64 + 1, 0.9);
+            o.phase = Some(phase);
+            fired.push(matches!(st.update(s, &o), Decision::Fire { .. }));
+        }
+        assert_eq!(fired, vec![false, false, true, false, false, false], "3 pose windows fire; latched after");
+        let mut st = AlertState::default();
+        let shake: Vec<bool> = (1..=6)
+            .map(|i| matches!(st.update(s, &obs(i, 0.99)), Decision::Fire { .. }))
+            .collect();
+        assert!(shake.iter().all(|f| !f), "the shake is not armed by default");
+        // Without events: the stricter block, armed by the reference.
+        let bare = p.for_robot("r0", false);
+        assert_eq!(bare, &without_events_default());
+        assert!(bare.threshold > s.threshold && bare.arm_without_events);
+        let mut st = AlertState::default();
+        let mut o = obs(1, 0.6);
+        o.events_known = false;
+        o.phase = None;
+        assert_eq!(st.update(bare, &o), Decision::Quiet, "0.6 is under its threshold");
+        // A robot's own block wins, with or without events.
+        let mut p = p;
+        p.robots.insert("r3".into(), base());
+        assert_eq!(p.for_robot("r3", false), &base());
+        assert_eq!(p.for_robot("r3", true), &base());
+    }
+
+    #[test]
     fn settings_are_validated() {
         assert!(PolicySettings { threshold: 1.0, ..base() }.validate("alert").is_err());
         assert!(PolicySettings { consecutive: 0, ..base() }.validate("alert").is_err());
@@ -395,5 +456,7 @@ mod tests {
         p.robots.insert("r1".into(), PolicySettings { threshold: -1.0, ..Default::default() });
         let e = p.validate().unwrap_err().to_string();
         assert!(e.contains("alert_robots.r1"), "{e}");
+        let p = AlertPolicy { without_events: PolicySettings { consecutive: 0, ..Default::default() }, ..Default::default() };
+        assert!(p.validate().unwrap_err().to_string().contains("alert_without_events"));
     }
 }

@@ -153,8 +153,10 @@ pub struct InferConfig {
     /// Reload the model when its file changes.
     pub watch_model: bool,
     pub watch_interval_ms: u64,
-    /// The alert policy of every robot …
+    /// The alert policy of every robot that publishes episode events …
     pub alert: PolicySettings,
+    /// … of every robot that publishes none (armed by the reference; see [`alert::without_events_default`]) …
+    pub alert_without_events: PolicySettings,
     /// … and whole-block overrides per robot id (predictive models).
     pub alert_robots: BTreeMap<String, PolicySettings>,
     /// The policy of a slip-onset model's `slipping` alerts (every robot).
@@ -186,6 +188,7 @@ impl Default for InferConfig {
             watch_model: true,
             watch_interval_ms: 1_000,
             alert: PolicySettings::default(),
+            alert_without_events: alert::without_events_default(),
             alert_robots: BTreeMap::new(),
             slipping: SlippingSettings::default(),
             ros2_alerts: temu_ros2::alerts::Ros2AlertsConfig::default(),
@@ -224,9 +227,13 @@ impl InferConfig {
         })
     }
 
-    /// The predictive model's policy (`[alert]`, `[alert_robots.*]`).
+    /// The predictive model's policy (`[alert]`, `[alert_without_events]`, `[alert_robots.*]`).
     pub fn policy(&self) -> AlertPolicy {
-        AlertPolicy { default: self.alert.clone(), robots: self.alert_robots.clone() }
+        AlertPolicy {
+            default: self.alert.clone(),
+            without_events: self.alert_without_events.clone(),
+            robots: self.alert_robots.clone(),
+        }
     }
 
     /// The policy for the model being served: [`InferConfig::policy`] for a
@@ -235,7 +242,7 @@ impl InferConfig {
     pub fn policy_for(&self, info: &model::ModelInfo) -> AlertPolicy {
         match info.task {
             Task::Predictive => self.policy(),
-            Task::Onset => AlertPolicy { default: self.slipping.settings(info.alert_threshold), robots: BTreeMap::new() },
+            Task::Onset => AlertPolicy::uniform(self.slipping.settings(info.alert_threshold)),
         }
     }
 }
@@ -906,7 +913,7 @@ fn inference_loop(
                 batch_size: n,
             };
             let probes: BTreeMap<String, f32> = model.info.modalities.iter().cloned().zip(o.probes.iter().copied()).collect();
-            let settings = policy.for_robot(&robot);
+            let settings = policy.for_robot(&robot, events_known);
             let (state, seen) = states.entry(robot.clone()).or_insert_with(|| (AlertState::default(), std::time::Instant::now()));
             *seen = std::time::Instant::now();
             let restarts = state.restarts();
