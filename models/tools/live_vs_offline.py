@@ -8,7 +8,9 @@ it beside its summary). Offline, the archive's decision windows are built with t
 (`temu model spec`, normalisation included) and scored by ONNX Runtime; live, the decision-point p is the one
 the metrics service matched to the same episode. Episodes are joined by (robot, episode). Printed and written
 to WORK/live_vs_offline.{json,md}: both accuracies on the joined episodes with 95 % Wilson intervals, both
-oracles', the live alert rates on stable and unstable episodes, |Δp| between the two scores, and each episode
+oracles', the live alert rates on stable and unstable episodes with the alerted unstable ones' lead times (slip
+onset − first alert; with the default policy armed in pose these are positive by construction — the alert comes
+before the shake — and what they measure is how long before), |Δp| between the two scores, and each episode
 whose decision differs or that only one side scored, with the reason that can be read off.
 """
 
