@@ -24,7 +24,8 @@ from . import INPUT_ORDER
 # Window columns loaded into `Dataset.meta` only when the dataset has them (older builds lack `phase`):
 # `phase` utf8, the episode's phase at the window's last nanosecond (`none`, `grasping`, `pose`, `stability`,
 # `retract`, `release`); `time_to_onset_ns` int64 (null), `slip_onset_ns - end_ns`; `slipping` bool (null) and
-# `since_slip_ns` int64 (null), the simulator's slip state at the window's last nanosecond (objects, None = null).
+# `since_slip_ns` int64 (null), the simulator's slip state at the window's last nanosecond (objects, None = null);
+# `reference_found` bool, whether the window found its pre-contact reference.
 OPTIONAL_META = ("phase", "time_to_onset_ns", "observable_oracle_p_unstable", "slipping", "since_slip_ns", "reference_found")
 
 
@@ -231,6 +232,8 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
         raise DatasetError(f"{root / 'windows'}: no window files")
     if isinstance(robots, str):
         raise TypeError("robots: a tuple of robot ids, not one string")
+    if robots is not None and not robots:
+        raise DatasetError(f"{root}: robots=() selects no windows")
     # Only those robots' rows are read (the frames are still read whole: the windows index them).
     table = pq.read_table(parts, filters=[("robot", "in", list(robots))] if robots is not None else None)
     if pre_decision_ns < 0:
@@ -269,7 +272,8 @@ def load(root: str | Path, kinds: tuple[str, ...] = ("decision",), with_hash: bo
     meta = {}
     for c in ("robot", "episode", "end_ns", "kind", "object", "pose", "force_level_n", "oracle_p_unstable", "slip_onset_ns"):
         meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c in ("robot", "kind", "object") else None)
-    # Columns newer builders write (the onset task's): loaded when present, absent from `meta` otherwise.
+    # Columns newer builders write (the onset task's, and `reference_found`: whether the window found its
+    # pre-contact reference, what arms a robot without episode events): loaded when present, absent otherwise.
     for c in OPTIONAL_META:
         if c in table.column_names:
             meta[c] = np.asarray(table[c].to_pylist(), dtype=object if c in ("phase", "observable_oracle_p_unstable", "slipping", "since_slip_ns") else None)

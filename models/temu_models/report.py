@@ -13,8 +13,9 @@ Resumable run by run: each finished run leaves `runs/<split>/<name>/result.json`
 analyses, with the dataset hash and config it came from); a rerun into the same folder reuses every result
 whose dataset and config still match and trains only the rest, so a CPU report (hours) survives being stopped.
 A run stopped in the middle (its `checkpoint.pt`, written every `train.log_every` iterations, of the same dataset
-and config) continues from its last checkpoint — exactly as if it had not stopped (`train(..., resume=True)`) —
-so a 6-layer run of 1,200 iterations on CPU need not fit in one sitting.
+and config) continues from its last checkpoint — with the result it would have had uninterrupted
+(`train(..., resume=True)`; on the same machine and torch thread count, which training depends on) — so a
+6-layer run of 1,200 iterations on CPU need not fit in one sitting.
 """
 
 from __future__ import annotations
@@ -102,7 +103,7 @@ def _resume_point(run_dir: Path, ds: Dataset, cfg: RunConfig) -> int | None:
     instead of starting over; None when there is nothing to continue (no checkpoint, an unreadable one, or one of
     another dataset or config, which the new run replaces)."""
     from .config import ConfigError
-    from .train import CHECKPOINT, _check_resume
+    from .train import CHECKPOINT, _check_resume, _flat
 
     path = run_dir / CHECKPOINT
     if not path.is_file():
@@ -110,6 +111,9 @@ def _resume_point(run_dir: Path, ds: Dataset, cfg: RunConfig) -> int | None:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
         _check_resume(ck, ds, cfg, path)
+        # `--resume` lets the iteration count change; a report's run continues only with the very same config.
+        if _flat(ck.get("config", {})) != _flat(asdict(cfg)):
+            raise ConfigError(f"{path} is of another config (another iteration count)")
     except ConfigError as e:
         print(f"report: {path}: not continued, trained again ({e})", flush=True)
         return None

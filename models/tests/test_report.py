@@ -113,16 +113,26 @@ def test_a_report_stopped_in_the_middle_of_a_run_continues_it_from_its_last_chec
     run_dir = next((tmp_path / "stopped" / "runs" / "random").iterdir())
     assert (run_dir / "checkpoint.pt").is_file() and not (run_dir / "result.json").exists()
     capsys.readouterr()
+    calls.clear()
+
+    def count(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(train_mod, "_validate", count)
     run_report(ds, tmp_path / "stopped", iterations=12, splits=("random",), exps=exps)
+    monkeypatch.setattr(train_mod, "_validate", real)
     assert "continuing from iteration 3 of 12" in capsys.readouterr().out
+    assert len(calls) == 3, "validated at 6, 9 and 12 only: the first 3 iterations were not trained again"
     got = json.loads((tmp_path / "stopped" / "results.json").read_text())["runs"][0]
     assert got["resumed_at_iteration"] == 3 and "resumed_at_iteration" not in want
     assert got["test"] == want["test"] and got["config"] == want["config"]
     assert [h["loss"] for h in json.loads((run_dir / "history.json").read_text())] == \
         [h["loss"] for h in json.loads((whole.parent / "runs" / "random" / run_dir.name / "history.json").read_text())]
-    # The checkpoint of a 12-iteration run is not continued by a 9-iteration report: another config.
+    # The checkpoint of a 12-iteration run is not continued by a 13-iteration report, although its derived
+    # schedule (step_at 6, drs_start 8) is the same and `--resume` would allow it: another config.
     (run_dir / "result.json").unlink()
     capsys.readouterr()
-    run_report(ds, tmp_path / "stopped", iterations=9, splits=("random",), exps=exps)
+    run_report(ds, tmp_path / "stopped", iterations=13, splits=("random",), exps=exps)
     out = capsys.readouterr().out
     assert "not continued, trained again" in out and "continuing" not in out

@@ -14,9 +14,11 @@ policy is replayed per episode in window-end order — a window is armed when th
 pre-contact reference (`arm_without_events`); `consecutive` armed windows with p ≥ `threshold` fire — and an
 episode counts as alerted when the policy fires at least once (hysteresis and cooldown decide how often, not
 whether). Prints the counts of stable and unstable episodes alerted for each (arming, threshold, consecutive)
-within twice the false-alarm limit, and two choices — for robots with events (the defaults) and for robots
-without (a per-robot override): the most unstable episodes alerted with at most `--max-false` (10 %) of the
-stable ones. Per window position it also prints how well p separates the episodes (AUC), which is what decides
+within twice the false-alarm limit, and two choices — for robots with events (`[alert]`) and for robots
+without (`[alert_without_events]`): the most unstable episodes alerted with at most `--max-false` (10 %) of the
+stable ones. The without-events replay is per episode, on the dataset's sliding windows (each inside one
+episode); live, such a robot is one stream — its state is not reset at each episode and windows between
+episodes are armed too — so its figures are a lower bound on its false alarms. Per window position it also prints how well p separates the episodes (AUC), which is what decides
 the arming phases: the shipped model sees decision windows in training (ending at the start of the shake), its
 p separates well in `pose` and not once the shake is in its window.
 """
@@ -68,6 +70,8 @@ def window_scores(archive: Path, model: Path, work: Path, temu: str) -> dict[str
     cols: dict[str, list] = {c: [] for c in COLUMNS}
     for r in robots:
         ds = data.load(ds_dir, kinds=("sliding",), with_hash=False, robots=(r,))
+        if "reference_found" not in ds.meta:
+            raise SystemExit(f"{ds_dir}: built before windows carried `reference_found`: remove it and run again")
         cols["p"].append(onnx_p(model, ds))
         cols["robot"].append(ds.meta["robot"].astype(str))
         cols["episode"].append(ds.meta["episode"].astype(np.int64))
@@ -185,7 +189,7 @@ def main(argv=None) -> int:
             print(f"| {armed} | {r['threshold']:.3f} | {r['consecutive']} | "
                   f"{r['stable_alerted']} / {r['stable']} | {r['unstable_alerted']} / {r['unstable']} |")
     print(f"\nchoice (≤ {100 * a.max_false:.0f} % of stable episodes alerted): {best}")
-    print(f"choice for robots without episode events (a per-robot override): {bare}")
+    print(f"choice for robots without episode events ([alert_without_events]): {bare}")
     return 0
 
 

@@ -70,8 +70,12 @@ def test_every_arming_is_replayed_and_each_choice_keeps_to_the_false_alarm_limit
         assert x["stable"] + x["unstable"] > 0 and x["stable_alerted"] <= x["stable"] and x["unstable_alerted"] <= x["unstable"]
     for key, arming in (("choice", "events"), ("choice_without_events", "reference")):
         c = r[key]
-        if c is not None:
-            assert c["arming"] == arming and c["stable_alerted"] <= r["max_false"] * c["stable"]
+        ok = [x for x in r["rows"] if x["arming"] == arming and x["stable_alerted"] <= r["max_false"] * x["stable"]]
+        if not ok:
+            assert c is None
+            continue
+        assert c in ok and c["arming"] == arming
+        assert all(x["unstable_alerted"] <= c["unstable_alerted"] for x in ok), "none within the limit alerts more"
     # Per-window separation over the real scores: windows before and after the first stability window.
     eps = alert_policy.episodes(dict(np.load(work / "scores.npz")))
     pos = [s["position"] for s in alert_policy.separation(eps, min_n=1)]

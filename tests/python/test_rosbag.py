@@ -157,8 +157,9 @@ def test_windows_predictions_and_alerts_back_to_ros2(imported, tmp_path):
     model = str(ROOT / "models/default/temu-default.onnx")
     spec.write_text(subprocess.run([TEMU, "model", "spec", model], check=True, capture_output=True, text=True).stdout)
     infer_cfg = tmp_path / "infer.toml"
-    # A low threshold: this test is about the ROS 2 path of every alert, not about the model's judgement.
-    infer_cfg.write_text(f"model = \"{model}\"\n\n[alert]\nthreshold = 0.02\nconsecutive = 1\nhysteresis = 0.0\ncooldown_ms = 0\n\n"
+    # A low threshold: this test is about the ROS 2 path of every alert, not about the model's judgement. A robot
+    # from ROS 2 publishes no episode events: the `[alert_without_events]` block is its policy.
+    infer_cfg.write_text(f"model = \"{model}\"\n\n[alert_without_events]\nthreshold = 0.02\nconsecutive = 1\nhysteresis = 0.0\ncooldown_ms = 0\n\n"
                          "[ros2_alerts]\nenabled = true\ntopic = \"/temu/slip_alert\"\nlayout = \"rmw_zenoh\"\ndomain_id = 0\n")
     router = Router()
     try:

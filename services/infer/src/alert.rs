@@ -151,14 +151,42 @@ impl SlippingSettings {
     }
 }
 
-/// The defaults for robots that publish no episode events (`[alert_without_events]`): armed wherever the window
-/// found its pre-contact reference — grasp, shake, retract and release alike, where the predictive model's p
-/// separates the outcomes much less than in pose — so they need a stricter rule than [`PolicySettings::default`]:
-/// chosen by the same tool on the same validation episodes (its "without events" rows), threshold 0.65 and 2
-/// windows alert on 114 of 197 unstable episodes and 30 of 323 stable; the robots-with-events defaults, applied
-/// without events, would alert on 127 of the 323 stable ones.
+/// The defaults for robots that publish no episode events (`[alert_without_events]`; ROS 2 robots among them):
+/// armed wherever the window found its pre-contact reference — from the first grasp on, the shake and release
+/// included, where the predictive model's p separates the outcomes much less than in pose — so they need a
+/// stricter rule than [`PolicySettings::default`]: chosen by the same tool on the same validation episodes (its
+/// "without events" rows, replayed per episode: a lower bound on the false alarms of a stream no episode
+/// resets), threshold 0.65 and 2 windows alert on 114 of 197 unstable episodes and 30 of 323 stable; the
+/// robots-with-events defaults, applied without events, would alert on 127 of the 323 stable ones.
 pub fn without_events_default() -> PolicySettings {
     PolicySettings { threshold: 0.65, consecutive: 2, ..PolicySettings::default() }
+}
+
+/// `[alert_without_events]` as the config holds it: the keys a block sets replace
+/// [`without_events_default`]'s, the others keep it (a block that sets only
+/// `consecutive` keeps the without-events threshold, not `[alert]`'s).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(transparent)]
+pub struct WithoutEventsSettings(pub PolicySettings);
+
+impl Default for WithoutEventsSettings {
+    fn default() -> Self {
+        WithoutEventsSettings(without_events_default())
+    }
+}
+
+impl<'de> Deserialize<'de> for WithoutEventsSettings {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        use serde::de::Error;
+        let given = serde_json::Value::deserialize(d)?;
+        let serde_json::Value::Object(given) = given else {
+            return Err(D::Error::custom("alert_without_events: expected a table of policy settings"));
+        };
+        let mut merged = serde_json::to_value(without_events_default()).map_err(D::Error::custom)?;
+        let serde_json::Value::Object(m) = &mut merged else { unreachable!("settings serialise to a map") };
+        m.extend(given);
+        serde_json::from_value(merged).map(WithoutEventsSettings).map_err(D::Error::custom)
+    }
 }
 
 /// The policy of the fleet: defaults for robots with episode events, defaults for robots without, and per-robot
@@ -436,15 +464,35 @@ mod tests {
         assert_eq!(bare, &without_events_default());
         assert!(bare.threshold > s.threshold && bare.arm_without_events);
         let mut st = AlertState::default();
-        let mut o = obs(1, 0.6);
-        o.events_known = false;
-        o.phase = None;
-        assert_eq!(st.update(bare, &o), Decision::Quiet, "0.6 is under its threshold");
+        let got: Vec<bool> = [0.6, 0.6, 0.7, 0.7]
+            .iter()
+            .enumerate()
+            .map(|(i, &p)| {
+                let mut o = obs(i as i64 + 1, p);
+                o.events_known = false;
+                o.phase = None;
+                o.episode = None;
+                matches!(st.update(bare, &o), Decision::Fire { .. })
+            })
+            .collect();
+        assert_eq!(got, vec![false, false, false, true], "0.6 is under its threshold; two windows of 0.7 fire");
         // A robot's own block wins, with or without events.
         let mut p = p;
         p.robots.insert("r3".into(), base());
         assert_eq!(p.for_robot("r3", false), &base());
         assert_eq!(p.for_robot("r3", true), &base());
+    }
+
+    #[test]
+    fn a_partial_without_events_block_keeps_the_without_events_defaults() {
+        #[derive(Deserialize)]
+        struct Cfg {
+            alert_without_events: WithoutEventsSettings,
+        }
+        let c: Cfg = toml::from_str("[alert_without_events]\nconsecutive = 4\n").unwrap();
+        assert_eq!(c.alert_without_events.0, PolicySettings { consecutive: 4, ..without_events_default() });
+        let e = toml::from_str::<Cfg>("[alert_without_events]\nthreshhold = 0.5\n").err().unwrap().to_string();
+        assert!(e.contains("threshhold"), "{e}");
     }
 
     #[test]

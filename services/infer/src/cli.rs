@@ -25,10 +25,11 @@ pub struct InferArgs {
     /// Robot to serve (repeatable; default: every robot).
     #[arg(long = "robot", value_name = "ID")]
     pub robots: Vec<RobotId>,
-    /// Alert threshold on p_slip (every robot; for a slip-onset model, of its `slipping` alerts).
+    /// Alert threshold on p_slip (every robot, with or without episode events; for a slip-onset model, of its
+    /// `slipping` alerts).
     #[arg(long)]
     pub threshold: Option<f32>,
-    /// Consecutive windows at or above the threshold before an alert.
+    /// Consecutive windows at or above the threshold before an alert (every robot, with or without events).
     #[arg(long)]
     pub consecutive: Option<u32>,
     /// Start without the windowing service's spec answer (windows are still checked).
@@ -65,10 +66,12 @@ impl InferArgs {
         }
         if let Some(t) = self.threshold {
             cfg.alert.threshold = t;
+            cfg.alert_without_events.0.threshold = t;
             cfg.slipping.threshold = Some(t);
         }
         if let Some(k) = self.consecutive {
             cfg.alert.consecutive = k;
+            cfg.alert_without_events.0.consecutive = k;
         }
         if self.no_require_spec {
             cfg.require_spec = false;

@@ -156,7 +156,7 @@ pub struct InferConfig {
     /// The alert policy of every robot that publishes episode events …
     pub alert: PolicySettings,
     /// … of every robot that publishes none (armed by the reference; see [`alert::without_events_default`]) …
-    pub alert_without_events: PolicySettings,
+    pub alert_without_events: alert::WithoutEventsSettings,
     /// … and whole-block overrides per robot id (predictive models).
     pub alert_robots: BTreeMap<String, PolicySettings>,
     /// The policy of a slip-onset model's `slipping` alerts (every robot).
@@ -188,7 +188,7 @@ impl Default for InferConfig {
             watch_model: true,
             watch_interval_ms: 1_000,
             alert: PolicySettings::default(),
-            alert_without_events: alert::without_events_default(),
+            alert_without_events: alert::WithoutEventsSettings::default(),
             alert_robots: BTreeMap::new(),
             slipping: SlippingSettings::default(),
             ros2_alerts: temu_ros2::alerts::Ros2AlertsConfig::default(),
@@ -231,7 +231,7 @@ impl InferConfig {
     pub fn policy(&self) -> AlertPolicy {
         AlertPolicy {
             default: self.alert.clone(),
-            without_events: self.alert_without_events.clone(),
+            without_events: self.alert_without_events.0.clone(),
             robots: self.alert_robots.clone(),
         }
     }
