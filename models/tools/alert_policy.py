@@ -36,7 +36,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import pyarrow.parquet as pq  # noqa: E402
-from model_scoring import model_dataset, onnx_p  # noqa: E402
+from model_scoring import check_built_from, model_dataset, onnx_p  # noqa: E402
 from temu_models import data  # noqa: E402
 
 ARM_SETS = (("pose",), ("pose", "stability"))
@@ -61,6 +61,7 @@ def window_scores(archive: Path, model: Path, work: Path, temu: str) -> dict[str
     ds_dir = work / "dataset"
     model_sha = _file_sha256(model)
     if cache.is_file() and (ds_dir / "dataset.json").is_file():
+        check_built_from(ds_dir, archive)
         z = dict(np.load(cache, allow_pickle=False))
         if (set(COLUMNS) <= set(z) and str(z.get("model_sha256")) == model_sha
                 and str(z.get("dataset_hash")) == data.dataset_hash(ds_dir)):

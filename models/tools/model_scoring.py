@@ -15,6 +15,13 @@ from temu_models import data  # noqa: E402
 from temu_models.export import read_metadata  # noqa: E402
 
 
+def check_built_from(ds_dir: Path, archive: Path) -> None:
+    """Refuses a work dataset built from another archive than `archive` (it would be reused silently)."""
+    built_from = json.loads((ds_dir / "dataset.json").read_text()).get("archive")
+    if built_from is not None and Path(built_from).resolve() != Path(archive).resolve():
+        raise SystemExit(f"{ds_dir} was built from {built_from}, not {archive}: remove it (or use another --out)")
+
+
 def model_dataset(archive: Path, model: Path, work: Path, temu: str, sliding: bool, load: bool = True):
     """`archive`'s windows (decision, plus sliding when asked) built under `work/dataset` with the model's spec
     (`temu model spec`, its normalisation included), reused when already there; loaded (the sliding windows when
@@ -23,8 +30,10 @@ def model_dataset(archive: Path, model: Path, work: Path, temu: str, sliding: bo
     spec = work / "spec.json"
     spec.write_text(subprocess.run([temu, "model", "spec", str(model)], check=True, capture_output=True, text=True).stdout)
     ds_dir = work / "dataset"
-    if (ds_dir / "dataset.json").is_file() and json.loads((ds_dir / "spec.json").read_text()) != json.loads(spec.read_text()):
-        raise SystemExit(f"{ds_dir} was built with another window spec than {model}'s: remove it (or use another --out)")
+    if (ds_dir / "dataset.json").is_file():
+        if json.loads((ds_dir / "spec.json").read_text()) != json.loads(spec.read_text()):
+            raise SystemExit(f"{ds_dir} was built with another window spec than {model}'s: remove it (or use another --out)")
+        check_built_from(ds_dir, archive)
     if not (ds_dir / "dataset.json").is_file():
         cmd = [temu, "dataset", "build", "--archive", str(archive), "--spec", str(spec), "--out", str(ds_dir), "--seed", "0"]
         subprocess.run(cmd + (["--sliding"] if sliding else []), check=True)

@@ -59,6 +59,9 @@ def test_robot_by_robot_scores_are_the_whole_datasets_and_are_reused_only_for_th
             alert_policy.window_scores(archive, model, work, TEMU)
     finally:
         model.write_bytes(stale)
+    # Nor for another archive into the same folder.
+    with pytest.raises(SystemExit, match="was built from"):
+        alert_policy.window_scores(archive.parent / "another", model, work, TEMU)
 
 
 def test_every_arming_is_replayed_and_each_choice_keeps_to_the_false_alarm_limit(chosen):
