@@ -42,7 +42,9 @@ The checkpoint (`OUT/checkpoint.pt`, written to a temporary file and `os.replace
 
 History record: `iter`, `stage`, `lr`, `drs` (batch re-sampled), `batch_pos` (positives' share of the
 batch), `probes` ("aux": trained by the aux losses, "detached": fitted as detached probes, "none"), `loss`,
-`slip_loss`, `aux_loss`, `s` {modality: confidence}, `rho` {modality: ρ}, `k` {modality: k} (only with OGM); on validation iterations also `val_loss` (pos-weighted BCE, the selection criterion),
+`slip_loss`, `aux_loss`, `s` {modality: confidence}, `rho` {modality: ρ}, `k` {modality: k} (only with OGM),
+`logit_std` (spread of the batch's slip logits: ~0 is a constant predictor), `grad` {part: L2 norm of the
+gradient before the step — each modality's branch, `fusion`, `head`; `gradient_norms`}; on validation iterations also `val_loss` (pos-weighted BCE, the selection criterion),
 `val_bce` (unweighted BCE, as `metrics.scores`), `val_acc`, `val_rho`. A copy goes to `OUT/history.json`.
 """
 
@@ -62,7 +64,7 @@ from typing import Callable
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 from torch.nn import functional as F
 
 from .config import ConfigError, RunConfig
@@ -238,6 +240,28 @@ def _losses(slip, probes, y, pw, aux):
 
 
 @torch.no_grad()
+def gradient_norms(model: nn.Module, names: list[str]) -> dict[str, float]:
+    """L2 norm of the current gradients, per part of the model: each modality's branch (its encoder and balanced
+    projection: parameters under `encoders.<m>` / `proj.<m>`), `head` (the slip head), `fusion` (everything else:
+    the LSTM/GRU, the transformer blocks, embeddings). The probes are left out (they are fitted on their own).
+    A part without gradients (frozen, or the second stage of two-stage training) is 0.0."""
+    sq: dict[str, list[Tensor]] = {**{n: [] for n in names}, "fusion": [], "head": []}
+    for pname, p in model.named_parameters():
+        if p.grad is None or not p.requires_grad:  # frozen: a stale gradient from before the freeze is not this step's
+            continue
+        parts = pname.split(".")
+        if parts[0] == "probes":
+            continue
+        if parts[0] in ("encoders", "proj") and len(parts) > 1 and parts[1] in sq:
+            key = parts[1]
+        elif parts[0] in ("head", "slip_head", "classifier"):
+            key = "head"
+        else:
+            key = "fusion"
+        sq[key].append(p.grad.detach().float().pow(2).sum())
+    return {k: math.sqrt(float(torch.stack(v).sum())) if v else 0.0 for k, v in sq.items()}
+
+
 def _validate(model, x, m, y, names, pw, device, chunk: int = 512) -> dict:
     was_training = model.training
     model.eval()
@@ -474,6 +498,8 @@ def train(
                 "aux_loss": float(aux_loss.detach()),
                 "s": {n: float(v) for n, v in zip(names, s)},
                 "rho": {n: float(v) for n, v in zip(names, rho)},
+                "logit_std": float(slip.detach().std()) if slip.numel() > 1 else 0.0,
+                "grad": gradient_norms(model, names),
             }
             if t.ogm:
                 k = ogm_coefficients(rho, t.ogm_alpha)

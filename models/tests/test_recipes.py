@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from temu_models import recipes, train as train_mod
 from temu_models.config import ConfigError, ModelConfig, RunConfig, TrainConfig
@@ -384,6 +385,42 @@ def test_two_stage_freezes_all_but_the_head(tmp_path):
     with pytest.raises(ConfigError, match="step_at"):
         train(ds, small_cfg(iterations=10, two_stage=True, step_at=10), tmp_path / "c", progress=False,
               build_model=Builds())
+
+
+def test_history_logs_each_parts_gradient_norm_and_the_logit_spread(tmp_path):
+    ds = synthetic()
+    res = train(ds, small_cfg(iterations=20, two_stage=True, step_at=10, drs_start=999), tmp_path, progress=False,
+                build_model=Builds())
+    for h in res.history:
+        assert set(h["grad"]) == {"ft", "proprio", "fusion", "head"} and h["logit_std"] >= 0.0
+        assert h["grad"]["fusion"] == 0.0  # Tiny has no fusion block: nothing but encoders, probes and head
+    assert all(h["grad"]["ft"] > 0 and h["grad"]["head"] > 0 for h in res.history[:10])
+    # the fine-tune stage trains the head only: the encoders get no gradient
+    assert all(h["grad"]["ft"] == 0.0 == h["grad"]["proprio"] and h["grad"]["head"] > 0 for h in res.history[10:])
+
+    # the figures are the gradients' norms, grouped by part (a block outside encoders/head/probes is `fusion`)
+    from temu_models.train import gradient_norms
+
+    class Fused(Tiny):
+        def __init__(self, cfg, shapes):
+            super().__init__(cfg, shapes)
+            self.mix = nn.Linear(16, 16, bias=False)
+
+        def forward(self, inputs, masks):
+            slip, probes = super().forward(inputs, masks)
+            return slip + self.mix.weight.sum() * 0.01, probes
+
+    torch.manual_seed(0)
+    model = Fused(small_cfg().model, ds.info["inputs"])
+    x = {n: torch.from_numpy(ds.inputs[n][:32]) for n in model.modalities}
+    m = {n: torch.from_numpy(ds.masks[n][:32]).float() for n in model.modalities}
+    slip, probes = model(x, m)
+    (F.binary_cross_entropy_with_logits(slip, torch.from_numpy(ds.labels[:32]).float()) + probes.sum()).backward()
+    norm = lambda mod: float(torch.cat([p.grad.flatten() for p in mod.parameters()]).norm())  # noqa: E731
+    want = {"ft": norm(model.encoders["ft"]), "proprio": norm(model.encoders["proprio"]), "head": norm(model.head),
+            "fusion": norm(model.mix)}
+    assert all(v > 0 for v in want.values()) and norm(model.probes) > 0
+    assert gradient_norms(model, model.modalities) == pytest.approx(want, rel=1e-5)  # the probes' are left out
 
 
 def test_ogm_run_logs_k_from_rho(tmp_path):
