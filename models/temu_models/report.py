@@ -69,6 +69,45 @@ def _train_cfg(iterations: int, split: str, seed: int, **over) -> TrainConfig:
     return replace(base, **over)
 
 
+def dynamics(history: list[dict], k: int = 50) -> dict:
+    """How a run trained, read off its history (`train.py`'s records): the mean training slip loss over its first
+    and last `k` iterations (a quarter of the run when it is shorter than 4k) and their ratio — ≥ 0.95 is a run
+    whose loss stayed where it started, i.e. did not learn; the mean spread of the batch's slip logits over the
+    last `k` (`logit_std`: near 0 is a constant predictor); the mean gradient norm over the first `k` iterations
+    into the modality branches (root of the sum of squares over the modalities), the fusion block and the slip
+    head (`grad`). Figures a history does not have (runs logged before they were recorded) are None."""
+    stage1 = [h for h in history if h.get("stage", 1) == 1]
+    if not stage1:
+        return {}
+    k = max(1, min(k, len(stage1) // 4 or 1))
+    first = float(np.mean([h["slip_loss"] for h in stage1[:k]]))
+    last = float(np.mean([h["slip_loss"] for h in stage1[-k:]]))
+    out: dict = {"k": k, "first_loss": first, "last_loss": last, "ratio": last / first if first > 0 else None,
+                 "logit_std": None, "grad_branches": None, "grad_fusion": None, "grad_head": None}
+    if all("logit_std" in h for h in stage1[-k:]):
+        out["logit_std"] = float(np.mean([h["logit_std"] for h in stage1[-k:]]))
+    if all("grad" in h for h in stage1[:k]):
+        g = [h["grad"] for h in stage1[:k]]
+        out["grad_branches"] = float(np.mean([np.sqrt(sum(v * v for n, v in x.items() if n not in ("fusion", "head")))
+                                              for x in g]))
+        out["grad_fusion"] = float(np.mean([x["fusion"] for x in g]))
+        out["grad_head"] = float(np.mean([x["head"] for x in g]))
+    return out
+
+
+DYNAMICS_HEADER = ("| split | Methods | slip loss, first 50 it. | slip loss, last 50 it. | last / first | logit spread, last 50 it. | "
+                   "grad → encoders, first 50 it. | grad → fusion | grad → head | |\n"
+                   "|---|---|---:|---:|---:|---:|---:|---:|---:|---|")
+
+
+def _dynamics_row(split: str, name: str, d: dict) -> str:
+    f = lambda v, fmt: "—" if v is None else format(v, fmt)  # noqa: E731
+    verdict = "did not learn" if d.get("ratio") is not None and d["ratio"] >= 0.95 else ""
+    return (f"| {split} | {name} | {d['first_loss']:.3f} | {d['last_loss']:.3f} | {f(d['ratio'], '.2f')} | "
+            f"{f(d['logit_std'], '.3f')} | {f(d['grad_branches'], '.2e')} | {f(d['grad_fusion'], '.2e')} | "
+            f"{f(d['grad_head'], '.2e')} | {verdict} |")
+
+
 def _row(name: str, r: dict, rho: dict | None) -> str:
     rho_s = " ".join(f"{m}:{v['rho']:.2f}" for m, v in (rho or {}).items())
     oa = "—" if r.get("oracle_accuracy") is None else f"{100 * r['oracle_accuracy']:.1f}"
@@ -225,6 +264,7 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
     pfs_rows: list[dict] = []
     cam = None
     tables = {s: [] for s in splits}
+    dyn_rows: list[str] = []
     exps = [e for e in (exps if exps is not None else experiments()) if only is None or e[0] in only]
     root_ds = ds
     for split in splits:
@@ -241,6 +281,8 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
                 history = done.pop("history")
                 done.pop("dataset_hash")
                 tables[split].append(_row(name, done["test"], done["rho"]))
+                if history:
+                    dyn_rows.append(_dynamics_row(split, name, dynamics(history)))
                 if split == "random":
                     histories[name] = history
                 pfs_rows += done.get("pfs", [])
@@ -259,6 +301,8 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
             metrics = evaluate(model, test)
             rho = confidence_and_rho(model, test) if len(mcfg.modalities) > 1 else None
             tables[split].append(_row(name, metrics, rho))
+            if res.history:
+                dyn_rows.append(_dynamics_row(split, name, dynamics(res.history)))
             run = {"split": split, "name": name, "config": asdict(cfg), "test": metrics, "rho": rho,
                    "seconds": time.time() - t0}
             if resumed is not None:
@@ -298,6 +342,13 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
             lines.append("")
         for p in run.get("pfs", []):
             lines.append(f"PFS ({run['split']}, {p['modality']}): {p['pfs']:.3f} (random ordering {p['pfs_random']:.3f}).")
+    if dyn_rows:
+        lines += ["", "## Training dynamics", "",
+                  "How each run trained, from its `runs/<split>/<name>/history.json` (`report.dynamics`): a run whose "
+                  "training slip loss ends where it started (last / first ≥ 0.95) did not learn, whatever its test "
+                  "accuracy; a logit spread near 0 is a constant predictor; the gradient norms are the mean over the "
+                  "first 50 iterations (a quarter of a shorter run) of what reaches each part (— where the history predates their logging).", "",
+                  DYNAMICS_HEADER, *dyn_rows]
     lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in plots]
     lines += ["", "## Rerun", "", "```sh", command or "temu-models report --dataset D --out OUT", "```", ""]
     path = out / "REPORT.md"

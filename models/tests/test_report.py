@@ -4,7 +4,9 @@ import json
 
 import numpy as np
 
-from temu_models.report import experiments, run_report
+import pytest
+
+from temu_models.report import dynamics, experiments, run_report
 from test_analysis import image_dataset
 
 
@@ -28,6 +30,34 @@ def test_report_writes_tables_plots_and_the_rerun_command(tmp_path):
     results = json.loads((tmp_path / "results.json").read_text())
     assert len(results["runs"]) == 3 and all(r["test"]["n"] == 8 for r in results["runs"])
     assert (tmp_path / "loss_drs.png").is_file() and (tmp_path / "rho_ogm.png").is_file()
+    # every run gets a training-dynamics row, from its own history
+    dyn = text[text.index("## Training dynamics"):]
+    assert all(f"| random | {n} |" in dyn for n in names)
+
+
+def _history(losses, grad=True):
+    out = []
+    for i, v in enumerate(losses):
+        h = {"iter": i, "stage": 1, "slip_loss": v, "logit_std": 0.5 * i}
+        if grad:
+            h["grad"] = {"tactile": 3.0, "ft": 4.0, "fusion": 0.5, "head": 0.25}
+        out.append(h)
+    return out
+
+
+def test_training_dynamics_tell_a_run_that_did_not_learn_from_one_that_did():
+    flat = dynamics(_history([0.86] * 600))
+    assert flat["ratio"] == pytest.approx(1.0) and flat["k"] == 50
+    assert flat["grad_branches"] == pytest.approx(5.0) and flat["grad_fusion"] == 0.5 and flat["grad_head"] == 0.25
+    assert flat["logit_std"] == pytest.approx(0.5 * np.mean(range(550, 600)))
+    fell = dynamics(_history(list(np.linspace(0.86, 0.2, 600))))
+    assert fell["ratio"] < 0.4 and fell["first_loss"] == pytest.approx(np.mean(np.linspace(0.86, 0.2, 600)[:50]))
+    # a short run: a quarter of it; a history from before the gradients were logged: no gradient figures
+    short = dynamics(_history([0.8, 0.8, 0.4, 0.4, 0.2, 0.2, 0.1, 0.1], grad=False))
+    assert short["k"] == 2 and short["ratio"] == pytest.approx(0.125) and short["grad_branches"] is None
+    # the fine-tune stage of two-stage training (the head alone) is not the run's learning
+    two = _history([0.8] * 8) + [{**h, "stage": 2, "slip_loss": 0.1} for h in _history([0.1] * 8)]
+    assert dynamics(two)["ratio"] == pytest.approx(1.0)
 
 
 def test_a_stopped_report_resumes_run_by_run(tmp_path, capsys):
