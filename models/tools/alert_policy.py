@@ -4,7 +4,7 @@ episodes.
     python models/tools/alert_policy.py --archive VAL_ARCHIVE --model models/default/temu-default.onnx --out WORK
 
 VAL_ARCHIVE must be episodes no reported figure is computed on: a simulator seed of its own (the shipped defaults
-come from `temu sim --robots 8 --episodes 72 --seed 7` — 30 episodes per robot were too few to choose from; the
+come from `temu sim --robots 8 --episodes 72 --seed 7 --out VAL_ARCHIVE` — 30 episodes per robot were too few to choose from; the
 default dataset is seed 0, the live check seed 100).
 Every sliding window of the archive is built with the model's spec (`temu model spec`) and scored by ONNX
 Runtime, robot by robot (a sliding dataset of 500 episodes does not fit in memory as float32 at once; the scores

@@ -53,7 +53,7 @@ pub struct PolicySettings {
 
 impl Default for PolicySettings {
     /// Chosen on validation episodes that no reported figure comes from
-    /// (`temu sim --robots 8 --episodes 72 --seed 7`, every sliding window of
+    /// (`temu sim --robots 8 --episodes 72 --seed 7 --out VAL`, every sliding window of
     /// the shipped model; `models/tools/alert_policy.py`): the most unstable
     /// episodes alerted with at most 10 % of the stable ones — for the model
     /// shipped on 2026-12-23, armed in pose, threshold 0.25 and 3 windows
