@@ -312,7 +312,7 @@ def _run(a) -> int:
         from . import probe
 
         result = probe.probe(ds, seed=a.seed)
-        probe.write(result, Path(a.out))
+        probe.write(result, Path(a.out), command=f"temu-models probe --dataset {a.dataset} --out {a.out} --seed {a.seed}")
         print(probe.markdown(result))
         return 0
     return 1

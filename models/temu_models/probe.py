@@ -146,7 +146,7 @@ def _models(seed: int):
 
 def probe(ds: Dataset, splits=("random", "objects"), seed: int = 0) -> dict:
     """Accuracy of each probe on each modality alone and on all together, per split; plus both oracles."""
-    out: dict = {"splits": {}}
+    out: dict = {"dataset": str(ds.root), "dataset_hash": ds.hash, "seed": seed, "splits": {}}
     for rule in splits:
         part = ds.splits[rule]
         train, test = ds.select(part != "test"), ds.select(part == "test")
@@ -191,7 +191,12 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + f"\n\nDecision windows ({ns}).\n"
 
 
-def write(result: dict, out: Path) -> None:
+def write(result: dict, out: Path, command: str = "") -> None:
+    """`out/probe.json` and `out/PROBE.md` (the table, the dataset it came from and the command that reruns it)."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "probe.json").write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
-    (out / "PROBE.md").write_text("# Per-modality probes\n\n" + markdown(result))
+    head = "# Per-modality probes\n\n"
+    if result.get("dataset_hash"):
+        head += f"Dataset `{result['dataset']}` (sha256 `{result['dataset_hash']}`), seed {result.get('seed', 0)}.\n\n"
+    tail = f"\nRerun:\n\n```sh\n{command}\n```\n" if command else ""
+    (out / "PROBE.md").write_text(head + markdown(result) + tail)

@@ -1,6 +1,7 @@
 """`temu-models probe` finds the information where it is and only there: on a dataset whose label lives in one
 feature of one modality, that modality's probes score high and the others stay at chance."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -43,3 +44,15 @@ def test_the_informative_modality_alone_and_all_together_score_the_rest_stay_at_
     assert r["oracle_accuracy"] == 1.0 and r["observable_oracle_accuracy"] == 1.0
     md = probe.markdown({"splits": {"random": r}})
     assert "| ft |" in md and "observable oracle" in md
+
+
+def test_probe_md_names_the_dataset_and_the_command_that_reruns_it(tmp_path):
+    ds = dataset()
+    ds.hash = "ab" * 32
+    result = probe.probe(ds, splits=("random",), seed=3)
+    probe.write(result, tmp_path, command="temu-models probe --dataset D --out O --seed 3")
+    md = (tmp_path / "PROBE.md").read_text()
+    assert f"(sha256 `{'ab' * 32}`), seed 3." in md and "temu-models probe --dataset D --out O --seed 3" in md
+    assert "| ft |" in md
+    again = json.loads((tmp_path / "probe.json").read_text())
+    assert again["dataset_hash"] == "ab" * 32 and again["seed"] == 3
