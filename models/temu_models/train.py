@@ -239,11 +239,16 @@ def _losses(slip, probes, y, pw, aux):
     return total, slip_loss, aux_loss
 
 
-@torch.no_grad()
+# Per-modality containers of the models (`models.py`): encoder, balanced projection, token projection, the
+# bottleneck's per-modality transformer and [CLS].
+BRANCH_PARTS = ("encoders", "proj", "tok", "modal", "cls")
+
+
 def gradient_norms(model: nn.Module, names: list[str]) -> dict[str, float]:
-    """L2 norm of the current gradients, per part of the model: each modality's branch (its encoder and balanced
-    projection: parameters under `encoders.<m>` / `proj.<m>`), `head` (the slip head), `fusion` (everything else:
-    the LSTM/GRU, the transformer blocks, embeddings). The probes are left out (they are fitted on their own).
+    """L2 norm of the current gradients, per part of the model: each modality's branch (parameters under
+    `<part>.<m>` for the parts in `BRANCH_PARTS`), `head` (the slip head), `fusion` (everything else: the
+    LSTM/GRU, the shared transformer blocks and embeddings, the bottleneck tokens and their cross-attention). The
+    probes are left out (they are fitted on their own).
     A part without gradients (frozen, or the second stage of two-stage training) is 0.0."""
     sq: dict[str, list[Tensor]] = {**{n: [] for n in names}, "fusion": [], "head": []}
     for pname, p in model.named_parameters():
@@ -252,7 +257,7 @@ def gradient_norms(model: nn.Module, names: list[str]) -> dict[str, float]:
         parts = pname.split(".")
         if parts[0] == "probes":
             continue
-        if parts[0] in ("encoders", "proj") and len(parts) > 1 and parts[1] in sq:
+        if parts[0] in BRANCH_PARTS and len(parts) > 1 and parts[1] in sq:
             key = parts[1]
         elif parts[0] in ("head", "slip_head", "classifier"):
             key = "head"
@@ -262,6 +267,7 @@ def gradient_norms(model: nn.Module, names: list[str]) -> dict[str, float]:
     return {k: math.sqrt(float(torch.stack(v).sum())) if v else 0.0 for k, v in sq.items()}
 
 
+@torch.no_grad()
 def _validate(model, x, m, y, names, pw, device, chunk: int = 512) -> dict:
     was_training = model.training
     model.eval()

@@ -341,3 +341,24 @@ def test_frame_encoder_cache_matches_and_is_bypassed_by_export():
     ep = torch.export.export(enc, (torch.rand(3, 6, 4, 4),), dynamic_shapes=({0: torch.export.Dim("batch", min=1, max=64)},))
     torch.testing.assert_close(ep.module()(x), plain)
     assert len(cache) == n
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_gradient_norms_split_every_gradient_into_branches_fusion_and_head(name):
+    from temu_models.train import BRANCH_PARTS, gradient_norms
+
+    model = make_model(name)
+    inputs, masks = batch(model, 4)
+    total_loss(model, inputs, masks, labels(4)).backward()
+    g = gradient_norms(model, model.modalities)
+    assert set(g) == {*model.modalities, "fusion", "head"} and g["head"] > 0
+    params = dict(model.named_parameters())
+    sq = lambda keys: sum(float(params[k].grad.pow(2).sum()) for k in keys if params[k].grad is not None)  # noqa: E731
+    for m in model.modalities:
+        mine = [k for k in params if k.split(".")[0] in BRANCH_PARTS and k.split(".")[1] == m]
+        assert g[m] == pytest.approx(sq(mine) ** 0.5, rel=1e-5) and g[m] > 0, m
+        # what OGM scales as the branch (less the probe) is inside it
+        assert {id(p) for p in model.branch_parameters(m)} - {id(p) for p in model.probes[m].parameters()} <= \
+            {id(params[k]) for k in mine}
+    probes = [k for k in params if k.startswith("probes.")]
+    assert sum(v * v for v in g.values()) + sq(probes) == pytest.approx(sq(list(params)), rel=1e-5)
