@@ -101,6 +101,8 @@ DYNAMICS_HEADER = ("| split | Methods | slip loss, first 50 it. | slip loss, las
 
 
 def _dynamics_row(split: str, name: str, d: dict) -> str:
+    if not d:  # a history without a first-stage record: nothing to read
+        return f"| {split} | {name} | — | — | — | — | — | — | — | |"
     f = lambda v, fmt: "—" if v is None else format(v, fmt)  # noqa: E731
     verdict = "did not learn" if d.get("ratio") is not None and d["ratio"] >= 0.95 else ""
     return (f"| {split} | {name} | {d['first_loss']:.3f} | {d['last_loss']:.3f} | {f(d['ratio'], '.2f')} | "

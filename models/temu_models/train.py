@@ -44,7 +44,7 @@ History record: `iter`, `stage`, `lr`, `drs` (batch re-sampled), `batch_pos` (po
 batch), `probes` ("aux": trained by the aux losses, "detached": fitted as detached probes, "none"), `loss`,
 `slip_loss`, `aux_loss`, `s` {modality: confidence}, `rho` {modality: ρ}, `k` {modality: k} (only with OGM),
 `logit_std` (spread of the batch's slip logits: ~0 is a constant predictor), `grad` {part: L2 norm of the
-gradient before the step — each modality's branch, `fusion`, `head`; `gradient_norms`}; on validation iterations also `val_loss` (pos-weighted BCE, the selection criterion),
+gradient before the step (and before OGM scales it) — each modality's branch, `fusion`, `head`; `gradient_norms`}; on validation iterations also `val_loss` (pos-weighted BCE, the selection criterion),
 `val_bce` (unweighted BCE, as `metrics.scores`), `val_acc`, `val_rho`. A copy goes to `OUT/history.json`.
 """
 

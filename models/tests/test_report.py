@@ -166,3 +166,9 @@ def test_a_report_stopped_in_the_middle_of_a_run_continues_it_from_its_last_chec
     run_report(ds, tmp_path / "stopped", iterations=13, splits=("random",), exps=exps)
     out = capsys.readouterr().out
     assert "not continued, trained again" in out and "continuing" not in out
+
+
+def test_a_history_without_first_stage_records_gets_an_empty_row_not_an_error():
+    from temu_models.report import _dynamics_row
+
+    assert dynamics([]) == {} and _dynamics_row("random", "x", dynamics([])).startswith("| random | x | — |")
