@@ -34,6 +34,7 @@ from .data import Dataset
 from .metrics import evaluate
 
 TRI = ["tactile", "rgb", "ft"]
+NOTES = "NOTES.md"  # OUT/NOTES.md, when present, goes into REPORT.md as it is
 PROJ = {"tactile": 128, "rgb": 128, "ft": 32}
 
 
@@ -334,6 +335,9 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
     lines = ["# TEMU report: the seeds' experiments on a simulator dataset", "",
              f"Dataset `{ds.root}` (sha256 `{ds.hash}`), seed {seed}, {iterations} iterations per run "
              "(the seeds' recipe otherwise: SGD 0.9 / wd 0.01 / lr 0.01, step ×0.1 at half, DRS σ 0.5 from 2/3).", ""]
+    notes = out / NOTES
+    if notes.is_file():  # findings kept by hand beside the generated report (the runs do not write them)
+        lines += [f"## Notes (kept by hand in [`{NOTES}`]({NOTES}))", "", notes.read_text().strip(), ""]
     for split in splits:
         lines += [f"## Split: {split} (test part)", "", HEADER, *tables[split], ""]
     for run in results["runs"]:

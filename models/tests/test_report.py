@@ -24,9 +24,11 @@ def test_report_writes_tables_plots_and_the_rerun_command(tmp_path):
             m.rnn_hidden = 8
             m.embed_dim = 8
             exps.append((n, m, over))
+    (tmp_path / "NOTES.md").write_text("Why the LSTM rows do not learn: kept by hand.\n")
     path = run_report(ds, tmp_path, iterations=4, splits=("random",), command="temu-models report X", exps=exps)
     text = path.read_text()
     assert "| Methods | Loss↓ | Accuracy (%)↑" in text and "temu-models report X" in text
+    assert "Why the LSTM rows do not learn: kept by hand." in text  # the hand-kept notes survive a regeneration
     results = json.loads((tmp_path / "results.json").read_text())
     assert len(results["runs"]) == 3 and all(r["test"]["n"] == 8 for r in results["runs"])
     assert (tmp_path / "loss_drs.png").is_file() and (tmp_path / "rho_ogm.png").is_file()
