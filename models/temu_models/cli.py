@@ -229,7 +229,9 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--out", required=True)
     r.add_argument("--iterations", type=int, default=600)
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--only", action="append", help="run only the experiment of this name (repeatable)")
+    r.add_argument("--only", action="append",
+                   help="train only the experiment of this name (repeatable; the report keeps every finished run); "
+                        "--only '' trains nothing and writes the report of the finished runs")
     pr = sub.add_parser("probe", help="per-modality information: logistic and boosted probes on simple features")
     pr.add_argument("--dataset", required=True)
     pr.add_argument("--out", required=True, help="folder for probe.json and PROBE.md")

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from .analysis import ablations, confidence_and_rho, gradcam, pixel_fidelity
-from .config import ModelConfig, RunConfig, TrainConfig
+from .config import ConfigError, ModelConfig, RunConfig, TrainConfig
 from .data import Dataset
 from .metrics import evaluate
 
@@ -268,7 +268,16 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
     cam = None
     tables = {s: [] for s in splits}
     dyn_rows: list[str] = []
-    exps = [e for e in (exps if exps is not None else experiments()) if only is None or e[0] in only]
+    exps = list(exps if exps is not None else experiments())
+    if only is not None:
+        only = [n for n in only if n]  # `--only ''`: train nothing, write the report of the finished runs
+    unknown = sorted(set(only or ()) - {e[0] for e in exps})
+    if unknown:
+        raise ConfigError(f"--only: no experiment named {', '.join(map(repr, unknown))} "
+                          f"(the names: {', '.join(e[0] for e in exps)})")
+    # `only`: train only these; every other experiment's finished run is still in the report (a report with
+    # `only` never drops rows finished before). Runs neither finished nor named are listed as not run yet.
+    pending: list[str] = []
     root_ds = ds
     for split in splits:
         # The split's own normalisation (its training windows' statistics), as each model embeds it.
@@ -294,6 +303,9 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
                     cam = (z["img"], z["sal"], int(z["label"]))
                 results["runs"].append(done)
                 print(f"report: {split} / {name}: reused {run_dir / 'result.json'}", flush=True)
+                continue
+            if only is not None and name not in only:
+                pending.append(f"{split} / {name}")
                 continue
             t0 = time.time()
             resumed = _resume_point(run_dir, ds, cfg)
@@ -335,6 +347,9 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
     lines = ["# TEMU report: the seeds' experiments on a simulator dataset", "",
              f"Dataset `{ds.root}` (sha256 `{ds.hash}`), seed {seed}, {iterations} iterations per run "
              "(the seeds' recipe otherwise: SGD 0.9 / wd 0.01 / lr 0.01, step ×0.1 at half, DRS σ 0.5 from 2/3).", ""]
+    if pending:
+        lines += [f"**Not run yet ({len(pending)} of {len(pending) + len(results['runs'])}):** " + "; ".join(pending) +
+                  ". The same command without `--only` runs them (finished runs are reused).", ""]
     notes = out / NOTES
     if notes.is_file():  # findings kept by hand beside the generated report (the runs do not write them)
         lines += [f"## Notes (kept by hand in [`{NOTES}`]({NOTES}))", "", notes.read_text().strip(), ""]

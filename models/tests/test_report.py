@@ -174,3 +174,30 @@ def test_a_history_without_first_stage_records_gets_an_empty_row_not_an_error():
     from temu_models.report import _dynamics_row
 
     assert dynamics([]) == {} and _dynamics_row("random", "x", dynamics([])).startswith("| random | x | — |")
+
+
+def test_only_trains_the_named_runs_and_the_report_keeps_every_finished_one(tmp_path, capsys):
+    from temu_models.config import ConfigError
+
+    ds = image_dataset(n=40)
+    ds.splits = {r: np.array(["train"] * 24 + ["val"] * 8 + ["test"] * 8) for r in ("random", "objects")}
+    ds.info["inputs"]["ft"] = [3, 4, 6]
+    names = ["+ balanced projections (R3 mod. 1)", "+ balanced projections, DRS off", "+ balanced projections + OGM"]
+    exps = []
+    for n, m, over in experiments():
+        if n in names:
+            m.modalities, m.projections, m.rnn_hidden, m.embed_dim = ["tactile", "ft"], {"tactile": 8, "ft": 4}, 8, 8
+            exps.append((n, m, over))
+    kw = dict(iterations=4, splits=("random",), exps=exps)
+    text = run_report(ds, tmp_path, only=[names[0]], **kw).read_text()
+    assert f"| {names[0]} |" in text and f"| {names[1]} |" not in text
+    assert f"**Not run yet (2 of 3):** random / {names[1]}; random / {names[2]}." in text
+    run_report(ds, tmp_path, only=[names[2]], **kw)
+    text = run_report(ds, tmp_path, only=[""], **kw).read_text()  # `--only ''`: train nothing, report what is done
+    out = capsys.readouterr().out
+    assert f"random / {names[0]}: reused" in out and f"random / {names[2]}: reused" in out
+    assert f"| {names[0]} |" in text and f"| {names[2]} |" in text and f"| {names[1]} |" not in text
+    assert f"**Not run yet (1 of 3):** random / {names[1]}." in text
+    assert not (tmp_path / "runs" / "random" / names[1].replace(" ", "_")).exists()
+    with pytest.raises(ConfigError, match="no experiment named 'nope'"):
+        run_report(ds, tmp_path, only=["nope"], **kw)
