@@ -10,20 +10,25 @@ from temu_models.report import dynamics, experiments, run_report
 from test_analysis import image_dataset
 
 
-def test_report_writes_tables_plots_and_the_rerun_command(tmp_path):
+NAMES = ["+ balanced projections (R3 mod. 1)", "+ balanced projections, DRS off", "+ balanced projections + OGM"]
+
+
+def tiny_r3():
+    """A 40-window image dataset (tactile + ft) and the report's three R3 rows shrunk to it."""
     ds = image_dataset(n=40)
     ds.splits = {r: np.array(["train"] * 24 + ["val"] * 8 + ["test"] * 8) for r in ("random", "objects")}
     ds.info["inputs"]["ft"] = [3, 4, 6]
-    names = ["+ balanced projections (R3 mod. 1)", "+ balanced projections, DRS off", "+ balanced projections + OGM"]
-    # The tiny dataset has tactile + ft only: shrink the three R3 rows to it.
     exps = []
     for n, m, over in experiments():
-        if n in names:
-            m.modalities = ["tactile", "ft"]
-            m.projections = {"tactile": 8, "ft": 4}
-            m.rnn_hidden = 8
-            m.embed_dim = 8
+        if n in NAMES:
+            m.modalities, m.projections, m.rnn_hidden, m.embed_dim = ["tactile", "ft"], {"tactile": 8, "ft": 4}, 8, 8
             exps.append((n, m, over))
+    return ds, exps
+
+
+def test_report_writes_tables_plots_and_the_rerun_command(tmp_path):
+    ds, exps = tiny_r3()
+    names = NAMES
     (tmp_path / "NOTES.md").write_text("Why the LSTM rows do not learn: kept by hand.\n")
     path = run_report(ds, tmp_path, iterations=4, splits=("random",), command="temu-models report X", exps=exps)
     text = path.read_text()
@@ -179,15 +184,8 @@ def test_a_history_without_first_stage_records_gets_an_empty_row_not_an_error():
 def test_only_trains_the_named_runs_and_the_report_keeps_every_finished_one(tmp_path, capsys):
     from temu_models.config import ConfigError
 
-    ds = image_dataset(n=40)
-    ds.splits = {r: np.array(["train"] * 24 + ["val"] * 8 + ["test"] * 8) for r in ("random", "objects")}
-    ds.info["inputs"]["ft"] = [3, 4, 6]
-    names = ["+ balanced projections (R3 mod. 1)", "+ balanced projections, DRS off", "+ balanced projections + OGM"]
-    exps = []
-    for n, m, over in experiments():
-        if n in names:
-            m.modalities, m.projections, m.rnn_hidden, m.embed_dim = ["tactile", "ft"], {"tactile": 8, "ft": 4}, 8, 8
-            exps.append((n, m, over))
+    ds, exps = tiny_r3()
+    names = NAMES
     kw = dict(iterations=4, splits=("random",), exps=exps)
     text = run_report(ds, tmp_path, only=[names[0]], **kw).read_text()
     assert f"| {names[0]} |" in text and f"| {names[1]} |" not in text
