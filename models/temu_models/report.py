@@ -293,8 +293,7 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
                 history = done.pop("history")
                 done.pop("dataset_hash")
                 tables[split].append(_row(name, done["test"], done["rho"]))
-                if history:
-                    dyn_rows.append(_dynamics_row(split, name, dynamics(history)))
+                dyn_rows.append(_dynamics_row(split, name, dynamics(history)))
                 if split == "random":
                     histories[name] = history
                 pfs_rows += done.get("pfs", [])
@@ -316,8 +315,7 @@ def run_report(ds: Dataset, out: Path, *, iterations: int = 600, seed: int = 0, 
             metrics = evaluate(model, test)
             rho = confidence_and_rho(model, test) if len(mcfg.modalities) > 1 else None
             tables[split].append(_row(name, metrics, rho))
-            if res.history:
-                dyn_rows.append(_dynamics_row(split, name, dynamics(res.history)))
+            dyn_rows.append(_dynamics_row(split, name, dynamics(res.history)))
             run = {"split": split, "name": name, "config": asdict(cfg), "test": metrics, "rho": rho,
                    "seconds": time.time() - t0}
             if resumed is not None:
