@@ -1,14 +1,26 @@
 //! Prints label statistics of the physics alone (no sensor rendering) for
-//! tuning: `cargo run --release -p temu-sim --example calibrate -- 2000`.
+//! tuning: `cargo run --release -p temu-sim --example calibrate -- 2000
+//! [CONFIG.toml [OUT.csv]]`. CONFIG is a simulator config as `temu sim
+//! --config` takes it (TOML; unset fields keep their defaults); OUT gets one
+//! row per labelled episode — object, command, pose, lever arm, friction,
+//! actual force, shake, label and both oracles — for analysing what decides
+//! the label.
+use std::io::Write;
+
 use temu_sim::physics;
 use temu_sim::{SimConfig, Simulator};
 
 fn main() {
     let n: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(1000);
-    let mut cfg = SimConfig::default();
-    if let Some(j) = std::env::args().nth(2) {
-        cfg.physics = serde_json::from_str(&j).expect("physics JSON");
-    }
+    let cfg: SimConfig = match std::env::args().nth(2) {
+        Some(path) => toml::from_str(&std::fs::read_to_string(&path).expect("config file")).expect("simulator config"),
+        None => SimConfig::default(),
+    };
+    let mut csv = std::env::args().nth(3).map(|p| {
+        let mut f = std::io::BufWriter::new(std::fs::File::create(p).expect("CSV path"));
+        writeln!(f, "object,mass_kg,force_level_n,pose,lever_arm_m,friction,actual_force_n,shake_accel_mps2,unstable,oracle,observable_oracle").unwrap();
+        f
+    });
     let sim = Simulator::new(cfg.clone(), 1, 0).unwrap();
     let mut counts = [0u64; 4];
     let mut by_force = std::collections::BTreeMap::<u64, (u64, u64)>::new();
@@ -31,6 +43,11 @@ fn main() {
             let (full, observable) = sim.oracles(&plan, &h, &traj);
             if (full.unwrap() >= 0.5) == o.is_unstable() { oracle_right += 1; }
             if (observable.unwrap() >= 0.5) == o.is_unstable() { observable_right += 1; }
+            if let Some(f) = csv.as_mut() {
+                writeln!(f, "{},{},{},{},{},{},{},{},{},{},{}", h.object.name, h.object.mass_kg, plan.force_level_n, plan.pose,
+                    h.lever_arm_m(), h.friction, h.actual_force_n, shake.accel_mps2, o.is_unstable() as u8,
+                    full.unwrap(), observable.unwrap()).unwrap();
+            }
         }
     }
     println!("n={n} before_stability={} pass={} slip={} drop={}", counts[0], counts[1], counts[2], counts[3]);

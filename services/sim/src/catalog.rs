@@ -142,9 +142,6 @@ pub fn pose(index: u8) -> Option<PoseSpec> {
 /// Number of holding poses.
 pub const NUM_POSES: u8 = 16;
 
-/// PoseIt's grasp-force levels, newtons.
-pub const FORCE_LEVELS_N: [f64; 4] = [5.0, 15.0, 40.0, 80.0];
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -160,6 +160,66 @@ impl Default for Physics {
     }
 }
 
+/// How the experimenter sets an episode's grasp-force command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ForceProtocol {
+    /// One of [`GraspForce::levels_n`] for every object, whatever it weighs:
+    /// a 23 g cup and a 236 g bottle get the same four forces, so the command
+    /// alone predicts most outcomes.
+    Fixed,
+    /// [`GraspForce::weight_factors`] times the object's weight, rounded to
+    /// 1 N and held to the gripper's range `[min_n, max_n]`: the way an
+    /// experimenter who weighs each object spreads its grasps over the forces
+    /// where that object can go either way (*assumed*: PoseIt's protocol is
+    /// not in the stored sources). The friction, unknown to the experimenter,
+    /// is not scaled for.
+    ByWeight,
+}
+
+/// The grasp-force command of each episode: one of four levels, drawn
+/// uniformly, set by [`ForceProtocol`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GraspForce {
+    pub protocol: ForceProtocol,
+    /// The four commands of the `fixed` protocol, newtons.
+    pub levels_n: [f64; 4],
+    /// The four multiples of the object's weight of the `by_weight` protocol.
+    pub weight_factors: [f64; 4],
+    /// The gripper's force range, newtons (a WSG 50 grips with 5–80 N).
+    pub min_n: f64,
+    pub max_n: f64,
+}
+
+impl Default for GraspForce {
+    fn default() -> Self {
+        GraspForce {
+            protocol: ForceProtocol::Fixed,
+            levels_n: [5.0, 15.0, 40.0, 80.0],
+            weight_factors: [3.0, 7.0, 15.0, 32.0],
+            min_n: 5.0,
+            max_n: 80.0,
+        }
+    }
+}
+
+impl GraspForce {
+    pub fn is_default(&self) -> bool {
+        *self == GraspForce::default()
+    }
+
+    /// The command of level `level` (0..4) for an object of `mass_kg`.
+    pub fn command_n(&self, level: usize, mass_kg: f64) -> f64 {
+        match self.protocol {
+            ForceProtocol::Fixed => self.levels_n[level],
+            ForceProtocol::ByWeight => {
+                (self.weight_factors[level] * mass_kg * crate::physics::G).round().clamp(self.min_n, self.max_n)
+            }
+        }
+    }
+}
+
 /// The whole simulator configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -168,6 +228,11 @@ pub struct SimConfig {
     pub resolutions: Resolutions,
     pub phases: Phases,
     pub physics: Physics,
+    /// Left out of the serialised config while it is the default, so that
+    /// archives of the default simulator keep the bytes (and datasets the
+    /// hashes) they had before the section existed.
+    #[serde(skip_serializing_if = "GraspForce::is_default")]
+    pub grasp_force: GraspForce,
     /// Shake re-simulations per episode for the oracle's P(unstable).
     pub oracle_rollouts: u32,
 }
@@ -192,6 +257,7 @@ impl Default for SimConfig {
             resolutions: Resolutions::default(),
             phases: Phases::default(),
             physics: Physics::default(),
+            grasp_force: GraspForce::default(),
             oracle_rollouts: 32,
         }
     }
@@ -286,6 +352,15 @@ impl SimConfig {
         }
         if ph.drop_threshold_rad <= ph.slip_threshold_rad {
             return bad("physics.drop_threshold_rad", "must exceed physics.slip_threshold_rad".into());
+        }
+        let gf = &self.grasp_force;
+        if !(gf.min_n.is_finite() && gf.min_n > 0.0 && gf.max_n.is_finite() && gf.max_n > gf.min_n) {
+            return bad("grasp_force.min_n", format!("must satisfy 0 < min_n < max_n, got {} and {}", gf.min_n, gf.max_n));
+        }
+        for (field, levels) in [("grasp_force.levels_n", gf.levels_n), ("grasp_force.weight_factors", gf.weight_factors)] {
+            if levels.iter().any(|v| !(v.is_finite() && *v > 0.0)) {
+                return bad(field, format!("must all be positive, got {levels:?}"));
+            }
         }
         if self.oracle_rollouts == 0 || self.oracle_rollouts > 10_000 {
             return bad("oracle_rollouts", format!("must be 1..=10000, got {}", self.oracle_rollouts));

@@ -12,7 +12,7 @@
 use temu_schemas::episodes::{EpisodeRecord, HiddenPhysics};
 use temu_schemas::{EpisodeEvent, EventKind, Header, Message, Phase, Stream};
 
-use crate::catalog::{pose, FORCE_LEVELS_N, NUM_POSES, OBJECTS};
+use crate::catalog::{pose, NUM_POSES, OBJECTS};
 use crate::config::{ConfigError, SimConfig};
 use crate::physics::{self, Hidden, Shake, Timing, Trajectory};
 use crate::rng::Rng;
@@ -105,11 +105,14 @@ impl Simulator {
             let s = nominal + rng.range(-p.jitter_s, p.jitter_s);
             *d = (s * 1e3).round() as i64 * physics::DT_NS;
         }
+        // Draw order (object, level, pose) is part of every archive's bytes.
+        let object = rng.below(OBJECTS.len() as u64) as usize;
+        let level = rng.below(4) as usize;
         EpisodePlan {
             index,
             timing: Timing { start_ns, durations_ns },
-            object: rng.below(OBJECTS.len() as u64) as usize,
-            force_level_n: FORCE_LEVELS_N[rng.below(FORCE_LEVELS_N.len() as u64) as usize],
+            object,
+            force_level_n: self.cfg.grasp_force.command_n(level, OBJECTS[object].mass_kg),
             pose: rng.below(NUM_POSES as u64) as u8,
         }
     }

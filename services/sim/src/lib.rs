@@ -32,5 +32,5 @@ pub mod physics;
 pub mod rng;
 pub mod sensors;
 
-pub use config::{ConfigError, SimConfig};
+pub use config::{ConfigError, ForceProtocol, GraspForce, SimConfig};
 pub use episode::{Episode, EpisodePlan, EventSeq, LabelStats, Simulator};

@@ -12,7 +12,10 @@ use common::episodes;
 
 /// Physics-only outcomes of many planned episodes: (force, mass, lever, outcome).
 fn physics_outcomes(n: usize, seed: u64) -> Vec<(f64, f64, f64, Option<Outcome>)> {
-    let cfg = SimConfig::default();
+    physics_outcomes_of(SimConfig::default(), n, seed)
+}
+
+fn physics_outcomes_of(cfg: SimConfig, n: usize, seed: u64) -> Vec<(f64, f64, f64, Option<Outcome>)> {
     let sim = Simulator::new(cfg.clone(), seed, 0).unwrap();
     sim.plans()
         .take(n)
@@ -40,10 +43,91 @@ fn label_balance_and_losses_before_the_shake_are_poseits() {
     assert!((0.06..0.13).contains(&lost), "lost before the shake {lost}");
 }
 
+/// The candidate simulator of issue 17 (`services/sim/configs/by-weight.toml`).
+fn by_weight_config() -> SimConfig {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/by-weight.toml");
+    let cfg: SimConfig = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    cfg.validate().unwrap();
+    cfg
+}
+
+/// Leave-one-out accuracy of predicting each labelled episode by the
+/// majority outcome of the other episodes with the same command.
+fn command_alone_accuracy(rows: &[(f64, f64, f64, Option<Outcome>)]) -> f64 {
+    let mut cells = std::collections::HashMap::<u64, (i64, i64)>::new();
+    let labelled: Vec<(u64, bool)> =
+        rows.iter().filter_map(|r| r.3.map(|o| (r.0.to_bits(), o.is_unstable()))).collect();
+    for (k, u) in &labelled {
+        let c = cells.entry(*k).or_default();
+        c.0 += *u as i64;
+        c.1 += 1;
+    }
+    let overall = labelled.iter().filter(|r| r.1).count() * 2 > labelled.len();
+    let right = labelled
+        .iter()
+        .filter(|(k, u)| {
+            let (s, n) = cells[k];
+            let (s, n) = (s - *u as i64, n - 1);
+            let guess = if n == 0 || 2 * s == n { overall } else { 2 * s > n };
+            guess == *u
+        })
+        .count();
+    right as f64 / labelled.len() as f64
+}
+
+#[test]
+fn by_weight_commands_follow_the_objects_weight_within_the_grippers_range() {
+    let gf = by_weight_config().grasp_force;
+    let mut by_mass: Vec<_> = OBJECTS.iter().collect();
+    by_mass.sort_by(|a, b| a.mass_kg.total_cmp(&b.mass_kg));
+    for level in 0..4 {
+        let commands: Vec<f64> = by_mass.iter().map(|o| gf.command_n(level, o.mass_kg)).collect();
+        assert!(commands.windows(2).all(|w| w[0] <= w[1]), "level {level}: heavier objects get no less force: {commands:?}");
+        assert!(commands.iter().all(|c| (5.0..=80.0).contains(c) && c.fract() == 0.0), "level {level}: {commands:?}");
+    }
+    // The heaviest object's top level is over 10x the lightest's lowest;
+    // a 236 g bottle's weakest grasp is not the 23 g cup's.
+    assert!(gf.command_n(3, 0.236) >= 10.0 * gf.command_n(0, 0.023));
+    assert!(gf.command_n(0, 0.236) > gf.command_n(0, 0.023));
+    // The fixed protocol gives every object the same four levels.
+    let fixed = temu_sim::GraspForce::default();
+    assert_eq!(fixed.protocol, temu_sim::ForceProtocol::Fixed);
+    assert_eq!([0, 1, 2, 3].map(|l| fixed.command_n(l, 0.023)), [0, 1, 2, 3].map(|l| fixed.command_n(l, 0.236)));
+}
+
+#[test]
+fn the_default_config_serialises_as_before_the_grasp_force_section_and_by_weight_round_trips() {
+    // Archives record their simulator config, datasets hash it: the default
+    // simulator's must not change with the section's arrival.
+    let default = serde_json::to_value(SimConfig::default()).unwrap();
+    assert!(default.get("grasp_force").is_none(), "{default}");
+    assert!(default.get("physics").is_some());
+    let weighed = by_weight_config();
+    let json = serde_json::to_value(&weighed).unwrap();
+    assert_eq!(json["grasp_force"]["protocol"], "by_weight");
+    assert_eq!(serde_json::from_value::<SimConfig>(json).unwrap(), weighed);
+}
+
+#[test]
+fn by_weight_keeps_poseits_label_balance_and_the_command_alone_tells_less() {
+    let rows = physics_outcomes_of(by_weight_config(), 1600, 13);
+    let (unstable, labelled) = unstable_rate(rows.iter());
+    let lost = (rows.len() - labelled) as f64 / rows.len() as f64;
+    assert!((0.56..0.69).contains(&(1.0 - unstable)), "pass share {}", 1.0 - unstable);
+    assert!((0.05..0.13).contains(&lost), "lost before the shake {lost}");
+    // Issue 17: with one set of forces for all objects the command alone
+    // predicts most outcomes (≈ 73 % against a 62 % majority); weighed
+    // objects' forces leave the outcome to the pose and the grasp.
+    let fixed = command_alone_accuracy(&physics_outcomes(1600, 13));
+    let weighed = command_alone_accuracy(&rows);
+    assert!(weighed < fixed - 0.05, "command-alone accuracy: by weight {weighed:.3}, fixed {fixed:.3}");
+}
+
 #[test]
 fn unstable_rate_rises_as_grasp_force_falls() {
     let rows = physics_outcomes(1600, 11);
-    let rates: Vec<f64> = catalog::FORCE_LEVELS_N
+    let rates: Vec<f64> = temu_sim::GraspForce::default()
+        .levels_n
         .iter()
         .map(|f| unstable_rate(rows.iter().filter(|r| r.0 == *f)).0)
         .collect();
@@ -231,4 +315,12 @@ fn bad_configs_are_rejected_with_the_field_named() {
     let mut cfg = SimConfig::default();
     cfg.physics.drop_threshold_m = cfg.physics.slip_threshold_m / 2.0;
     assert_eq!(cfg.validate().unwrap_err().field, "physics.drop_threshold_m");
+    let mut cfg = SimConfig::default();
+    cfg.grasp_force.max_n = cfg.grasp_force.min_n;
+    assert_eq!(cfg.validate().unwrap_err().field, "grasp_force.min_n");
+    let mut cfg = SimConfig::default();
+    cfg.grasp_force.weight_factors[2] = -1.0;
+    assert_eq!(cfg.validate().unwrap_err().field, "grasp_force.weight_factors");
+    let err = toml::from_str::<SimConfig>("[grasp_force]\nprotocol = \"by_guess\"\n").unwrap_err();
+    assert!(err.to_string().contains("by_weight"), "{err}");
 }
