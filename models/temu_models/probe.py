@@ -1,7 +1,9 @@
 """`temu-models probe`: how much each modality tells about the label, without training the big models.
 
 Simple per-modality features of the decision windows (the window that ends where the shake starts), then a
-logistic regression and a small gradient-boosted model on each modality alone and on all of them together,
+logistic regression and a small gradient-boosted model on each modality alone, on all of them together and on
+all but one (`all but X`: what the others cannot make up for when X is missing — R3 Table 4's hide-one ranking,
+asked of the data rather than of a trained model),
 scored on the test part of the random and the leave-objects-out splits (trained on train + val: the probes have
 no hyper-parameters to choose). The features (one row per window; the window's last timestep is "now"):
 
@@ -155,8 +157,8 @@ def probe(ds: Dataset, splits=("random", "objects"), seed: int = 0) -> dict:
         rows = {}
         majority = float(max(test.labels.mean(), 1 - test.labels.mean()))
         for name, make in _models(seed).items():
-            for group in mods + ["all"]:
-                cols = mods if group == "all" else [group]
+            groups = {m: [m] for m in mods} | {"all": mods} | {f"all but {m}": [c for c in mods if c != m] for m in mods}
+            for group, cols in groups.items():
                 xtr = np.concatenate([tr[c] for c in cols], axis=1)
                 xte = np.concatenate([te[c] for c in cols], axis=1)
                 model = make().fit(xtr, train.labels.astype(int))

@@ -35,15 +35,19 @@ def dataset(n=600, seed=0) -> Dataset:
 def test_the_informative_modality_alone_and_all_together_score_the_rest_stay_at_chance():
     r = probe.probe(dataset(), splits=("random",))["splits"]["random"]
     acc = r["accuracy"]
-    assert set(acc) == {"gripper", "ft", "joints", "rgb", "tactile", "all"}
+    mods = {"gripper", "ft", "joints", "rgb", "tactile"}
+    assert set(acc) == mods | {"all"} | {f"all but {m}" for m in mods}
     for model in ("logistic", "boosted"):
         assert acc["ft"][model] > 0.95, acc["ft"]
         assert acc["all"][model] > 0.9, acc["all"]
-        for m in ("gripper", "joints", "rgb", "tactile"):
+        for m in mods - {"ft"}:
             assert acc[m][model] < r["majority"] + 0.1, (m, model, acc[m])
+            # Hiding an uninformative modality costs nothing; hiding the informative one leaves chance.
+            assert acc[f"all but {m}"][model] > 0.9, (m, model, acc[f"all but {m}"])
+        assert acc["all but ft"][model] < r["majority"] + 0.1, (model, acc["all but ft"])
     assert r["oracle_accuracy"] == 1.0 and r["observable_oracle_accuracy"] == 1.0
     md = probe.markdown({"splits": {"random": r}})
-    assert "| ft |" in md and "observable oracle" in md
+    assert "| ft |" in md and "| all but ft |" in md and "observable oracle" in md
 
 
 def test_probe_md_names_the_dataset_and_the_command_that_reruns_it(tmp_path):
