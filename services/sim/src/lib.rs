@@ -3,8 +3,9 @@
 //! TEMU's embedded default data source: with it, every service, the dataset
 //! builder and training run on a machine with no robot.
 //!
-//! Per episode a robot picks an object from a catalog of 26 ([`catalog`]), a
-//! grasp force from PoseIt's {5, 15, 40, 80} N and one of 16 holding poses,
+//! Per episode a robot picks an object from a catalog of 26 ([`catalog`]), one
+//! of four grasp-force commands ({5, 15, 40, 80} N for every object by default,
+//! or set from the object's weight: [`GraspForce`]) and one of 16 holding poses,
 //! then runs PoseIt's phases: grasping (~5 s) → pose (~5 s) → stability, a
 //! shake (~9 s) → retract → release. Whether the object slips follows from
 //! contact mechanics ([`physics`]) at the grip force the fingers actually

@@ -181,7 +181,7 @@ pub struct Contact {
 pub struct Hidden {
     pub object: ObjectSpec,
     pub pose: PoseSpec,
-    /// The commanded grip force (PoseIt's force level), newtons.
+    /// The commanded grip force (the episode's grasp-force level, [`crate::GraspForce`]), newtons.
     pub force_level_n: f64,
     /// The grip force the fingers actually apply once closed, newtons.
     pub actual_force_n: f64,
