@@ -28,7 +28,6 @@ def tiny_r3():
 
 def test_report_writes_tables_plots_and_the_rerun_command(tmp_path):
     ds, exps = tiny_r3()
-    names = NAMES
     (tmp_path / "NOTES.md").write_text("Why the LSTM rows do not learn: kept by hand.\n")
     path = run_report(ds, tmp_path, iterations=4, splits=("random",), command="temu-models report X", exps=exps)
     text = path.read_text()
@@ -39,7 +38,7 @@ def test_report_writes_tables_plots_and_the_rerun_command(tmp_path):
     assert (tmp_path / "loss_drs.png").is_file() and (tmp_path / "rho_ogm.png").is_file()
     # every run gets a training-dynamics row, from its own history
     dyn = text[text.index("## Training dynamics"):]
-    assert all(f"| random | {n} |" in dyn for n in names)
+    assert all(f"| random | {n} |" in dyn for n in NAMES)
 
 
 def _history(losses, grad=True):
@@ -185,17 +184,16 @@ def test_only_trains_the_named_runs_and_the_report_keeps_every_finished_one(tmp_
     from temu_models.config import ConfigError
 
     ds, exps = tiny_r3()
-    names = NAMES
     kw = dict(iterations=4, splits=("random",), exps=exps)
-    text = run_report(ds, tmp_path, only=[names[0]], **kw).read_text()
-    assert f"| {names[0]} |" in text and f"| {names[1]} |" not in text
-    assert f"**Not run yet (2 of 3):** random / {names[1]}; random / {names[2]}." in text
-    run_report(ds, tmp_path, only=[names[2]], **kw)
+    text = run_report(ds, tmp_path, only=[NAMES[0]], **kw).read_text()
+    assert f"| {NAMES[0]} |" in text and f"| {NAMES[1]} |" not in text
+    assert f"**Not run yet (2 of 3):** random / {NAMES[1]}; random / {NAMES[2]}." in text
+    run_report(ds, tmp_path, only=[NAMES[2]], **kw)
     text = run_report(ds, tmp_path, only=[""], **kw).read_text()  # `--only ''`: train nothing, report what is done
     out = capsys.readouterr().out
-    assert f"random / {names[0]}: reused" in out and f"random / {names[2]}: reused" in out
-    assert f"| {names[0]} |" in text and f"| {names[2]} |" in text and f"| {names[1]} |" not in text
-    assert f"**Not run yet (1 of 3):** random / {names[1]}." in text
-    assert not (tmp_path / "runs" / "random" / names[1].replace(" ", "_")).exists()
+    assert f"random / {NAMES[0]}: reused" in out and f"random / {NAMES[2]}: reused" in out
+    assert f"| {NAMES[0]} |" in text and f"| {NAMES[2]} |" in text and f"| {NAMES[1]} |" not in text
+    assert f"**Not run yet (1 of 3):** random / {NAMES[1]}." in text
+    assert not (tmp_path / "runs" / "random" / NAMES[1].replace(" ", "_")).exists()
     with pytest.raises(ConfigError, match="no experiment named 'nope'"):
         run_report(ds, tmp_path, only=["nope"], **kw)

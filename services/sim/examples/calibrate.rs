@@ -8,7 +8,7 @@
 use std::io::Write;
 
 use temu_sim::physics;
-use temu_sim::{SimConfig, Simulator};
+use temu_sim::{leave_one_out_majority, SimConfig, Simulator};
 
 fn main() {
     let n: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(1000);
@@ -28,8 +28,8 @@ fn main() {
     let mut oracle_right = 0u64;
     let mut observable_right = 0u64;
     let mut labelled = 0u64;
-    // (object, command bits, pose, unstable) of each labelled episode.
-    let mut cells: Vec<(usize, u64, u8, bool)> = Vec::new();
+    // (object, command bits, unstable) of each labelled episode.
+    let mut cells: Vec<(usize, u64, bool)> = Vec::new();
     for plan in sim.plans().take(n as usize) {
         let (h, shake) = sim.hidden(&plan);
         let traj = physics::simulate(&h, &cfg, &plan.timing, shake);
@@ -38,7 +38,7 @@ fn main() {
         counts[idx] += 1;
         if let Some(o) = o {
             labelled += 1;
-            cells.push((plan.object, plan.force_level_n.to_bits(), plan.pose, o.is_unstable()));
+            cells.push((plan.object, plan.force_level_n.to_bits(), o.is_unstable()));
             let e = by_force.entry(plan.force_level_n as u64).or_default();
             e.0 += 1; e.1 += o.is_unstable() as u64;
             let e = by_pose.entry(plan.pose).or_default();
@@ -60,32 +60,11 @@ fn main() {
     println!("oracle accuracy {:.3}, observable oracle {:.3}", oracle_right as f64 / labelled as f64, observable_right as f64 / labelled as f64);
     println!(
         "label from the majority of the other episodes with the same command {:.3}, object + command {:.3}",
-        leave_one_out(&cells, |c| (0, c.1, 0)),
-        leave_one_out(&cells, |c| (c.0, c.1, 0)),
+        leave_one_out_majority(&cells.iter().map(|c| (c.1, c.2)).collect::<Vec<_>>()),
+        leave_one_out_majority(&cells.iter().map(|c| ((c.0, c.1), c.2)).collect::<Vec<_>>()),
     );
     for (f, (a, u)) in by_force { println!("  F{f}: unstable {:.2} of {a}", u as f64 / a as f64); }
     for (p, (a, u)) in by_pose { print!(" p{p}:{:.2}", u as f64 / a as f64); }
     println!();
 }
 
-/// Accuracy of guessing each episode's label as the majority label of the
-/// other episodes in its cell (ties and empty cells: the overall majority):
-/// how much of the label the cell's key alone decides.
-fn leave_one_out(cells: &[(usize, u64, u8, bool)], key: impl Fn(&(usize, u64, u8, bool)) -> (usize, u64, u8)) -> f64 {
-    let mut count = std::collections::HashMap::<(usize, u64, u8), (i64, i64)>::new();
-    for c in cells {
-        let e = count.entry(key(c)).or_default();
-        e.0 += c.3 as i64;
-        e.1 += 1;
-    }
-    let overall = cells.iter().filter(|c| c.3).count() * 2 > cells.len();
-    let right = cells
-        .iter()
-        .filter(|c| {
-            let (u, n) = count[&key(c)];
-            let (u, n) = (u - c.3 as i64, n - 1);
-            (if n == 0 || 2 * u == n { overall } else { 2 * u > n }) == c.3
-        })
-        .count();
-    right as f64 / cells.len().max(1) as f64
-}

@@ -107,7 +107,7 @@ impl Simulator {
         }
         // Draw order (object, level, pose) is part of every archive's bytes.
         let object = rng.below(OBJECTS.len() as u64) as usize;
-        let level = rng.below(4) as usize;
+        let level = rng.below(self.cfg.grasp_force.levels_n.len() as u64) as usize;
         EpisodePlan {
             index,
             timing: Timing { start_ns, durations_ns },
@@ -306,6 +306,30 @@ pub struct LabelStats {
     pub oracle_accuracy: f64,
     /// The same for the observable oracle (what the sensors could know).
     pub observable_oracle_accuracy: f64,
+}
+
+/// How much of the label a key alone decides: the accuracy of guessing each
+/// episode's label (`true` = unstable) as the majority label of the other
+/// episodes with the same key (ties and keys seen once: the overall
+/// majority). The key of the command alone, or of object + command, shows how
+/// far the grasp-force protocol decides the outcome (issue 17).
+pub fn leave_one_out_majority<K: std::hash::Hash + Eq>(labels: &[(K, bool)]) -> f64 {
+    let mut cells = std::collections::HashMap::<&K, (i64, i64)>::new();
+    for (k, u) in labels {
+        let c = cells.entry(k).or_default();
+        c.0 += *u as i64;
+        c.1 += 1;
+    }
+    let overall = labels.iter().filter(|r| r.1).count() * 2 > labels.len();
+    let right = labels
+        .iter()
+        .filter(|(k, u)| {
+            let (s, n) = cells[k];
+            let (s, n) = (s - *u as i64, n - 1);
+            (if n == 0 || 2 * s == n { overall } else { 2 * s > n }) == *u
+        })
+        .count();
+    right as f64 / labels.len().max(1) as f64
 }
 
 impl LabelStats {

@@ -34,4 +34,4 @@ pub mod rng;
 pub mod sensors;
 
 pub use config::{ConfigError, ForceProtocol, GraspForce, SimConfig};
-pub use episode::{Episode, EpisodePlan, EventSeq, LabelStats, Simulator};
+pub use episode::{leave_one_out_majority, Episode, EpisodePlan, EventSeq, LabelStats, Simulator};

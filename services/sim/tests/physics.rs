@@ -51,28 +51,10 @@ fn by_weight_config() -> SimConfig {
     cfg
 }
 
-/// Leave-one-out accuracy of predicting each labelled episode by the
-/// majority outcome of the other episodes with the same command.
+/// How much of the label the command alone decides.
 fn command_alone_accuracy(rows: &[(f64, f64, f64, Option<Outcome>)]) -> f64 {
-    let mut cells = std::collections::HashMap::<u64, (i64, i64)>::new();
-    let labelled: Vec<(u64, bool)> =
-        rows.iter().filter_map(|r| r.3.map(|o| (r.0.to_bits(), o.is_unstable()))).collect();
-    for (k, u) in &labelled {
-        let c = cells.entry(*k).or_default();
-        c.0 += *u as i64;
-        c.1 += 1;
-    }
-    let overall = labelled.iter().filter(|r| r.1).count() * 2 > labelled.len();
-    let right = labelled
-        .iter()
-        .filter(|(k, u)| {
-            let (s, n) = cells[k];
-            let (s, n) = (s - *u as i64, n - 1);
-            let guess = if n == 0 || 2 * s == n { overall } else { 2 * s > n };
-            guess == *u
-        })
-        .count();
-    right as f64 / labelled.len() as f64
+    let labelled: Vec<(u64, bool)> = rows.iter().filter_map(|r| r.3.map(|o| (r.0.to_bits(), o.is_unstable()))).collect();
+    temu_sim::leave_one_out_majority(&labelled)
 }
 
 #[test]
