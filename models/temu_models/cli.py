@@ -236,6 +236,8 @@ def main(argv: list[str] | None = None) -> int:
     pr.add_argument("--dataset", required=True)
     pr.add_argument("--out", required=True, help="folder for probe.json and PROBE.md")
     pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--folds", type=int, default=None,
+                    help="leave-objects-out cross-validation over this many object folds (default 6; 0: none)")
     d = sub.add_parser("default", help="train, evaluate, export the shipped default model and write its card")
     d.add_argument("--dataset", required=True)
     d.add_argument("--out", default="models/default")
@@ -313,8 +315,15 @@ def _run(a) -> int:
     if a.cmd == "probe":
         from . import probe
 
-        result = probe.probe(ds, seed=a.seed)
-        probe.write(result, Path(a.out), command=f"temu-models probe --dataset {a.dataset} --out {a.out} --seed {a.seed}")
+        folds = probe.OBJECT_FOLDS if a.folds is None else a.folds
+        if folds < 0 or folds == 1:
+            raise ConfigError(f"--folds: 0 (no cross-validation) or at least 2, not {folds}")
+        try:
+            result = probe.probe(ds, seed=a.seed, folds=folds)
+        except ValueError as err:  # more folds than objects, or windows without objects
+            raise ConfigError(f"--folds: {err}") from err
+        command = f"temu-models probe --dataset {a.dataset} --out {a.out} --seed {a.seed}"
+        probe.write(result, Path(a.out), command=command + ("" if a.folds is None else f" --folds {a.folds}"))
         print(probe.markdown(result))
         return 0
     return 1

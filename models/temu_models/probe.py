@@ -17,6 +17,15 @@ no hyper-parameters to choose). The features (one row per window; the window's l
 
 PCA is fitted on the training part only. A target of the simulator-fidelity work: every single modality at most
 75 % accurate, all together within 5 points of the observable oracle.
+
+The leave-objects-out split holds out 4 objects for its test part, so its figures say as much about those 4
+objects as about unseen objects in general (on the default dataset `all`, boosted, is 4.7 points under the
+observable oracle pooled over 6 folds, from 7.3 under to 0.4 over fold by fold; on the by-weight candidate
+simulator the 4 test objects say 3.5 points under, the 6 folds 11.7). `object_folds` asks the same question of
+every object: the 26 objects are dealt into `k` folds (a permutation drawn from the seed, dealt round-robin),
+each fold's windows are scored by probes fitted on the other folds' windows (PCA too), and the table gives the
+accuracy pooled over all windows (each is tested exactly once) with the standard deviation over folds, and per
+fold the gap between `all` and the observable oracle on the same windows.
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ from .data import Dataset
 from .metrics import observable_oracle_accuracy, oracle_accuracy
 
 MODALITIES = ("gripper", "ft", "joints", "rgb", "tactile")
+OBJECT_FOLDS = 6
 PCA_COMPONENTS = 16
 CHANGED = 0.04  # tactile: |change| above 4 % of full scale counts as contact
 
@@ -146,30 +156,99 @@ def _models(seed: int):
     }
 
 
-def probe(ds: Dataset, splits=("random", "objects"), seed: int = 0) -> dict:
-    """Accuracy of each probe on each modality alone and on all together, per split; plus both oracles."""
+def _fit_and_score(train: Dataset, test: Dataset, seed: int) -> dict[str, dict[str, float]]:
+    """group → probe → accuracy on `test` of the probes fitted on `train` (PCA too)."""
+    tr, te = features(train, test)
+    mods = [m for m in MODALITIES if m in tr]
+    groups = {m: [m] for m in mods} | {"all": mods} | {f"all but {m}": [c for c in mods if c != m] for m in mods}
+    rows: dict[str, dict[str, float]] = {}
+    for name, make in _models(seed).items():
+        for group, cols in groups.items():
+            xtr = np.concatenate([tr[c] for c in cols], axis=1)
+            xte = np.concatenate([te[c] for c in cols], axis=1)
+            model = make().fit(xtr, train.labels.astype(int))
+            rows.setdefault(group, {})[name] = float(np.mean(model.predict(xte) == test.labels.astype(int)))
+    return rows
+
+
+def _majority(labels: np.ndarray) -> float:
+    return float(max(labels.mean(), 1 - labels.mean()))
+
+
+def probe(ds: Dataset, splits=("random", "objects"), seed: int = 0, folds: int = OBJECT_FOLDS) -> dict:
+    """Accuracy of each probe on each modality alone, on all together and on all but one, per split; plus both
+    oracles. `folds` > 0: also the leave-objects-out cross-validation over that many object folds
+    (`object_folds`, under `"object_folds"`)."""
+    if folds:
+        _folds(ds, folds, seed)  # refuse a bad fold count before the fixed splits' minute of fitting
     out: dict = {"dataset": str(ds.root), "dataset_hash": ds.hash, "seed": seed, "splits": {}}
     for rule in splits:
         part = ds.splits[rule]
         train, test = ds.select(part != "test"), ds.select(part == "test")
-        tr, te = features(train, test)
-        mods = [m for m in MODALITIES if m in tr]
-        rows = {}
-        majority = float(max(test.labels.mean(), 1 - test.labels.mean()))
-        for name, make in _models(seed).items():
-            groups = {m: [m] for m in mods} | {"all": mods} | {f"all but {m}": [c for c in mods if c != m] for m in mods}
-            for group, cols in groups.items():
-                xtr = np.concatenate([tr[c] for c in cols], axis=1)
-                xte = np.concatenate([te[c] for c in cols], axis=1)
-                model = make().fit(xtr, train.labels.astype(int))
-                acc = float(np.mean(model.predict(xte) == test.labels.astype(int)))
-                rows.setdefault(group, {})[name] = acc
         out["splits"][rule] = {
-            "n_train": len(train), "n_test": len(test), "majority": majority,
+            "n_train": len(train), "n_test": len(test), "majority": _majority(test.labels),
             "oracle_accuracy": oracle_accuracy(test), "observable_oracle_accuracy": observable_oracle_accuracy(test),
-            "accuracy": rows,
+            "accuracy": _fit_and_score(train, test, seed),
         }
+    if folds:
+        out["object_folds"] = object_folds(ds, folds, seed)
     return out
+
+
+def fold_of_objects(objects: np.ndarray, k: int, seed: int) -> dict[str, int]:
+    """Object name → fold in 0..k-1: the sorted distinct names permuted with `seed`, dealt round-robin (fold
+    sizes differ by at most one object)."""
+    names = np.array(sorted({str(o) for o in objects}))
+    if not 2 <= k <= len(names):
+        raise ValueError(f"object folds: k must be in 2..{len(names)} (the dataset's objects), not {k}")
+    order = np.random.default_rng(seed).permutation(len(names))
+    return {str(names[j]): i % k for i, j in enumerate(order)}
+
+
+def _folds(ds: Dataset, k: int, seed: int) -> tuple[dict[str, int], np.ndarray]:
+    """(object → fold, each window's fold)."""
+    if "object" not in ds.meta:
+        raise ValueError(f"{ds.root}: object folds need the windows' `object` column")
+    fold_of = fold_of_objects(ds.meta["object"], k, seed)
+    return fold_of, np.array([fold_of[str(o)] for o in ds.meta["object"]])
+
+
+def object_folds(ds: Dataset, k: int = OBJECT_FOLDS, seed: int = 0) -> dict:
+    """Leave-objects-out cross-validation of every probe: per fold, fitted on the other folds' windows and scored
+    on the fold's (every window is scored once). Pooled accuracy over all windows, its standard deviation over
+    folds, per fold the `all` probes' gap to the observable oracle on the fold's windows, and both oracles."""
+    fold_of, fold = _folds(ds, k, seed)
+    per_fold = []
+    for f in range(k):
+        train, test = ds.select(fold != f), ds.select(fold == f)
+        obs = observable_oracle_accuracy(test)
+        acc = _fit_and_score(train, test, seed)
+        # The baseline a probe has to beat: the training folds' majority class, called on every test window.
+        train_says = float(train.labels.mean() >= 0.5)
+        per_fold.append({
+            "objects": sorted(o for o, i in fold_of.items() if i == f), "n": len(test),
+            "majority": float(np.mean(test.labels == train_says)), "oracle_accuracy": oracle_accuracy(test),
+            "observable_oracle_accuracy": obs, "accuracy": acc,
+        })
+    n = np.array([r["n"] for r in per_fold], float)
+
+    def pooled(get) -> float:
+        return float(np.dot([get(r) for r in per_fold], n) / n.sum())
+
+    groups = per_fold[0]["accuracy"]
+    accuracy = {g: {m: {"pooled": pooled(lambda r, g=g, m=m: r["accuracy"][g][m]),
+                        "fold_sd": float(np.std([r["accuracy"][g][m] for r in per_fold], ddof=1))}
+                    for m in groups[g]} for g in groups}
+    gaps = {m: [r["accuracy"]["all"][m] - r["observable_oracle_accuracy"] for r in per_fold
+                if r["observable_oracle_accuracy"] is not None] for m in groups["all"]}
+    return {
+        "k": k, "seed": seed, "n": int(n.sum()), "folds": per_fold, "accuracy": accuracy,
+        # Every window lies in exactly one fold: the oracles pooled over folds are the oracles on the whole dataset.
+        "majority": pooled(lambda r: r["majority"]), "oracle_accuracy": oracle_accuracy(ds),
+        "observable_oracle_accuracy": observable_oracle_accuracy(ds),
+        "all_minus_observable_oracle": {m: {"mean": float(np.mean(g)), "min": float(np.min(g)), "max": float(np.max(g))}
+                                        for m, g in gaps.items() if g},
+    }
 
 
 def markdown(result: dict) -> str:
@@ -190,7 +269,41 @@ def markdown(result: dict) -> str:
             cells += ["—" if v is None else f"{100 * v:.1f} %"] * 2
         lines.append(f"| *{label}* | " + " | ".join(cells) + " |")
     ns = ", ".join(f"{rule}: {r['n_train']} train+val / {r['n_test']} test windows" for rule, r in result["splits"].items())
-    return "\n".join(lines) + f"\n\nDecision windows ({ns}).\n"
+    text = "\n".join(lines) + f"\n\nDecision windows ({ns}).\n"
+    if "object_folds" in result:
+        text += "\n" + folds_markdown(result["object_folds"])
+    return text
+
+
+def _pct(v: float | None) -> str:
+    return "—" if v is None else f"{100 * v:.1f} %"
+
+
+def folds_markdown(cv: dict) -> str:
+    """The leave-objects-out cross-validation's table: pooled accuracy ± the standard deviation over folds."""
+    k = cv["k"]
+    lines = [f"## Leave-objects-out, {k} folds of the objects",
+             "",
+             f"Each object's windows scored once, by probes fitted on the other {k - 1} folds' objects; accuracy pooled "
+             f"over the {cv['n']} decision windows, ± the standard deviation over the {k} folds.",
+             "",
+             "| modality | logistic | boosted |",
+             "|---|---:|---:|"]
+    for group, a in cv["accuracy"].items():
+        lines.append(f"| {group} | " + " | ".join(f"{100 * a[m]['pooled']:.1f} ± {100 * a[m]['fold_sd']:.1f} %"
+                                                  for m in ("logistic", "boosted")) + " |")
+    for key, label in (("majority", "training folds' majority class"), ("observable_oracle_accuracy", "observable oracle"),
+                       ("oracle_accuracy", "full-information oracle")):
+        lines.append(f"| *{label}* | {_pct(cv[key])} | {_pct(cv[key])} |")
+    gap = cv.get("all_minus_observable_oracle", {})
+    if gap:
+        lines += ["", "`all` minus the observable oracle on each fold's windows, points: " + "; ".join(
+            f"{m} {100 * g['mean']:+.1f} (folds {100 * g['min']:+.1f} to {100 * g['max']:+.1f})" for m, g in gap.items()) + "."]
+    lines += ["", "| fold | objects | windows | training folds' majority | observable oracle | all: boosted |", "|---:|---|---:|---:|---:|---:|"]
+    for i, r in enumerate(cv["folds"]):
+        lines.append(f"| {i} | {', '.join(r['objects'])} | {r['n']} | {_pct(r['majority'])} | "
+                     f"{_pct(r['observable_oracle_accuracy'])} | {_pct(r['accuracy']['all']['boosted'])} |")
+    return "\n".join(lines) + "\n"
 
 
 def write(result: dict, out: Path, command: str = "") -> None:

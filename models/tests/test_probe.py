@@ -33,7 +33,7 @@ def dataset(n=600, seed=0) -> Dataset:
 
 
 def test_the_informative_modality_alone_and_all_together_score_the_rest_stay_at_chance():
-    r = probe.probe(dataset(), splits=("random",))["splits"]["random"]
+    r = probe.probe(dataset(), splits=("random",), folds=0)["splits"]["random"]
     acc = r["accuracy"]
     mods = {"gripper", "ft", "joints", "rgb", "tactile"}
     assert set(acc) == mods | {"all"} | {f"all but {m}" for m in mods}
@@ -53,10 +53,61 @@ def test_the_informative_modality_alone_and_all_together_score_the_rest_stay_at_
 def test_probe_md_names_the_dataset_and_the_command_that_reruns_it(tmp_path):
     ds = dataset()
     ds.hash = "ab" * 32
-    result = probe.probe(ds, splits=("random",), seed=3)
+    result = probe.probe(ds, splits=("random",), seed=3, folds=0)
     probe.write(result, tmp_path, command="temu-models probe --dataset D --out O --seed 3")
     md = (tmp_path / "PROBE.md").read_text()
     assert f"(sha256 `{'ab' * 32}`), seed 3." in md and "temu-models probe --dataset D --out O --seed 3" in md
     assert "| ft |" in md
     again = json.loads((tmp_path / "probe.json").read_text())
     assert again["dataset_hash"] == "ab" * 32 and again["seed"] == 3
+
+
+def objects_dataset(n_objects=10, per_object=60, seed=0) -> Dataset:
+    """The informative-ft dataset with an object per window: `per_object` windows of each of `n_objects` objects."""
+    ds = dataset(n=n_objects * per_object, seed=seed)
+    ds.meta["object"] = np.array([f"obj{i % n_objects:02d}" for i in range(len(ds))], dtype=object)
+    return ds
+
+
+def test_object_folds_hold_out_every_object_once_and_find_the_information():
+    ds = objects_dataset()
+    cv = probe.object_folds(ds, k=4, seed=1)
+    # Every object in exactly one fold, the folds' sizes differ by at most one object, every window scored once.
+    held = [o for f in cv["folds"] for o in f["objects"]]
+    assert sorted(held) == sorted(set(ds.meta["object"])) and len(held) == 10
+    assert sorted(len(f["objects"]) for f in cv["folds"]) == [2, 2, 3, 3]
+    assert sum(f["n"] for f in cv["folds"]) == cv["n"] == len(ds)
+    acc = cv["accuracy"]
+    for model in ("logistic", "boosted"):
+        assert acc["ft"][model]["pooled"] > 0.95 and acc["all"][model]["pooled"] > 0.9, (model, acc["all"])
+        assert acc["rgb"][model]["pooled"] < cv["majority"] + 0.1, (model, acc["rgb"])
+        assert acc["all but ft"][model]["pooled"] < cv["majority"] + 0.1, (model, acc["all but ft"])
+        pooled = np.dot([f["accuracy"]["ft"][model] for f in cv["folds"]], [f["n"] for f in cv["folds"]]) / len(ds)
+        assert abs(acc["ft"][model]["pooled"] - pooled) < 1e-12
+    assert cv["observable_oracle_accuracy"] == 1.0
+    gap = cv["all_minus_observable_oracle"]["boosted"]
+    assert gap["min"] <= gap["mean"] <= gap["max"] <= 0.0
+    # The same seed deals the same folds; another seed deals others.
+    assert probe.fold_of_objects(ds.meta["object"], 4, 1) == probe.fold_of_objects(ds.meta["object"], 4, 1)
+    assert probe.fold_of_objects(ds.meta["object"], 4, 1) != probe.fold_of_objects(ds.meta["object"], 4, 2)
+    md = probe.folds_markdown(cv)
+    assert "## Leave-objects-out, 4 folds of the objects" in md and "| all but ft |" in md and "obj00" in md
+
+
+def test_object_folds_refuse_more_folds_than_objects():
+    ds = objects_dataset(n_objects=3)
+    for k in (1, 4):
+        try:
+            probe.object_folds(ds, k=k)
+        except ValueError as err:
+            assert "k must be in 2..3" in str(err)
+        else:
+            raise AssertionError(f"k={k} accepted for 3 objects")
+
+
+def test_probe_runs_the_object_folds_unless_told_not_to():
+    ds = objects_dataset()
+    with_folds = probe.probe(ds, splits=("random",), folds=3)
+    assert with_folds["object_folds"]["k"] == 3 and "## Leave-objects-out, 3 folds" in probe.markdown(with_folds)
+    without = probe.probe(ds, splits=("random",), folds=0)
+    assert "object_folds" not in without and "Leave-objects-out" not in probe.markdown(without)
