@@ -238,6 +238,12 @@ def main(argv: list[str] | None = None) -> int:
     pr.add_argument("--seed", type=int, default=0)
     pr.add_argument("--folds", type=int, default=None,
                     help="leave-objects-out cross-validation over this many object folds (default 6; 0: none)")
+    cv = sub.add_parser("crossval", help="leave-objects-out cross-validation of a run config over object folds")
+    cv.add_argument("--dataset", required=True)
+    cv.add_argument("--config", required=True, help="run config (train.split must be objects)")
+    cv.add_argument("--out", required=True, help="folder for fold-<f>/ runs, crossval.json and CROSSVAL.md")
+    cv.add_argument("--folds", type=int, default=6, help="object folds (default 6, the probe's)")
+    cv.add_argument("--seed", type=int, default=0, help="seed of the deal of objects into folds (the probe's: 0)")
     d = sub.add_parser("default", help="train, evaluate, export the shipped default model and write its card")
     d.add_argument("--dataset", required=True)
     d.add_argument("--out", default="models/default")
@@ -279,6 +285,16 @@ def _run(a) -> int:
         return 0
     if a.cmd == "default":
         return _default(a)
+    if a.cmd == "crossval":
+        from .crossval import crossval, markdown
+
+        cfg = RunConfig.load(a.config)
+        ds = data_mod.load_for(a.dataset, cfg)
+        command = (f"temu-models crossval --dataset {a.dataset} --config {a.config} --out {a.out}"
+                   + (f" --folds {a.folds}" if a.folds != 6 else "") + (f" --seed {a.seed}" if a.seed else ""))
+        result = crossval(ds, cfg, Path(a.out), k=a.folds, seed=a.seed, progress=True, command=command)
+        print(markdown(result))
+        return 0
     # Scores, exports, the report and the probes are on the decision windows.
     ds = data_mod.load(a.dataset)
     if a.cmd == "evaluate":

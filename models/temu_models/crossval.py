@@ -1,0 +1,187 @@
+"""`temu-models crossval`: a run config's leave-objects-out accuracy over every object, not over 4.
+
+    temu-models crossval --dataset D --config run.json --out OUT [--folds 6] [--seed 0]
+
+The dataset's objects split holds out 4 of the 26 objects for test (and 4 for val), so a model's score on it
+says as much about those 4 objects as about unseen objects: over the probes' 6 object folds
+(`probe.fold_of_objects`, the same deal for the same seed) the gap to the observable oracle runs from 7.3 points
+under to 0.4 over on the default dataset. Here the config is trained once per fold: fold f's objects are the
+test part, fold f + 1's (mod k) the val part (model selection, as in `train`), the other k − 2 folds train;
+`ft` / `proprio` are standardised with the training part's statistics (mean and standard deviation per channel
+over the present timesteps of its decision windows, a constant channel keeping std 1, as `temu dataset build`
+computes its specs' — from the windows the run trains on, so no val or test value enters), installed as the
+fold dataset's `objects` rule. The config's `train.split` must be `objects`.
+
+`OUT/fold-<f>/` holds each fold's run (`checkpoint.pt`, `history.json`, `result.json`); a rerun into the same
+folder reuses every fold finished for this dataset and config and continues an unfinished one from its last
+checkpoint, like the report. `OUT/crossval.json` and `OUT/CROSSVAL.md`: per fold the objects, the val and test
+scores and both oracles on the test windows; pooled over all windows (each is a test window exactly once) the
+accuracy, its standard deviation over folds, the observable oracle and the per-fold gap to it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError, RunConfig
+from .data import Dataset, DatasetError
+from .metrics import evaluate, observable_oracle_accuracy, oracle_accuracy
+
+NUMERIC = ("ft", "proprio")
+
+
+def fold_parts(fold: np.ndarray, f: int, k: int) -> np.ndarray:
+    """Each window's part for fold `f` of `k`: test = fold f, val = fold (f + 1) mod k, train = the rest."""
+    return np.where(fold == f, "test", np.where(fold == (f + 1) % k, "val", "train"))
+
+
+def _stats(raw: np.ndarray, mask: np.ndarray) -> tuple[list[float], list[float]]:
+    """Per-channel mean and standard deviation over the present timesteps (float64 sums, a constant channel
+    keeping std 1), as the dataset builder's normalisation pass."""
+    present = mask > 0
+    v = raw[present].reshape(-1, raw.shape[-1]).astype(np.float64)
+    if len(v) < 2:
+        return [0.0] * raw.shape[-1], [1.0] * raw.shape[-1]
+    mean = v.mean(axis=0)
+    std = np.sqrt(np.maximum((v * v).mean(axis=0) - mean * mean, 0.0))
+    std = np.where(std > 1e-6, std, 1.0)
+    return [float(np.float32(x)) for x in mean], [float(np.float32(x)) for x in std]
+
+
+def fold_dataset(ds: Dataset, fold: np.ndarray, f: int, k: int) -> Dataset:
+    """The dataset with fold `f`'s parts as its `objects` rule and `ft` / `proprio` standardised with the
+    statistics of that rule's training windows (the spec's normalisation replaced: the checkpoint records it)."""
+    if not ds.raw:
+        raise DatasetError(f"{ds.root}: cross-validation needs the frames layout's raw ft / proprio values "
+                           "(dataset version 2: rebuild it with `temu dataset build`)")
+    parts = fold_parts(fold, f, k)
+    train = parts == "train"
+    norm = dict(ds.spec.get("normalization") or {})
+    for name in NUMERIC:
+        if name in ds.raw:
+            norm[f"{name}_mean"], norm[f"{name}_std"] = _stats(ds.raw[name][train], ds.masks[name][train])
+    spec = {**ds.spec, "normalization": norm}
+    spec_id = f"objects-fold-{f}-of-{k}"
+    info = {**ds.info, "spec_id": spec_id, "split_specs": {"objects": spec_id}}
+    base = Dataset(root=ds.root, spec=spec, info=info, inputs=ds.inputs,
+                   masks=ds.masks, labels=ds.labels, splits={**ds.splits, "objects": parts}, meta=ds.meta, hash=ds.hash,
+                   raw=ds.raw, split_specs={"objects": spec}, normalized_for=None, pre_decision_ns=ds.pre_decision_ns)
+    return base.for_split("objects")
+
+
+def _summary(res: dict) -> dict:
+    return {k: res[k] for k in ("n", "loss", "accuracy", "precision", "recall", "f1", "tp", "fp", "tn", "fn")}
+
+
+def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int = 0, progress: bool = False,
+             build_model=None, command: str = "") -> dict:
+    """Trains `cfg` on each of `k` object folds of `ds` (decision windows; `data.load_for` for pre-decision
+    rows), scores each on its fold's test objects, writes `out/crossval.json` and `out/CROSSVAL.md` (ending with
+    `command`, the one that reruns it, when given). `build_model`: `train`'s hook (tests)."""
+    from .probe import _folds
+    from .report import _cached, _resume_point
+    from .train import train
+
+    if cfg.train.split != "objects":
+        raise ConfigError(f"train.split: cross-validation is over object folds; the config says {cfg.train.split!r}, "
+                          "set it to \"objects\"")
+    if k < 3:
+        raise ConfigError(f"--folds: at least 3 (a test fold, a val fold and one to train on), not {k}")
+    try:
+        fold_of, fold = _folds(ds, k, seed)
+    except ValueError as err:
+        raise ConfigError(f"--folds: {err}") from err
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    folds = []
+    for f in range(k):
+        fds = fold_dataset(ds, fold, f, k)
+        run_dir = out / f"fold-{f}"
+        objects = sorted(o for o, i in fold_of.items() if i == f)
+        val_objects = sorted(o for o, i in fold_of.items() if i == (f + 1) % k)
+        cached = _cached(run_dir, fds, cfg)
+        if cached is not None and (cached.get("objects"), cached.get("val_objects")) != (objects, val_objects):
+            cached = None  # another deal of the objects (--folds or --seed changed): trained again
+        if cached is None:
+            t0 = time.time()
+            at = _resume_point(run_dir, fds, cfg)
+            res = train(fds, cfg, run_dir, progress=progress, resume=at is not None, build_model=build_model)
+            val, test = fds.split("objects", "val"), fds.split("objects", "test")
+            cached = {
+                "fold": f, "objects": objects, "val_objects": val_objects,
+                "dataset_hash": ds.hash, "config": asdict(cfg), "best_val_loss": res.best_val,
+                "best_iteration": _best_iteration(run_dir),
+                "val": _summary(evaluate(res.model, val)), "test": _summary(evaluate(res.model, test)),
+                "observable_oracle_accuracy": observable_oracle_accuracy(test), "oracle_accuracy": oracle_accuracy(test),
+                "majority": float(np.mean(test.labels == float(fds.split("objects", "train").labels.mean() >= 0.5))),
+                "seconds": round(time.time() - t0, 1),
+            }
+            (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
+        folds.append(cached)
+    result = summarise(folds, ds, cfg, k, seed)
+    (out / "crossval.json").write_text(json.dumps(result, indent=1) + "\n")
+    tail = f"\nRerun (finished folds are reused):\n\n```sh\n{command}\n```\n" if command else ""
+    (out / "CROSSVAL.md").write_text(markdown(result) + tail)
+    return result
+
+
+def _best_iteration(run_dir: Path) -> int:
+    import torch
+
+    from .train import CHECKPOINT
+
+    return int(torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True).get("best_iteration", -1))
+
+
+def summarise(folds: list[dict], ds: Dataset, cfg: RunConfig, k: int, seed: int) -> dict:
+    n = np.array([r["test"]["n"] for r in folds], float)
+    acc = np.array([r["test"]["accuracy"] for r in folds])
+    gaps = [r["test"]["accuracy"] - r["observable_oracle_accuracy"] for r in folds
+            if r["observable_oracle_accuracy"] is not None]
+    return {
+        "dataset": str(ds.root), "dataset_hash": ds.hash, "config": asdict(cfg), "k": k, "seed": seed,
+        "n": int(n.sum()),
+        "accuracy": float(np.dot(acc, n) / n.sum()), "fold_sd": float(np.std(acc, ddof=1)),
+        "majority": float(np.dot([r["majority"] for r in folds], n) / n.sum()),
+        # Every window is a test window of exactly one fold: the pooled oracles are the whole dataset's.
+        "observable_oracle_accuracy": observable_oracle_accuracy(ds), "oracle_accuracy": oracle_accuracy(ds),
+        "minus_observable_oracle": ({"mean": float(np.mean(gaps)), "min": float(np.min(gaps)),
+                                     "max": float(np.max(gaps))} if gaps else None),
+        "folds": folds,
+    }
+
+
+def _pct(v) -> str:
+    return "—" if v is None else f"{100 * v:.1f} %"
+
+
+def markdown(r: dict) -> str:
+    m = r["config"]["model"]
+    lines = [
+        "# Leave-objects-out cross-validation",
+        "",
+        f"Dataset `{r['dataset']}` (sha256 `{r['dataset_hash']}`), {r['k']} object folds (seed {r['seed']}); model "
+        f"`{m['kind']}` on {', '.join(m['modalities'])}, {r['config']['train']['iterations']} iterations, "
+        f"train.seed {r['config']['train']['seed']}.",
+        "",
+        f"Accuracy pooled over the {r['n']} decision windows (each a test window once): **{_pct(r['accuracy'])}** "
+        f"(± {100 * r['fold_sd']:.1f} over folds); observable oracle {_pct(r['observable_oracle_accuracy'])}, "
+        f"full-information oracle {_pct(r['oracle_accuracy'])}, the training folds' majority class "
+        f"{_pct(r['majority'])}.",
+    ]
+    g = r.get("minus_observable_oracle")
+    if g:
+        lines.append(f"Minus the observable oracle on each fold's test windows: {100 * g['mean']:+.1f} points "
+                     f"(folds {100 * g['min']:+.1f} to {100 * g['max']:+.1f}).")
+    lines += ["", "| fold | test objects | val objects | test n | val accuracy | test accuracy | observable oracle | "
+              "best iteration |", "|---:|---|---|---:|---:|---:|---:|---:|"]
+    for f in r["folds"]:
+        lines.append(f"| {f['fold']} | {', '.join(f['objects'])} | {', '.join(f['val_objects'])} | {f['test']['n']} | "
+                     f"{_pct(f['val']['accuracy'])} | {_pct(f['test']['accuracy'])} | "
+                     f"{_pct(f['observable_oracle_accuracy'])} | {f['best_iteration']} |")
+    return "\n".join(lines) + "\n"

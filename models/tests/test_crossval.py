@@ -1,0 +1,111 @@
+"""`temu-models crossval` holds every object out once, normalises each fold with its own training windows only,
+and finds the information a run config can learn."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from temu_models import crossval as cv
+from temu_models import data
+from temu_models.config import ConfigError
+from temu_models.data import Dataset
+from temu_models.probe import _folds
+
+from test_recipes import Builds, small_cfg
+
+T = 4
+OBJECTS = 9
+
+
+def dataset(n=360, seed=0) -> Dataset:
+    """A frames-layout-like dataset: raw ft / proprio (ft's z force carries the label), an object per window, both
+    oracles, and a spec whose normalisation was (wrongly, on purpose) fitted on every window."""
+    rng = np.random.default_rng(seed)
+    labels = (rng.random(n) < 0.35).astype(np.float32)
+    ft = rng.normal(loc=3.0, scale=2.0, size=(n, T, 5, 6)).astype(np.float32)
+    ft[:, :, :, 2] += 4.0 * labels[:, None, None]
+    proprio = rng.normal(loc=-1.0, scale=0.5, size=(n, T, 15)).astype(np.float32)
+    proprio[:, :, 14] = 7.0  # a constant channel keeps std 1
+    masks = {"ft": np.ones((n, T), np.float32), "proprio": np.ones((n, T), np.float32)}
+    masks["ft"][: n // 10, 0] = 0.0
+    ft[: n // 10, 0] = 0.0
+    raw = {"ft": ft, "proprio": proprio}
+    everything = {f"{k}_{s}": list(np.maximum(getattr(v.reshape(-1, v.shape[-1]), s)(axis=0), 1e-3 if s == "std" else -np.inf)
+                                   .astype(float)) for k, v in raw.items() for s in ("mean", "std")}
+    spec = {"normalization": everything}
+    inputs = {k: data._standardised(k, v, masks[k], spec) for k, v in raw.items()}
+    objects = np.array([f"obj{i % OBJECTS}" for i in range(n)], dtype=object)
+    part = np.where(np.arange(n) % 5 == 0, "test", "train")
+    oracle = np.array([0.8 if y else 0.2 for y in labels], dtype=object)
+    meta = {"object": objects, "oracle_p_unstable": oracle, "observable_oracle_p_unstable": oracle,
+            "kind": np.array(["decision"] * n, dtype=object)}
+    info = {"inputs": {k: list(v.shape[1:]) for k, v in inputs.items()}, "spec_id": "all", "split_specs": {}}
+    return Dataset(root=Path("synthetic"), spec=spec, info=info, inputs=inputs, masks=masks, labels=labels,
+                   splits={r: part for r in ("random", "objects", "poses")}, meta=meta, hash="cd" * 32, raw=raw,
+                   split_specs={}, normalized_for=None)
+
+
+def test_a_fold_trains_on_other_objects_and_is_normalised_by_its_training_windows_only():
+    ds = dataset()
+    _, fold = _folds(ds, 3, 0)
+    fds = cv.fold_dataset(ds, fold, 1, 3)
+    parts = fds.splits["objects"]
+    objs = {p: set(ds.meta["object"][parts == p]) for p in ("train", "val", "test")}
+    assert objs["test"] == set(ds.meta["object"][fold == 1]) and objs["val"] == set(ds.meta["object"][fold == 2])
+    assert not (objs["train"] & objs["test"]) and not (objs["train"] & objs["val"]) and not (objs["val"] & objs["test"])
+    train = parts == "train"
+    for name in ("ft", "proprio"):
+        x = fds.inputs[name][train][fds.masks[name][train] > 0].reshape(-1, fds.inputs[name].shape[-1])
+        live = np.arange(x.shape[1]) != (14 if name == "proprio" else -1)
+        assert np.allclose(x[:, live].mean(axis=0), 0.0, atol=1e-4) and np.allclose(x[:, live].std(axis=0), 1.0, atol=1e-3)
+    assert fds.spec["normalization"]["proprio_std"][14] == 1.0  # the constant channel
+    # Masked timesteps stay 0; the statistics ignore them.
+    assert (fds.inputs["ft"][: len(ds) // 10, 0] == 0).all()
+    # No test or val value enters the normalisation: changing them changes nothing of it.
+    raw = {k: v.copy() for k, v in ds.raw.items()}
+    raw["ft"][~train] += 100.0
+    other = Dataset(**{**ds.__dict__, "raw": raw})
+    assert cv.fold_dataset(other, fold, 1, 3).spec["normalization"] == fds.spec["normalization"]
+    assert fds.normalized_for == "objects" and fds.split_specs == {"objects": fds.spec}
+
+
+def test_crossval_tests_every_window_once_finds_the_information_and_reuses_finished_folds(tmp_path):
+    ds = dataset()
+    cfg = small_cfg(split="objects", iterations=40)
+    builds = Builds()
+    r = cv.crossval(ds, cfg, tmp_path, k=3, build_model=builds, command="temu-models crossval --dataset D --config C --out O")
+    assert builds.calls == 3 and r["k"] == 3 and len(r["folds"]) == 3
+    assert sum(f["test"]["n"] for f in r["folds"]) == r["n"] == len(ds)
+    held = [o for f in r["folds"] for o in f["objects"]]
+    assert sorted(held) == sorted(set(ds.meta["object"]))
+    assert r["accuracy"] > r["majority"] + 0.15, (r["accuracy"], r["majority"])
+    pooled = np.dot([f["test"]["accuracy"] for f in r["folds"]], [f["test"]["n"] for f in r["folds"]]) / len(ds)
+    assert abs(r["accuracy"] - pooled) < 1e-12
+    assert r["observable_oracle_accuracy"] == 1.0
+    assert r["minus_observable_oracle"]["min"] <= r["minus_observable_oracle"]["max"] <= 0.0
+    md = (tmp_path / "CROSSVAL.md").read_text()
+    assert "sha256 `" + "cd" * 32 in md and "| 2 |" in md and "obj0" in md
+    assert md.rstrip().endswith("temu-models crossval --dataset D --config C --out O\n```")
+    assert json.loads((tmp_path / "crossval.json").read_text())["accuracy"] == r["accuracy"]
+    # A rerun into the same folder reuses every finished fold: nothing trains again, same figures.
+    again = Builds()
+    assert cv.crossval(ds, cfg, tmp_path, k=3, build_model=again)["accuracy"] == r["accuracy"] and again.calls == 0
+    # Another deal of the objects (another seed) is not mistaken for the finished one.
+    other = Builds()
+    cv.crossval(ds, cfg, tmp_path, k=3, seed=5, build_model=other)
+    assert other.calls == 3
+
+
+def test_crossval_refuses_what_it_cannot_do(tmp_path):
+    ds = dataset()
+    with pytest.raises(ConfigError, match="train.split"):
+        cv.crossval(ds, small_cfg(split="random"), tmp_path, k=3)
+    with pytest.raises(ConfigError, match="at least 3"):
+        cv.crossval(ds, small_cfg(split="objects"), tmp_path, k=2)
+    with pytest.raises(ConfigError, match=f"k must be in 2..{OBJECTS}"):
+        cv.crossval(ds, small_cfg(split="objects"), tmp_path, k=OBJECTS + 1)
+    rows = Dataset(**{**ds.__dict__, "raw": {}})
+    with pytest.raises(data.DatasetError, match="raw ft / proprio"):
+        cv.crossval(rows, small_cfg(split="objects"), tmp_path, k=3)

@@ -1,0 +1,77 @@
+"""`temu-models crossval` and `probe --folds` on a real (small) simulator dataset built by `temu dataset build`."""
+
+import json
+import os
+import subprocess
+import sys
+
+from pathlib import Path
+
+import torch
+
+TEMU = os.environ.get("TEMU_BIN", "temu")
+RUN_JSON = Path(__file__).resolve().parents[2] / "models" / "default" / "run.json"
+
+
+def _models(*args):
+    return subprocess.run([sys.executable, "-m", "temu_models.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+
+
+def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_resumes(tmp_path):
+    archive, ds, out = tmp_path / "archive", tmp_path / "ds", tmp_path / "cv"
+    subprocess.run([TEMU, "sim", "--episodes", "40", "--seed", "5", "--out", str(archive)], check=True,
+                   capture_output=True)
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(ds), "--seed", "0"], check=True,
+                   capture_output=True)
+    cfg = json.loads(RUN_JSON.read_text())
+    cfg["train"].update(iterations=2, log_every=1)
+    (tmp_path / "run.json").write_text(json.dumps(cfg))
+    r = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out", str(out),
+                "--folds", "3")
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((out / "crossval.json").read_text())
+    assert result["k"] == 3 and len(result["folds"]) == 3
+    held = sorted(o for f in result["folds"] for o in f["objects"])
+    assert len(held) == len(set(held)) >= 3, held
+    assert result["n"] == sum(f["test"]["n"] for f in result["folds"])
+    # Each fold's model embeds the normalisation of its own training windows, not the dataset's objects split's.
+    objects_spec = json.loads((ds / "specs" / "objects.json").read_text())
+    norms = []
+    for f in range(3):
+        ck = torch.load(out / f"fold-{f}" / "checkpoint.pt", map_location="cpu", weights_only=True)
+        norms.append(ck["spec"]["normalization"])
+        assert ck["spec"]["normalization"] != objects_spec["normalization"]
+        assert {k: v for k, v in ck["spec"].items() if k != "normalization"} == \
+            {k: v for k, v in objects_spec.items() if k != "normalization"}
+    assert norms[0] != norms[1] != norms[2]
+    md = (out / "CROSSVAL.md").read_text()
+    assert "# Leave-objects-out cross-validation" in md and "--folds 3" in md
+    # A rerun reuses the finished folds: the same result, nothing retrained (the checkpoints untouched).
+    stamp = [(out / f"fold-{f}" / "checkpoint.pt").stat().st_mtime_ns for f in range(3)]
+    again = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out", str(out),
+                    "--folds", "3")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert json.loads((out / "crossval.json").read_text())["accuracy"] == result["accuracy"]
+    assert [(out / f"fold-{f}" / "checkpoint.pt").stat().st_mtime_ns for f in range(3)] == stamp
+    # A config that trains on another split is refused with the field named.
+    cfg["train"]["split"] = "random"
+    (tmp_path / "random.json").write_text(json.dumps(cfg))
+    bad = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "random.json"), "--out", str(out))
+    assert bad.returncode == 2 and "train.split" in bad.stderr
+
+
+def test_probe_folds_on_a_built_dataset(tmp_path):
+    archive, ds, out = tmp_path / "archive", tmp_path / "ds", tmp_path / "probe"
+    subprocess.run([TEMU, "sim", "--episodes", "40", "--seed", "6", "--out", str(archive)], check=True,
+                   capture_output=True)
+    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(ds), "--seed", "0"], check=True,
+                   capture_output=True)
+    r = _models("probe", "--dataset", str(ds), "--out", str(out), "--folds", "3")
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((out / "probe.json").read_text())
+    folds = result["object_folds"]
+    assert folds["k"] == 3 and sum(f["n"] for f in folds["folds"]) == folds["n"]
+    assert "## Leave-objects-out, 3 folds of the objects" in (out / "PROBE.md").read_text()
+    too_many = _models("probe", "--dataset", str(ds), "--out", str(out), "--folds", "400")
+    assert too_many.returncode == 2 and "--folds" in too_many.stderr
