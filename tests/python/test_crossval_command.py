@@ -4,12 +4,12 @@ import json
 import os
 import subprocess
 import sys
-
 from pathlib import Path
 
 import torch
 
-TEMU = os.environ.get("TEMU_BIN", "temu")
+from sim_data import built_dataset
+
 RUN_JSON = Path(__file__).resolve().parents[2] / "models" / "default" / "run.json"
 
 
@@ -19,11 +19,7 @@ def _models(*args):
 
 
 def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_resumes(tmp_path):
-    archive, ds, out = tmp_path / "archive", tmp_path / "ds", tmp_path / "cv"
-    subprocess.run([TEMU, "sim", "--episodes", "40", "--seed", "5", "--out", str(archive)], check=True,
-                   capture_output=True)
-    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(ds), "--seed", "0"], check=True,
-                   capture_output=True)
+    ds, out = built_dataset(tmp_path, seed=5), tmp_path / "cv"
     cfg = json.loads(RUN_JSON.read_text())
     cfg["train"].update(iterations=2, log_every=1)
     (tmp_path / "run.json").write_text(json.dumps(cfg))
@@ -62,11 +58,7 @@ def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_res
 
 
 def test_probe_folds_on_a_built_dataset(tmp_path):
-    archive, ds, out = tmp_path / "archive", tmp_path / "ds", tmp_path / "probe"
-    subprocess.run([TEMU, "sim", "--episodes", "40", "--seed", "6", "--out", str(archive)], check=True,
-                   capture_output=True)
-    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(ds), "--seed", "0"], check=True,
-                   capture_output=True)
+    ds, out = built_dataset(tmp_path, seed=6), tmp_path / "probe"
     r = _models("probe", "--dataset", str(ds), "--out", str(out), "--folds", "3")
     assert r.returncode == 0, r.stderr[-3000:]
     result = json.loads((out / "probe.json").read_text())

@@ -8,15 +8,11 @@ from pathlib import Path
 
 import onnxruntime as ort
 
-TEMU = os.environ.get("TEMU_BIN", "temu")
+from sim_data import built_dataset
 
 
 def test_the_default_command_ships_the_restart_with_the_lowest_val_loss_and_states_every_one(tmp_path):
-    archive, ds, out = tmp_path / "archive", tmp_path / "ds", tmp_path / "model"
-    subprocess.run([TEMU, "sim", "--episodes", "40", "--seed", "5", "--out", str(archive)], check=True,
-                   capture_output=True)
-    subprocess.run([TEMU, "dataset", "build", "--archive", str(archive), "--out", str(ds), "--seed", "0"], check=True,
-                   capture_output=True)
+    ds, out = built_dataset(tmp_path, seed=5), tmp_path / "model"
     r = subprocess.run([sys.executable, "-m", "temu_models.cli", "default", "--dataset", str(ds), "--out", str(out),
                         "--iterations", "2", "--restarts", "2"], capture_output=True, text=True,
                        env={**os.environ, "OMP_NUM_THREADS": "1"})
