@@ -3,7 +3,8 @@
 //! [CONFIG.toml [OUT.csv]]`. CONFIG is a simulator config as `temu sim
 //! --config` takes it (TOML; unset fields keep their defaults); OUT gets one
 //! row per labelled episode — object, command, pose, lever arm, friction,
-//! actual force, shake, label and both oracles — for analysing what decides
+//! actual force, shake, label and the three oracles (full-information,
+//! observable, observable for an unseen object) — for analysing what decides
 //! the label.
 use std::io::Write;
 
@@ -18,7 +19,7 @@ fn main() {
     };
     let mut csv = std::env::args().nth(3).map(|p| {
         let mut f = std::io::BufWriter::new(std::fs::File::create(p).expect("CSV path"));
-        writeln!(f, "object,mass_kg,force_level_n,pose,lever_arm_m,friction,actual_force_n,shake_accel_mps2,unstable,oracle,observable_oracle").unwrap();
+        writeln!(f, "object,mass_kg,force_level_n,pose,lever_arm_m,friction,actual_force_n,shake_accel_mps2,unstable,oracle,observable_oracle,unseen_object_oracle").unwrap();
         f
     });
     let sim = Simulator::new(cfg.clone(), 1, 0).unwrap();
@@ -27,6 +28,7 @@ fn main() {
     let mut by_pose = std::collections::BTreeMap::<u8, (u64, u64)>::new();
     let mut oracle_right = 0u64;
     let mut observable_right = 0u64;
+    let mut unseen_right = 0u64;
     let mut labelled = 0u64;
     // (object, command bits, unstable) of each labelled episode.
     let mut cells: Vec<(usize, u64, bool)> = Vec::new();
@@ -46,10 +48,12 @@ fn main() {
             let (full, observable) = sim.oracles(&plan, &h, &traj);
             if (full.unwrap() >= 0.5) == o.is_unstable() { oracle_right += 1; }
             if (observable.unwrap() >= 0.5) == o.is_unstable() { observable_right += 1; }
+            let unseen = sim.unseen_object_oracle(&plan, &h, &traj);
+            if (unseen.unwrap() >= 0.5) == o.is_unstable() { unseen_right += 1; }
             if let Some(f) = csv.as_mut() {
-                writeln!(f, "{},{},{},{},{},{},{},{},{},{},{}", h.object.name, h.object.mass_kg, plan.force_level_n, plan.pose,
+                writeln!(f, "{},{},{},{},{},{},{},{},{},{},{},{}", h.object.name, h.object.mass_kg, plan.force_level_n, plan.pose,
                     h.lever_arm_m(), h.friction, h.actual_force_n, shake.accel_mps2, o.is_unstable() as u8,
-                    full.unwrap(), observable.unwrap()).unwrap();
+                    full.unwrap(), observable.unwrap(), unseen.unwrap()).unwrap();
             }
         }
     }
@@ -57,7 +61,12 @@ fn main() {
     println!("labelled: pass {:.1}% slip {:.1}% drop {:.1}%  (PoseIt 62.4/25.7/11.8); failed before stability {:.1}% (PoseIt ~9%)",
         100.0 * counts[1] as f64 / labelled as f64, 100.0 * counts[2] as f64 / labelled as f64, 100.0 * counts[3] as f64 / labelled as f64,
         100.0 * counts[0] as f64 / n as f64);
-    println!("oracle accuracy {:.3}, observable oracle {:.3}", oracle_right as f64 / labelled as f64, observable_right as f64 / labelled as f64);
+    println!(
+        "oracle accuracy {:.3}, observable oracle {:.3}, observable oracle of an unseen object {:.3}",
+        oracle_right as f64 / labelled as f64,
+        observable_right as f64 / labelled as f64,
+        unseen_right as f64 / labelled as f64,
+    );
     println!(
         "label from the majority of the other episodes with the same command {:.3}, object + command {:.3}",
         leave_one_out_majority(&cells.iter().map(|c| (c.1, c.2)).collect::<Vec<_>>()),

@@ -25,6 +25,7 @@ const PURPOSE_ORACLE: u64 = 4;
 const PURPOSE_BIAS: u64 = 5;
 const PURPOSE_RIG: u64 = 6;
 const PURPOSE_OBSERVABLE_ORACLE: u64 = 7;
+const PURPOSE_UNSEEN_OBJECT_ORACLE: u64 = 8;
 const PURPOSE_SENSOR: u64 = 100;
 
 /// What an episode is and when it runs, decided before any physics.
@@ -151,6 +152,20 @@ impl Simulator {
             &mut self.rng(plan.index, PURPOSE_OBSERVABLE_ORACLE),
         );
         (full, observable)
+    }
+
+    /// The episode's observable oracle for a model that never saw its object
+    /// ([`physics::unseen_object_oracle`], the others of [`OBJECTS`] as the
+    /// friction prior); its own random stream, so the archive is unchanged.
+    pub fn unseen_object_oracle(&self, plan: &EpisodePlan, hidden: &Hidden, traj: &Trajectory) -> Option<f64> {
+        physics::unseen_object_oracle(
+            hidden,
+            &self.cfg,
+            &plan.timing,
+            traj.at_stability,
+            &OBJECTS,
+            &mut self.rng(plan.index, PURPOSE_UNSEEN_OBJECT_ORACLE),
+        )
     }
 
     /// Simulates one planned episode. Event `seq`s are left at 0: see [`EventSeq`].

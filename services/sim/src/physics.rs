@@ -242,6 +242,22 @@ impl Hidden {
         }
     }
 
+    /// As [`Hidden::redraw_unobservable`] for an object no model has seen:
+    /// the friction is drawn from the prior of another object of `catalog`
+    /// (drawn uniformly among those with another name; its median and
+    /// spread), because an unseen object's surface is not known from earlier
+    /// grasps of it, while its geometry, mass and softness — which the sensors
+    /// show — stay this object's. One rollout of [`unseen_object_oracle`].
+    pub fn redraw_unobservable_unseen(&self, p: &Physics, catalog: &[ObjectSpec], rng: &mut Rng) -> Hidden {
+        let others: Vec<&ObjectSpec> = catalog.iter().filter(|o| o.name != self.object.name).collect();
+        let surface = if others.is_empty() { &self.object } else { others[rng.below(others.len() as u64) as usize] };
+        Hidden {
+            friction: Self::draw_friction(surface, p, rng),
+            actual_force_n: Self::draw_actual_force(&self.object, self.force_level_n, p, rng),
+            ..*self
+        }
+    }
+
     pub fn lever_arm_m(&self) -> f64 {
         norm(self.lever)
     }
@@ -656,21 +672,36 @@ pub fn stability_rollout(h: &Hidden, cfg: &SimConfig, timing: &Timing, start: Sl
     tally.outcome(p).is_some_and(|o| o.is_unstable())
 }
 
-/// The full-information oracle: P(unstable | hidden physics and the state at
-/// the start of the stability phase), from `rollouts` fresh shakes. `None`
-/// when the object was already gone before the shake.
-pub fn oracle(h: &Hidden, cfg: &SimConfig, timing: &Timing, at_stability: SlipState, rng: &mut Rng) -> Option<f64> {
+/// P(unstable) over `cfg.oracle_rollouts` fresh shakes of `redraw(h)` (each
+/// rollout redraws, then draws its shake); `None` when the object was already
+/// gone before the shake.
+fn rollouts(
+    h: &Hidden,
+    cfg: &SimConfig,
+    timing: &Timing,
+    at_stability: SlipState,
+    rng: &mut Rng,
+    redraw: impl Fn(&Hidden, &mut Rng) -> Hidden,
+) -> Option<f64> {
     if at_stability.dropped {
         return None;
     }
     let k = cfg.oracle_rollouts.max(1);
     let unstable = (0..k)
         .filter(|_| {
+            let redrawn = redraw(h, rng);
             let shake = Shake::draw(&cfg.physics, rng);
-            stability_rollout(h, cfg, timing, at_stability, shake)
+            stability_rollout(&redrawn, cfg, timing, at_stability, shake)
         })
         .count();
     Some(unstable as f64 / k as f64)
+}
+
+/// The full-information oracle: P(unstable | hidden physics and the state at
+/// the start of the stability phase), from `rollouts` fresh shakes. `None`
+/// when the object was already gone before the shake.
+pub fn oracle(h: &Hidden, cfg: &SimConfig, timing: &Timing, at_stability: SlipState, rng: &mut Rng) -> Option<f64> {
+    rollouts(h, cfg, timing, at_stability, rng, |h, _| *h)
 }
 
 /// The observable oracle: like [`oracle`], but each rollout also redraws what
@@ -686,16 +717,24 @@ pub fn observable_oracle(
     at_stability: SlipState,
     rng: &mut Rng,
 ) -> Option<f64> {
-    if at_stability.dropped {
-        return None;
-    }
-    let k = cfg.oracle_rollouts.max(1);
-    let unstable = (0..k)
-        .filter(|_| {
-            let redrawn = h.redraw_unobservable(&cfg.physics, rng);
-            let shake = Shake::draw(&cfg.physics, rng);
-            stability_rollout(&redrawn, cfg, timing, at_stability, shake)
-        })
-        .count();
-    Some(unstable as f64 / k as f64)
+    rollouts(h, cfg, timing, at_stability, rng, |h, rng| h.redraw_unobservable(&cfg.physics, rng))
+}
+
+/// The observable oracle of a model that has never seen the object (a
+/// leave-objects-out test): each rollout's friction comes from another
+/// object's prior ([`Hidden::redraw_unobservable_unseen`]), since the object's
+/// own median friction is learnt only from grasps of it. A model reading the
+/// sensors perfectly lies between this and [`observable_oracle`] on unseen
+/// objects, above this one as far as its sensors reveal the friction itself
+/// (the tactile stick/slip pattern shows the load ratio, with noise). Not on
+/// the ground-truth event: `calibrate` prints it.
+pub fn unseen_object_oracle(
+    h: &Hidden,
+    cfg: &SimConfig,
+    timing: &Timing,
+    at_stability: SlipState,
+    catalog: &[ObjectSpec],
+    rng: &mut Rng,
+) -> Option<f64> {
+    rollouts(h, cfg, timing, at_stability, rng, |h, rng| h.redraw_unobservable_unseen(&cfg.physics, catalog, rng))
 }

@@ -211,3 +211,29 @@ fn both_oracles_are_reported_and_the_observable_one_knows_less() {
     assert!(labelled > 60);
     assert!(differ > labelled / 4, "redrawing friction and force changes the estimate: {differ} of {labelled}");
 }
+
+#[test]
+fn the_unseen_object_oracle_draws_the_friction_from_the_other_objects_priors() {
+    let cfg = SimConfig::default();
+    let (h, _, timing) = held("woodenBlock", 80.0);
+    // A catalogue of the block itself and one slippery object without spread.
+    let mut slick = object("tennisBall");
+    slick.friction = 0.02;
+    slick.friction_spread = 0.0;
+    let catalog = [h.object, slick];
+    let mut rng = Rng::new(7);
+    for _ in 0..20 {
+        let r = h.redraw_unobservable_unseen(&cfg.physics, &catalog, &mut rng);
+        assert_eq!(r.friction, cfg.physics.friction_scale * 0.02, "the other object's prior, never the block's own");
+        assert_eq!(
+            (r.object.name, r.lever, r.force_level_n, r.gel_modulus_pa),
+            (h.object.name, h.lever, h.force_level_n, h.gel_modulus_pa),
+            "what the sensors show stays the block's"
+        );
+    }
+    let shake = physics::Shake::draw(&cfg.physics, &mut Rng::new(3));
+    let at = physics::simulate(&h, &cfg, &timing, shake).at_stability;
+    let own = physics::observable_oracle(&h, &cfg, &timing, at, &mut Rng::new(11)).unwrap();
+    let unseen = physics::unseen_object_oracle(&h, &cfg, &timing, at, &catalog, &mut Rng::new(11)).unwrap();
+    assert!(own < 0.5 && unseen > 0.9, "an 80 N grasp of the block holds with its own friction ({own}), not with the slick one's ({unseen})");
+}
