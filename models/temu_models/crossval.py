@@ -16,7 +16,11 @@ fold dataset's `objects` rule. The config's `train.split` must be `objects`.
 folder reuses every fold finished for this dataset and config and continues an unfinished one from its last
 checkpoint, like the report. `OUT/crossval.json` and `OUT/CROSSVAL.md`: per fold the objects, the val and test
 scores and both oracles on the test windows; pooled over all windows (each is a test window exactly once) the
-accuracy, its standard deviation over folds, the observable oracle and the per-fold gap to it.
+accuracy, its standard deviation over folds, the observable oracle and the per-fold gap to it; for a model of
+several modalities also the hide-one and hide-all-but-one ablations (R3 Tables 3–4, `analysis.ablations`: a
+hidden modality replaced by its training part's mean) on each fold's test windows, pooled — the hide-one ranking
+over every object rather than over 4. A finished fold whose result predates the ablations gets them from its
+checkpoint.
 """
 
 from __future__ import annotations
@@ -121,6 +125,11 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
                 "majority": float(np.mean(test.labels == float(fds.split("objects", "train").labels.mean() >= 0.5))),
                 "seconds": round(time.time() - t0, 1),
             }
+            if len(cfg.model.modalities) > 1:
+                cached["ablations"] = _ablations(res.model, fds)
+            (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
+        elif len(cfg.model.modalities) > 1 and "ablations" not in cached and (run_dir / "checkpoint.pt").is_file():
+            cached["ablations"] = _ablations(_fold_model(run_dir, fds, cfg, build_model), fds)
             (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
         folds.append(cached)
     result = summarise(folds, ds, cfg, k, seed)
@@ -128,6 +137,27 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
     tail = f"\nRerun (finished folds are reused):\n\n```sh\n{command}\n```\n" if command else ""
     (out / "CROSSVAL.md").write_text(markdown(result) + tail)
     return result
+
+
+def _ablations(model, fds: Dataset) -> list[dict]:
+    """`analysis.ablations` on the fold's test windows, hidden modalities imputed with its training part's means."""
+    from .analysis import ablations
+
+    rows = ablations(model, fds.split("objects", "test"), fds.split("objects", "train").means())
+    return [{"setting": r["setting"], "accuracy": r["accuracy"], "f1": r["f1"]} for r in rows]
+
+
+def _fold_model(run_dir: Path, fds: Dataset, cfg: RunConfig, build_model=None):
+    """The fold's best-by-val model from its checkpoint (what `train` returned when it finished)."""
+    import torch
+
+    from .models import build_model as build
+    from .train import CHECKPOINT
+
+    ck = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True)
+    model = (build_model or build)(cfg.model, fds.info["inputs"])
+    model.load_state_dict(ck["model"])
+    return model.eval()
 
 
 def _best_iteration(run_dir: Path) -> int:
@@ -152,8 +182,17 @@ def summarise(folds: list[dict], ds: Dataset, cfg: RunConfig, k: int, seed: int)
         "observable_oracle_accuracy": observable_oracle_accuracy(ds), "oracle_accuracy": oracle_accuracy(ds),
         "minus_observable_oracle": ({"mean": float(np.mean(gaps)), "min": float(np.min(gaps)),
                                      "max": float(np.max(gaps))} if gaps else None),
+        "ablations": _pooled_ablations(folds, n),
         "folds": folds,
     }
+
+
+def _pooled_ablations(folds: list[dict], n: np.ndarray) -> dict[str, float] | None:
+    """{setting: accuracy pooled over every fold's test windows}; None unless every fold has the ablations."""
+    if not folds or not all(f.get("ablations") for f in folds):
+        return None
+    per = [{r["setting"]: r["accuracy"] for r in f["ablations"]} for f in folds]
+    return {s: float(np.dot([p[s] for p in per], n) / n.sum()) for s in per[0] if all(s in p for p in per)}
 
 
 def _pct(v) -> str:
@@ -184,4 +223,12 @@ def markdown(r: dict) -> str:
         lines.append(f"| {f['fold']} | {', '.join(f['objects'])} | {', '.join(f['val_objects'])} | {f['test']['n']} | "
                      f"{_pct(f['val']['accuracy'])} | {_pct(f['test']['accuracy'])} | "
                      f"{_pct(f['observable_oracle_accuracy'])} | {f['best_iteration']} |")
+    ab = r.get("ablations")
+    if ab:
+        lines += ["", "Ablations (R3 Tables 3–4): a hidden modality replaced by its fold's training mean, on every "
+                  "fold's test windows, pooled.", "", "| setting | accuracy | minus all |", "|---|---:|---:|"]
+        for s, acc in ab.items():
+            name = ("all" if s == "all" else f"only {s[5:]}" if s.startswith("only-") else f"all but {s[5:]}")
+            drop = "" if s == "all" else f"{100 * (acc - ab['all']):+.1f}"
+            lines.append(f"| {name} | {_pct(acc)} | {drop} |")
     return "\n".join(lines) + "\n"

@@ -89,9 +89,24 @@ def test_crossval_tests_every_window_once_finds_the_information_and_reuses_finis
     assert "sha256 `" + "cd" * 32 in md and "| 2 |" in md and "obj0" in md
     assert md.rstrip().endswith("temu-models crossval --dataset D --config C --out O\n```")
     assert json.loads((tmp_path / "crossval.json").read_text())["accuracy"] == r["accuracy"]
+    # The ablations, pooled over every fold's test windows: the label is in ft's z force, so hiding ft leaves
+    # about the majority class and hiding proprio (noise) costs about nothing.
+    ab = r["ablations"]
+    assert set(ab) == {"all", "only-ft", "only-proprio", "hide-ft", "hide-proprio"}
+    assert abs(ab["all"] - r["accuracy"]) < 1e-9
+    assert ab["hide-ft"] < r["majority"] + 0.05 < ab["all"] - 0.1, ab
+    assert ab["hide-proprio"] > ab["all"] - 0.05 and ab["only-ft"] > ab["all"] - 0.05, ab
+    assert "| all but ft |" in md and "| only proprio |" in md
     # A rerun into the same folder reuses every finished fold: nothing trains again, same figures.
     again = Builds()
     assert cv.crossval(ds, cfg, tmp_path, k=3, build_model=again)["accuracy"] == r["accuracy"] and again.calls == 0
+    # A finished fold without ablations (an older result) gets them from its checkpoint, without training.
+    res0 = tmp_path / "fold-0" / "result.json"
+    old = json.loads(res0.read_text())
+    res0.write_text(json.dumps({k: v for k, v in old.items() if k != "ablations"}))
+    loads = Builds()
+    assert cv.crossval(ds, cfg, tmp_path, k=3, build_model=loads)["ablations"] == ab and loads.calls == 1
+    assert json.loads(res0.read_text())["ablations"] == old["ablations"]
     # Another deal of the objects (another seed) is not mistaken for the finished one.
     other = Builds()
     cv.crossval(ds, cfg, tmp_path, k=3, seed=5, build_model=other)

@@ -31,6 +31,8 @@ def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_res
     held = sorted(o for f in result["folds"] for o in f["objects"])
     assert len(held) == len(set(held)) >= 3, held
     assert result["n"] == sum(f["test"]["n"] for f in result["folds"])
+    modalities = cfg["model"]["modalities"]
+    assert set(result["ablations"]) == {"all", *(f"{s}-{m}" for s in ("only", "hide") for m in modalities)}
     # Each fold's model embeds the normalisation of its own training windows, not the dataset's objects split's.
     objects_spec = json.loads((ds / "specs" / "objects.json").read_text())
     norms = []
