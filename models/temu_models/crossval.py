@@ -119,7 +119,7 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
             cached = {
                 "fold": f, "objects": objects, "val_objects": val_objects,
                 "dataset_hash": ds.hash, "config": asdict(cfg), "best_val_loss": res.best_val,
-                "best_iteration": _best_iteration(run_dir),
+                "best_iteration": res.best_iteration,
                 "val": _summary(evaluate(res.model, val)), "test": _summary(evaluate(res.model, test)),
                 "observable_oracle_accuracy": observable_oracle_accuracy(test), "oracle_accuracy": oracle_accuracy(test),
                 "majority": float(np.mean(test.labels == float(fds.split("objects", "train").labels.mean() >= 0.5))),
@@ -158,14 +158,6 @@ def _fold_model(run_dir: Path, fds: Dataset, cfg: RunConfig, build_model=None):
     model = (build_model or build)(cfg.model, fds.info["inputs"])
     model.load_state_dict(ck["model"])
     return model.eval()
-
-
-def _best_iteration(run_dir: Path) -> int:
-    import torch
-
-    from .train import CHECKPOINT
-
-    return int(torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True).get("best_iteration", -1))
 
 
 def summarise(folds: list[dict], ds: Dataset, cfg: RunConfig, k: int, seed: int) -> dict:

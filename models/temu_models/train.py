@@ -101,6 +101,7 @@ class TrainResult:
     best_val: float  # best val loss (nan without a val part)
     checkpoint: Path
     iteration: int = 0
+    best_iteration: int = -1  # where the best val loss was (-1 without a val part)
 
 
 def save_checkpoint(obj: dict, path: Path) -> None:
@@ -543,7 +544,7 @@ def train(
     model.load_state_dict(best_state)
     model = model.cpu().eval()
     return TrainResult(model=model, history=history, best_val=best_val if math.isfinite(best_val) else float("nan"),
-                       checkpoint=ckpt_path, iteration=max(start, t.iterations))
+                       checkpoint=ckpt_path, iteration=max(start, t.iterations), best_iteration=best_iter)
 
 
 def main(argv: list[str] | None = None) -> int:

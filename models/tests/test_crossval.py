@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from temu_models import crossval as cv
 from temu_models import data
@@ -84,6 +85,9 @@ def test_crossval_tests_every_window_once_finds_the_information_and_reuses_finis
     pooled = np.dot([f["test"]["accuracy"] for f in r["folds"]], [f["test"]["n"] for f in r["folds"]]) / len(ds)
     assert abs(r["accuracy"] - pooled) < 1e-12
     assert r["observable_oracle_accuracy"] == 1.0
+    for f in r["folds"]:  # where the fold's best val loss was: its checkpoint's
+        ck = torch.load(tmp_path / f"fold-{f['fold']}" / "checkpoint.pt", map_location="cpu", weights_only=True)
+        assert f["best_iteration"] == ck["best_iteration"] >= 0
     assert r["minus_observable_oracle"]["min"] <= r["minus_observable_oracle"]["max"] <= 0.0
     md = (tmp_path / "CROSSVAL.md").read_text()
     assert "sha256 `" + "cd" * 32 in md and "| 2 |" in md and "obj0" in md
