@@ -4,6 +4,7 @@ config is saved with its checkpoint and embedded in the exported ONNX model."""
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -119,6 +120,12 @@ class TrainConfig:
     # protocol (R3 §2.1), which is also what the inference service's degraded mode feeds the model
     # when a sensor dies. 0 = off.
     modality_dropout: float = 0.0
+    # Which modality a hit window loses: relative weights by name (a modality not listed is never hidden);
+    # None = uniform over the model's modalities. Weighting the dominant inputs (on the default simulator
+    # proprio and tactile, whose hide-one drops are the only large ones) makes the fusion learn the others.
+    modality_dropout_weights: dict[str, float] | None = None
+    # How many modalities a hit window loses (drawn without replacement by the weights); at least one stays.
+    modality_dropout_count: int = 1
     # Pre-decision windows: also train on the sliding windows that end less than this many ms before their
     # episode's decision point, labelled with its outcome (the dataset built with `--sliding`, loaded with
     # `data.load(D, pre_decision_ns=...)`; `data.load_for(D, cfg)` does both). The live windowing service's last
@@ -132,7 +139,9 @@ class TrainConfig:
     device: str = "cpu"
     log_every: int = 50
 
-    def validate(self) -> None:
+    def validate(self, modalities: list[str] | None = None) -> None:
+        """Refuses bad values; with the model's `modalities`, also dropout weights of other modalities and a
+        `modality_dropout_count` that would hide every modality."""
         if self.split not in ("random", "objects", "poses"):
             raise ConfigError(f"train.split: {self.split!r} is not random, objects or poses")
         for name in ("iterations", "batch_size"):
@@ -144,6 +153,29 @@ class TrainConfig:
             raise ConfigError("train.drs_sigma must be in [0, 1]")
         if not 0.0 <= self.modality_dropout <= 1.0:
             raise ConfigError("train.modality_dropout must be in [0, 1]")
+        w = self.modality_dropout_weights
+        if w is not None:
+            if not isinstance(w, dict) or not w:
+                raise ConfigError("train.modality_dropout_weights must be an object of modality → weight")
+            for name, v in w.items():
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                    raise ConfigError(f"train.modality_dropout_weights: {name!r}: the weight must be a number >= 0, "
+                                      f"not {v!r}")
+                if modalities is not None and name not in modalities:
+                    raise ConfigError(f"train.modality_dropout_weights: {name!r} is not one of the model's "
+                                      f"modalities ({', '.join(modalities)})")
+        if isinstance(self.modality_dropout_count, bool) or not isinstance(self.modality_dropout_count, int) \
+                or self.modality_dropout_count < 1:
+            raise ConfigError("train.modality_dropout_count must be an integer >= 1")
+        if modalities is not None and self.modality_dropout > 0 and len(modalities) > 1:
+            hideable = len(modalities) if w is None else sum(1 for m in modalities if w.get(m, 0) > 0)
+            if hideable == 0:
+                raise ConfigError("train.modality_dropout_weights: every weight is 0, nothing would be hidden")
+            most = min(hideable, len(modalities) - 1)
+            if self.modality_dropout_count > most:
+                raise ConfigError(f"train.modality_dropout_count {self.modality_dropout_count}: at most {most} "
+                                  f"(at least one of the {len(modalities)} modalities stays, and only those with "
+                                  f"a weight > 0 are hidden)")
         if not self.pre_decision_ms >= 0.0:
             raise ConfigError("train.pre_decision_ms must be >= 0")
 

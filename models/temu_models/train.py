@@ -208,25 +208,36 @@ def _tensors(ds: Dataset, names: list[str]):
     return x, m, y
 
 
-def hide_modalities(xb: dict, mb: dict, means: dict, p: float, gen: torch.Generator) -> torch.Tensor:
-    """Modality dropout, in place: each window, with probability `p`, gets one modality (uniform)
-    replaced by its dataset mean (`means[n]`: one timestep, broadcast over time) and marked present.
-    Returns which modality each window lost (-1 = none), in `xb`'s order."""
+def hide_modalities(xb: dict, mb: dict, means: dict, p: float, gen: torch.Generator,
+                    weights: dict[str, float] | None = None, count: int = 1) -> torch.Tensor:
+    """Modality dropout, in place: each window, with probability `p`, loses `count` modalities (drawn without
+    replacement, uniformly or by the relative `weights` by name — one not listed is never drawn), each replaced
+    by its dataset mean (`means[n]`: one timestep, broadcast over time) and marked present. Returns which
+    modalities each window lost: bool [windows, modalities], in `xb`'s order."""
     names = list(xb)
     b = next(iter(xb.values())).shape[0]
-    lost = torch.full((b,), -1, dtype=torch.long)
+    hidden = torch.zeros((b, len(names)), dtype=torch.bool)
     if p <= 0 or len(names) < 2:
-        return lost
+        return hidden
     hit = torch.rand(b, generator=gen) < p
-    which = torch.randint(len(names), (b,), generator=gen)
-    lost[hit] = which[hit]
+    if weights is None and count == 1:
+        # The draws of the uniform one-modality dropout (the default model's): kept as they were.
+        which = torch.randint(len(names), (b,), generator=gen)
+        rows = hit.nonzero(as_tuple=True)[0]
+        hidden[rows, which[rows]] = True
+    else:
+        w = torch.tensor([1.0 if weights is None else float(weights.get(n, 0.0)) for n in names], dtype=torch.float64)
+        k = min(count, int((w > 0).sum()), len(names) - 1)
+        pick = torch.multinomial(w.expand(b, -1), k, replacement=False, generator=gen)
+        hidden.scatter_(1, pick, True)
+        hidden[~hit] = False
     for j, n in enumerate(names):
-        rows = (lost == j).nonzero(as_tuple=True)[0]
+        rows = hidden[:, j].nonzero(as_tuple=True)[0]
         if len(rows):
             rows = rows.to(xb[n].device)
             xb[n][rows] = means[n].to(xb[n].device)
             mb[n][rows] = 1.0
-    return lost
+    return hidden
 
 
 def _losses(slip, probes, y, pw, aux):
@@ -308,7 +319,7 @@ def train(
     t = cfg.train
 
     # ---- everything that can be refused, before any training
-    t.validate()
+    t.validate(cfg.model.modalities)
     cfg.model.validate(dataset.names)
     if t.log_every < 1:
         raise ConfigError("train.log_every must be at least 1")
@@ -482,7 +493,8 @@ def train(
             yb = y_tr[idx].to(device)
             if t.modality_dropout > 0:
                 gen = torch.Generator().manual_seed(t.seed * 1_000_003 + it)
-                hide_modalities(xb, mb, hide_means, t.modality_dropout, gen)
+                hide_modalities(xb, mb, hide_means, t.modality_dropout, gen, t.modality_dropout_weights,
+                                t.modality_dropout_count)
             slip, probes = model(xb, mb)
             loss, slip_loss, aux_loss = _losses(slip, probes, yb, pw, aux)
             if not torch.isfinite(loss):

@@ -525,21 +525,72 @@ def test_hide_modalities_replaces_one_modality_by_its_mean():
     mb = {"ft": torch.zeros(b, t), "proprio": torch.zeros(b, t)}
     orig = {n: v.clone() for n, v in xb.items()}
     means = {"ft": torch.full((2, 6), 7.0), "proprio": torch.full((15,), -3.0)}
-    lost = train_mod.hide_modalities(xb, mb, means, 1.0, torch.Generator().manual_seed(0))
-    assert ((lost == 0) | (lost == 1)).all() and (lost == 0).any() and (lost == 1).any()
+    hidden = train_mod.hide_modalities(xb, mb, means, 1.0, torch.Generator().manual_seed(0))
+    assert (hidden.sum(1) == 1).all() and hidden[:, 0].any() and hidden[:, 1].any()
     for j, n in enumerate(["ft", "proprio"]):
-        hit = lost == j
+        hit = hidden[:, j]
         assert torch.equal(xb[n][hit], means[n].expand_as(xb[n][hit])), "the hidden modality is its mean"
         assert (mb[n][hit] == 1).all(), "hidden = imputed and marked present, as in degraded mode"
         assert torch.equal(xb[n][~hit], orig[n][~hit]) and (mb[n][~hit] == 0).all(), "the others untouched"
     # p = 0: nothing changes; p = 0.5: about half the windows lose one.
     xb0 = {n: v.clone() for n, v in orig.items()}
-    assert (train_mod.hide_modalities(xb0, mb, means, 0.0, torch.Generator()) == -1).all()
-    lost = train_mod.hide_modalities({n: v.clone() for n, v in orig.items()}, {n: torch.zeros(b, t) for n in orig},
-                                     means, 0.5, torch.Generator().manual_seed(1))
-    assert 16 <= int((lost >= 0).sum()) <= 48
+    assert not train_mod.hide_modalities(xb0, mb, means, 0.0, torch.Generator()).any()
+    hidden = train_mod.hide_modalities({n: v.clone() for n, v in orig.items()}, {n: torch.zeros(b, t) for n in orig},
+                                       means, 0.5, torch.Generator().manual_seed(1))
+    assert 16 <= int(hidden.any(1).sum()) <= 48
     with pytest.raises(ConfigError, match="modality_dropout"):
         TrainConfig(modality_dropout=1.5).validate()
+
+
+def test_hide_modalities_by_weight_hides_only_the_weighted_ones_and_as_many_as_asked():
+    b, t = 400, 2
+    names = ["tactile", "rgb", "ft", "proprio"]
+    shape = {"tactile": (t, 3, 4, 4), "rgb": (t, 3, 4, 4), "ft": (t, 2, 6), "proprio": (t, 15)}
+    means = {n: torch.full(s[1:], float(j + 1)) for j, (n, s) in enumerate(shape.items())}
+
+    def fresh():
+        return ({n: torch.zeros((b,) + s) for n, s in shape.items()}, {n: torch.zeros(b, t) for n in names})
+
+    xb, mb = fresh()
+    hidden = train_mod.hide_modalities(xb, mb, means, 1.0, torch.Generator().manual_seed(3),
+                                       weights={"proprio": 3.0, "tactile": 1.0})
+    assert (hidden.sum(1) == 1).all() and not hidden[:, [1, 2]].any(), "rgb and ft have no weight: never hidden"
+    share = hidden[:, 3].float().mean().item()
+    assert 0.65 < share < 0.85, f"proprio drawn 3:1 over tactile, got {share:.2f}"
+    for j, n in enumerate(names):
+        assert torch.equal(xb[n][hidden[:, j]], means[n].expand_as(xb[n][hidden[:, j]]))
+        assert (xb[n][~hidden[:, j]] == 0).all() and (mb[n][~hidden[:, j]] == 0).all()
+    # count 2 with two weighted modalities: every hit window loses both, the others stay.
+    xb, mb = fresh()
+    hidden = train_mod.hide_modalities(xb, mb, means, 0.5, torch.Generator().manual_seed(4),
+                                       weights={"proprio": 1.0, "tactile": 1.0}, count=2)
+    hit = hidden.any(1)
+    assert (hidden[hit][:, [0, 3]]).all() and not hidden[:, [1, 2]].any() and 150 < int(hit.sum()) < 250
+    # uniform with count 3 of 4: one modality always stays.
+    xb, mb = fresh()
+    hidden = train_mod.hide_modalities(xb, mb, means, 1.0, torch.Generator().manual_seed(5), count=3)
+    assert (hidden.sum(1) == 3).all() and hidden.all(0).logical_not().all()
+
+
+def test_modality_dropout_weights_and_count_are_checked_against_the_model(tmp_path):
+    mods = ["tactile", "rgb", "ft", "proprio"]
+    TrainConfig(modality_dropout=0.3, modality_dropout_weights={"proprio": 1, "tactile": 2},
+                modality_dropout_count=2).validate(mods)
+    bad = [({"modality_dropout_weights": {"audio": 1.0}}, "'audio' is not one of the model's"),
+           ({"modality_dropout_weights": {"ft": -1.0}}, "weight must be a number >= 0"),
+           ({"modality_dropout_weights": {"ft": 0.0}}, "every weight is 0"),
+           ({"modality_dropout_weights": {}}, "object of modality"),
+           ({"modality_dropout_count": 0}, "integer >= 1"),
+           ({"modality_dropout_count": 4}, "at most 3"),
+           ({"modality_dropout_weights": {"ft": 1.0, "rgb": 1.0}, "modality_dropout_count": 3}, "at most 2")]
+    for kw, msg in bad:
+        with pytest.raises(ConfigError, match=msg):
+            TrainConfig(modality_dropout=0.3, **kw).validate(mods)
+    # through a run config file's train section, before any training
+    with pytest.raises(ConfigError, match="not one of the model's"):
+        train(synthetic(), small_cfg(iterations=2, modality_dropout=0.5, modality_dropout_weights={"rgb": 1.0}),
+              tmp_path / "run", progress=False, build_model=Builds())
+    assert not (tmp_path / "run").exists(), "refused before anything is written"
 
 
 def test_training_with_modality_dropout_runs_and_is_reproducible(tmp_path):
