@@ -244,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
     cv.add_argument("--out", required=True, help="folder for fold-<f>/ runs, crossval.json and CROSSVAL.md")
     cv.add_argument("--folds", type=int, default=6, help="object folds (default 6, the probe's)")
     cv.add_argument("--seed", type=int, default=0, help="seed of the deal of objects into folds (the probe's: 0)")
+    cv.add_argument("--unseen-oracle", default=None, metavar="CSV",
+                    help="the simulator's `calibrate` CSV of the archive's episodes (`calibrate EPISODES CONFIG CSV "
+                         "--seed S`): also score the observable oracle of an unseen object per fold")
     d = sub.add_parser("default", help="train, evaluate, export the shipped default model and write its card")
     d.add_argument("--dataset", required=True)
     d.add_argument("--out", default="models/default")
@@ -288,11 +291,18 @@ def _run(a) -> int:
     if a.cmd == "crossval":
         from .crossval import crossval, markdown
 
+        from .crossval import unseen_object_oracle
+
         cfg = RunConfig.load(a.config)
         ds = data_mod.load_for(a.dataset, cfg)
+        unseen = None
+        if a.unseen_oracle:
+            unseen = unseen_object_oracle(ds, a.unseen_oracle)
         command = (f"temu-models crossval --dataset {a.dataset} --config {a.config} --out {a.out}"
-                   + (f" --folds {a.folds}" if a.folds != 6 else "") + (f" --seed {a.seed}" if a.seed else ""))
-        result = crossval(ds, cfg, Path(a.out), k=a.folds, seed=a.seed, progress=True, command=command)
+                   + (f" --folds {a.folds}" if a.folds != 6 else "") + (f" --seed {a.seed}" if a.seed else "")
+                   + (f" --unseen-oracle {a.unseen_oracle}" if a.unseen_oracle else ""))
+        result = crossval(ds, cfg, Path(a.out), k=a.folds, seed=a.seed, progress=True, command=command,
+                          unseen_oracle=unseen)
         print(markdown(result))
         return 0
     # Scores, exports, the report and the probes are on the decision windows.
@@ -587,7 +597,7 @@ def _onset(a) -> int:
         source = "built-in default (temu_models.cli.onset_run_config)"
     if a.split:
         cfg.train.split = a.split
-    cfg.train.validate()
+    cfg.train.validate(cfg.model.modalities)
     cfg.model.validate()  # before the (large) dataset is read
 
     full = data_mod.load(a.dataset, kinds=("sliding",))

@@ -78,15 +78,64 @@ def fold_dataset(ds: Dataset, fold: np.ndarray, f: int, k: int) -> Dataset:
     return base.for_split("objects")
 
 
+def unseen_object_oracle(ds: Dataset, path: str | Path) -> np.ndarray:
+    """Each window's observable oracle *of an unseen object* (P(unstable) with each rollout's friction drawn from
+    another object's prior; `physics::unseen_object_oracle`) from the CSV that the simulator's `calibrate` example
+    writes for the archive's seed and robot (`cargo run --release -p temu-sim --example calibrate -- EPISODES
+    CONFIG OUT.csv --seed S`). Rows are matched by robot (`r<robot>`) and episode; every window needs its row, and
+    each row's full-information oracle must equal the dataset's (the same episodes, the same physics) — else a
+    DatasetError says what differs."""
+    import csv
+
+    path = Path(path)
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as e:
+        raise DatasetError(f"--unseen-oracle: {path}: {e.strerror}") from None
+    need = {"robot", "episode", "oracle", "unseen_object_oracle"}
+    if not rows or not need <= set(rows[0]):
+        raise DatasetError(f"--unseen-oracle: {path}: not calibrate's CSV (needs the columns "
+                           f"{', '.join(sorted(need))}; write it with `calibrate ... OUT.csv --seed S`)")
+    try:
+        by = {(f"r{int(r['robot'])}", int(r["episode"])): (float(r["oracle"]), float(r["unseen_object_oracle"]))
+              for r in rows}
+    except ValueError as e:
+        raise DatasetError(f"--unseen-oracle: {path}: a malformed row ({e})") from None
+    robots, episodes = ds.meta["robot"], ds.meta["episode"]
+    full = ds.meta.get("oracle_p_unstable")
+    out = np.empty(len(ds), np.float64)
+    missing, differ = [], []
+    for i, key in enumerate(zip(robots, (int(e) for e in episodes))):
+        row = by.get(key)
+        if row is None:
+            missing.append(key)
+            continue
+        if full is not None and full[i] is not None and abs(float(full[i]) - row[0]) > 1e-6:
+            differ.append((key, float(full[i]), row[0]))
+        out[i] = row[1]
+    if differ:
+        (r, e), want, got = differ[0]
+        raise DatasetError(f"--unseen-oracle: {path} is of other episodes: {len(differ)} rows' full-information "
+                           f"oracle differs from the dataset's (first: robot {r} episode {e}: {got} against "
+                           f"{want}); write it with the archive's seed and simulator config")
+    if missing:
+        raise DatasetError(f"--unseen-oracle: {path} has no row for {len(missing)} of the {len(ds)} windows' episodes "
+                           f"(first: robot {missing[0][0]} episode {missing[0][1]}): simulate as many episodes of "
+                           "every robot")
+    return out
+
+
 def _summary(res: dict) -> dict:
     return {k: res[k] for k in ("n", "loss", "accuracy", "precision", "recall", "f1", "tp", "fp", "tn", "fn")}
 
 
 def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int = 0, progress: bool = False,
-             build_model=None, command: str = "") -> dict:
+             build_model=None, command: str = "", unseen_oracle: np.ndarray | None = None) -> dict:
     """Trains `cfg` on each of `k` object folds of `ds` (decision windows; `data.load_for` for pre-decision
     rows), scores each on its fold's test objects, writes `out/crossval.json` and `out/CROSSVAL.md` (ending with
-    `command`, the one that reruns it, when given). `build_model`: `train`'s hook (tests)."""
+    `command`, the one that reruns it, when given). `unseen_oracle`: each window's unseen-object oracle
+    (`unseen_object_oracle`), scored beside the others per fold and pooled. `build_model`: `train`'s hook (tests)."""
     from .probe import _folds
     from .report import _cached, _resume_point
     from .train import train
@@ -98,8 +147,12 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
         raise ConfigError(f"--folds: at least 3 (a test fold, a val fold and one to train on), not {k}")
     try:
         fold_of, fold = _folds(ds, k, seed)
+        # The rows every score is on (`Dataset.split`: pre-decision rows only train).
+        decision = (ds.meta["kind"] == "decision") if ds.pre_decision_ns else np.ones(len(ds), bool)
     except ValueError as err:
         raise ConfigError(f"--folds: {err}") from err
+    if unseen_oracle is not None and len(unseen_oracle) != len(ds):
+        raise ValueError(f"unseen_oracle: {len(unseen_oracle)} values for {len(ds)} windows")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     folds = []
@@ -131,8 +184,12 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
         elif len(cfg.model.modalities) > 1 and "ablations" not in cached and (run_dir / "checkpoint.pt").is_file():
             cached["ablations"] = _ablations(_fold_model(run_dir, fds, cfg, build_model), fds)
             (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
+        if unseen_oracle is not None:
+            test = (fold == f) & decision
+            cached = {**cached, "unseen_object_oracle_accuracy": _oracle_hits(unseen_oracle[test], ds.labels[test])}
         folds.append(cached)
-    result = summarise(folds, ds, cfg, k, seed)
+    result = summarise(folds, ds.select(decision), cfg, k, seed,
+                       None if unseen_oracle is None else unseen_oracle[decision])
     (out / "crossval.json").write_text(json.dumps(result, indent=1) + "\n")
     tail = f"\nRerun (finished folds are reused):\n\n```sh\n{command}\n```\n" if command else ""
     (out / "CROSSVAL.md").write_text(markdown(result) + tail)
@@ -160,11 +217,23 @@ def _fold_model(run_dir: Path, fds: Dataset, cfg: RunConfig, build_model=None):
     return model.eval()
 
 
-def summarise(folds: list[dict], ds: Dataset, cfg: RunConfig, k: int, seed: int) -> dict:
+def _oracle_hits(p: np.ndarray, labels: np.ndarray) -> float:
+    return float(np.mean((p >= 0.5) == labels.astype(bool)))
+
+
+def _gaps(folds: list[dict], key: str) -> dict | None:
+    gaps = [r["test"]["accuracy"] - r[key] for r in folds if r.get(key) is not None]
+    return {"mean": float(np.mean(gaps)), "min": float(np.min(gaps)), "max": float(np.max(gaps))} if gaps else None
+
+
+def summarise(folds: list[dict], ds: Dataset, cfg: RunConfig, k: int, seed: int,
+              unseen_oracle: np.ndarray | None = None) -> dict:
     n = np.array([r["test"]["n"] for r in folds], float)
     acc = np.array([r["test"]["accuracy"] for r in folds])
-    gaps = [r["test"]["accuracy"] - r["observable_oracle_accuracy"] for r in folds
-            if r["observable_oracle_accuracy"] is not None]
+    unseen = {}
+    if unseen_oracle is not None:
+        unseen = {"unseen_object_oracle_accuracy": _oracle_hits(unseen_oracle, ds.labels),
+                  "minus_unseen_object_oracle": _gaps(folds, "unseen_object_oracle_accuracy")}
     return {
         "dataset": str(ds.root), "dataset_hash": ds.hash, "config": asdict(cfg), "k": k, "seed": seed,
         "n": int(n.sum()),
@@ -172,8 +241,8 @@ def summarise(folds: list[dict], ds: Dataset, cfg: RunConfig, k: int, seed: int)
         "majority": float(np.dot([r["majority"] for r in folds], n) / n.sum()),
         # Every window is a test window of exactly one fold: the pooled oracles are the whole dataset's.
         "observable_oracle_accuracy": observable_oracle_accuracy(ds), "oracle_accuracy": oracle_accuracy(ds),
-        "minus_observable_oracle": ({"mean": float(np.mean(gaps)), "min": float(np.min(gaps)),
-                                     "max": float(np.max(gaps))} if gaps else None),
+        "minus_observable_oracle": _gaps(folds, "observable_oracle_accuracy"),
+        **unseen,
         "ablations": _pooled_ablations(folds, n),
         "folds": folds,
     }
@@ -209,12 +278,23 @@ def markdown(r: dict) -> str:
     if g:
         lines.append(f"Minus the observable oracle on each fold's test windows: {100 * g['mean']:+.1f} points "
                      f"(folds {100 * g['min']:+.1f} to {100 * g['max']:+.1f}).")
+    unseen = "unseen_object_oracle_accuracy" in r
+    if unseen:
+        g = r.get("minus_unseen_object_oracle")
+        lines += ["", f"The observable oracle of an unseen object (each rollout's friction drawn from another object's "
+                  f"prior: what a model reading every sensor perfectly could do on an object outside its training "
+                  f"set; from the simulator's `calibrate` CSV): {_pct(r['unseen_object_oracle_accuracy'])} pooled; "
+                  f"minus it on each fold's test windows: {100 * g['mean']:+.1f} points (folds "
+                  f"{100 * g['min']:+.1f} to {100 * g['max']:+.1f})."]
     lines += ["", "| fold | test objects | val objects | test n | val accuracy | test accuracy | observable oracle | "
-              "best iteration |", "|---:|---|---|---:|---:|---:|---:|---:|"]
+              + ("unseen-object oracle | " if unseen else "") + "best iteration |",
+              "|---:|---|---|---:|---:|---:|---:|" + ("---:|" if unseen else "") + "---:|"]
     for f in r["folds"]:
         lines.append(f"| {f['fold']} | {', '.join(f['objects'])} | {', '.join(f['val_objects'])} | {f['test']['n']} | "
                      f"{_pct(f['val']['accuracy'])} | {_pct(f['test']['accuracy'])} | "
-                     f"{_pct(f['observable_oracle_accuracy'])} | {f['best_iteration']} |")
+                     f"{_pct(f['observable_oracle_accuracy'])} | "
+                     + (f"{_pct(f.get('unseen_object_oracle_accuracy'))} | " if unseen else "")
+                     + f"{f['best_iteration']} |")
     ab = r.get("ablations")
     if ab:
         lines += ["", "Ablations (R3 Tables 3–4): a hidden modality replaced by its fold's training mean, on every "

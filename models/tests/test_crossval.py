@@ -128,3 +128,73 @@ def test_crossval_refuses_what_it_cannot_do(tmp_path):
     rows = Dataset(**{**ds.__dict__, "raw": {}})
     with pytest.raises(data.DatasetError, match="raw ft / proprio"):
         cv.crossval(rows, small_cfg(split="objects"), tmp_path, k=3)
+
+
+def _calibrate_csv(path: Path, ds: Dataset, unseen: np.ndarray, oracle=None) -> Path:
+    """A CSV laid out as the simulator's `calibrate` example writes it (the columns the join reads and more)."""
+    oracle = ds.meta["oracle_p_unstable"] if oracle is None else oracle
+    lines = ["robot,episode,object,unstable,oracle,observable_oracle,unseen_object_oracle"]
+    for i in range(len(ds)):
+        lines.append(f"{ds.meta['robot'][i][1:]},{ds.meta['episode'][i]},{ds.meta['object'][i]},{int(ds.labels[i])},"
+                     f"{oracle[i]},{oracle[i]},{unseen[i]}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_the_unseen_object_oracle_is_joined_by_episode_and_scored_per_fold(tmp_path):
+    ds = dataset()
+    n = len(ds)
+    ds.meta["robot"] = np.array([f"r{i % 2}" for i in range(n)], dtype=object)
+    ds.meta["episode"] = np.arange(n) // 2
+    # Right on every window but those of obj0 and obj1, where it says the opposite.
+    wrong = np.isin(ds.meta["object"], ["obj0", "obj1"])
+    unseen = np.where(ds.labels.astype(bool) != wrong, 0.75, 0.25)
+    csv = _calibrate_csv(tmp_path / "unseen.csv", ds, unseen)
+    got = cv.unseen_object_oracle(ds, csv)
+    assert np.array_equal(got, unseen)
+    # Rows in another order join the same (by robot and episode).
+    lines = csv.read_text().splitlines()
+    (tmp_path / "shuffled.csv").write_text("\n".join([lines[0], *reversed(lines[1:])]) + "\n")
+    assert np.array_equal(cv.unseen_object_oracle(ds, tmp_path / "shuffled.csv"), unseen)
+
+    r = cv.crossval(ds, small_cfg(split="objects", iterations=10), tmp_path / "cv", k=3, build_model=Builds(),
+                    unseen_oracle=got)
+    assert abs(r["unseen_object_oracle_accuracy"] - (1 - wrong.mean())) < 1e-12
+    _, fold = _folds(ds, 3, 0)
+    for f in r["folds"]:
+        test = fold == f["fold"]
+        assert abs(f["unseen_object_oracle_accuracy"] - (1 - wrong[test].mean())) < 1e-12
+    gaps = [f["test"]["accuracy"] - f["unseen_object_oracle_accuracy"] for f in r["folds"]]
+    assert r["minus_unseen_object_oracle"] == {"mean": np.mean(gaps), "min": min(gaps), "max": max(gaps)}
+    md = (tmp_path / "cv" / "CROSSVAL.md").read_text()
+    assert "unseen-object oracle" in md and f"{100 * r['unseen_object_oracle_accuracy']:.1f} %" in md
+    # Without it, no such column (the folds reused: nothing trains again).
+    again = Builds()
+    plain = cv.crossval(ds, small_cfg(split="objects", iterations=10), tmp_path / "cv", k=3, build_model=again)
+    assert again.calls == 0 and "unseen_object_oracle_accuracy" not in plain
+    assert "unseen-object oracle" not in (tmp_path / "cv" / "CROSSVAL.md").read_text()
+
+
+def test_an_unseen_oracle_csv_of_other_episodes_is_refused(tmp_path):
+    ds = dataset()
+    n = len(ds)
+    ds.meta["robot"] = np.array(["r0"] * n, dtype=object)
+    ds.meta["episode"] = np.arange(n)
+    unseen = np.full(n, 0.5)
+    other = ds.meta["oracle_p_unstable"].copy()
+    other[7] = 0.55
+    with pytest.raises(data.DatasetError, match="is of other episodes: 1 rows.*robot r0 episode 7"):
+        cv.unseen_object_oracle(ds, _calibrate_csv(tmp_path / "other.csv", ds, unseen, oracle=other))
+    short = _calibrate_csv(tmp_path / "short.csv", ds, unseen)
+    short.write_text("\n".join(short.read_text().splitlines()[:-3]) + "\n")
+    with pytest.raises(data.DatasetError, match="no row for 3 of the 360"):
+        cv.unseen_object_oracle(ds, short)
+    (tmp_path / "probe.csv").write_text("robot,episode,accuracy\n0,0,0.5\n")
+    with pytest.raises(data.DatasetError, match="not calibrate's CSV"):
+        cv.unseen_object_oracle(ds, tmp_path / "probe.csv")
+    with pytest.raises(data.DatasetError, match="No such file"):
+        cv.unseen_object_oracle(ds, tmp_path / "missing.csv")
+    bad = _calibrate_csv(tmp_path / "bad.csv", ds, unseen)
+    bad.write_text(bad.read_text().replace("\n0,3,", "\n0,three,", 1))
+    with pytest.raises(data.DatasetError, match="malformed row"):
+        cv.unseen_object_oracle(ds, bad)

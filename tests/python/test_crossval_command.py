@@ -8,9 +8,11 @@ from pathlib import Path
 
 import torch
 
-from sim_data import built_dataset
+from sim_data import TEMU, built_dataset
 
 RUN_JSON = Path(__file__).resolve().parents[2] / "models" / "default" / "run.json"
+# The simulator's `calibrate` example, built beside `temu` by `cargo test --release` (which builds the examples).
+CALIBRATE = Path(TEMU).resolve().parent / "examples" / "calibrate"
 
 
 def _models(*args):
@@ -52,6 +54,28 @@ def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_res
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads((out / "crossval.json").read_text())["accuracy"] == result["accuracy"]
     assert [(out / f"fold-{f}" / "checkpoint.pt").stat().st_mtime_ns for f in range(3)] == stamp
+    # The observable oracle of an unseen object, from `calibrate`'s CSV of the same seed's episodes: joined by
+    # robot and episode (its full oracle checked against the archive's), scored per fold; the folds reused.
+    assert CALIBRATE.is_file(), f"{CALIBRATE}: build it with `cargo test --release` (or `cargo build --release -p " \
+                                "temu-sim --example calibrate`)"
+    empty = tmp_path / "default.toml"
+    empty.write_text("")
+    for seed in (5, 6):
+        subprocess.run([str(CALIBRATE), "40", str(empty), str(tmp_path / f"unseen-{seed}.csv"), "--seed", str(seed)],
+                       check=True, capture_output=True)
+    unseen = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out", str(out),
+                     "--folds", "3", "--unseen-oracle", str(tmp_path / "unseen-5.csv"))
+    assert unseen.returncode == 0, unseen.stderr[-3000:]
+    assert [(out / f"fold-{f}" / "checkpoint.pt").stat().st_mtime_ns for f in range(3)] == stamp
+    with_unseen = json.loads((out / "crossval.json").read_text())
+    assert with_unseen["accuracy"] == result["accuracy"]
+    assert 0.5 <= with_unseen["unseen_object_oracle_accuracy"] <= 1.0
+    assert all(0.0 <= f["unseen_object_oracle_accuracy"] <= 1.0 for f in with_unseen["folds"])
+    assert "unseen-object oracle" in (out / "CROSSVAL.md").read_text()
+    # Another seed's episodes are not this archive's: refused, with what differs.
+    other = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out", str(out),
+                    "--folds", "3", "--unseen-oracle", str(tmp_path / "unseen-6.csv"))
+    assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
     # A config that trains on another split is refused with the field named.
     cfg["train"]["split"] = "random"
     (tmp_path / "random.json").write_text(json.dumps(cfg))

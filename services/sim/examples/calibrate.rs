@@ -1,28 +1,59 @@
 //! Prints label statistics of the physics alone (no sensor rendering) for
 //! tuning: `cargo run --release -p temu-sim --example calibrate -- 2000
-//! [CONFIG.toml [OUT.csv]]`. CONFIG is a simulator config as `temu sim
-//! --config` takes it (TOML; unset fields keep their defaults); OUT gets one
-//! row per labelled episode — object, command, pose, lever arm, friction,
-//! actual force, shake, label and the three oracles (full-information,
-//! observable, observable for an unseen object) — for analysing what decides
-//! the label.
+//! [CONFIG.toml [OUT.csv]] [--seed S] [--robot R]`. CONFIG is a simulator
+//! config as `temu sim --config` takes it (TOML; unset fields keep their
+//! defaults); OUT gets one row per labelled episode — robot, episode, object,
+//! command, pose, lever arm, friction, actual force, shake, label and the
+//! three oracles (full-information, observable, observable for an unseen
+//! object) — for analysing what decides the label. The physics is seed S's
+//! (default 1) robot R's (default 0): with `--seed 0` the rows are the
+//! episodes of robot `r0` in `temu sim --seed 0` with the same config, so
+//! `temu-models crossval --unseen-oracle OUT.csv` can score that archive's
+//! windows against the unseen-object oracle (it checks the full oracle of
+//! every row against the dataset's).
 use std::io::Write;
 
 use temu_sim::physics;
 use temu_sim::{leave_one_out_majority, SimConfig, Simulator};
 
+fn usage(msg: &str) -> ! {
+    eprintln!("calibrate: {msg}\nusage: calibrate [EPISODES [CONFIG.toml [OUT.csv]]] [--seed S] [--robot R]");
+    std::process::exit(2)
+}
+
 fn main() {
-    let n: u64 = std::env::args().nth(1).and_then(|a| a.parse().ok()).unwrap_or(1000);
-    let cfg: SimConfig = match std::env::args().nth(2) {
-        Some(path) => toml::from_str(&std::fs::read_to_string(&path).expect("config file")).expect("simulator config"),
+    let mut positional = Vec::new();
+    let (mut seed, mut robot) = (1u64, 0u64);
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        match a.as_str() {
+            "--seed" | "--robot" => {
+                let v = args.next().unwrap_or_else(|| usage(&format!("{a} needs a value")));
+                let v: u64 = v.parse().unwrap_or_else(|_| usage(&format!("{a}: {v:?} is not a non-negative integer")));
+                if a == "--seed" { seed = v } else { robot = v }
+            }
+            _ if a.starts_with("--") => usage(&format!("unknown option {a}")),
+            _ => positional.push(a),
+        }
+    }
+    let n: u64 = match positional.first() {
+        Some(v) => v.parse().unwrap_or_else(|_| usage(&format!("EPISODES: {v:?} is not a count"))),
+        None => 1000,
+    };
+    let cfg: SimConfig = match positional.get(1) {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).unwrap_or_else(|e| usage(&format!("{path}: {e}")));
+            toml::from_str(&text).unwrap_or_else(|e| usage(&format!("{path}: not a simulator config: {e}")))
+        }
         None => SimConfig::default(),
     };
-    let mut csv = std::env::args().nth(3).map(|p| {
-        let mut f = std::io::BufWriter::new(std::fs::File::create(p).expect("CSV path"));
-        writeln!(f, "object,mass_kg,force_level_n,pose,lever_arm_m,friction,actual_force_n,shake_accel_mps2,unstable,oracle,observable_oracle,unseen_object_oracle").unwrap();
+    let mut csv = positional.get(2).map(|p| {
+        let file = std::fs::File::create(p).unwrap_or_else(|e| usage(&format!("{p}: {e}")));
+        let mut f = std::io::BufWriter::new(file);
+        writeln!(f, "robot,episode,object,mass_kg,force_level_n,pose,lever_arm_m,friction,actual_force_n,shake_accel_mps2,unstable,oracle,observable_oracle,unseen_object_oracle").unwrap();
         f
     });
-    let sim = Simulator::new(cfg.clone(), 1, 0).unwrap();
+    let sim = Simulator::new(cfg.clone(), seed, robot).unwrap_or_else(|e| usage(&format!("simulator config: {e}")));
     let mut counts = [0u64; 4];
     let mut by_force = std::collections::BTreeMap::<u64, (u64, u64)>::new();
     let mut by_pose = std::collections::BTreeMap::<u8, (u64, u64)>::new();
@@ -51,13 +82,14 @@ fn main() {
             let unseen = sim.unseen_object_oracle(&plan, &h, &traj);
             if (unseen.unwrap() >= 0.5) == o.is_unstable() { unseen_right += 1; }
             if let Some(f) = csv.as_mut() {
-                writeln!(f, "{},{},{},{},{},{},{},{},{},{},{},{}", h.object.name, h.object.mass_kg, plan.force_level_n, plan.pose,
+                writeln!(f, "{},{},{},{},{},{},{},{},{},{},{},{},{},{}", robot, plan.index, h.object.name, h.object.mass_kg, plan.force_level_n, plan.pose,
                     h.lever_arm_m(), h.friction, h.actual_force_n, shake.accel_mps2, o.is_unstable() as u8,
                     full.unwrap(), observable.unwrap(), unseen.unwrap()).unwrap();
             }
         }
     }
-    println!("n={n} before_stability={} pass={} slip={} drop={}", counts[0], counts[1], counts[2], counts[3]);
+    if let Some(mut f) = csv { f.flush().expect("CSV write"); }
+    println!("seed {seed} robot {robot}: n={n} before_stability={} pass={} slip={} drop={}", counts[0], counts[1], counts[2], counts[3]);
     println!("labelled: pass {:.1}% slip {:.1}% drop {:.1}%  (PoseIt 62.4/25.7/11.8); failed before stability {:.1}% (PoseIt ~9%)",
         100.0 * counts[1] as f64 / labelled as f64, 100.0 * counts[2] as f64 / labelled as f64, 100.0 * counts[3] as f64 / labelled as f64,
         100.0 * counts[0] as f64 / n as f64);
