@@ -7,7 +7,8 @@
 //! three oracles (full-information, observable, observable for an unseen
 //! object) — for analysing what decides the label. The physics is seed S's
 //! (default 1) robot R's (default 0): with `--seed 0` the rows are the
-//! episodes of robot `r0` in `temu sim --seed 0` with the same config, so
+//! episodes of robot `r0` in `temu sim --seed 0` with the same config (an
+//! empty CONFIG such as `/dev/null` is the default simulator), so
 //! `temu-models crossval --unseen-oracle OUT.csv` can score that archive's
 //! windows against the unseen-object oracle (it checks the full oracle of
 //! every row against the dataset's).
