@@ -94,6 +94,13 @@ pub struct Physics {
     /// Scale of every catalog object's median friction against the gel pads
     /// (calibrates the label balance).
     pub friction_scale: f64,
+    /// How much of a grasp's median friction is the object's own: its
+    /// catalog median `μ_o` enters as `μ_o^s · μ̄^(1−s)`, `μ̄` the geometric
+    /// mean of the catalog's medians. 1 (default) = the catalog as it is;
+    /// 0 = one surface for every object, only the per-episode spread left.
+    /// *Assumed* knob for issue 17's candidates: how much an unseen object's
+    /// friction can be known from the objects seen before it.
+    pub object_friction_share: f64,
     /// Median effective modulus E* of the GelSight gel against an object,
     /// pascals: sets the Hertzian patch size on curved objects (~6 mm radius
     /// on a tennis ball at 10 N with the default).
@@ -139,6 +146,7 @@ impl Default for Physics {
         Physics {
             kinetic_ratio: 0.5,
             friction_scale: 0.72,
+            object_friction_share: 1.0,
             gel_modulus_pa: 1.15e6,
             gel_modulus_sigma: 0.2,
             force_sigma: 0.2,
@@ -337,6 +345,9 @@ impl SimConfig {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(field, format!("must be zero or positive, got {v}"));
             }
+        }
+        if !(ph.object_friction_share >= 0.0 && ph.object_friction_share <= 1.0) {
+            return bad("physics.object_friction_share", format!("must be in [0, 1], got {}", ph.object_friction_share));
         }
         if !(ph.soft_force_loss >= 0.0 && ph.soft_force_loss < 1.0) {
             return bad("physics.soft_force_loss", format!("must be in [0, 1), got {}", ph.soft_force_loss));

@@ -220,9 +220,24 @@ impl Hidden {
     /// The friction coefficient of one grasp: the object's median times a
     /// log-normal spread (surface state, dust, where the pads land).
     pub fn draw_friction(object: &ObjectSpec, p: &Physics, rng: &mut Rng) -> f64 {
-        p.friction_scale * object.friction * rng.lognormal(object.friction_spread)
+        let median = if p.object_friction_share == 1.0 {
+            object.friction
+        } else {
+            object.friction.powf(p.object_friction_share) * catalog_friction_mean().powf(1.0 - p.object_friction_share)
+        };
+        p.friction_scale * median * rng.lognormal(object.friction_spread)
     }
 
+}
+
+/// The geometric mean of the catalog's median frictions
+/// ([`Physics::object_friction_share`]'s common surface).
+pub fn catalog_friction_mean() -> f64 {
+    let n = crate::catalog::OBJECTS.len() as f64;
+    (crate::catalog::OBJECTS.iter().map(|o| o.friction.ln()).sum::<f64>() / n).exp()
+}
+
+impl Hidden {
     /// The grip force one grasp actually applies for a command: the force
     /// loop settles within `force_sigma` (log-normal) of the command, and a
     /// soft object gives way under the fingers so that up to

@@ -283,6 +283,33 @@ fn episodes_follow_poseit_phases_and_rates() {
 }
 
 #[test]
+fn object_friction_share_blends_each_objects_friction_toward_the_catalogs_mean() {
+    let by_name = |n: &str| *OBJECTS.iter().find(|o| o.name == n).unwrap();
+    let (sponge, soap) = (by_name("spongeBlock"), by_name("soapBar"));
+    let draw = |o: &catalog::ObjectSpec, share: f64| {
+        let mut p = SimConfig::default().physics;
+        p.object_friction_share = share;
+        Hidden::draw_friction(o, &p, &mut Rng::new(9))
+    };
+    let mean = physics::catalog_friction_mean();
+    assert!(mean > soap.friction && mean < sponge.friction, "{mean}");
+    let scale = SimConfig::default().physics.friction_scale;
+    // 1 (the default): each object's own median, exactly as before the knob.
+    let spread = Rng::new(9).lognormal(sponge.friction_spread);
+    assert_eq!(draw(&sponge, 1.0), scale * sponge.friction * spread);
+    // 0: one surface — the same draw gives the catalog's mean whatever the object (its own spread stays).
+    assert!((draw(&sponge, 0.0) - scale * mean * spread).abs() < 1e-12);
+    let soap_spread = Rng::new(9).lognormal(soap.friction_spread);
+    assert!((draw(&soap, 0.0) - scale * mean * soap_spread).abs() < 1e-12);
+    // In between, geometrically between the two.
+    let half = draw(&sponge, 0.5) / (scale * spread);
+    assert!((half - (sponge.friction * mean).sqrt()).abs() < 1e-12, "{half}");
+    let mut cfg = SimConfig::default();
+    cfg.physics.object_friction_share = 1.5;
+    assert_eq!(cfg.validate().unwrap_err().field, "physics.object_friction_share");
+}
+
+#[test]
 fn bad_configs_are_rejected_with_the_field_named() {
     let mut cfg = SimConfig::default();
     cfg.rates.ft_hz = -100.0;
