@@ -99,7 +99,10 @@ pub struct Physics {
     /// mean of the catalog's medians. 1 (default) = the catalog as it is;
     /// 0 = one surface for every object, only the per-episode spread left.
     /// *Assumed* knob for issue 17's candidates: how much an unseen object's
-    /// friction can be known from the objects seen before it.
+    /// friction can be known from the objects seen before it. Left out of
+    /// the serialised config at 1, so that archives of the default simulator
+    /// keep the bytes (and datasets the hashes) they had before the knob.
+    #[serde(skip_serializing_if = "is_one")]
     pub object_friction_share: f64,
     /// Median effective modulus E* of the GelSight gel against an object,
     /// pascals: sets the Hertzian patch size on curved objects (~6 mm radius
@@ -139,6 +142,10 @@ pub struct Physics {
     pub drop_threshold_m: f64,
     /// Cumulative rotation at which the object twists out, radians.
     pub drop_threshold_rad: f64,
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 impl Default for Physics {

@@ -307,6 +307,15 @@ fn object_friction_share_blends_each_objects_friction_toward_the_catalogs_mean()
     let mut cfg = SimConfig::default();
     cfg.physics.object_friction_share = 1.5;
     assert_eq!(cfg.validate().unwrap_err().field, "physics.object_friction_share");
+    // Archives record their simulator config and datasets hash it: at 1 the knob is not written (the default
+    // dataset keeps its sha256), any other share is, and reads back.
+    let default = serde_json::to_value(SimConfig::default()).unwrap();
+    assert!(default["physics"].get("object_friction_share").is_none(), "{default}");
+    let mut shared = SimConfig::default();
+    shared.physics.object_friction_share = 0.25;
+    let json = serde_json::to_value(&shared).unwrap();
+    assert_eq!(json["physics"]["object_friction_share"], 0.25);
+    assert_eq!(serde_json::from_value::<SimConfig>(json).unwrap(), shared);
 }
 
 #[test]
