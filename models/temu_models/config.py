@@ -33,6 +33,10 @@ class ModelConfig:
     # a slide of the contact under the gel moves the imprint, which a per-frame, translation-invariant encoder
     # cannot see); the `cnn` encoder only.
     motion: list[str] | None = None
+    # Series inputs (`ft`, `proprio`) whose readings also enter the encoder as their difference to the window's first
+    # present timestep (tare: a wrist F/T sensor is zeroed before the grasp, so the object's weight and the lift
+    # show as a step, not under the sensor's per-episode bias; for proprio, how far the fingers and joints moved).
+    tare: list[str] | None = None
     embed_dim: int = 128
     mlp_hidden: int = 128
     dropout: float = 0.3
@@ -77,6 +81,11 @@ class ModelConfig:
                 raise ConfigError(f"model.motion: {m!r} is not one of the model's image modalities")
             if self.encoder != "cnn":
                 raise ConfigError("model.motion: needs the cnn encoder")
+        for m in self.tare or []:
+            if m not in self.modalities or m in IMAGE_INPUTS:
+                raise ConfigError(f"model.tare: {m!r} is not one of the model's series modalities (ft, proprio)")
+        if len(set(self.tare or [])) != len(self.tare or []):
+            raise ConfigError("model.tare: listed twice")
         if self.rnn not in ("lstm", "gru"):
             raise ConfigError(f"model.rnn: {self.rnn!r} is not lstm or gru")
         if self.projections is not None:

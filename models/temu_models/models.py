@@ -28,7 +28,9 @@ masked, so a fully masked modality (dead sensor) still gives finite outputs.
 Encoders (`encoders.py`): images → `ImageCNN` (`cfg.encoder == "cnn"`) or a frozen `FrameEncoder(FrozenBackbone)`;
 `ft` → `SeriesCNN` (transformers) or `FtFeaturizer` (rnn_fusion, pool_mlp: the seeds' LSTM baselines flatten the
 readings); `proprio` → `ProprioMLP` (transformers) or `FtFeaturizer` (rnn_fusion, pool_mlp: R2 §2.1.4 "exact same
-model"). Transformer blocks and heads use `cfg.dropout`.
+model"). Transformer blocks and heads use `cfg.dropout`. `cfg.motion` (images) appends each timestep's
+difference to the previous one, `cfg.tare` (ft, proprio) each reading's difference to the window's first present
+timestep, as extra channels before the encoder.
 
 Parts the recipes use (`recipes.py`): `model.head` (the slip head: a `Linear(D, 1)`, or a `Sequential` ending in
 one; forward returns `head(z).squeeze(-1)`), `model.probes` (ModuleDict name → `Linear(D, 1)`),
@@ -66,6 +68,8 @@ def make_encoder(cfg: ModelConfig, name: str, shape: tuple[int, ...], flat_serie
     """The per-timestep encoder of input `name` (`shape` = `[T, ...]`); `flat_series` picks the LSTM baselines'
     `FtFeaturizer` for ft/proprio."""
     step = shape[1:]
+    if name in (cfg.tare or []):
+        step = (*step[:-1], step[-1] * 2)
     if name in IMAGE_INPUTS:
         if cfg.encoder == "cnn":
             return ImageCNN(step[0] * (2 if name in (cfg.motion or []) else 1), cfg.embed_dim)
@@ -78,6 +82,18 @@ def make_encoder(cfg: ModelConfig, name: str, shape: tuple[int, ...], flat_serie
     if name == "ft":
         return SeriesCNN(step[1], cfg.embed_dim)
     return ProprioMLP(step[0], cfg.embed_dim)
+
+
+def tared(x: Tensor, mask: Tensor | None) -> Tensor:
+    """`x [B, T, ..., C]` minus its first present timestep (mean over the axes between T and C), zero where masked.
+    The first present timestep is picked by a cumulative sum of the mask, not a gather: the same graph in ONNX."""
+    if mask is None:
+        mask = torch.ones(x.shape[:2], dtype=x.dtype, device=x.device)
+    first = mask * (torch.cumsum(mask, dim=1) == 1).to(x.dtype)  # one-hot [B, T] (all zero when nothing is present)
+    ref = x.mean(dim=tuple(range(2, x.dim() - 1))) if x.dim() > 3 else x
+    ref = (ref * first.unsqueeze(-1)).sum(dim=1)  # [B, C]
+    ref = ref.reshape(ref.shape[0], *([1] * (x.dim() - 2)), ref.shape[-1])
+    return (x - ref) * mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))
 
 
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
@@ -101,8 +117,13 @@ class SlipModel(nn.Module):
     def encode(self, m: str, x: Tensor, mask: Tensor | None = None) -> Tensor:
         """`[B, T, *step]` → `[B, T, D]` (T folded into the batch for the encoder). For an image input named in
         `cfg.motion`, each timestep's frames get their difference to the previous timestep's as extra channels
-        (zero at the first timestep, and where either timestep is masked when `mask` [B, T] is given)."""
+        (zero at the first timestep, and where either timestep is masked when `mask` [B, T] is given). For a series
+        input named in `cfg.tare`, each reading gets its difference to the window's first present timestep (ft: the
+        mean of that timestep's readings) as extra channels on the last axis (zero where masked)."""
         step = self.shapes[m][1:]
+        if m in (self.cfg.tare or []):
+            x = torch.cat([x, tared(x, mask)], dim=-1)
+            step = (*step[:-1], step[-1] * 2)
         if m in (self.cfg.motion or []):
             prev = torch.cat([x[:, :1], x[:, :-1]], dim=1)
             diff = x - prev

@@ -11,7 +11,7 @@ from torch import nn
 
 from temu_models.config import ConfigError, ModelConfig
 from temu_models.encoders import FeatureCache, FrameEncoder, FrozenBackbone, ResNet50
-from temu_models.models import ExportWrapper, SlipModel, build_model
+from temu_models.models import ExportWrapper, SlipModel, build_model, tared
 
 torch.set_num_threads(1)
 
@@ -32,6 +32,8 @@ VARIANTS = {
     "transformer": dict(kind="transformer"),
     "bottleneck": dict(kind="bottleneck"),
     "bottleneck_motion": dict(kind="bottleneck", motion=["tactile", "rgb"]),
+    "bottleneck_tare": dict(kind="bottleneck", tare=["ft", "proprio"]),
+    "rnn_lstm_tare": dict(kind="rnn_fusion", tare=["ft"]),
 }
 
 
@@ -225,6 +227,41 @@ def test_motion_needs_an_image_modality_of_the_model_and_the_cnn():
     assert model.encoders["tactile"].features[0].in_channels == 2 * SHAPES["tactile"][1]
     assert plain.encoders["tactile"].features[0].in_channels == SHAPES["tactile"][1]
     assert torch.allclose(e_still[0, 0], e_still[0, 1]) and not torch.allclose(e_move[0, 1], e_still[0, 1])
+
+
+def test_tare_is_the_difference_to_the_first_present_timestep_and_needs_a_series_modality():
+    for tare, ok in ((["tactile"], False), (["ft", "ft"], False), (["proprio"], True), (["ft", "proprio"], True)):
+        cfg = tiny_cfg(kind="bottleneck", tare=tare)
+        if ok:
+            cfg.validate()
+        else:
+            with pytest.raises(ConfigError, match="model.tare"):
+                cfg.validate()
+    with pytest.raises(ConfigError, match="model.tare"):
+        tiny_cfg(kind="bottleneck", modalities=["tactile"], tare=["ft"]).validate()
+    # By hand: timestep 0 masked, so timestep 1 is the reference (ft: the mean of its readings); masked steps stay 0.
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, T, 5, 6, generator=g)
+    mask = torch.tensor([[0.0, 1.0, 0.0, 1.0], [1.0, 1.0, 1.0, 1.0]])
+    x = x * mask.view(2, T, 1, 1)
+    d = tared(x, mask)
+    assert torch.allclose(d[0, 3], x[0, 3] - x[0, 1].mean(dim=0))
+    assert torch.allclose(d[1, 2], x[1, 2] - x[1, 0].mean(dim=0))
+    assert torch.count_nonzero(d[0, 0]) == 0 and torch.count_nonzero(d[0, 2]) == 0
+    assert torch.count_nonzero(tared(x, torch.zeros(2, T))) == 0
+    p = torch.rand(2, T, 15, generator=g)
+    assert torch.allclose(tared(p, None)[:, 2], p[:, 2] - p[:, 0])
+    # What the tare is for: a per-window bias (the F/T sensor's, the object's weight before the lift) shifts the raw
+    # channels but not the tared ones, so the encoder sees a step whatever the bias.
+    model = build_model(tiny_cfg(kind="bottleneck", modalities=["ft"], tare=["ft"]), SHAPES).eval()
+    assert model.encoders["ft"].net[0].in_channels == 12
+    bias = torch.tensor([0.7, -0.3, 1.1, 0.05, 0.0, -0.2]) * mask.view(2, T, 1, 1)
+    assert torch.allclose(tared(x + bias, mask), tared(x, mask), atol=1e-6)
+    with torch.no_grad():
+        assert not torch.allclose(model.encode("ft", x + bias, mask), model.encode("ft", x, mask))
+    plain = build_model(tiny_cfg(kind="bottleneck", modalities=["proprio"]), SHAPES)
+    tare = build_model(tiny_cfg(kind="bottleneck", modalities=["proprio"], tare=["proprio"]), SHAPES)
+    assert tare.encoders["proprio"].net[0].in_features == 2 * plain.encoders["proprio"].net[0].in_features == 30
 
 
 def test_build_model_rejects_unknown_or_absent_modality():
