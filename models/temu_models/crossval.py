@@ -82,9 +82,17 @@ def unseen_object_oracle(ds: Dataset, path: str | Path) -> np.ndarray:
     """Each window's observable oracle *of an unseen object* (P(unstable) with each rollout's friction drawn from
     another object's prior; `physics::unseen_object_oracle`) from the CSV that the simulator's `calibrate` example
     writes for the archive's seed and robot (`cargo run --release -p temu-sim --example calibrate -- EPISODES
-    CONFIG OUT.csv --seed S`). Rows are matched by robot (`r<robot>`) and episode; every window needs its row, and
-    each row's full-information oracle must equal the dataset's (the same episodes, the same physics) — else a
-    DatasetError says what differs."""
+    CONFIG OUT.csv --seed S`). Rows are matched as `calibrate_columns` says."""
+    return calibrate_columns(ds, path, ("unseen_object_oracle",), flag="--unseen-oracle")["unseen_object_oracle"]
+
+
+def calibrate_columns(ds: Dataset, path: str | Path, columns: tuple[str, ...], flag: str = "--calibrate-csv"
+                      ) -> dict[str, np.ndarray]:
+    """Each window's values of the numeric `columns` of the simulator's `calibrate` CSV (its episodes' hidden
+    physics and oracles: `mass_kg`, `lever_arm_m`, `friction`, `actual_force_n`, `unseen_object_oracle`, …). Rows
+    are matched by robot (`r<robot>`) and episode; every window needs its row, and each row's full-information
+    oracle must equal the dataset's (the same episodes, the same physics) — else a DatasetError, led by `flag`,
+    says what differs."""
     import csv
 
     path = Path(path)
@@ -92,19 +100,19 @@ def unseen_object_oracle(ds: Dataset, path: str | Path) -> np.ndarray:
         with path.open(newline="") as fh:
             rows = list(csv.DictReader(fh))
     except OSError as e:
-        raise DatasetError(f"--unseen-oracle: {path}: {e.strerror}") from None
-    need = {"robot", "episode", "oracle", "unseen_object_oracle"}
+        raise DatasetError(f"{flag}: {path}: {e.strerror}") from None
+    need = {"robot", "episode", "oracle", *columns}
     if not rows or not need <= set(rows[0]):
-        raise DatasetError(f"--unseen-oracle: {path}: not calibrate's CSV (needs the columns "
+        raise DatasetError(f"{flag}: {path}: not calibrate's CSV (needs the columns "
                            f"{', '.join(sorted(need))}; write it with `calibrate ... OUT.csv --seed S`)")
     try:
-        by = {(f"r{int(r['robot'])}", int(r["episode"])): (float(r["oracle"]), float(r["unseen_object_oracle"]))
+        by = {(f"r{int(r['robot'])}", int(r["episode"])): (float(r["oracle"]), [float(r[c]) for c in columns])
               for r in rows}
     except ValueError as e:
-        raise DatasetError(f"--unseen-oracle: {path}: a malformed row ({e})") from None
+        raise DatasetError(f"{flag}: {path}: a malformed row ({e})") from None
     robots, episodes = ds.meta["robot"], ds.meta["episode"]
     full = ds.meta.get("oracle_p_unstable")
-    out = np.empty(len(ds), np.float64)
+    out = np.empty((len(ds), len(columns)), np.float64)
     missing, differ = [], []
     for i, key in enumerate(zip(robots, (int(e) for e in episodes))):
         row = by.get(key)
@@ -116,14 +124,14 @@ def unseen_object_oracle(ds: Dataset, path: str | Path) -> np.ndarray:
         out[i] = row[1]
     if differ:
         (r, e), want, got = differ[0]
-        raise DatasetError(f"--unseen-oracle: {path} is of other episodes: {len(differ)} rows' full-information "
+        raise DatasetError(f"{flag}: {path} is of other episodes: {len(differ)} rows' full-information "
                            f"oracle differs from the dataset's (first: robot {r} episode {e}: {got} against "
                            f"{want}); write it with the archive's seed and simulator config")
     if missing:
-        raise DatasetError(f"--unseen-oracle: {path} has no row for {len(missing)} of the {len(ds)} windows' episodes "
+        raise DatasetError(f"{flag}: {path} has no row for {len(missing)} of the {len(ds)} windows' episodes "
                            f"(first: robot {missing[0][0]} episode {missing[0][1]}): simulate as many episodes of "
                            "every robot")
-    return out
+    return {c: out[:, j] for j, c in enumerate(columns)}
 
 
 def _summary(res: dict) -> dict:

@@ -251,6 +251,79 @@ def object_folds(ds: Dataset, k: int = OBJECT_FOLDS, seed: int = 0) -> dict:
     }
 
 
+def _all_features(train: Dataset, test: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    tr, te = features(train, test)
+    mods = [m for m in MODALITIES if m in tr]
+    return np.concatenate([tr[c] for c in mods], axis=1), np.concatenate([te[c] for c in mods], axis=1)
+
+
+def _hits(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, yte: np.ndarray, seed: int) -> dict[str, int]:
+    """Test windows each probe gets right; a training part of one class (a small share of a small dataset) calls
+    that class everywhere, as any probe fitted on it would."""
+    if len(np.unique(ytr)) < 2:
+        return {name: int(np.sum(yte == ytr[0])) for name in _models(seed)}
+    return {name: int(np.sum(make().fit(xtr, ytr).predict(xte) == yte)) for name, make in _models(seed).items()}
+
+
+def learning_curve(ds: Dataset, fractions=(0.25, 0.5, 1.0), k: int = OBJECT_FOLDS, seed: int = 0) -> dict:
+    """Would more episodes of the same simulator help? The `all` probes of `object_folds`, each fold's probes
+    fitted on a share of its training folds' episodes (drawn with `seed`, nested: a smaller share's episodes are
+    among a larger's) and scored on the whole fold; pooled accuracy per share. A curve still rising at 1 says the
+    probes are short of data; a flat one, that the features lack the information (more data would not close a
+    gap to the oracle)."""
+    fractions = sorted({float(f) for f in fractions})
+    if not fractions or not 0.0 < fractions[0] or fractions[-1] > 1.0:
+        raise ValueError(f"learning curve: fractions must lie in (0, 1], not {fractions}")
+    _, fold = _folds(ds, k, seed)
+    episode = np.array([f"{r}/{int(e)}" for r, e in zip(ds.meta["robot"], ds.meta["episode"])], dtype=object)
+    y = ds.labels.astype(int)
+    rng = np.random.default_rng(seed)
+    rows = {f: {"n_train": 0, "hits": {}} for f in fractions}
+    for f in range(k):
+        eps = np.unique(episode[fold != f])
+        order = rng.permutation(len(eps))
+        test = ds.select(fold == f)
+        for frac in fractions:
+            keep = set(eps[order[: max(1, int(round(frac * len(eps))))]])
+            part = (fold != f) & np.array([e in keep for e in episode])
+            train = ds.select(part)
+            xtr, xte = _all_features(train, test)
+            for name, h in _hits(xtr, y[part], xte, y[fold == f], seed).items():
+                rows[frac]["hits"][name] = rows[frac]["hits"].get(name, 0) + h
+            rows[frac]["n_train"] += int(part.sum())
+    n = len(ds)
+    return {"k": k, "seed": seed, "n": n, "observable_oracle_accuracy": observable_oracle_accuracy(ds),
+            "curve": [{"fraction": frac, "mean_train_windows": r["n_train"] / k,
+                       "accuracy": {m: h / n for m, h in r["hits"].items()}} for frac, r in rows.items()]}
+
+
+def with_hidden(ds: Dataset, hidden: dict[str, np.ndarray], sets: dict[str, list[str]], k: int = OBJECT_FOLDS,
+                seed: int = 0) -> dict:
+    """Where is the gap to the oracle? The `all` probes of `object_folds`, then the same with simulator truths no
+    sensor reads exactly appended to the features (`hidden`: name → one value per window, e.g. calibrate's
+    `lever_arm_m`): for each named set of them, pooled accuracy over the folds. A truth whose addition closes most
+    of the gap is one the sensors (or these features) do not show well enough."""
+    unknown = sorted({c for cols in sets.values() for c in cols} - set(hidden))
+    if unknown:
+        raise ValueError(f"with_hidden: no values for {', '.join(unknown)}")
+    _, fold = _folds(ds, k, seed)
+    y = ds.labels.astype(int)
+    sets = {"all": [], **sets}
+    hits = {s: {} for s in sets}
+    for f in range(k):
+        tr, te = fold != f, fold == f
+        xtr0, xte0 = _all_features(ds.select(tr), ds.select(te))
+        for s, cols in sets.items():
+            xtr = np.concatenate([xtr0, *(np.asarray(hidden[c], float)[tr, None] for c in cols)], axis=1)
+            xte = np.concatenate([xte0, *(np.asarray(hidden[c], float)[te, None] for c in cols)], axis=1)
+            for name, h in _hits(xtr, y[tr], xte, y[te], seed).items():
+                hits[s][name] = hits[s].get(name, 0) + h
+    n = len(ds)
+    return {"k": k, "seed": seed, "n": n, "observable_oracle_accuracy": observable_oracle_accuracy(ds),
+            "oracle_accuracy": oracle_accuracy(ds),
+            "sets": [{"set": s, "added": sets[s], "accuracy": {m: h / n for m, h in hits[s].items()}} for s in sets]}
+
+
 def markdown(result: dict) -> str:
     lines = ["| modality | " + " | ".join(f"{r}: logistic | {r}: boosted" for r in result["splits"]) + " |",
              "|---|" + "---:|---:|" * len(result["splits"])]

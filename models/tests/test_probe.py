@@ -111,3 +111,53 @@ def test_probe_runs_the_object_folds_unless_told_not_to():
     assert with_folds["object_folds"]["k"] == 3 and "## Leave-objects-out, 3 folds" in probe.markdown(with_folds)
     without = probe.probe(ds, splits=("random",), folds=0)
     assert "object_folds" not in without and "Leave-objects-out" not in probe.markdown(without)
+
+
+def episodes_dataset(n_objects=10, per_object=60, seed=0) -> Dataset:
+    """`objects_dataset` with a robot and an episode per window (one decision window per episode)."""
+    ds = objects_dataset(n_objects, per_object, seed)
+    ds.meta["robot"] = np.array([f"r{i % 2}" for i in range(len(ds))], dtype=object)
+    ds.meta["episode"] = np.arange(len(ds)) // 2
+    return ds
+
+
+def test_the_learning_curve_fits_on_shares_of_each_folds_training_episodes():
+    ds = episodes_dataset()
+    lc = probe.learning_curve(ds, fractions=(1.0, 0.05), k=4, seed=1)
+    assert [r["fraction"] for r in lc["curve"]] == [0.05, 1.0] and lc["n"] == len(ds)
+    small, full = lc["curve"]
+    # The whole share is `all` fitted on every training window; a twentieth of the episodes trains on a twentieth
+    # of the windows, and scores less.
+    every = probe.with_hidden(ds, {}, {}, k=4, seed=1)["sets"][0]
+    assert every["set"] == "all" and every["accuracy"] == full["accuracy"]
+    assert full["accuracy"]["boosted"] > small["accuracy"]["boosted"], lc
+    assert full["mean_train_windows"] == len(ds) * 3 / 4
+    assert abs(small["mean_train_windows"] - full["mean_train_windows"] / 20) <= 2
+    for bad in ((0.0, 1.0), (0.5, 1.5), ()):
+        try:
+            probe.learning_curve(ds, fractions=bad, k=4)
+        except ValueError as err:
+            assert "fractions" in str(err)
+        else:
+            raise AssertionError(f"fractions {bad} accepted")
+
+
+def test_a_hidden_truth_the_sensors_lack_closes_the_gap_and_a_useless_one_does_not():
+    ds = episodes_dataset(seed=3)
+    # The sensors say nothing: ft's informative step removed (another draw of the same noise).
+    ds.inputs["ft"] = np.random.default_rng(9).normal(size=ds.inputs["ft"].shape).astype(np.float32)
+    rng = np.random.default_rng(4)
+    hidden = {"truth": ds.labels + rng.normal(scale=0.1, size=len(ds)), "noise": rng.normal(size=len(ds))}
+    r = probe.with_hidden(ds, hidden, {"+ truth": ["truth"], "+ noise": ["noise"]}, k=4, seed=0)
+    acc = {s["set"]: s["accuracy"] for s in r["sets"]}
+    assert list(acc) == ["all", "+ truth", "+ noise"] and r["observable_oracle_accuracy"] == 1.0
+    majority = max(ds.labels.mean(), 1 - ds.labels.mean())
+    for model in ("logistic", "boosted"):
+        assert acc["all"][model] < majority + 0.1 and acc["+ noise"][model] < majority + 0.1, (model, acc)
+        assert acc["+ truth"][model] > 0.95, (model, acc)
+    try:
+        probe.with_hidden(ds, hidden, {"+ friction": ["friction"]}, k=4)
+    except ValueError as err:
+        assert "no values for friction" in str(err)
+    else:
+        raise AssertionError("a set of a missing column accepted")

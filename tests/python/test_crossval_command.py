@@ -93,3 +93,36 @@ def test_probe_folds_on_a_built_dataset(tmp_path):
     assert "## Leave-objects-out, 3 folds of the objects" in (out / "PROBE.md").read_text()
     too_many = _models("probe", "--dataset", str(ds), "--out", str(out), "--folds", "400")
     assert too_many.returncode == 2 and "--folds" in too_many.stderr
+
+
+TOOL = Path(__file__).resolve().parents[2] / "models" / "tools" / "probe_information.py"
+
+
+def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(tmp_path):
+    ds, out = built_dataset(tmp_path, seed=7), tmp_path / "info"
+    assert CALIBRATE.is_file(), f"{CALIBRATE}: build it with `cargo test --release`"
+    empty = tmp_path / "default.toml"
+    empty.write_text("")
+    for seed in (7, 8):
+        subprocess.run([str(CALIBRATE), "40", str(empty), str(tmp_path / f"cal-{seed}.csv"), "--seed", str(seed)],
+                       check=True, capture_output=True)
+    run = lambda *a: subprocess.run([sys.executable, str(TOOL), str(ds), "--folds", "3", *a], capture_output=True,
+                                    text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    r = run("--fractions", "0.5,1", "--calibrate-csv", str(tmp_path / "cal-7.csv"), "--out", str(out))
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((out / "information.json").read_text())
+    n = result["hidden"]["n"]
+    assert [c["fraction"] for c in result["learning_curve"]["curve"]] == [0.5, 1.0]
+    half, full = result["learning_curve"]["curve"]
+    assert half["mean_train_windows"] < full["mean_train_windows"] == n * 2 / 3
+    sets = {s["set"]: s for s in result["hidden"]["sets"]}
+    assert list(sets) == ["all", "+ mass", "+ lever arm", "+ actual force", "+ friction", "+ actual force + friction"]
+    assert sets["all"]["accuracy"] == full["accuracy"]
+    assert all(0.0 <= v <= 1.0 for s in sets.values() for v in s["accuracy"].values())
+    md = (out / "INFORMATION.md").read_text()
+    assert "## Learning curve" in md and "| + lever arm |" in md and result["dataset_hash"] in md and "--folds 3" in md
+    # Another seed's episodes are refused before any fitting; so is a curve of no shares and nothing else.
+    other = run("--fractions", "", "--calibrate-csv", str(tmp_path / "cal-8.csv"))
+    assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
+    nothing = run("--fractions", "")
+    assert nothing.returncode == 2 and "nothing to do" in nothing.stderr

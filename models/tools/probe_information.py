@@ -1,0 +1,107 @@
+"""Where does a dataset's gap to the observable oracle come from? Two questions of the probes' `all` features
+(`temu_models.probe`), over the probe's leave-objects-out folds:
+
+1. data: the learning curve — the probes fitted on a share of each fold's training episodes (`--fractions`). Flat
+   towards 1: more episodes of the same simulator would not close the gap.
+2. information: the same probes with simulator truths appended that no sensor reads exactly (`--calibrate-csv`:
+   the CSV of the simulator's `calibrate` example for the archive's seed, joined by robot and episode and checked
+   against the dataset's oracle): the object's mass, the grasp's lever arm, the actual grip force, the friction.
+   A truth that closes most of the gap is one the sensors (or the features) do not show well enough.
+
+    python models/tools/probe_information.py DATASET [--fractions 0.25,0.5,1] [--calibrate-csv CSV]
+        [--folds 6] [--seed 0] [--out DIR]
+
+Prints the tables; `--out DIR` also writes `DIR/information.json` and `DIR/INFORMATION.md`. Exit 2 on a bad
+argument, dataset or CSV.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from temu_models import probe  # noqa: E402
+from temu_models.crossval import calibrate_columns  # noqa: E402
+from temu_models.data import DatasetError, load  # noqa: E402
+
+# calibrate's columns → their names here; the sets appended to `all`.
+HIDDEN = {"mass_kg": "mass", "lever_arm_m": "lever arm", "actual_force_n": "actual force", "friction": "friction"}
+SETS = {"+ mass": ["mass"], "+ lever arm": ["lever arm"], "+ actual force": ["actual force"],
+        "+ friction": ["friction"], "+ actual force + friction": ["actual force", "friction"]}
+
+
+def _pct(v) -> str:
+    return "—" if v is None else f"{100 * v:.1f} %"
+
+
+def markdown(result: dict) -> str:
+    lines = [f"Dataset `{result['dataset']}` (sha256 `{result['dataset_hash']}`), {result['folds']} object folds, "
+             f"seed {result['seed']}; decision windows, each scored once.", ""]
+    if "learning_curve" in result:
+        lc = result["learning_curve"]
+        lines += ["## Learning curve (`all`)", "", "| share of the training episodes | training windows (mean per fold) "
+                  "| logistic | boosted |", "|---:|---:|---:|---:|"]
+        for r in lc["curve"]:
+            lines.append(f"| {r['fraction']:g} | {r['mean_train_windows']:.0f} | {_pct(r['accuracy']['logistic'])} | "
+                         f"{_pct(r['accuracy']['boosted'])} |")
+        lines += ["", f"Observable oracle: {_pct(lc['observable_oracle_accuracy'])}.", ""]
+    if "hidden" in result:
+        h = result["hidden"]
+        lines += ["## `all` with simulator truths appended", "", "| features | logistic | boosted |", "|---|---:|---:|"]
+        for r in h["sets"]:
+            lines.append(f"| {r['set']} | {_pct(r['accuracy']['logistic'])} | {_pct(r['accuracy']['boosted'])} |")
+        lines += ["", f"Observable oracle {_pct(h['observable_oracle_accuracy'])} (knows the object, the pose, the "
+                  f"command, the lever arm and the state at the shake's start; redraws friction and actual force), "
+                  f"full-information oracle {_pct(h['oracle_accuracy'])}.", ""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="probe_information.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--fractions", default="0.25,0.5,1",
+                    help="shares of each fold's training episodes, comma-separated, in (0, 1]; empty: no curve")
+    ap.add_argument("--calibrate-csv", help="calibrate's CSV of the archive's episodes (its seed and config)")
+    ap.add_argument("--folds", type=int, default=probe.OBJECT_FOLDS)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out")
+    a = ap.parse_args(argv)
+    try:
+        fractions = [float(f) for f in a.fractions.split(",") if f.strip()]
+    except ValueError:
+        ap.error(f"--fractions: {a.fractions!r} is not a comma-separated list of numbers")
+    if not fractions and not a.calibrate_csv:
+        ap.error("nothing to do: give --fractions or --calibrate-csv")
+    try:
+        ds = load(a.dataset)
+        result: dict = {"dataset": a.dataset, "dataset_hash": ds.hash, "folds": a.folds, "seed": a.seed}
+        hidden = None
+        if a.calibrate_csv:  # read first: a wrong CSV is refused before minutes of fitting
+            cols = calibrate_columns(ds, a.calibrate_csv, tuple(HIDDEN), flag="--calibrate-csv")
+            hidden = {HIDDEN[c]: v for c, v in cols.items()}
+        if fractions:
+            result["learning_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed)
+        if hidden is not None:
+            result["hidden"] = probe.with_hidden(ds, hidden, SETS, a.folds, a.seed)
+    except (DatasetError, ValueError, OSError) as err:
+        print(f"probe_information.py: {err}", file=sys.stderr)
+        return 2
+    text = markdown(result)
+    print(text)
+    if a.out:
+        out = Path(a.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "information.json").write_text(json.dumps(result, indent=1) + "\n")
+        command = "python models/tools/probe_information.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+        (out / "INFORMATION.md").write_text("# Where the probes' gap to the oracle comes from\n\n" + text
+                                            + f"\nRerun:\n\n```sh\n{command}\n```\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
