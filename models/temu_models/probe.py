@@ -251,10 +251,16 @@ def object_folds(ds: Dataset, k: int = OBJECT_FOLDS, seed: int = 0) -> dict:
     }
 
 
-def _all_features(train: Dataset, test: Dataset) -> tuple[np.ndarray, np.ndarray]:
-    tr, te = features(train, test)
-    mods = [m for m in MODALITIES if m in tr]
-    return np.concatenate([tr[c] for c in mods], axis=1), np.concatenate([te[c] for c in mods], axis=1)
+def fold_features(ds: Dataset, k: int = OBJECT_FOLDS, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per object fold of `object_folds`: (its windows' mask, the `all` features of the other folds' windows and
+    of its own, PCA fitted on the other folds'). Computed once for `learning_curve` and `with_hidden`."""
+    _, fold = _folds(ds, k, seed)
+    out = []
+    for f in range(k):
+        tr, te = features(ds.select(fold != f), ds.select(fold == f))
+        mods = [m for m in MODALITIES if m in tr]
+        out.append((fold == f, np.concatenate([tr[c] for c in mods], axis=1), np.concatenate([te[c] for c in mods], axis=1)))
+    return out
 
 
 def _hits(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, yte: np.ndarray, seed: int) -> dict[str, int]:
@@ -265,40 +271,39 @@ def _hits(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, yte: np.ndarray, se
     return {name: int(np.sum(make().fit(xtr, ytr).predict(xte) == yte)) for name, make in _models(seed).items()}
 
 
-def learning_curve(ds: Dataset, fractions=(0.25, 0.5, 1.0), k: int = OBJECT_FOLDS, seed: int = 0) -> dict:
-    """Would more episodes of the same simulator help? The `all` probes of `object_folds`, each fold's probes
-    fitted on a share of its training folds' episodes (drawn with `seed`, nested: a smaller share's episodes are
-    among a larger's) and scored on the whole fold; pooled accuracy per share. A curve still rising at 1 says the
-    probes are short of data; a flat one, that the features lack the information (more data would not close a
-    gap to the oracle)."""
+def learning_curve(ds: Dataset, fractions=(0.25, 0.5, 1.0), k: int = OBJECT_FOLDS, seed: int = 0,
+                   folds: list | None = None) -> dict:
+    """Would more labelled episodes of the same simulator help? The `all` probes of `object_folds`, each fold's
+    probes fitted on a share of its training folds' episodes (drawn with `seed`, nested: a smaller share's
+    episodes are among a larger's) and scored on the whole fold; pooled accuracy per share. The features (PCA
+    too) are those of every training window (`fold_features`, or `folds` when given): the share is of the labels.
+    A curve still rising at 1 says the probes are short of data; a flat one, that the features lack the
+    information (more episodes would not close a gap to the oracle)."""
     fractions = sorted({float(f) for f in fractions})
     if not fractions or not 0.0 < fractions[0] or fractions[-1] > 1.0:
         raise ValueError(f"learning curve: fractions must lie in (0, 1], not {fractions}")
-    _, fold = _folds(ds, k, seed)
+    folds = fold_features(ds, k, seed) if folds is None else folds
     episode = np.array([f"{r}/{int(e)}" for r, e in zip(ds.meta["robot"], ds.meta["episode"])], dtype=object)
     y = ds.labels.astype(int)
     rng = np.random.default_rng(seed)
     rows = {f: {"n_train": 0, "hits": {}} for f in fractions}
-    for f in range(k):
-        eps = np.unique(episode[fold != f])
-        order = rng.permutation(len(eps))
-        test = ds.select(fold == f)
+    for te, xtr, xte in folds:
+        eps = episode[~te]
+        distinct = np.unique(eps)
+        order = distinct[rng.permutation(len(distinct))]
         for frac in fractions:
-            keep = set(eps[order[: max(1, int(round(frac * len(eps))))]])
-            part = (fold != f) & np.array([e in keep for e in episode])
-            train = ds.select(part)
-            xtr, xte = _all_features(train, test)
-            for name, h in _hits(xtr, y[part], xte, y[fold == f], seed).items():
+            keep = np.isin(eps, order[: max(1, int(round(frac * len(distinct))))])
+            for name, h in _hits(xtr[keep], y[~te][keep], xte, y[te], seed).items():
                 rows[frac]["hits"][name] = rows[frac]["hits"].get(name, 0) + h
-            rows[frac]["n_train"] += int(part.sum())
+            rows[frac]["n_train"] += int(keep.sum())
     n = len(ds)
     return {"k": k, "seed": seed, "n": n, "observable_oracle_accuracy": observable_oracle_accuracy(ds),
-            "curve": [{"fraction": frac, "mean_train_windows": r["n_train"] / k,
+            "curve": [{"fraction": frac, "mean_train_windows": r["n_train"] / len(folds),
                        "accuracy": {m: h / n for m, h in r["hits"].items()}} for frac, r in rows.items()]}
 
 
 def with_hidden(ds: Dataset, hidden: dict[str, np.ndarray], sets: dict[str, list[str]], k: int = OBJECT_FOLDS,
-                seed: int = 0) -> dict:
+                seed: int = 0, folds: list | None = None) -> dict:
     """Where is the gap to the oracle? The `all` probes of `object_folds`, then the same with simulator truths no
     sensor reads exactly appended to the features (`hidden`: name → one value per window, e.g. calibrate's
     `lever_arm_m`): for each named set of them, pooled accuracy over the folds. A truth whose addition closes most
@@ -306,17 +311,15 @@ def with_hidden(ds: Dataset, hidden: dict[str, np.ndarray], sets: dict[str, list
     unknown = sorted({c for cols in sets.values() for c in cols} - set(hidden))
     if unknown:
         raise ValueError(f"with_hidden: no values for {', '.join(unknown)}")
-    _, fold = _folds(ds, k, seed)
+    folds = fold_features(ds, k, seed) if folds is None else folds
     y = ds.labels.astype(int)
     sets = {"all": [], **sets}
     hits = {s: {} for s in sets}
-    for f in range(k):
-        tr, te = fold != f, fold == f
-        xtr0, xte0 = _all_features(ds.select(tr), ds.select(te))
+    for te, xtr0, xte0 in folds:
         for s, cols in sets.items():
-            xtr = np.concatenate([xtr0, *(np.asarray(hidden[c], float)[tr, None] for c in cols)], axis=1)
+            xtr = np.concatenate([xtr0, *(np.asarray(hidden[c], float)[~te, None] for c in cols)], axis=1)
             xte = np.concatenate([xte0, *(np.asarray(hidden[c], float)[te, None] for c in cols)], axis=1)
-            for name, h in _hits(xtr, y[tr], xte, y[te], seed).items():
+            for name, h in _hits(xtr, y[~te], xte, y[te], seed).items():
                 hits[s][name] = hits[s].get(name, 0) + h
     n = len(ds)
     return {"k": k, "seed": seed, "n": n, "observable_oracle_accuracy": observable_oracle_accuracy(ds),

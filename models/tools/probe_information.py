@@ -1,8 +1,9 @@
 """Where does a dataset's gap to the observable oracle come from? Two questions of the probes' `all` features
 (`temu_models.probe`), over the probe's leave-objects-out folds:
 
-1. data: the learning curve — the probes fitted on a share of each fold's training episodes (`--fractions`). Flat
-   towards 1: more episodes of the same simulator would not close the gap.
+1. data: the learning curve — the probes fitted on the labels of a share of each fold's training episodes
+   (`--fractions`; the features, PCA too, of all of them). Flat towards 1: more episodes of the same simulator
+   would not close the gap.
 2. information: the same probes with simulator truths appended that no sensor reads exactly (`--calibrate-csv`:
    the CSV of the simulator's `calibrate` example for the archive's seed, joined by robot and episode and checked
    against the dataset's oracle): the object's mass, the grasp's lever arm, the actual grip force, the friction.
@@ -32,7 +33,8 @@ from temu_models.data import DatasetError, load  # noqa: E402
 # calibrate's columns → their names here; the sets appended to `all`.
 HIDDEN = {"mass_kg": "mass", "lever_arm_m": "lever arm", "actual_force_n": "actual force", "friction": "friction"}
 SETS = {"+ mass": ["mass"], "+ lever arm": ["lever arm"], "+ actual force": ["actual force"],
-        "+ friction": ["friction"], "+ actual force + friction": ["actual force", "friction"]}
+        "+ friction": ["friction"], "+ actual force + friction": ["actual force", "friction"],
+        "+ all four": ["mass", "lever arm", "actual force", "friction"]}
 
 
 def _pct(v) -> str:
@@ -75,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         fractions = [float(f) for f in a.fractions.split(",") if f.strip()]
     except ValueError:
         ap.error(f"--fractions: {a.fractions!r} is not a comma-separated list of numbers")
+    if any(not 0.0 < f <= 1.0 for f in fractions):
+        ap.error(f"--fractions: every share must lie in (0, 1], not {a.fractions}")
     if not fractions and not a.calibrate_csv:
         ap.error("nothing to do: give --fractions or --calibrate-csv")
     try:
@@ -84,10 +88,11 @@ def main(argv: list[str] | None = None) -> int:
         if a.calibrate_csv:  # read first: a wrong CSV is refused before minutes of fitting
             cols = calibrate_columns(ds, a.calibrate_csv, tuple(HIDDEN), flag="--calibrate-csv")
             hidden = {HIDDEN[c]: v for c, v in cols.items()}
+        folds = probe.fold_features(ds, a.folds, a.seed)  # the features once, for both questions
         if fractions:
-            result["learning_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed)
+            result["learning_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed, folds=folds)
         if hidden is not None:
-            result["hidden"] = probe.with_hidden(ds, hidden, SETS, a.folds, a.seed)
+            result["hidden"] = probe.with_hidden(ds, hidden, SETS, a.folds, a.seed, folds=folds)
     except (DatasetError, ValueError, OSError) as err:
         print(f"probe_information.py: {err}", file=sys.stderr)
         return 2

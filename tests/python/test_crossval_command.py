@@ -116,7 +116,8 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     half, full = result["learning_curve"]["curve"]
     assert half["mean_train_windows"] < full["mean_train_windows"] == n * 2 / 3
     sets = {s["set"]: s for s in result["hidden"]["sets"]}
-    assert list(sets) == ["all", "+ mass", "+ lever arm", "+ actual force", "+ friction", "+ actual force + friction"]
+    assert list(sets) == ["all", "+ mass", "+ lever arm", "+ actual force", "+ friction", "+ actual force + friction",
+                          "+ all four"]
     assert sets["all"]["accuracy"] == full["accuracy"]
     assert all(0.0 <= v <= 1.0 for s in sets.values() for v in s["accuracy"].values())
     md = (out / "INFORMATION.md").read_text()
@@ -126,3 +127,5 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
     nothing = run("--fractions", "")
     assert nothing.returncode == 2 and "nothing to do" in nothing.stderr
+    beyond = run("--fractions", "0.5,2")
+    assert beyond.returncode == 2 and "--fractions" in beyond.stderr
