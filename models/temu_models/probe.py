@@ -305,8 +305,8 @@ def learning_curve(ds: Dataset, fractions=(0.25, 0.5, 1.0), k: int = OBJECT_FOLD
 def with_hidden(ds: Dataset, hidden: dict[str, np.ndarray], sets: dict[str, list[str]], k: int = OBJECT_FOLDS,
                 seed: int = 0, folds: list | None = None) -> dict:
     """Where is the gap to the oracle? The `all` probes of `object_folds`, then the same with simulator truths no
-    sensor reads exactly appended to the features (`hidden`: name → one value per window, e.g. calibrate's
-    `lever_arm_m`): for each named set of them, pooled accuracy over the folds. A truth whose addition closes most
+    sensor reads exactly appended to the features (`hidden`: name → one value, or a row of values, per window,
+    e.g. calibrate's `lever_arm_m`): for each named set of them, pooled accuracy over the folds. A truth whose addition closes most
     of the gap is one the sensors (or these features) do not show well enough."""
     unknown = sorted({c for cols in sets.values() for c in cols} - set(hidden))
     if unknown:
@@ -317,8 +317,9 @@ def with_hidden(ds: Dataset, hidden: dict[str, np.ndarray], sets: dict[str, list
     hits = {s: {} for s in sets}
     for te, xtr0, xte0 in folds:
         for s, cols in sets.items():
-            xtr = np.concatenate([xtr0, *(np.asarray(hidden[c], float)[~te, None] for c in cols)], axis=1)
-            xte = np.concatenate([xte0, *(np.asarray(hidden[c], float)[te, None] for c in cols)], axis=1)
+            extra = [np.asarray(hidden[c], float).reshape(len(te), -1) for c in cols]
+            xtr = np.concatenate([xtr0, *(x[~te] for x in extra)], axis=1)
+            xte = np.concatenate([xte0, *(x[te] for x in extra)], axis=1)
             for name, h in _hits(xtr, y[~te], xte, y[te], seed).items():
                 hits[s][name] = hits[s].get(name, 0) + h
     n = len(ds)

@@ -7,7 +7,9 @@
 2. information: the same probes with simulator truths appended that no sensor reads exactly (`--calibrate-csv`:
    the CSV of the simulator's `calibrate` example for the archive's seed, joined by robot and episode and checked
    against the dataset's oracle): the object's mass, the grasp's lever arm, the actual grip force, the friction.
-   A truth that closes most of the gap is one the sensors (or the features) do not show well enough.
+   A truth that closes most of the gap is one the sensors (or the features) do not show well enough. Without the
+   CSV, and after the truths with it: the sensor features recast (logs, the grip-force-to-lift ratio) — what a
+   probe gains from a feature that takes the physics' shape.
 
     python models/tools/probe_information.py DATASET [--fractions 0.25,0.5,1] [--calibrate-csv CSV]
         [--folds 6] [--seed 0] [--out DIR]
@@ -24,6 +26,8 @@ import shlex
 import sys
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from temu_models import probe  # noqa: E402
@@ -34,7 +38,22 @@ from temu_models.data import DatasetError, load  # noqa: E402
 HIDDEN = {"mass_kg": "mass", "lever_arm_m": "lever arm", "actual_force_n": "actual force", "friction": "friction"}
 SETS = {"+ mass": ["mass"], "+ lever arm": ["lever arm"], "+ actual force": ["actual force"],
         "+ friction": ["friction"], "+ actual force + friction": ["actual force", "friction"],
-        "+ all four": ["mass", "lever arm", "actual force", "friction"]}
+        "+ all four": ["mass", "lever arm", "actual force", "friction"],
+        "+ the friction margin log(μN / mg)": ["margin"]}
+# Sensor features recast, no truth in them (no fitting either: computed on every window at once).
+DERIVED = {"+ log(grip force / lift step)": ["grip/lift"],
+           "+ logs of the gripper, lift-step and torque features": ["logs"]}
+G = 9.81
+
+
+def derived(ds) -> dict[str, np.ndarray]:
+    """Per window: log(measured grip force / |lift step along z|), and log|x| of the gripper features (command,
+    width, force), the F/T lift step (x, y, z) and the torque magnitude (`probe.numeric_features`' columns)."""
+    nf = probe.numeric_features(ds)
+    g, ft = nf["gripper"], nf["ft"]  # ft: last-second means (6), lift step (6), torque (1), spread (3)
+    log = lambda x: np.log(np.abs(x) + 1e-3)  # noqa: E731
+    return {"grip/lift": log(g[:, 2]) - log(ft[:, 8]),
+            "logs": log(np.concatenate([g, ft[:, 6:9], ft[:, 12:13]], axis=1))}
 
 
 def _pct(v) -> str:
@@ -54,7 +73,7 @@ def markdown(result: dict) -> str:
         lines += ["", f"Observable oracle: {_pct(lc['observable_oracle_accuracy'])}.", ""]
     if "hidden" in result:
         h = result["hidden"]
-        lines += ["## `all` with simulator truths appended", "", "| features | logistic | boosted |", "|---|---:|---:|"]
+        lines += ["## `all` with features appended (simulator truths from calibrate's CSV; sensor features recast)", "", "| features | logistic | boosted |", "|---|---:|---:|"]
         for r in h["sets"]:
             lines.append(f"| {r['set']} | {_pct(r['accuracy']['logistic'])} | {_pct(r['accuracy']['boosted'])} |")
         lines += ["", f"Observable oracle {_pct(h['observable_oracle_accuracy'])} (knows the object, the pose, the "
@@ -79,8 +98,6 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--fractions: {a.fractions!r} is not a comma-separated list of numbers")
     if any(not 0.0 < f <= 1.0 for f in fractions):
         ap.error(f"--fractions: every share must lie in (0, 1], not {a.fractions}")
-    if not fractions and not a.calibrate_csv:
-        ap.error("nothing to do: give --fractions or --calibrate-csv")
     try:
         ds = load(a.dataset)
         result: dict = {"dataset": a.dataset, "dataset_hash": ds.hash, "folds": a.folds, "seed": a.seed}
@@ -88,11 +105,14 @@ def main(argv: list[str] | None = None) -> int:
         if a.calibrate_csv:  # read first: a wrong CSV is refused before minutes of fitting
             cols = calibrate_columns(ds, a.calibrate_csv, tuple(HIDDEN), flag="--calibrate-csv")
             hidden = {HIDDEN[c]: v for c, v in cols.items()}
+            hidden["margin"] = np.log(hidden["friction"] * hidden["actual force"] / (hidden["mass"] * G))
         folds = probe.fold_features(ds, a.folds, a.seed)  # the features once, for both questions
         if fractions:
             result["learning_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed, folds=folds)
         if hidden is not None:
-            result["hidden"] = probe.with_hidden(ds, hidden, SETS, a.folds, a.seed, folds=folds)
+            result["hidden"] = probe.with_hidden(ds, hidden | derived(ds), SETS | DERIVED, a.folds, a.seed, folds=folds)
+        else:
+            result["hidden"] = probe.with_hidden(ds, derived(ds), DERIVED, a.folds, a.seed, folds=folds)
     except (DatasetError, ValueError, OSError) as err:
         print(f"probe_information.py: {err}", file=sys.stderr)
         return 2

@@ -117,7 +117,8 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     assert half["mean_train_windows"] < full["mean_train_windows"] == n * 2 / 3
     sets = {s["set"]: s for s in result["hidden"]["sets"]}
     assert list(sets) == ["all", "+ mass", "+ lever arm", "+ actual force", "+ friction", "+ actual force + friction",
-                          "+ all four"]
+                          "+ all four", "+ the friction margin log(μN / mg)", "+ log(grip force / lift step)",
+                          "+ logs of the gripper, lift-step and torque features"]
     assert sets["all"]["accuracy"] == full["accuracy"]
     assert all(0.0 <= v <= 1.0 for s in sets.values() for v in s["accuracy"].values())
     md = (out / "INFORMATION.md").read_text()
@@ -125,7 +126,10 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     # Another seed's episodes are refused before any fitting; so is a curve of no shares and nothing else.
     other = run("--fractions", "", "--calibrate-csv", str(tmp_path / "cal-8.csv"))
     assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
-    nothing = run("--fractions", "")
-    assert nothing.returncode == 2 and "nothing to do" in nothing.stderr
+    # Without the CSV, the recast sensor features alone.
+    alone = run("--fractions", "", "--out", str(tmp_path / "alone"))
+    assert alone.returncode == 0, alone.stderr[-3000:]
+    recast = [s["set"] for s in json.loads((tmp_path / "alone" / "information.json").read_text())["hidden"]["sets"]]
+    assert recast == ["all", "+ log(grip force / lift step)", "+ logs of the gripper, lift-step and torque features"]
     beyond = run("--fractions", "0.5,2")
     assert beyond.returncode == 2 and "--fractions" in beyond.stderr
