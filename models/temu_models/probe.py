@@ -72,8 +72,16 @@ def _raw_numeric(ds: Dataset, name: str) -> np.ndarray:
     return x
 
 
+# Columns of `numeric_features`' gripper and ft features (the proprio layout's last three channels; ft: per window).
+GRIPPER_COLUMNS = ("width", "force", "command")
+FT_COLUMNS = (*(f"last {c}" for c in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")),
+              *(f"step {c}" for c in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")),
+              "torque", "spread Fx", "spread Fy", "spread Fz")
+
+
 def numeric_features(ds: Dataset) -> dict[str, np.ndarray]:
-    """The features that need no fitting: gripper, ft, joints, and tactile's area / intensity / shear."""
+    """The features that need no fitting: gripper (`GRIPPER_COLUMNS`), ft (`FT_COLUMNS`), joints, and tactile's
+    area / intensity / shear."""
     out: dict[str, np.ndarray] = {}
     if "proprio" in ds.inputs:
         p = _raw_numeric(ds, "proprio")

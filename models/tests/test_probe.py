@@ -161,3 +161,15 @@ def test_a_hidden_truth_the_sensors_lack_closes_the_gap_and_a_useless_one_does_n
         assert "no values for friction" in str(err)
     else:
         raise AssertionError("a set of a missing column accepted")
+
+
+def test_numeric_features_columns_are_the_named_ones():
+    ds = dataset(n=20)
+    nf = probe.numeric_features(ds)
+    assert nf["gripper"].shape[1] == len(probe.GRIPPER_COLUMNS) and nf["ft"].shape[1] == len(probe.FT_COLUMNS)
+    p, f = ds.inputs["proprio"], ds.inputs["ft"]
+    # No normalisation in this spec: the raw values. Gripper force is proprio channel 13; the lift step along z is
+    # the last timestep's mean Fz minus the first's.
+    assert np.allclose(nf["gripper"][:, probe.GRIPPER_COLUMNS.index("force")], p[:, -1, 13])
+    step = f[:, -1, :, 2].mean(axis=1) - f[:, 0, :, 2].mean(axis=1)
+    assert np.allclose(nf["ft"][:, probe.FT_COLUMNS.index("step Fz")], step, atol=1e-5)

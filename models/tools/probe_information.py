@@ -31,6 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from temu_models import probe  # noqa: E402
+from temu_models.probe import _pct  # noqa: E402
 from temu_models.crossval import calibrate_columns  # noqa: E402
 from temu_models.data import DatasetError, load  # noqa: E402
 
@@ -47,17 +48,15 @@ G = 9.81
 
 
 def derived(ds) -> dict[str, np.ndarray]:
-    """Per window: log(measured grip force / |lift step along z|), and log|x| of the gripper features (command,
-    width, force), the F/T lift step (x, y, z) and the torque magnitude (`probe.numeric_features`' columns)."""
+    """Per window: log(measured grip force / |lift step along z|), and log|x| of the gripper features (width, force,
+    command), the F/T lift step (x, y, z) and the torque magnitude (`probe.numeric_features`' columns)."""
     nf = probe.numeric_features(ds)
-    g, ft = nf["gripper"], nf["ft"]  # ft: last-second means (6), lift step (6), torque (1), spread (3)
+    g, ft = nf["gripper"], nf["ft"]
+    gcol, fcol = probe.GRIPPER_COLUMNS.index, probe.FT_COLUMNS.index
     log = lambda x: np.log(np.abs(x) + 1e-3)  # noqa: E731
-    return {"grip/lift": log(g[:, 2]) - log(ft[:, 8]),
-            "logs": log(np.concatenate([g, ft[:, 6:9], ft[:, 12:13]], axis=1))}
-
-
-def _pct(v) -> str:
-    return "—" if v is None else f"{100 * v:.1f} %"
+    steps = [fcol(f"step {c}") for c in ("Fx", "Fy", "Fz")]
+    return {"grip/lift": log(g[:, gcol("force")]) - log(ft[:, fcol("step Fz")]),
+            "logs": log(np.concatenate([g, ft[:, steps], ft[:, [fcol("torque")]]], axis=1))}
 
 
 def markdown(result: dict) -> str:

@@ -123,7 +123,7 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     assert all(0.0 <= v <= 1.0 for s in sets.values() for v in s["accuracy"].values())
     md = (out / "INFORMATION.md").read_text()
     assert "## Learning curve" in md and "| + lever arm |" in md and result["dataset_hash"] in md and "--folds 3" in md
-    # Another seed's episodes are refused before any fitting; so is a curve of no shares and nothing else.
+    # Another seed's episodes are refused before any fitting.
     other = run("--fractions", "", "--calibrate-csv", str(tmp_path / "cal-8.csv"))
     assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
     # Without the CSV, the recast sensor features alone.
