@@ -92,14 +92,14 @@ def with_iterations(cfg: RunConfig, iterations: int) -> RunConfig:
 
 
 def _load_checkpoint(path: Path, ds):
-    from .models import build_model
+    from .models import model_for
 
     ck = torch.load(path, map_location="cpu", weights_only=True)
     cfg = RunConfig.from_dict(ck["config"])
     ds = ds.for_split(cfg.train.split)
     if ck.get("spec") is not None and ck["spec"] != ds.spec:
         raise ConfigError(f"{path}: the checkpoint was trained on another window spec than {ds.root}/spec.json")
-    model = build_model(cfg.model, ds.info["inputs"])
+    model = model_for(cfg.model, ds)
     model.load_state_dict(ck["model"])
     return model.eval(), cfg, ck, ds
 

@@ -37,6 +37,12 @@ class ModelConfig:
     # present timestep (tare: a wrist F/T sensor is zeroed before the grasp, so the object's weight and the lift
     # show as a step, not under the sensor's per-episode bias; for proprio, how far the fingers and joints moved).
     tare: list[str] | None = None
+    # Series inputs (`ft`, `proprio`) whose readings also enter the encoder on a signed log scale,
+    # sign(v)·log1p(|v| / (0.1 std)) of the raw value v (and of the tared difference when the input is tared): the
+    # physics of a slip is a ratio (friction · grip force against weight · lever arm), a sum on a log scale, which a
+    # linearly standardised input leaves the network to build. The raw value comes back from the standardised input
+    # through the dataset's normalisation, which the model keeps as a buffer (`models.model_for`).
+    log_inputs: list[str] | None = None
     embed_dim: int = 128
     mlp_hidden: int = 128
     dropout: float = 0.3
@@ -86,6 +92,11 @@ class ModelConfig:
                 raise ConfigError(f"model.tare: {m!r} is not one of the model's series modalities (ft, proprio)")
         if len(set(self.tare or [])) != len(self.tare or []):
             raise ConfigError("model.tare: listed twice")
+        for m in self.log_inputs or []:
+            if m not in self.modalities or m in IMAGE_INPUTS:
+                raise ConfigError(f"model.log_inputs: {m!r} is not one of the model's series modalities (ft, proprio)")
+        if len(set(self.log_inputs or [])) != len(self.log_inputs or []):
+            raise ConfigError("model.log_inputs: listed twice")
         if self.rnn not in ("lstm", "gru"):
             raise ConfigError(f"model.rnn: {self.rnn!r} is not lstm or gru")
         if self.projections is not None:

@@ -216,11 +216,11 @@ def _fold_model(run_dir: Path, fds: Dataset, cfg: RunConfig, build_model=None):
     """The fold's best-by-val model from its checkpoint (what `train` returned when it finished)."""
     import torch
 
-    from .models import build_model as build
+    from .models import model_for
     from .train import CHECKPOINT
 
     ck = torch.load(run_dir / CHECKPOINT, map_location="cpu", weights_only=True)
-    model = (build_model or build)(cfg.model, fds.info["inputs"])
+    model = build_model(cfg.model, fds.info["inputs"]) if build_model else model_for(cfg.model, fds)
     model.load_state_dict(ck["model"])
     return model.eval()
 

@@ -38,7 +38,7 @@ import torch
 from torch import nn
 
 from .data import Dataset
-from .models import ExportWrapper
+from .models import ExportWrapper, log_offsets
 
 OUTPUTS = ("slip_logit", "probe_logits")
 
@@ -97,6 +97,17 @@ def parity(model: nn.Module, path: Path, ds: Dataset, batch_sizes=(1, 7), tol: f
     return worst
 
 
+def _check_log_offsets(model: nn.Module, ds: Dataset) -> None:
+    """A model with `log_inputs` carries the normalisation it was trained with; the spec embedded beside it is what
+    the live windowing standardises with, so the two must agree (else its log channels are of wrong raw values)."""
+    for m in getattr(getattr(model, "cfg", None), "log_inputs", None) or []:
+        want = log_offsets(m, ds.spec.get("normalization") or {}, int(ds.inputs[m].shape[-1]))
+        have = getattr(model, f"log_offset_{m}").detach().cpu()
+        if not torch.allclose(have, want, rtol=1e-5, atol=1e-6):
+            raise ValueError(f"model.log_inputs: the model's {m!r} normalisation is not the one of {ds.root}'s spec "
+                             f"(normalised for {ds.normalized_for!r}): export with the dataset it was trained on")
+
+
 def export(
     model: nn.Module,
     ds: Dataset,
@@ -126,6 +137,7 @@ def export(
     missing = [n for n in names if n not in ds.inputs]
     if missing:
         raise ValueError(f"dataset {ds.root} lacks the model's modalities {missing}")
+    _check_log_offsets(model, ds)
     example = batch_tensors(ds, names, np.arange(min(3, len(ds))) if len(ds) >= 2 else np.array([0, 0]))
     tmp = path.with_suffix(".onnx.inprogress")
     _export_onnx(model, example, tmp)

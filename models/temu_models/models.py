@@ -30,7 +30,8 @@ Encoders (`encoders.py`): images → `ImageCNN` (`cfg.encoder == "cnn"`) or a fr
 readings); `proprio` → `ProprioMLP` (transformers) or `FtFeaturizer` (rnn_fusion, pool_mlp: R2 §2.1.4 "exact same
 model"). Transformer blocks and heads use `cfg.dropout`. `cfg.motion` (images) appends each timestep's
 difference to the previous one, `cfg.tare` (ft, proprio) each reading's difference to the window's first present
-timestep, as extra channels before the encoder.
+timestep, `cfg.log_inputs` (ft, proprio) the raw readings (and tared differences) on a signed log scale (`signed_log`),
+as extra channels before the encoder.
 
 Parts the recipes use (`recipes.py`): `model.head` (the slip head: a `Linear(D, 1)`, or a `Sequential` ending in
 one; forward returns `head(z).squeeze(-1)`), `model.probes` (ModuleDict name → `Linear(D, 1)`),
@@ -70,6 +71,8 @@ def make_encoder(cfg: ModelConfig, name: str, shape: tuple[int, ...], flat_serie
     step = shape[1:]
     if name in (cfg.tare or []):
         step = (*step[:-1], step[-1] * 2)
+    if name in (cfg.log_inputs or []):
+        step = (*step[:-1], step[-1] * 2)
     if name in IMAGE_INPUTS:
         if cfg.encoder == "cnn":
             return ImageCNN(step[0] * (2 if name in (cfg.motion or []) else 1), cfg.embed_dim)
@@ -96,6 +99,29 @@ def tared(x: Tensor, mask: Tensor | None) -> Tensor:
     return (x - ref) * mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))
 
 
+LOG_SCALE = 0.1  # signed_log's unit, in standard deviations of the channel
+
+
+def signed_log(u: Tensor) -> Tensor:
+    """`sign(u)·log1p(|u| / LOG_SCALE)` for `u` in standard deviations: log|u| + const well above 0.1 std (a ratio
+    of two readings is a difference), continuous and odd through 0 (noise about zero stays small)."""
+    return torch.sign(u) * torch.log1p(torch.abs(u) / LOG_SCALE)
+
+
+def log_offsets(name: str, normalization: dict, channels: int) -> Tensor:
+    """`mean / std` of input `name` from a spec's `normalization`: the standardised value plus it is the raw value
+    in standard deviations, what `signed_log` takes."""
+    try:
+        mean = torch.as_tensor(normalization[f"{name}_mean"], dtype=torch.float32)
+        std = torch.as_tensor(normalization[f"{name}_std"], dtype=torch.float32)
+    except KeyError as e:
+        raise ConfigError(f"model.log_inputs: the dataset's normalisation has no {e.args[0]}") from None
+    if mean.shape != (channels,) or std.shape != (channels,) or not bool((std > 0).all()):
+        raise ConfigError(f"model.log_inputs: the normalisation of {name!r} has {list(mean.shape)} means / "
+                          f"{list(std.shape)} stds, expected {channels} positive stds")
+    return mean / std
+
+
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
     """`x [B, T, D]`, `mask [B, T]` → `[B, D]`: mean over unmasked timesteps (zeros when all are masked)."""
     return (x * mask.unsqueeze(-1)).sum(dim=1) / mask.sum(dim=1, keepdim=True).clamp(min=1.0)
@@ -106,13 +132,20 @@ class SlipModel(nn.Module):
 
     kind = ""
 
-    def __init__(self, cfg: ModelConfig, shapes: dict[str, tuple[int, ...]], flat_series: bool = False):
+    def __init__(self, cfg: ModelConfig, shapes: dict[str, tuple[int, ...]], flat_series: bool = False,
+                 normalization: dict | None = None):
         super().__init__()
         self.cfg = cfg
         self.modalities: list[str] = [m for m in INPUT_ORDER if m in cfg.modalities]
         self.shapes = {m: shapes[m] for m in self.modalities}
         self.timesteps = self.shapes[self.modalities[0]][0]
         self.encoders = nn.ModuleDict({m: make_encoder(cfg, m, self.shapes[m], flat_series) for m in self.modalities})
+        if cfg.log_inputs and normalization is None:
+            raise ConfigError("model.log_inputs: needs the dataset's normalisation (a spec with `normalization`) to "
+                              "recover the raw readings")
+        for m in cfg.log_inputs or []:
+            # A buffer, so a checkpoint and the exported graph carry the statistics the model was trained with.
+            self.register_buffer(f"log_offset_{m}", log_offsets(m, normalization, self.shapes[m][-1]))
 
     def encode(self, m: str, x: Tensor, mask: Tensor | None = None) -> Tensor:
         """`[B, T, *step]` → `[B, T, D]` (T folded into the batch for the encoder). For an image input named in
@@ -123,6 +156,16 @@ class SlipModel(nn.Module):
         step = self.shapes[m][1:]
         if m in (self.cfg.tare or []):
             x = torch.cat([x, tared(x, mask)], dim=-1)
+            step = (*step[:-1], step[-1] * 2)
+        if m in (self.cfg.log_inputs or []):
+            # The raw value in stds (the tared difference is one already: the mean cancels); zero where masked.
+            offset = getattr(self, f"log_offset_{m}")
+            if m in (self.cfg.tare or []):
+                offset = torch.cat([offset, torch.zeros_like(offset)])
+            logs = signed_log(x + offset)
+            if mask is not None:
+                logs = logs * mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))
+            x = torch.cat([x, logs], dim=-1)
             step = (*step[:-1], step[-1] * 2)
         if m in (self.cfg.motion or []):
             prev = torch.cat([x[:, :1], x[:, :-1]], dim=1)
@@ -164,8 +207,8 @@ class SlipModel(nn.Module):
 class PoolMLP(SlipModel):
     kind = "pool_mlp"
 
-    def __init__(self, cfg, shapes):
-        super().__init__(cfg, shapes, flat_series=True)
+    def __init__(self, cfg, shapes, normalization=None):
+        super().__init__(cfg, shapes, flat_series=True, normalization=normalization)
         m = self.modalities[0]
         d = self.encoders[m].out_dim
         self.head = nn.Sequential(nn.Linear(d, cfg.mlp_hidden), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout), nn.Linear(cfg.mlp_hidden, 1))
@@ -180,8 +223,8 @@ class PoolMLP(SlipModel):
 class RNNFusion(SlipModel):
     kind = "rnn_fusion"
 
-    def __init__(self, cfg, shapes):
-        super().__init__(cfg, shapes, flat_series=True)
+    def __init__(self, cfg, shapes, normalization=None):
+        super().__init__(cfg, shapes, flat_series=True, normalization=normalization)
         proj = cfg.projections or {}
         for m, w in proj.items():
             if int(w) < 1:
@@ -225,8 +268,8 @@ def _padding(mask: Tensor) -> Tensor:
 class _TokenModel(SlipModel):
     """Encoders + a Linear to d_model per modality, learned temporal embeddings."""
 
-    def __init__(self, cfg, shapes):
-        super().__init__(cfg, shapes, flat_series=False)
+    def __init__(self, cfg, shapes, normalization=None):
+        super().__init__(cfg, shapes, flat_series=False, normalization=normalization)
         self.tok = nn.ModuleDict({m: nn.Linear(self.encoders[m].out_dim, cfg.d_model) for m in self.modalities})
         self.time = nn.Parameter(torch.randn(1, self.timesteps, cfg.d_model) * 0.02)
 
@@ -240,8 +283,8 @@ class _TokenModel(SlipModel):
 class Transformer(_TokenModel):
     kind = "transformer"
 
-    def __init__(self, cfg, shapes):
-        super().__init__(cfg, shapes)
+    def __init__(self, cfg, shapes, normalization=None):
+        super().__init__(cfg, shapes, normalization=normalization)
         M = len(self.modalities)
         self.modality = nn.Parameter(torch.randn(1, M, 1, cfg.d_model) * 0.02)
         self.cls_token = nn.Parameter(torch.randn(1, 1, cfg.d_model) * 0.02)
@@ -286,8 +329,8 @@ class _CrossBlock(nn.Module):
 class Bottleneck(_TokenModel):
     kind = "bottleneck"
 
-    def __init__(self, cfg, shapes):
-        super().__init__(cfg, shapes)
+    def __init__(self, cfg, shapes, normalization=None):
+        super().__init__(cfg, shapes, normalization=normalization)
         d = cfg.d_model
         self.cls = nn.ParameterDict({m: nn.Parameter(torch.randn(1, 1, d) * 0.02) for m in self.modalities})
         self.modal = nn.ModuleDict({m: _encoder(cfg, cfg.layers) for m in self.modalities})
@@ -322,12 +365,19 @@ class Bottleneck(_TokenModel):
 KINDS: dict[str, type[SlipModel]] = {"pool_mlp": PoolMLP, "rnn_fusion": RNNFusion, "transformer": Transformer, "bottleneck": Bottleneck}
 
 
-def build_model(cfg: ModelConfig, shapes: dict[str, list[int]]) -> SlipModel:
-    """The model `cfg` describes for a dataset whose inputs have `shapes` (`dataset.info["inputs"]`: name → [T, ...]).
+def build_model(cfg: ModelConfig, shapes: dict[str, list[int]], normalization: dict | None = None) -> SlipModel:
+    """The model `cfg` describes for a dataset whose inputs have `shapes` (`dataset.info["inputs"]`: name → [T, ...]);
+    `normalization` (the dataset spec's, `model_for` passes it) is needed by `cfg.log_inputs` only.
     Raises ConfigError (naming the field) for a config that cannot be built, before any training."""
     cfg.validate(list(shapes))
     ordered = [m for m in INPUT_ORDER if m in cfg.modalities]
-    return KINDS[cfg.kind](cfg, _check_shapes(ordered, shapes))
+    return KINDS[cfg.kind](cfg, _check_shapes(ordered, shapes), normalization=normalization)
+
+
+def model_for(cfg: ModelConfig, dataset) -> SlipModel:
+    """`build_model` for `dataset` (a `data.Dataset`, already `for_split` the run's rule): its input shapes and the
+    normalisation its ft / proprio are standardised with."""
+    return build_model(cfg, dataset.info["inputs"], normalization=dataset.spec.get("normalization"))
 
 
 class ExportWrapper(nn.Module):

@@ -31,7 +31,7 @@ The checkpoint (`OUT/checkpoint.pt`, written to a temporary file and `os.replace
 
 | key | content |
 |---|---|
-| `model` | state dict of the best-by-val model, loadable into `build_model(cfg.model, shapes)` (τ-normalised and collapsed when `tau_norm`); the last state when there is no val part |
+| `model` | state dict of the best-by-val model, loadable into `models.model_for(cfg.model, dataset)` (τ-normalised and collapsed when `tau_norm`); the last state when there is no val part |
 | `train_model`, `optimizer`, `stage`, `rng` | the training state at `iteration` (training-form model), for `--resume` |
 | `iteration` | iterations done |
 | `best_val`, `best_iteration` | best val loss (pos-weighted BCE) and where |
@@ -312,8 +312,8 @@ def train(
 ) -> TrainResult:
     """Trains `cfg` on `dataset`'s `cfg.train.split` train part, selects on its val part, checkpoints to
     `out_dir/checkpoint.pt`. Every config/dataset/checkpoint problem is raised (ConfigError, DatasetError)
-    before the first iteration. `build_model` defaults to `temu_models.models.build_model` (a hook for
-    tests and custom models)."""
+    before the first iteration. `build_model`: a `(cfg, shapes)` hook for tests and custom models; without it the
+    model is `temu_models.models.model_for(cfg.model, dataset)`."""
     out_dir = Path(out_dir)
     ckpt_path = out_dir / CHECKPOINT
     t = cfg.train
@@ -352,10 +352,12 @@ def train(
             raise ConfigError(f"--resume: {ckpt_path}: unreadable checkpoint ({e})") from None
         _check_resume(ck, dataset, cfg, ckpt_path)
 
-    if build_model is None:
-        from .models import build_model  # noqa: PLC0415 — models.py is optional at import time
     _seed_everything(t.seed)
-    model = build_model(cfg.model, dataset.info["inputs"])
+    if build_model is None:
+        from .models import model_for  # noqa: PLC0415 — models.py is optional at import time
+        model = model_for(cfg.model, dataset)
+    else:
+        model = build_model(cfg.model, dataset.info["inputs"])
     names = list(model.modalities)
     missing = [n for n in names if n not in dataset.inputs]
     if missing:

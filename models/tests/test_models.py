@@ -11,7 +11,7 @@ from torch import nn
 
 from temu_models.config import ConfigError, ModelConfig
 from temu_models.encoders import FeatureCache, FrameEncoder, FrozenBackbone, ResNet50
-from temu_models.models import ExportWrapper, SlipModel, build_model, tared
+from temu_models.models import LOG_SCALE, ExportWrapper, SlipModel, build_model, signed_log, tared
 
 torch.set_num_threads(1)
 
@@ -34,7 +34,13 @@ VARIANTS = {
     "bottleneck_motion": dict(kind="bottleneck", motion=["tactile", "rgb"]),
     "bottleneck_tare": dict(kind="bottleneck", tare=["ft", "proprio"]),
     "rnn_lstm_tare": dict(kind="rnn_fusion", tare=["ft"]),
+    "bottleneck_log_tare": dict(kind="bottleneck", tare=["ft"], log_inputs=["ft", "proprio"]),
+    "rnn_lstm_log": dict(kind="rnn_fusion", log_inputs=["ft"]),
 }
+# A normalisation like a spec's (per-channel means and positive stds), for `log_inputs`.
+NORM = {"ft_mean": [0.4, -0.2, 9.0, 0.01, -0.02, 0.0], "ft_std": [0.5, 0.5, 3.0, 0.02, 0.02, 0.01],
+        "proprio_mean": [0.1 * i for i in range(12)] + [0.04, 12.0, 14.0],
+        "proprio_std": [0.5] * 12 + [0.02, 6.0, 6.0]}
 
 
 def tiny_cfg(**kw) -> ModelConfig:
@@ -45,7 +51,7 @@ def tiny_cfg(**kw) -> ModelConfig:
 
 def make_model(name: str) -> SlipModel:
     torch.manual_seed(0)
-    return build_model(tiny_cfg(**VARIANTS[name]), SHAPES)
+    return build_model(tiny_cfg(**VARIANTS[name]), SHAPES, normalization=NORM)
 
 
 def batch(model: SlipModel, B: int, seed: int = 1, partial_masks: bool = True):
@@ -262,6 +268,62 @@ def test_tare_is_the_difference_to_the_first_present_timestep_and_needs_a_series
     plain = build_model(tiny_cfg(kind="bottleneck", modalities=["proprio"]), SHAPES)
     tare = build_model(tiny_cfg(kind="bottleneck", modalities=["proprio"], tare=["proprio"]), SHAPES)
     assert tare.encoders["proprio"].net[0].in_features == 2 * plain.encoders["proprio"].net[0].in_features == 30
+
+
+def test_log_inputs_are_the_raw_readings_on_a_signed_log_scale_and_need_the_normalisation():
+    for logs, ok in ((["rgb"], False), (["ft", "ft"], False), (["proprio"], True), (["ft", "proprio"], True)):
+        cfg = tiny_cfg(kind="bottleneck", log_inputs=logs)
+        if ok:
+            cfg.validate()
+        else:
+            with pytest.raises(ConfigError, match="model.log_inputs"):
+                cfg.validate()
+    cfg = tiny_cfg(kind="bottleneck", modalities=["ft", "proprio"], tare=["ft"], log_inputs=["ft", "proprio"])
+    with pytest.raises(ConfigError, match="normalisation"):
+        build_model(cfg, SHAPES)
+    with pytest.raises(ConfigError, match="proprio"):
+        build_model(cfg, SHAPES, normalization={**NORM, "proprio_std": [0.0] * 15})
+    with pytest.raises(ConfigError, match="ft_mean"):
+        build_model(cfg, SHAPES, normalization={k: v for k, v in NORM.items() if k != "ft_mean"})
+    model = build_model(cfg, SHAPES, normalization=NORM).eval()
+    assert model.encoders["ft"].net[0].in_channels == 4 * 6 and model.encoders["proprio"].net[0].in_features == 30
+    # By hand: the encoder of proprio sees [z, signed_log(raw / std)] with raw = z·std + mean, zero where masked.
+    seen = {}
+    model.encoders["proprio"].register_forward_hook(lambda mod, args, out: seen.__setitem__("proprio", args[0]))
+    model.encoders["ft"].register_forward_hook(lambda mod, args, out: seen.__setitem__("ft", args[0]))
+    g = torch.Generator().manual_seed(5)
+    mean, std = torch.tensor(NORM["proprio_mean"]), torch.tensor(NORM["proprio_std"])
+    raw = mean + std * torch.randn(2, T, 15, generator=g)
+    mask = torch.tensor([[1.0, 1.0, 0.0, 1.0], [1.0, 1.0, 1.0, 1.0]])
+    z = (raw - mean) / std * mask.unsqueeze(-1)
+    with torch.no_grad():
+        model.encode("proprio", z, mask)
+    got = seen["proprio"].reshape(2, T, 30)
+    assert torch.allclose(got[..., :15], z)
+    assert torch.allclose(got[1, :, 15:], torch.sign(raw[1]) * torch.log1p(torch.abs(raw[1] / std) / LOG_SCALE), atol=1e-5)
+    assert torch.count_nonzero(got[0, 2]) == 0
+    # What the scale is for: well above LOG_SCALE stds it is log|raw| + a constant per channel, so a ratio of two
+    # readings (grip force against weight) is a difference the first linear layer can form, at any magnitude.
+    a, b = torch.tensor([20.0, 200.0]), torch.tensor([10.0, 100.0])
+    assert torch.allclose(signed_log(a) - signed_log(b), torch.full((2,), np.log(2.0)), atol=0.01)
+    assert torch.allclose(signed_log(-a), -signed_log(a)) and signed_log(torch.zeros(1)).item() == 0.0
+    # ft tared and logged: [z, Δz, signed_log(raw / std), signed_log(Δz)] — the tared difference is in stds already.
+    f_mean, f_std = torch.tensor(NORM["ft_mean"]), torch.tensor(NORM["ft_std"])
+    f_raw = f_mean + f_std * torch.randn(2, T, 5, 6, generator=g)
+    fz = (f_raw - f_mean) / f_std
+    with torch.no_grad():
+        model.encode("ft", fz, None)
+    got = seen["ft"].reshape(2, T, 5, 24)
+    step = fz - fz[:, :1].mean(dim=2, keepdim=True)
+    assert torch.allclose(got[..., 6:12], step, atol=1e-5)
+    assert torch.allclose(got[..., 12:18], signed_log(f_raw / f_std), atol=1e-4)
+    assert torch.allclose(got[..., 18:], signed_log(step), atol=1e-4)
+    # The statistics travel in the state dict (a checkpoint rebuilt on another dataset's spec gets the trained ones).
+    sd = model.state_dict()
+    assert torch.allclose(sd["log_offset_proprio"], mean / std)
+    other = build_model(cfg, SHAPES, normalization={**NORM, "proprio_mean": [0.0] * 15})
+    other.load_state_dict(sd)
+    assert torch.allclose(other.log_offset_proprio, mean / std)
 
 
 def test_build_model_rejects_unknown_or_absent_modality():

@@ -516,6 +516,35 @@ def test_with_the_real_models_if_present(tmp_path):
         assert len(res.history) == 6 and set(res.history[0]["rho"]) == {"ft", "proprio"}
 
 
+def test_log_inputs_train_with_the_datasets_normalisation_and_export_only_beside_it(tmp_path):
+    models = pytest.importorskip("temu_models.models")
+    from temu_models.export import export
+
+    norm = {"ft_mean": [0.1, 0.2, 9.0, 0.0, 0.01, -0.01], "ft_std": [0.5, 0.5, 2.0, 0.02, 0.02, 0.02],
+            "proprio_mean": [0.0] * 12 + [0.05, 15.0, 15.0], "proprio_std": [1.0] * 12 + [0.02, 5.0, 5.0]}
+    ds = synthetic(120, spec_extra={"normalization": norm})
+    cfg = small_cfg(iterations=4, log_every=2)
+    cfg.model = ModelConfig(kind="bottleneck", modalities=["ft", "proprio"], tare=["ft"], log_inputs=["ft", "proprio"],
+                            embed_dim=8, mlp_hidden=8, d_model=8, heads=2, layers=1, ff_dim=8, bottleneck_tokens=2,
+                            bottleneck_layers=1)
+    # Without the normalisation the raw readings cannot be recovered: refused before any training.
+    with pytest.raises(ConfigError, match="normalisation"):
+        train(synthetic(120), cfg, tmp_path / "bare", progress=False)
+    assert not (tmp_path / "bare" / "checkpoint.pt").exists()
+    res = train(ds, cfg, tmp_path / "run", progress=False)
+    want = torch.tensor(norm["proprio_mean"]) / torch.tensor(norm["proprio_std"])
+    assert torch.allclose(ck_of(res.checkpoint)["model"]["log_offset_proprio"], want)
+    fresh = models.model_for(cfg.model, ds)
+    fresh.load_state_dict(ck_of(res.checkpoint)["model"])
+    # Exported beside another normalisation, the log channels would be of wrong raw values: refused.
+    other = synthetic(120, spec_extra={"normalization": {**norm, "proprio_mean": [0.0] * 15}})
+    with pytest.raises(ValueError, match="log_inputs"):
+        export(res.model, other, tmp_path / "other.onnx", name="log", version="0")
+    assert not (tmp_path / "other.onnx").exists()
+    out = export(res.model, ds, tmp_path / "log.onnx", name="log", version="0")
+    assert out["parity_max_abs"] < 1e-4
+
+
 # ----------------------------------------------------------------------------- modality dropout
 
 
