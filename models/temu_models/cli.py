@@ -247,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     cv.add_argument("--unseen-oracle", default=None, metavar="CSV",
                     help="the simulator's `calibrate` CSV of the archive's episodes (`calibrate EPISODES CONFIG CSV "
                          "--seed S`): also score the observable oracle of an unseen object per fold")
+    cv.add_argument("--no-val", action="store_true",
+                    help="no val part: every fold but the test one trains, for the config's train.iterations, and the "
+                         "last state is scored (no model selection)")
     d = sub.add_parser("default", help="train, evaluate, export the shipped default model and write its card")
     d.add_argument("--dataset", required=True)
     d.add_argument("--out", default="models/default")
@@ -300,9 +303,9 @@ def _run(a) -> int:
             unseen = unseen_object_oracle(ds, a.unseen_oracle)
         command = (f"temu-models crossval --dataset {a.dataset} --config {a.config} --out {a.out}"
                    + (f" --folds {a.folds}" if a.folds != 6 else "") + (f" --seed {a.seed}" if a.seed else "")
-                   + (f" --unseen-oracle {a.unseen_oracle}" if a.unseen_oracle else ""))
+                   + (f" --unseen-oracle {a.unseen_oracle}" if a.unseen_oracle else "") + (" --no-val" if a.no_val else ""))
         result = crossval(ds, cfg, Path(a.out), k=a.folds, seed=a.seed, progress=True, command=command,
-                          unseen_oracle=unseen)
+                          unseen_oracle=unseen, val=not a.no_val)
         print(markdown(result))
         return 0
     # Scores, exports, the report and the probes are on the decision windows.

@@ -87,16 +87,13 @@ class ModelConfig:
                 raise ConfigError(f"model.motion: {m!r} is not one of the model's image modalities")
             if self.encoder != "cnn":
                 raise ConfigError("model.motion: needs the cnn encoder")
-        for m in self.tare or []:
-            if m not in self.modalities or m in IMAGE_INPUTS:
-                raise ConfigError(f"model.tare: {m!r} is not one of the model's series modalities (ft, proprio)")
-        if len(set(self.tare or [])) != len(self.tare or []):
-            raise ConfigError("model.tare: listed twice")
-        for m in self.log_inputs or []:
-            if m not in self.modalities or m in IMAGE_INPUTS:
-                raise ConfigError(f"model.log_inputs: {m!r} is not one of the model's series modalities (ft, proprio)")
-        if len(set(self.log_inputs or [])) != len(self.log_inputs or []):
-            raise ConfigError("model.log_inputs: listed twice")
+        for field in ("tare", "log_inputs"):  # both transform a series input in its encoder
+            listed = getattr(self, field) or []
+            for m in listed:
+                if m not in self.modalities or m in IMAGE_INPUTS:
+                    raise ConfigError(f"model.{field}: {m!r} is not one of the model's series modalities (ft, proprio)")
+            if len(set(listed)) != len(listed):
+                raise ConfigError(f"model.{field}: listed twice")
         if self.rnn not in ("lstm", "gru"):
             raise ConfigError(f"model.rnn: {self.rnn!r} is not lstm or gru")
         if self.projections is not None:

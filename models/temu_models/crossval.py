@@ -1,6 +1,6 @@
 """`temu-models crossval`: a run config's leave-objects-out accuracy over every object, not over 4.
 
-    temu-models crossval --dataset D --config run.json --out OUT [--folds 6] [--seed 0]
+    temu-models crossval --dataset D --config run.json --out OUT [--folds 6] [--seed 0] [--no-val]
 
 The dataset's objects split holds out 4 of the 26 objects for test (and 4 for val), so a model's score on it
 says as much about those 4 objects as about unseen objects: over the probes' 6 object folds
@@ -11,6 +11,12 @@ test part, fold f + 1's (mod k) the val part (model selection, as in `train`), t
 over the present timesteps of its decision windows, a constant channel keeping std 1, as `temu dataset build`
 computes its specs' — from the windows the run trains on, so no val or test value enters), installed as the
 fold dataset's `objects` rule. The config's `train.split` must be `objects`.
+
+`--no-val` (`val=False`): no val part — fold f's objects are the test part and every other fold trains (k − 1
+folds, a quarter more objects at k = 6), for exactly the config's `train.iterations`, the last state kept (`train`
+without a val part); the fold's result has no val scores and best iteration −1. This measures what selection on
+4–5 val objects costs against what more training objects bring; the iteration count is the config's, chosen
+before any fold is scored.
 
 `OUT/fold-<f>/` holds each fold's run (`checkpoint.pt`, `history.json`, `result.json`); a rerun into the same
 folder reuses every fold finished for this dataset and config and continues an unfinished one from its last
@@ -39,9 +45,11 @@ from .metrics import evaluate, observable_oracle_accuracy, oracle_accuracy
 NUMERIC = ("ft", "proprio")
 
 
-def fold_parts(fold: np.ndarray, f: int, k: int) -> np.ndarray:
-    """Each window's part for fold `f` of `k`: test = fold f, val = fold (f + 1) mod k, train = the rest."""
-    return np.where(fold == f, "test", np.where(fold == (f + 1) % k, "val", "train"))
+def fold_parts(fold: np.ndarray, f: int, k: int, val: bool = True) -> np.ndarray:
+    """Each window's part for fold `f` of `k`: test = fold f, val = fold (f + 1) mod k (none when not `val`),
+    train = the rest."""
+    held = (fold == (f + 1) % k) if val else np.zeros(len(fold), bool)
+    return np.where(fold == f, "test", np.where(held, "val", "train"))
 
 
 def _stats(raw: np.ndarray, mask: np.ndarray) -> tuple[list[float], list[float]]:
@@ -57,20 +65,20 @@ def _stats(raw: np.ndarray, mask: np.ndarray) -> tuple[list[float], list[float]]
     return [float(np.float32(x)) for x in mean], [float(np.float32(x)) for x in std]
 
 
-def fold_dataset(ds: Dataset, fold: np.ndarray, f: int, k: int) -> Dataset:
-    """The dataset with fold `f`'s parts as its `objects` rule and `ft` / `proprio` standardised with the
+def fold_dataset(ds: Dataset, fold: np.ndarray, f: int, k: int, val: bool = True) -> Dataset:
+    """The dataset with fold `f`'s parts (`fold_parts`) as its `objects` rule and `ft` / `proprio` standardised with the
     statistics of that rule's training windows (the spec's normalisation replaced: the checkpoint records it)."""
     if not ds.raw:
         raise DatasetError(f"{ds.root}: cross-validation needs the frames layout's raw ft / proprio values "
                            "(dataset version 2: rebuild it with `temu dataset build`)")
-    parts = fold_parts(fold, f, k)
+    parts = fold_parts(fold, f, k, val)
     train = parts == "train"
     norm = dict(ds.spec.get("normalization") or {})
     for name in NUMERIC:
         if name in ds.raw:
             norm[f"{name}_mean"], norm[f"{name}_std"] = _stats(ds.raw[name][train], ds.masks[name][train])
     spec = {**ds.spec, "normalization": norm}
-    spec_id = f"objects-fold-{f}-of-{k}"
+    spec_id = f"objects-fold-{f}-of-{k}" + ("" if val else "-no-val")
     info = {**ds.info, "spec_id": spec_id, "split_specs": {"objects": spec_id}}
     base = Dataset(root=ds.root, spec=spec, info=info, inputs=ds.inputs,
                    masks=ds.masks, labels=ds.labels, splits={**ds.splits, "objects": parts}, meta=ds.meta, hash=ds.hash,
@@ -139,10 +147,11 @@ def _summary(res: dict) -> dict:
 
 
 def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int = 0, progress: bool = False,
-             build_model=None, command: str = "", unseen_oracle: np.ndarray | None = None) -> dict:
+             build_model=None, command: str = "", unseen_oracle: np.ndarray | None = None, val: bool = True) -> dict:
     """Trains `cfg` on each of `k` object folds of `ds` (decision windows; `data.load_for` for pre-decision
     rows), scores each on its fold's test objects, writes `out/crossval.json` and `out/CROSSVAL.md` (ending with
-    `command`, the one that reruns it, when given). `unseen_oracle`: each window's unseen-object oracle
+    `command`, the one that reruns it, when given). `val=False`: no val part, every other fold trains for the
+    config's iterations (`--no-val`, the module's docstring). `unseen_oracle`: each window's unseen-object oracle
     (`unseen_object_oracle`), scored beside the others per fold and pooled. `build_model`: `train`'s hook (tests)."""
     from .probe import _folds
     from .report import _cached, _resume_point
@@ -151,8 +160,9 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
     if cfg.train.split != "objects":
         raise ConfigError(f"train.split: cross-validation is over object folds; the config says {cfg.train.split!r}, "
                           "set it to \"objects\"")
-    if k < 3:
-        raise ConfigError(f"--folds: at least 3 (a test fold, a val fold and one to train on), not {k}")
+    if k < (3 if val else 2):
+        raise ConfigError(f"--folds: at least 3 (a test fold, a val fold and one to train on), not {k}" if val else
+                          f"--folds: at least 2 (a test fold and one to train on), not {k}")
     try:
         fold_of, fold = _folds(ds, k, seed)
         # The rows every score is on (`Dataset.split`: pre-decision rows only train).
@@ -165,10 +175,10 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
     out.mkdir(parents=True, exist_ok=True)
     folds = []
     for f in range(k):
-        fds = fold_dataset(ds, fold, f, k)
+        fds = fold_dataset(ds, fold, f, k, val)
         run_dir = out / f"fold-{f}"
         objects = sorted(o for o, i in fold_of.items() if i == f)
-        val_objects = sorted(o for o, i in fold_of.items() if i == (f + 1) % k)
+        val_objects = sorted(o for o, i in fold_of.items() if i == (f + 1) % k) if val else []
         cached = _cached(run_dir, fds, cfg)
         if cached is not None and (cached.get("objects"), cached.get("val_objects")) != (objects, val_objects):
             cached = None  # another deal of the objects (--folds or --seed changed): trained again
@@ -176,12 +186,13 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
             t0 = time.time()
             at = _resume_point(run_dir, fds, cfg)
             res = train(fds, cfg, run_dir, progress=progress, resume=at is not None, build_model=build_model)
-            val, test = fds.split("objects", "val"), fds.split("objects", "test")
+            held, test = fds.split("objects", "val"), fds.split("objects", "test")
             cached = {
                 "fold": f, "objects": objects, "val_objects": val_objects,
                 "dataset_hash": ds.hash, "config": asdict(cfg), "best_val_loss": res.best_val,
                 "best_iteration": res.best_iteration,
-                "val": _summary(evaluate(res.model, val)), "test": _summary(evaluate(res.model, test)),
+                "val": _summary(evaluate(res.model, held)) if len(held) else None,
+                "test": _summary(evaluate(res.model, test)),
                 "observable_oracle_accuracy": observable_oracle_accuracy(test), "oracle_accuracy": oracle_accuracy(test),
                 "majority": float(np.mean(test.labels == float(fds.split("objects", "train").labels.mean() >= 0.5))),
                 "seconds": round(time.time() - t0, 1),
@@ -197,7 +208,7 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
             cached = {**cached, "unseen_object_oracle_accuracy": _oracle_hits(unseen_oracle[test], ds.labels[test])}
         folds.append(cached)
     result = summarise(folds, ds.select(decision), cfg, k, seed,
-                       None if unseen_oracle is None else unseen_oracle[decision])
+                       None if unseen_oracle is None else unseen_oracle[decision], val=val)
     (out / "crossval.json").write_text(json.dumps(result, indent=1) + "\n")
     tail = f"\nRerun (finished folds are reused):\n\n```sh\n{command}\n```\n" if command else ""
     (out / "CROSSVAL.md").write_text(markdown(result) + tail)
@@ -235,7 +246,7 @@ def _gaps(folds: list[dict], key: str) -> dict | None:
 
 
 def summarise(folds: list[dict], ds: Dataset, cfg: RunConfig, k: int, seed: int,
-              unseen_oracle: np.ndarray | None = None) -> dict:
+              unseen_oracle: np.ndarray | None = None, val: bool = True) -> dict:
     n = np.array([r["test"]["n"] for r in folds], float)
     acc = np.array([r["test"]["accuracy"] for r in folds])
     unseen = {}
@@ -243,7 +254,7 @@ def summarise(folds: list[dict], ds: Dataset, cfg: RunConfig, k: int, seed: int,
         unseen = {"unseen_object_oracle_accuracy": _oracle_hits(unseen_oracle, ds.labels),
                   "minus_unseen_object_oracle": _gaps(folds, "unseen_object_oracle_accuracy")}
     return {
-        "dataset": str(ds.root), "dataset_hash": ds.hash, "config": asdict(cfg), "k": k, "seed": seed,
+        "dataset": str(ds.root), "dataset_hash": ds.hash, "config": asdict(cfg), "k": k, "seed": seed, "val": val,
         "n": int(n.sum()),
         "accuracy": float(np.dot(acc, n) / n.sum()), "fold_sd": float(np.std(acc, ddof=1)),
         "majority": float(np.dot([r["majority"] for r in folds], n) / n.sum()),
@@ -275,7 +286,9 @@ def markdown(r: dict) -> str:
         "",
         f"Dataset `{r['dataset']}` (sha256 `{r['dataset_hash']}`), {r['k']} object folds (seed {r['seed']}); model "
         f"`{m['kind']}` on {', '.join(m['modalities'])}, {r['config']['train']['iterations']} iterations, "
-        f"train.seed {r['config']['train']['seed']}.",
+        f"train.seed {r['config']['train']['seed']}"
+        + (", **no val part**: every other fold trains and the last iteration's model is scored (`--no-val`)."
+           if r.get("val") is False else "."),
         "",
         f"Accuracy pooled over the {r['n']} decision windows (each a test window once): **{_pct(r['accuracy'])}** "
         f"(± {100 * r['fold_sd']:.1f} over folds); observable oracle {_pct(r['observable_oracle_accuracy'])}, "
@@ -299,7 +312,7 @@ def markdown(r: dict) -> str:
               "|---:|---|---|---:|---:|---:|---:|" + ("---:|" if unseen else "") + "---:|"]
     for f in r["folds"]:
         lines.append(f"| {f['fold']} | {', '.join(f['objects'])} | {', '.join(f['val_objects'])} | {f['test']['n']} | "
-                     f"{_pct(f['val']['accuracy'])} | {_pct(f['test']['accuracy'])} | "
+                     f"{_pct((f['val'] or {}).get('accuracy'))} | {_pct(f['test']['accuracy'])} | "
                      f"{_pct(f['observable_oracle_accuracy'])} | "
                      + (f"{_pct(f.get('unseen_object_oracle_accuracy'))} | " if unseen else "")
                      + f"{f['best_iteration']} |")

@@ -280,33 +280,44 @@ def _hits(xtr: np.ndarray, ytr: np.ndarray, xte: np.ndarray, yte: np.ndarray, se
 
 
 def learning_curve(ds: Dataset, fractions=(0.25, 0.5, 1.0), k: int = OBJECT_FOLDS, seed: int = 0,
-                   folds: list | None = None) -> dict:
-    """Would more labelled episodes of the same simulator help? The `all` probes of `object_folds`, each fold's
-    probes fitted on a share of its training folds' episodes (drawn with `seed`, nested: a smaller share's
-    episodes are among a larger's) and scored on the whole fold; pooled accuracy per share. The features (PCA
-    too) are those of every training window (`fold_features`, or `folds` when given): the share is of the labels.
+                   folds: list | None = None, by: str = "episodes") -> dict:
+    """Would more labelled data of the same simulator help? The `all` probes of `object_folds`, each fold's
+    probes fitted on a share of its training folds' episodes (`by="episodes"`) or of their objects (`by="objects"`,
+    every episode of the objects kept; at least one object) — drawn with `seed`, nested: a smaller share's are
+    among a larger's — and scored on the whole fold; pooled accuracy per share. The features (PCA too) are those
+    of every training window (`fold_features`, or `folds` when given): the share is of the labels.
     A curve still rising at 1 says the probes are short of data; a flat one, that the features lack the
-    information (more episodes would not close a gap to the oracle)."""
+    information (more episodes would not close a gap to the oracle). The objects' curve against the episodes'
+    at the same training windows: steeper says the probes are short of objects (of the variety between them),
+    not of episodes of the objects they have."""
+    if by not in ("episodes", "objects"):
+        raise ValueError(f"learning curve: by must be episodes or objects, not {by!r}")
     fractions = sorted({float(f) for f in fractions})
     if not fractions or not 0.0 < fractions[0] or fractions[-1] > 1.0:
         raise ValueError(f"learning curve: fractions must lie in (0, 1], not {fractions}")
     folds = fold_features(ds, k, seed) if folds is None else folds
-    episode = np.array([f"{r}/{int(e)}" for r, e in zip(ds.meta["robot"], ds.meta["episode"])], dtype=object)
+    if by == "objects":
+        unit = np.asarray(ds.meta["object"], dtype=object)
+    else:
+        unit = np.array([f"{r}/{int(e)}" for r, e in zip(ds.meta["robot"], ds.meta["episode"])], dtype=object)
     y = ds.labels.astype(int)
     rng = np.random.default_rng(seed)
-    rows = {f: {"n_train": 0, "hits": {}} for f in fractions}
+    rows = {f: {"n_train": 0, "n_units": 0, "hits": {}} for f in fractions}
     for te, xtr, xte in folds:
-        eps = episode[~te]
-        distinct = np.unique(eps)
+        units = unit[~te]
+        distinct = np.unique(units)
         order = distinct[rng.permutation(len(distinct))]
         for frac in fractions:
-            keep = np.isin(eps, order[: max(1, int(round(frac * len(distinct))))])
+            kept = order[: max(1, int(round(frac * len(distinct))))]
+            keep = np.isin(units, kept)
             for name, h in _hits(xtr[keep], y[~te][keep], xte, y[te], seed).items():
                 rows[frac]["hits"][name] = rows[frac]["hits"].get(name, 0) + h
             rows[frac]["n_train"] += int(keep.sum())
+            rows[frac]["n_units"] += len(kept)
     n = len(ds)
-    return {"k": k, "seed": seed, "n": n, "observable_oracle_accuracy": observable_oracle_accuracy(ds),
+    return {"k": k, "seed": seed, "n": n, "by": by, "observable_oracle_accuracy": observable_oracle_accuracy(ds),
             "curve": [{"fraction": frac, "mean_train_windows": r["n_train"] / len(folds),
+                       f"mean_train_{by}": r["n_units"] / len(folds),
                        "accuracy": {m: h / n for m, h in r["hits"].items()}} for frac, r in rows.items()]}
 
 

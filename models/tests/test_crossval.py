@@ -117,12 +117,46 @@ def test_crossval_tests_every_window_once_finds_the_information_and_reuses_finis
     assert other.calls == 3
 
 
+def test_without_a_val_part_every_other_fold_trains_for_the_configs_iterations(tmp_path):
+    ds = dataset()
+    _, fold = _folds(ds, 3, 0)
+    fds = cv.fold_dataset(ds, fold, 1, 3, val=False)
+    parts = fds.splits["objects"]
+    assert not (parts == "val").any() and set(parts[fold == 1]) == {"test"} and set(parts[fold != 1]) == {"train"}
+    # The normalisation is the bigger training part's, and the spec says which deal it is.
+    train = parts == "train"
+    mean, _ = cv._stats(ds.raw["ft"][train], ds.masks["ft"][train])
+    assert fds.spec["normalization"]["ft_mean"] == mean != cv.fold_dataset(ds, fold, 1, 3).spec["normalization"]["ft_mean"]
+    assert fds.info["spec_id"] == "objects-fold-1-of-3-no-val"
+
+    cfg = small_cfg(split="objects", iterations=40)
+    r = cv.crossval(ds, cfg, tmp_path / "noval", k=3, build_model=Builds(), val=False)
+    assert r["val"] is False and sum(f["test"]["n"] for f in r["folds"]) == len(ds)
+    assert r["accuracy"] > r["majority"] + 0.15, (r["accuracy"], r["majority"])
+    for f in r["folds"]:  # the last state, trained for exactly the config's iterations, is what is scored
+        ck = torch.load(tmp_path / "noval" / f"fold-{f['fold']}" / "checkpoint.pt", map_location="cpu", weights_only=True)
+        assert f["val"] is None and f["val_objects"] == [] and f["best_iteration"] == -1
+        assert ck["iteration"] == 40 and ck["best_iteration"] == -1
+    md = (tmp_path / "noval" / "CROSSVAL.md").read_text()
+    assert "no val part" in md and "| 0 | " in md and "| — |" in md
+    # Two folds are enough without a val part; a with-val run's finished folds are not taken for these.
+    assert len(cv.crossval(ds, cfg, tmp_path / "two", k=2, build_model=Builds(), val=False)["folds"]) == 2
+    with_val = Builds()
+    cv.crossval(ds, cfg, tmp_path / "noval", k=3, build_model=with_val)
+    assert with_val.calls == 3
+    again = Builds()
+    cv.crossval(ds, cfg, tmp_path / "noval", k=3, build_model=again, val=False)
+    assert again.calls == 3  # the with-val run replaced them: trained again, not mixed up
+
+
 def test_crossval_refuses_what_it_cannot_do(tmp_path):
     ds = dataset()
     with pytest.raises(ConfigError, match="train.split"):
         cv.crossval(ds, small_cfg(split="random"), tmp_path, k=3)
     with pytest.raises(ConfigError, match="at least 3"):
         cv.crossval(ds, small_cfg(split="objects"), tmp_path, k=2)
+    with pytest.raises(ConfigError, match="at least 2"):
+        cv.crossval(ds, small_cfg(split="objects"), tmp_path, k=1, val=False)
     with pytest.raises(ConfigError, match=f"k must be in 2..{OBJECTS}"):
         cv.crossval(ds, small_cfg(split="objects"), tmp_path, k=OBJECTS + 1)
     rows = Dataset(**{**ds.__dict__, "raw": {}})

@@ -235,16 +235,21 @@ def test_motion_needs_an_image_modality_of_the_model_and_the_cnn():
     assert torch.allclose(e_still[0, 0], e_still[0, 1]) and not torch.allclose(e_move[0, 1], e_still[0, 1])
 
 
-def test_tare_is_the_difference_to_the_first_present_timestep_and_needs_a_series_modality():
-    for tare, ok in ((["tactile"], False), (["ft", "ft"], False), (["proprio"], True), (["ft", "proprio"], True)):
-        cfg = tiny_cfg(kind="bottleneck", tare=tare)
+@pytest.mark.parametrize("field", ["tare", "log_inputs"])
+def test_tare_and_log_inputs_take_the_models_series_modalities_once(field):
+    for listed, ok in ((["tactile"], False), (["rgb"], False), (["ft", "ft"], False), (["proprio"], True),
+                       (["ft", "proprio"], True)):
+        cfg = tiny_cfg(kind="bottleneck", **{field: listed})
         if ok:
             cfg.validate()
         else:
-            with pytest.raises(ConfigError, match="model.tare"):
+            with pytest.raises(ConfigError, match=f"model.{field}"):
                 cfg.validate()
-    with pytest.raises(ConfigError, match="model.tare"):
-        tiny_cfg(kind="bottleneck", modalities=["tactile"], tare=["ft"]).validate()
+    with pytest.raises(ConfigError, match=f"model.{field}: 'ft' is not one of the model's"):
+        tiny_cfg(kind="bottleneck", modalities=["tactile"], **{field: ["ft"]}).validate()
+
+
+def test_tare_is_the_difference_to_the_first_present_timestep():
     # By hand: timestep 0 masked, so timestep 1 is the reference (ft: the mean of its readings); masked steps stay 0.
     g = torch.Generator().manual_seed(3)
     x = torch.rand(2, T, 5, 6, generator=g)
@@ -271,13 +276,6 @@ def test_tare_is_the_difference_to_the_first_present_timestep_and_needs_a_series
 
 
 def test_log_inputs_are_the_raw_readings_on_a_signed_log_scale_and_need_the_normalisation():
-    for logs, ok in ((["rgb"], False), (["ft", "ft"], False), (["proprio"], True), (["ft", "proprio"], True)):
-        cfg = tiny_cfg(kind="bottleneck", log_inputs=logs)
-        if ok:
-            cfg.validate()
-        else:
-            with pytest.raises(ConfigError, match="model.log_inputs"):
-                cfg.validate()
     cfg = tiny_cfg(kind="bottleneck", modalities=["ft", "proprio"], tare=["ft"], log_inputs=["ft", "proprio"])
     with pytest.raises(ConfigError, match="normalisation"):
         build_model(cfg, SHAPES)

@@ -142,6 +142,23 @@ def test_the_learning_curve_fits_on_shares_of_each_folds_training_episodes():
             raise AssertionError(f"fractions {bad} accepted")
 
 
+def test_the_object_curve_keeps_every_episode_of_a_share_of_each_folds_training_objects():
+    ds = episodes_dataset()  # 10 objects of 60 windows; k = 4 leaves 7 or 8 training objects per fold
+    lc = probe.learning_curve(ds, fractions=(0.3, 1.0), k=4, seed=1, by="objects")
+    assert lc["by"] == "objects" and [r["fraction"] for r in lc["curve"]] == [0.3, 1.0]
+    some, full = lc["curve"]
+    # Whole objects: the windows are 60 per kept object, and the whole share is `all` on every training window.
+    assert some["mean_train_windows"] == 60 * some["mean_train_objects"] and 2 <= some["mean_train_objects"] <= 3
+    assert full["mean_train_windows"] == len(ds) * 3 / 4 and full["mean_train_objects"] == 10 * 3 / 4
+    assert full["accuracy"] == probe.learning_curve(ds, fractions=(1.0,), k=4, seed=1)["curve"][0]["accuracy"]
+    try:
+        probe.learning_curve(ds, fractions=(1.0,), k=4, by="robots")
+    except ValueError as err:
+        assert "episodes or objects" in str(err)
+    else:
+        raise AssertionError("by='robots' accepted")
+
+
 def test_a_hidden_truth_the_sensors_lack_closes_the_gap_and_a_useless_one_does_not():
     ds = episodes_dataset(seed=3)
     # The sensors say nothing: ft's informative step removed (another draw of the same noise).

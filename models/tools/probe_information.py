@@ -1,9 +1,10 @@
 """Where does a dataset's gap to the observable oracle come from? Two questions of the probes' `all` features
 (`temu_models.probe`), over the probe's leave-objects-out folds:
 
-1. data: the learning curve — the probes fitted on the labels of a share of each fold's training episodes
-   (`--fractions`; the features, PCA too, of all of them). Flat towards 1: more episodes of the same simulator
-   would not close the gap.
+1. data: the learning curves — the probes fitted on the labels of a share of each fold's training episodes, and
+   of a share of its training objects with all their episodes (`--fractions`; the features, PCA too, of all of
+   them). Flat towards 1: more episodes of the same simulator would not close the gap; the objects' curve above
+   the episodes' at the same training windows and still rising at 1: more objects might.
 2. information: the same probes with simulator truths appended that no sensor reads exactly (`--calibrate-csv`:
    the CSV of the simulator's `calibrate` example for the archive's seed, joined by robot and episode and checked
    against the dataset's oracle): the object's mass, the grasp's lever arm, the actual grip force, the friction.
@@ -70,6 +71,14 @@ def markdown(result: dict) -> str:
             lines.append(f"| {r['fraction']:g} | {r['mean_train_windows']:.0f} | {_pct(r['accuracy']['logistic'])} | "
                          f"{_pct(r['accuracy']['boosted'])} |")
         lines += ["", f"Observable oracle: {_pct(lc['observable_oracle_accuracy'])}.", ""]
+    if "object_curve" in result:
+        lines += ["## Learning curve over objects (`all`: every episode of a share of each fold's training objects)", "",
+                  "| share of the training objects | objects (mean per fold) | training windows (mean per fold) "
+                  "| logistic | boosted |", "|---:|---:|---:|---:|---:|"]
+        for r in result["object_curve"]["curve"]:
+            lines.append(f"| {r['fraction']:g} | {r['mean_train_objects']:.1f} | {r['mean_train_windows']:.0f} | "
+                         f"{_pct(r['accuracy']['logistic'])} | {_pct(r['accuracy']['boosted'])} |")
+        lines += [""]
     if "hidden" in result:
         h = result["hidden"]
         lines += ["## `all` with features appended (simulator truths from calibrate's CSV; sensor features recast)", "", "| features | logistic | boosted |", "|---|---:|---:|"]
@@ -108,10 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         folds = probe.fold_features(ds, a.folds, a.seed)  # the features once, for both questions
         if fractions:
             result["learning_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed, folds=folds)
-        if hidden is not None:
-            result["hidden"] = probe.with_hidden(ds, hidden | derived(ds), SETS | DERIVED, a.folds, a.seed, folds=folds)
-        else:
-            result["hidden"] = probe.with_hidden(ds, derived(ds), DERIVED, a.folds, a.seed, folds=folds)
+            result["object_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed, folds=folds, by="objects")
+        # The truths' sets only with calibrate's CSV; the recast sensor features always.
+        result["hidden"] = probe.with_hidden(ds, (hidden or {}) | derived(ds), (SETS if hidden else {}) | DERIVED,
+                                             a.folds, a.seed, folds=folds)
     except (DatasetError, ValueError, OSError) as err:
         print(f"probe_information.py: {err}", file=sys.stderr)
         return 2

@@ -76,6 +76,14 @@ def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_res
     other = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out", str(out),
                     "--folds", "3", "--unseen-oracle", str(tmp_path / "unseen-6.csv"))
     assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
+    # --no-val: every other fold trains (two folds are enough), the last state is scored, the command says so.
+    noval = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out",
+                    str(tmp_path / "noval"), "--folds", "2", "--no-val")
+    assert noval.returncode == 0, noval.stderr[-3000:]
+    r2 = json.loads((tmp_path / "noval" / "crossval.json").read_text())
+    assert r2["val"] is False and r2["n"] == result["n"] and all(f["val"] is None for f in r2["folds"])
+    md = (tmp_path / "noval" / "CROSSVAL.md").read_text()
+    assert "no val part" in md and md.rstrip().endswith("--folds 2 --no-val\n```")
     # A config that trains on another split is refused with the field named.
     cfg["train"]["split"] = "random"
     (tmp_path / "random.json").write_text(json.dumps(cfg))
@@ -115,6 +123,10 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     assert [c["fraction"] for c in result["learning_curve"]["curve"]] == [0.5, 1.0]
     half, full = result["learning_curve"]["curve"]
     assert half["mean_train_windows"] < full["mean_train_windows"] == n * 2 / 3
+    # Over objects: half of each fold's training objects with all their episodes; the whole share is the same fit.
+    assert [c["fraction"] for c in result["object_curve"]["curve"]] == [0.5, 1.0]
+    ohalf, ofull = result["object_curve"]["curve"]
+    assert ohalf["mean_train_objects"] < ofull["mean_train_objects"] and ofull["accuracy"] == full["accuracy"]
     sets = {s["set"]: s for s in result["hidden"]["sets"]}
     assert list(sets) == ["all", "+ mass", "+ lever arm", "+ actual force", "+ friction", "+ actual force + friction",
                           "+ all four", "+ the friction margin log(μN / mg)", "+ log(grip force / lift step)",
@@ -122,7 +134,7 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     assert sets["all"]["accuracy"] == full["accuracy"]
     assert all(0.0 <= v <= 1.0 for s in sets.values() for v in s["accuracy"].values())
     md = (out / "INFORMATION.md").read_text()
-    assert "## Learning curve" in md and "| + lever arm |" in md and result["dataset_hash"] in md and "--folds 3" in md
+    assert "## Learning curve" in md and "## Learning curve over objects" in md and "| + lever arm |" in md and result["dataset_hash"] in md and "--folds 3" in md
     # Another seed's episodes are refused before any fitting.
     other = run("--fractions", "", "--calibrate-csv", str(tmp_path / "cal-8.csv"))
     assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
