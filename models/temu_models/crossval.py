@@ -40,9 +40,13 @@ import numpy as np
 
 from .config import ConfigError, RunConfig
 from .data import Dataset, DatasetError
-from .metrics import evaluate, observable_oracle_accuracy, oracle_accuracy
+from .metrics import evaluate, observable_oracle_accuracy, oracle_accuracy, predict
 
 NUMERIC = ("ft", "proprio")
+PREDICTIONS = "predictions.csv"
+PREDICTION_COLUMNS = ("window", "robot", "episode", "object", "label", "logit", "predicted", "oracle_p_unstable",
+                      "observable_oracle_p_unstable")
+SURE = 0.4  # `error_analysis`: the observable oracle is sure of a window where |P(unstable) − 0.5| > SURE
 
 
 def fold_parts(fold: np.ndarray, f: int, k: int, val: bool = True) -> np.ndarray:
@@ -173,10 +177,11 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
         raise ValueError(f"unseen_oracle: {len(unseen_oracle)} values for {len(ds)} windows")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    folds = []
+    folds, predictions = [], []
     for f in range(k):
         fds = fold_dataset(ds, fold, f, k, val)
         run_dir = out / f"fold-{f}"
+        windows = np.flatnonzero((fold == f) & decision)  # the fold's test windows (`fds.split`'s order)
         objects = sorted(o for o, i in fold_of.items() if i == f)
         val_objects = sorted(o for o, i in fold_of.items() if i == (f + 1) % k) if val else []
         cached = _cached(run_dir, fds, cfg)
@@ -199,16 +204,32 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
             }
             if len(cfg.model.modalities) > 1:
                 cached["ablations"] = _ablations(res.model, fds)
+            write_predictions(res.model, fds, windows, run_dir / PREDICTIONS)
             (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
-        elif len(cfg.model.modalities) > 1 and "ablations" not in cached and (run_dir / "checkpoint.pt").is_file():
-            cached["ablations"] = _ablations(_fold_model(run_dir, fds, cfg, build_model), fds)
-            (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
+        else:
+            has_model = (run_dir / "checkpoint.pt").is_file()
+            stale = not _predictions_of(run_dir / PREDICTIONS, windows)
+            if has_model and (stale or (len(cfg.model.modalities) > 1 and "ablations" not in cached)):
+                model = _fold_model(run_dir, fds, cfg, build_model)
+                if stale:
+                    write_predictions(model, fds, windows, run_dir / PREDICTIONS)
+                if len(cfg.model.modalities) > 1 and "ablations" not in cached:
+                    cached["ablations"] = _ablations(model, fds)
+                    (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
+        rows = _predictions_of(run_dir / PREDICTIONS, windows) or []
+        for r in rows:
+            r["fold"] = f
+            if unseen_oracle is not None:
+                r["unseen_object_oracle_p_unstable"] = float(unseen_oracle[r["window"]])
+        predictions.append(rows)
         if unseen_oracle is not None:
-            test = (fold == f) & decision
-            cached = {**cached, "unseen_object_oracle_accuracy": _oracle_hits(unseen_oracle[test], ds.labels[test])}
+            cached = {**cached, "unseen_object_oracle_accuracy": _oracle_hits(unseen_oracle[windows], ds.labels[windows])}
         folds.append(cached)
     result = summarise(folds, ds.select(decision), cfg, k, seed,
                        None if unseen_oracle is None else unseen_oracle[decision], val=val)
+    # Pooled only when every fold has its windows' predictions (a fold committed without them and without its
+    # checkpoint has none).
+    result["errors"] = error_analysis([r for rows in predictions for r in rows]) if all(predictions) else None
     (out / "crossval.json").write_text(json.dumps(result, indent=1) + "\n")
     tail = f"\nRerun (finished folds are reused):\n\n```sh\n{command}\n```\n" if command else ""
     (out / "CROSSVAL.md").write_text(markdown(result) + tail)
@@ -221,6 +242,93 @@ def _ablations(model, fds: Dataset) -> list[dict]:
 
     rows = ablations(model, fds.split("objects", "test"), fds.split("objects", "train").means())
     return [{"setting": r["setting"], "accuracy": r["accuracy"], "f1": r["f1"]} for r in rows]
+
+
+def write_predictions(model, fds: Dataset, windows: np.ndarray, path: Path) -> None:
+    """`PREDICTIONS`: one row per test window of the fold (`windows`: their indices in the whole dataset, in the
+    test part's order), the logit at full precision and the call `metrics.scores` makes of it (p ≥ 0.5)."""
+    import csv
+
+    test = fds.split("objects", "test")
+    if len(test) != len(windows):
+        raise ValueError(f"{path}: {len(test)} test windows, {len(windows)} indices")
+    logits, _ = predict(model, test)
+    called = 1.0 / (1.0 + np.exp(-logits)) >= 0.5
+    meta = test.meta
+    col = lambda name, i: "" if name not in meta or meta[name][i] is None else meta[name][i]
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(PREDICTION_COLUMNS)
+        for i, win in enumerate(windows):
+            w.writerow([int(win), col("robot", i), col("episode", i), col("object", i), int(test.labels[i] >= 0.5),
+                        repr(float(logits[i])), int(called[i]), col("oracle_p_unstable", i),
+                        col("observable_oracle_p_unstable", i)])
+    tmp.replace(path)
+
+
+def _predictions_of(path: Path, windows: np.ndarray) -> list[dict] | None:
+    """The rows of a fold's `PREDICTIONS` when they are of exactly these windows (else None: missing, of another
+    deal or another dataset, or not this format)."""
+    import csv
+
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError:
+        return None
+    if not rows or tuple(rows[0]) != PREDICTION_COLUMNS or [int(r["window"]) for r in rows] != [int(w) for w in windows]:
+        return None
+    num = lambda v: None if v == "" else float(v)
+    return [{"window": int(r["window"]), "object": r["object"], "label": int(r["label"]), "logit": float(r["logit"]),
+             "predicted": int(r["predicted"]), "oracle_p_unstable": num(r["oracle_p_unstable"]),
+             "observable_oracle_p_unstable": num(r["observable_oracle_p_unstable"])} for r in rows]
+
+
+ORACLES = (("observable_oracle", "observable_oracle_p_unstable"), ("oracle", "oracle_p_unstable"),
+           ("unseen_object_oracle", "unseen_object_oracle_p_unstable"))
+
+
+def _calls(rows: list[dict]) -> dict:
+    """A set of windows' counts: n, unstable, the model's accuracy, false alarms (stable windows called unstable)
+    and misses, and each oracle present on every row the same (`<oracle>_accuracy`, …)."""
+    y = np.array([r["label"] for r in rows], bool)
+    out = {"n": len(rows), "unstable": int(y.sum())}
+
+    def add(prefix: str, called: np.ndarray) -> None:
+        out[f"{prefix}accuracy"] = float(np.mean(called == y)) if len(y) else None
+        out[f"{prefix}false_alarms"] = int(np.sum(called & ~y))
+        out[f"{prefix}misses"] = int(np.sum(~called & y))
+
+    add("", np.array([r["predicted"] for r in rows], bool))
+    for name, column in ORACLES:
+        if rows and all(r.get(column) is not None for r in rows):
+            add(f"{name}_", np.array([r[column] for r in rows], float) >= 0.5)
+    return out
+
+
+def error_analysis(rows: list[dict]) -> dict:
+    """Where a model's errors are, from its test windows' `PREDICTIONS` rows (every fold's, pooled): by class
+    (`stable`, `unstable`), on the windows the observable oracle is sure of (`sure`: |P − 0.5| > `SURE`), and by
+    object (each with its fold's test fold index when rows carry it), worst first by accuracy minus the
+    observable oracle's (the model's accuracy when there is no oracle)."""
+    y = np.array([r["label"] for r in rows], bool)
+    out = {"stable": _calls([r for r, u in zip(rows, y) if not u]), "unstable": _calls([r for r, u in zip(rows, y) if u])}
+    if rows and all(r.get("observable_oracle_p_unstable") is not None for r in rows):
+        sure = [r for r in rows if abs(r["observable_oracle_p_unstable"] - 0.5) > SURE]
+        out["sure"] = {"threshold": SURE, "share": len(sure) / len(rows), **_calls(sure)}
+    objects = {}
+    for r in rows:
+        objects.setdefault(r["object"], []).append(r)
+    by = [{"object": o, **({"fold": rs[0]["fold"]} if "fold" in rs[0] else {}), **_calls(rs)}
+          for o, rs in objects.items()]
+
+    def key(b: dict) -> tuple:
+        gap = b["accuracy"] - b["observable_oracle_accuracy"] if "observable_oracle_accuracy" in b else b["accuracy"]
+        return gap, b["object"]
+
+    out["by_object"] = sorted(by, key=key)
+    return out
 
 
 def _fold_model(run_dir: Path, fds: Dataset, cfg: RunConfig, build_model=None):
@@ -324,4 +432,44 @@ def markdown(r: dict) -> str:
             name = ("all" if s == "all" else f"only {s[5:]}" if s.startswith("only-") else f"all but {s[5:]}")
             drop = "" if s == "all" else f"{100 * (acc - ab['all']):+.1f}"
             lines.append(f"| {name} | {_pct(acc)} | {drop} |")
+    if r.get("errors"):
+        lines += ["", *_errors_markdown(r["errors"])]
     return "\n".join(lines) + "\n"
+
+
+def _errors_markdown(e: dict) -> list[str]:
+    names = [(n, label) for n, label in (("observable_oracle", "observable oracle"), ("oracle", "full oracle"),
+                                         ("unseen_object_oracle", "unseen-object oracle")) if f"{n}_accuracy" in e["stable"]]
+
+    def against(c: dict, count: str) -> str:
+        return "; ".join(f"{label} {_pct(c[f'{n}_accuracy'])} ({c[f'{n}_{count}']})" for n, label in names)
+
+    st, un = e["stable"], e["unstable"]
+    lines = ["## Where the errors are", "",
+             "From every fold's `fold-<f>/predictions.csv` (its test windows: the model's call at P(unstable) ≥ 0.5 and "
+             "both oracles'), pooled.", "",
+             f"- Stable windows ({st['n']}): **{_pct(st['accuracy'])}**, {st['false_alarms']} false alarms"
+             + (f" — {against(st, 'false_alarms')}" if names else "") + ".",
+             f"- Unstable windows ({un['n']}): **{_pct(un['accuracy'])}**, {un['misses']} misses"
+             + (f" — {against(un, 'misses')}" if names else "") + "."]
+    sure = e.get("sure")
+    if sure and not sure["n"]:
+        lines.append(f"- The observable oracle is sure of no window (P(unstable) within {0.5 - sure['threshold']:.1f} "
+                     "of 0 or 1).")
+    elif sure:
+        lines.append(f"- The {sure['n']} windows ({_pct(sure['share'])}) the observable oracle is sure of (P(unstable) "
+                     f"within {0.5 - sure['threshold']:.1f} of 0 or 1): **{_pct(sure['accuracy'])}** against its "
+                     f"{_pct(sure['observable_oracle_accuracy'])}.")
+    obs = "observable_oracle_accuracy" in e["stable"]
+    lines += ["", "By object, worst first" + (" (accuracy minus the observable oracle's)" if obs else "") + ":", "",
+              "| object | fold | n | unstable | accuracy | false alarms | misses |"
+              + (" observable oracle | its false alarms | its misses | minus it |" if obs else ""),
+              "|---|---:|---:|---:|---:|---:|---:|" + ("---:|---:|---:|---:|" if obs else "")]
+    for b in e["by_object"]:
+        row = (f"| {b['object']} | {b.get('fold', '—')} | {b['n']} | {b['unstable']} | {_pct(b['accuracy'])} | "
+               f"{b['false_alarms']} | {b['misses']} |")
+        if obs:
+            row += (f" {_pct(b['observable_oracle_accuracy'])} | {b['observable_oracle_false_alarms']} | "
+                    f"{b['observable_oracle_misses']} | {100 * (b['accuracy'] - b['observable_oracle_accuracy']):+.1f} |")
+        lines.append(row)
+    return lines

@@ -164,6 +164,86 @@ def test_crossval_refuses_what_it_cannot_do(tmp_path):
         cv.crossval(rows, small_cfg(split="objects"), tmp_path, k=3)
 
 
+def test_each_fold_keeps_its_test_windows_calls_and_the_errors_are_pooled_by_class_and_object(tmp_path):
+    import csv
+
+    ds = dataset()
+    n = len(ds)
+    ds.meta["robot"] = np.array([f"r{i % 2}" for i in range(n)], dtype=object)
+    ds.meta["episode"] = np.arange(n) // 2
+    # An observable oracle sure of every third window, unsure of the rest, and wrong on every seventh.
+    y = ds.labels.astype(bool)
+    i = np.arange(n)
+    says = y != (i % 7 == 3)
+    obs = np.where(says, np.where(i % 3 == 0, 0.95, 0.8), np.where(i % 3 == 0, 0.05, 0.2))
+    ds.meta["observable_oracle_p_unstable"] = obs.astype(object)
+    unseen = np.where(y != (i % 5 == 0), 0.75, 0.25)
+    cfg = small_cfg(split="objects", iterations=40)
+    out = tmp_path / "cv"
+    r = cv.crossval(ds, cfg, out, k=3, build_model=Builds(), unseen_oracle=unseen)
+    fold_of, fold = _folds(ds, 3, 0)
+    called = np.full(n, -1)
+    for f in r["folds"]:
+        with (out / f"fold-{f['fold']}" / cv.PREDICTIONS).open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        windows = np.array([int(row["window"]) for row in rows])
+        assert np.array_equal(windows, np.flatnonzero(fold == f["fold"]))
+        assert [row["object"] for row in rows] == list(ds.meta["object"][windows])
+        assert [int(row["label"]) for row in rows] == list(y[windows].astype(int))
+        assert [row["robot"] + "/" + row["episode"] for row in rows] == [
+            f"{ds.meta['robot'][w]}/{ds.meta['episode'][w]}" for w in windows]
+        calls = np.array([int(row["predicted"]) for row in rows])
+        assert np.array_equal(calls, np.array([float(row["logit"]) >= 0 for row in rows]).astype(int))
+        # The calls are the ones the fold's test accuracy counted.
+        assert np.mean(calls == y[windows]) == f["test"]["accuracy"]
+        called[windows] = calls
+    assert (called >= 0).all()
+    called = called.astype(bool)
+    e = r["errors"]
+    for name, part in (("stable", ~y), ("unstable", y)):
+        c = e[name]
+        assert c["n"] == part.sum() and c["unstable"] == (part & y).sum()
+        assert c["accuracy"] == np.mean(called[part] == y[part])
+        assert c["false_alarms"] == (called & ~y & part).sum() and c["misses"] == (~called & y & part).sum()
+        assert c["observable_oracle_accuracy"] == np.mean(says[part] == y[part])
+        assert c["observable_oracle_false_alarms"] == (says & ~y & part).sum()
+        assert c["unseen_object_oracle_accuracy"] == np.mean((unseen[part] >= 0.5) == y[part])
+        assert c["oracle_accuracy"] == 1.0
+    sure = i % 3 == 0
+    assert e["sure"]["n"] == sure.sum() and e["sure"]["share"] == sure.mean()
+    assert e["sure"]["accuracy"] == np.mean(called[sure] == y[sure])
+    assert e["sure"]["observable_oracle_accuracy"] == np.mean(says[sure] == y[sure])
+    objs = e["by_object"]
+    assert sorted(b["object"] for b in objs) == sorted(set(ds.meta["object"])) and sum(b["n"] for b in objs) == n
+    gaps = [b["accuracy"] - b["observable_oracle_accuracy"] for b in objs]
+    assert gaps == sorted(gaps)
+    for b in objs:
+        at = ds.meta["object"] == b["object"]
+        assert b["fold"] == fold_of[b["object"]] and b["n"] == at.sum()
+        assert b["accuracy"] == np.mean(called[at] == y[at]) and b["misses"] == (~called & y & at).sum()
+        assert b["observable_oracle_misses"] == (~says & y & at).sum()
+    md = (out / "CROSSVAL.md").read_text()
+    assert "## Where the errors are" in md and f"| {objs[0]['object']} | {objs[0]['fold']} | {objs[0]['n']} |" in md
+    assert md.index(f"| {objs[0]['object']} |") < md.index(f"| {objs[-1]['object']} |")
+    assert f"Stable windows ({e['stable']['n']}): **{100 * e['stable']['accuracy']:.1f} %**" in md
+    assert json.loads((out / "crossval.json").read_text())["errors"] == json.loads(json.dumps(e))
+    # A finished fold without its predictions (an older result) gets them from its checkpoint: the same rows.
+    first = (out / "fold-0" / cv.PREDICTIONS).read_bytes()
+    (out / "fold-0" / cv.PREDICTIONS).unlink()
+    loads = Builds()
+    assert cv.crossval(ds, cfg, out, k=3, build_model=loads, unseen_oracle=unseen)["errors"] == e and loads.calls == 1
+    assert (out / "fold-0" / cv.PREDICTIONS).read_bytes() == first
+    # Without the unseen-object oracle, no such figures; nothing is loaded or trained when every fold has its rows.
+    again = Builds()
+    plain = cv.crossval(ds, cfg, out, k=3, build_model=again)["errors"]
+    assert again.calls == 0 and "unseen_object_oracle_accuracy" not in plain["stable"]
+    # A fold with neither its predictions nor its checkpoint: no pooled errors (not the other folds' alone).
+    (out / "fold-1" / cv.PREDICTIONS).unlink()
+    (out / "fold-1" / "checkpoint.pt").unlink()
+    assert cv.crossval(ds, cfg, out, k=3, build_model=Builds())["errors"] is None
+    assert "Where the errors are" not in (out / "CROSSVAL.md").read_text()
+
+
 def _calibrate_csv(path: Path, ds: Dataset, unseen: np.ndarray, oracle=None) -> Path:
     """A CSV laid out as the simulator's `calibrate` example writes it (the columns the join reads and more)."""
     oracle = ds.meta["oracle_p_unstable"] if oracle is None else oracle

@@ -72,6 +72,22 @@ def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_res
     assert 0.5 <= with_unseen["unseen_object_oracle_accuracy"] <= 1.0
     assert all(0.0 <= f["unseen_object_oracle_accuracy"] <= 1.0 for f in with_unseen["folds"])
     assert "unseen-object oracle" in (out / "CROSSVAL.md").read_text()
+    # Each fold's test windows' calls (`predictions.csv`) name the simulator's episodes: their labels and oracles
+    # are calibrate's for the same robot and episode; the pooled errors carry the unseen-object oracle's too.
+    import csv
+
+    sim = {(f"r{r['robot']}", r["episode"]): r for r in csv.DictReader((tmp_path / "unseen-5.csv").open())}
+    rows = [r for f in range(3) for r in csv.DictReader((out / f"fold-{f}" / "predictions.csv").open())]
+    assert len(rows) == result["n"] and len({(r["robot"], r["episode"]) for r in rows}) == result["n"]
+    for r in rows:
+        truth = sim[(r["robot"], r["episode"])]
+        assert (r["object"], r["label"]) == (truth["object"], truth["unstable"])
+        assert abs(float(r["oracle_p_unstable"]) - float(truth["oracle"])) < 1e-6
+        assert abs(float(r["observable_oracle_p_unstable"]) - float(truth["observable_oracle"])) < 1e-6
+    errors = with_unseen["errors"]
+    assert errors["stable"]["n"] + errors["unstable"]["n"] == result["n"]
+    assert sum(b["n"] for b in errors["by_object"]) == result["n"] and len(errors["by_object"]) == len(held)
+    assert "unseen_object_oracle_accuracy" in errors["stable"] and "## Where the errors are" in (out / "CROSSVAL.md").read_text()
     # Another seed's episodes are not this archive's: refused, with what differs.
     other = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out", str(out),
                     "--folds", "3", "--unseen-oracle", str(tmp_path / "unseen-6.csv"))
