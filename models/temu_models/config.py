@@ -43,6 +43,11 @@ class ModelConfig:
     # linearly standardised input leaves the network to build. The raw value comes back from the standardised input
     # through the dataset's normalisation, which the model keeps as a buffer (`models.model_for`).
     log_inputs: list[str] | None = None
+    # The F/T lift step as 3 extra channels of every F/T reading: the mean force (Fx, Fy, Fz, newtons) LIFT_S after
+    # the gripper closes minus at its closing (`models.lift_step`, `probe.lift_step` in the graph) — the object's
+    # weight once lifted, before the pose turns the tool; the closing is read from proprio's measured grip force,
+    # so it needs `ft` and `proprio` among the modalities and the dataset's normalisation and timestep.
+    lift: bool = False
     embed_dim: int = 128
     mlp_hidden: int = 128
     dropout: float = 0.3
@@ -94,6 +99,9 @@ class ModelConfig:
                     raise ConfigError(f"model.{field}: {m!r} is not one of the model's series modalities (ft, proprio)")
             if len(set(listed)) != len(listed):
                 raise ConfigError(f"model.{field}: listed twice")
+        if self.lift and not {"ft", "proprio"} <= set(self.modalities):
+            raise ConfigError("model.lift: needs ft and proprio among the modalities (the F/T step from the "
+                              "gripper's closing)")
         if self.rnn not in ("lstm", "gru"):
             raise ConfigError(f"model.rnn: {self.rnn!r} is not lstm or gru")
         if self.projections is not None:

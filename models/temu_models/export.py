@@ -38,7 +38,7 @@ import torch
 from torch import nn
 
 from .data import Dataset
-from .models import ExportWrapper, log_offsets
+from .models import ExportWrapper, lift_delay, log_offsets
 
 OUTPUTS = ("slip_logit", "probe_logits")
 
@@ -97,7 +97,7 @@ def parity(model: nn.Module, path: Path, ds: Dataset, batch_sizes=(1, 7), tol: f
     return worst
 
 
-def _check_log_offsets(model: nn.Module, ds: Dataset) -> None:
+def _check_embedded_normalisation(model: nn.Module, ds: Dataset) -> None:
     """A model with `log_inputs` carries the normalisation it was trained with; the spec embedded beside it is what
     the live windowing standardises with, so the two must agree (else its log channels are of wrong raw values)."""
     for m in getattr(getattr(model, "cfg", None), "log_inputs", None) or []:
@@ -106,6 +106,21 @@ def _check_log_offsets(model: nn.Module, ds: Dataset) -> None:
         if not torch.allclose(have, want, rtol=1e-5, atol=1e-6):
             raise ValueError(f"model.log_inputs: the model's {m!r} normalisation is not the one of {ds.root}'s spec "
                              f"(normalised for {ds.normalized_for!r}): export with the dataset it was trained on")
+    if getattr(getattr(model, "cfg", None), "lift", False):
+        norm = ds.spec.get("normalization") or {}
+        want = {"lift_ft_mean": torch.as_tensor(norm.get("ft_mean", [])[:3], dtype=torch.float32),
+                "lift_ft_std": torch.as_tensor(norm.get("ft_std", [])[:3], dtype=torch.float32),
+                "lift_grip": torch.as_tensor([norm["proprio_mean"][13], norm["proprio_std"][13]]
+                                             if len(norm.get("proprio_mean", [])) > 13 and len(norm.get("proprio_std", [])) > 13
+                                             else [], dtype=torch.float32)}
+        for name, w in want.items():
+            have = getattr(model, name).detach().cpu()
+            if have.shape != w.shape or not torch.allclose(have, w, rtol=1e-5, atol=1e-6):
+                raise ValueError(f"model.lift: the model's {name} is not of {ds.root}'s spec (normalised for "
+                                 f"{ds.normalized_for!r}): export with the dataset it was trained on")
+        if model.lift_delay != lift_delay(ds.spec.get("timestep_ns")):
+            raise ValueError(f"model.lift: the model reads the lift {model.lift_delay} timesteps after the closing; "
+                             f"{ds.root}'s spec has another timestep ({ds.spec.get('timestep_ns')} ns)")
 
 
 def export(
@@ -137,7 +152,7 @@ def export(
     missing = [n for n in names if n not in ds.inputs]
     if missing:
         raise ValueError(f"dataset {ds.root} lacks the model's modalities {missing}")
-    _check_log_offsets(model, ds)
+    _check_embedded_normalisation(model, ds)
     example = batch_tensors(ds, names, np.arange(min(3, len(ds))) if len(ds) >= 2 else np.array([0, 0]))
     tmp = path.with_suffix(".onnx.inprogress")
     _export_onnx(model, example, tmp)

@@ -31,7 +31,8 @@ readings); `proprio` → `ProprioMLP` (transformers) or `FtFeaturizer` (rnn_fusi
 model"). Transformer blocks and heads use `cfg.dropout`. `cfg.motion` (images) appends each timestep's
 difference to the previous one, `cfg.tare` (ft, proprio) each reading's difference to the window's first present
 timestep, `cfg.log_inputs` (ft, proprio) the raw readings (and tared differences) on a signed log scale (`signed_log`),
-as extra channels before the encoder.
+`cfg.lift` (ft) the window's F/T lift step (`lift_step`, newtons) on every reading, as extra channels before the
+encoder.
 
 Parts the recipes use (`recipes.py`): `model.head` (the slip head: a `Linear(D, 1)`, or a `Sequential` ending in
 one; forward returns `head(z).squeeze(-1)`), `model.probes` (ModuleDict name → `Linear(D, 1)`),
@@ -73,6 +74,8 @@ def make_encoder(cfg: ModelConfig, name: str, shape: tuple[int, ...], flat_serie
         step = (*step[:-1], step[-1] * 2)
     if name in (cfg.log_inputs or []):
         step = (*step[:-1], step[-1] * 2)
+    if name == "ft" and cfg.lift:
+        step = (*step[:-1], step[-1] + LIFT_CHANNELS)
     if name in IMAGE_INPUTS:
         if cfg.encoder == "cnn":
             return ImageCNN(step[0] * (2 if name in (cfg.motion or []) else 1), cfg.embed_dim)
@@ -108,18 +111,61 @@ def signed_log(u: Tensor) -> Tensor:
     return torch.sign(u) * torch.log1p(torch.abs(u) / LOG_SCALE)
 
 
-def log_offsets(name: str, normalization: dict, channels: int) -> Tensor:
-    """`mean / std` of input `name` from a spec's `normalization`: the standardised value plus it is the raw value
-    in standard deviations, what `signed_log` takes."""
+def _stats_of(field: str, name: str, normalization: dict, channels: int) -> tuple[Tensor, Tensor]:
+    """The per-channel means and (positive) stds of input `name` in a spec's `normalization`; a ConfigError led by
+    `field` when they are missing or malformed."""
     try:
         mean = torch.as_tensor(normalization[f"{name}_mean"], dtype=torch.float32)
         std = torch.as_tensor(normalization[f"{name}_std"], dtype=torch.float32)
     except KeyError as e:
-        raise ConfigError(f"model.log_inputs: the dataset's normalisation has no {e.args[0]}") from None
+        raise ConfigError(f"{field}: the dataset's normalisation has no {e.args[0]}") from None
     if mean.shape != (channels,) or std.shape != (channels,) or not bool((std > 0).all()):
-        raise ConfigError(f"model.log_inputs: the normalisation of {name!r} has {list(mean.shape)} means / "
+        raise ConfigError(f"{field}: the normalisation of {name!r} has {list(mean.shape)} means / "
                           f"{list(std.shape)} stds, expected {channels} positive stds")
+    return mean, std
+
+
+def log_offsets(name: str, normalization: dict, channels: int) -> Tensor:
+    """`mean / std` of input `name` from a spec's `normalization`: the standardised value plus it is the raw value
+    in standard deviations, what `signed_log` takes."""
+    mean, std = _stats_of("model.log_inputs", name, normalization, channels)
     return mean / std
+
+
+# `lift_step` (the same constants as `probe.lift_step`): closed at a measured grip force ≥ CLOSED_N (proprio channel
+# GRIP_FORCE), lifted LIFT_S later; three channels (Fx, Fy, Fz).
+CLOSED_N = 1.0
+LIFT_S = 2.0
+GRIP_FORCE = 13
+LIFT_CHANNELS = 3
+
+
+def lift_delay(timestep_ns) -> int:
+    """Timesteps from the gripper's closing to the lifted reading (`LIFT_S` at the spec's `timestep_ns`)."""
+    if not timestep_ns or timestep_ns <= 0:
+        raise ConfigError("model.lift: needs the dataset spec's timestep_ns (the lift is read "
+                          f"{LIFT_S} s after the closing)")
+    return max(1, int(round(LIFT_S * 1e9 / float(timestep_ns))))
+
+
+def lift_step(ft: Tensor, ft_mask: Tensor, grip_force: Tensor, proprio_mask: Tensor, delay: int) -> Tensor:
+    """`[B, 3]`: the mean force of the F/T timestep `delay` after the gripper closes minus that of its closing
+    (`ft [B, T, F2, ≥3]` and `grip_force [B, T]` raw, newtons) — `probe.lift_step` in the graph: the closing is the
+    first timestep present in both with a grip force ≥ `CLOSED_N` (else the first present F/T timestep), the later
+    one the last present F/T timestep up to `delay` after it; zero without any F/T. Indices by cumulative sums and
+    comparisons, no gather: the same graph in ONNX."""
+    f = ft[..., :LIFT_CHANNELS].mean(dim=2)  # [B, T, 3]
+    T = f.shape[1]
+    pos = torch.arange(T, dtype=f.dtype, device=f.device).unsqueeze(0)  # [1, T]
+    closed = ft_mask * proprio_mask * (grip_force >= CLOSED_N).to(f.dtype)
+    first_closed = closed * (torch.cumsum(closed, dim=1) == 1).to(f.dtype)
+    first_present = ft_mask * (torch.cumsum(ft_mask, dim=1) == 1).to(f.dtype)
+    closing = first_closed + (1.0 - first_closed.sum(dim=1, keepdim=True)) * first_present  # one-hot (or zero)
+    at = (closing * pos).sum(dim=1, keepdim=True)
+    # The last present F/T timestep in [closing, closing + delay] (the closing itself is one).
+    span = ft_mask * (pos >= at).to(f.dtype) * (pos <= at + delay).to(f.dtype) * closing.sum(dim=1, keepdim=True)
+    later = span * (torch.cumsum(span, dim=1) == span.sum(dim=1, keepdim=True)).to(f.dtype)
+    return (later.unsqueeze(-1) * f).sum(dim=1) - (closing.unsqueeze(-1) * f).sum(dim=1)
 
 
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
@@ -133,7 +179,7 @@ class SlipModel(nn.Module):
     kind = ""
 
     def __init__(self, cfg: ModelConfig, shapes: dict[str, tuple[int, ...]], flat_series: bool = False,
-                 normalization: dict | None = None):
+                 normalization: dict | None = None, timestep_ns: int | None = None):
         super().__init__()
         self.cfg = cfg
         self.modalities: list[str] = [m for m in INPUT_ORDER if m in cfg.modalities]
@@ -146,13 +192,35 @@ class SlipModel(nn.Module):
         for m in cfg.log_inputs or []:
             # A buffer, so a checkpoint and the exported graph carry the statistics the model was trained with.
             self.register_buffer(f"log_offset_{m}", log_offsets(m, normalization, self.shapes[m][-1]))
+        if cfg.lift:
+            if normalization is None:
+                raise ConfigError("model.lift: needs the dataset's normalisation (a spec with `normalization`) to "
+                                  "read the F/T and grip forces in newtons")
+            self.lift_delay = lift_delay(timestep_ns)
+            ft_mean, ft_std = _stats_of("model.lift", "ft", normalization, self.shapes["ft"][-1])
+            p_mean, p_std = _stats_of("model.lift", "proprio", normalization, self.shapes["proprio"][-1])
+            # Buffers: the checkpoint and the exported graph carry the statistics the model was trained with.
+            self.register_buffer("lift_ft_mean", ft_mean[:LIFT_CHANNELS].clone())
+            self.register_buffer("lift_ft_std", ft_std[:LIFT_CHANNELS].clone())
+            self.register_buffer("lift_grip", torch.stack([p_mean[GRIP_FORCE], p_std[GRIP_FORCE]]))
 
-    def encode(self, m: str, x: Tensor, mask: Tensor | None = None) -> Tensor:
+    def lift_of(self, inputs: dict[str, Tensor], masks: dict[str, Tensor]) -> Tensor:
+        """`[B, 3]`: `lift_step` of the window, from the standardised ft and proprio inputs (zero where masked)."""
+        ft = inputs["ft"][..., :LIFT_CHANNELS] * self.lift_ft_std + self.lift_ft_mean
+        grip = inputs["proprio"][..., GRIP_FORCE] * self.lift_grip[1] + self.lift_grip[0]
+        return lift_step(ft, masks["ft"], grip, masks["proprio"], self.lift_delay)
+
+    def extras(self, inputs: dict[str, Tensor], masks: dict[str, Tensor]) -> dict[str, Tensor]:
+        """What `encode` appends beyond a modality's own input: `{"ft": lift}` with `cfg.lift`, else nothing."""
+        return {"ft": self.lift_of(inputs, masks)} if self.cfg.lift else {}
+
+    def encode(self, m: str, x: Tensor, mask: Tensor | None = None, lift: Tensor | None = None) -> Tensor:
         """`[B, T, *step]` → `[B, T, D]` (T folded into the batch for the encoder). For an image input named in
         `cfg.motion`, each timestep's frames get their difference to the previous timestep's as extra channels
         (zero at the first timestep, and where either timestep is masked when `mask` [B, T] is given). For a series
         input named in `cfg.tare`, each reading gets its difference to the window's first present timestep (ft: the
-        mean of that timestep's readings) as extra channels on the last axis (zero where masked)."""
+        mean of that timestep's readings) as extra channels on the last axis (zero where masked). `lift` (`[B, 3]`,
+        `cfg.lift`, ft only): appended to every reading of every timestep (zero where masked)."""
         step = self.shapes[m][1:]
         if m in (self.cfg.tare or []):
             x = torch.cat([x, tared(x, mask)], dim=-1)
@@ -167,6 +235,13 @@ class SlipModel(nn.Module):
                 logs = logs * mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))
             x = torch.cat([x, logs], dim=-1)
             step = (*step[:-1], step[-1] * 2)
+        if lift is not None:
+            shape = (lift.shape[0], 1, *([1] * (x.dim() - 3)), lift.shape[-1])
+            extra = lift.reshape(shape).expand(*x.shape[:-1], lift.shape[-1])
+            if mask is not None:
+                extra = extra * mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))
+            x = torch.cat([x, extra], dim=-1)
+            step = (*step[:-1], step[-1] + lift.shape[-1])
         if m in (self.cfg.motion or []):
             prev = torch.cat([x[:, :1], x[:, :-1]], dim=1)
             diff = x - prev
@@ -207,8 +282,8 @@ class SlipModel(nn.Module):
 class PoolMLP(SlipModel):
     kind = "pool_mlp"
 
-    def __init__(self, cfg, shapes, normalization=None):
-        super().__init__(cfg, shapes, flat_series=True, normalization=normalization)
+    def __init__(self, cfg, shapes, normalization=None, timestep_ns=None):
+        super().__init__(cfg, shapes, flat_series=True, normalization=normalization, timestep_ns=timestep_ns)
         m = self.modalities[0]
         d = self.encoders[m].out_dim
         self.head = nn.Sequential(nn.Linear(d, cfg.mlp_hidden), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout), nn.Linear(cfg.mlp_hidden, 1))
@@ -216,15 +291,15 @@ class PoolMLP(SlipModel):
 
     def forward(self, inputs, masks):
         m = self.modalities[0]
-        z = masked_mean(self.encode(m, inputs[m], masks[m]), masks[m])
+        z = masked_mean(self.encode(m, inputs[m], masks[m], self.extras(inputs, masks).get(m)), masks[m])
         return self.head(z).squeeze(-1), self.probes[m](z)
 
 
 class RNNFusion(SlipModel):
     kind = "rnn_fusion"
 
-    def __init__(self, cfg, shapes, normalization=None):
-        super().__init__(cfg, shapes, flat_series=True, normalization=normalization)
+    def __init__(self, cfg, shapes, normalization=None, timestep_ns=None):
+        super().__init__(cfg, shapes, flat_series=True, normalization=normalization, timestep_ns=timestep_ns)
         proj = cfg.projections or {}
         for m, w in proj.items():
             if int(w) < 1:
@@ -240,8 +315,9 @@ class RNNFusion(SlipModel):
 
     def forward(self, inputs, masks):
         feats, probes = [], []
+        extra = self.extras(inputs, masks)
         for m in self.modalities:
-            f = self.encode(m, inputs[m], masks[m])
+            f = self.encode(m, inputs[m], masks[m], extra.get(m))
             if m in self.proj:
                 f = self.proj[m](f)
             k = masks[m].unsqueeze(-1)
@@ -268,23 +344,23 @@ def _padding(mask: Tensor) -> Tensor:
 class _TokenModel(SlipModel):
     """Encoders + a Linear to d_model per modality, learned temporal embeddings."""
 
-    def __init__(self, cfg, shapes, normalization=None):
-        super().__init__(cfg, shapes, flat_series=False, normalization=normalization)
+    def __init__(self, cfg, shapes, normalization=None, timestep_ns=None):
+        super().__init__(cfg, shapes, flat_series=False, normalization=normalization, timestep_ns=timestep_ns)
         self.tok = nn.ModuleDict({m: nn.Linear(self.encoders[m].out_dim, cfg.d_model) for m in self.modalities})
         self.time = nn.Parameter(torch.randn(1, self.timesteps, cfg.d_model) * 0.02)
 
     def branch_parameters(self, m):
         return super().branch_parameters(m) + [p for p in self.tok[m].parameters() if p.requires_grad]
 
-    def tokens(self, m: str, x: Tensor, mask: Tensor | None = None) -> Tensor:
-        return self.tok[m](self.encode(m, x, mask))
+    def tokens(self, m: str, x: Tensor, mask: Tensor | None = None, lift: Tensor | None = None) -> Tensor:
+        return self.tok[m](self.encode(m, x, mask, lift))
 
 
 class Transformer(_TokenModel):
     kind = "transformer"
 
-    def __init__(self, cfg, shapes, normalization=None):
-        super().__init__(cfg, shapes, normalization=normalization)
+    def __init__(self, cfg, shapes, normalization=None, timestep_ns=None):
+        super().__init__(cfg, shapes, normalization=normalization, timestep_ns=timestep_ns)
         M = len(self.modalities)
         self.modality = nn.Parameter(torch.randn(1, M, 1, cfg.d_model) * 0.02)
         self.cls_token = nn.Parameter(torch.randn(1, 1, cfg.d_model) * 0.02)
@@ -294,8 +370,9 @@ class Transformer(_TokenModel):
 
     def forward(self, inputs, masks):
         toks, pads, probes = [], [], []
+        extra = self.extras(inputs, masks)
         for i, m in enumerate(self.modalities):
-            t = self.tokens(m, inputs[m], masks[m])  # [B, T, d]
+            t = self.tokens(m, inputs[m], masks[m], extra.get(m))  # [B, T, d]
             probes.append(self.probes[m](masked_mean(t, masks[m])))
             toks.append(t + self.time + self.modality[:, i])
             pads.append(_padding(masks[m]))
@@ -329,8 +406,8 @@ class _CrossBlock(nn.Module):
 class Bottleneck(_TokenModel):
     kind = "bottleneck"
 
-    def __init__(self, cfg, shapes, normalization=None):
-        super().__init__(cfg, shapes, normalization=normalization)
+    def __init__(self, cfg, shapes, normalization=None, timestep_ns=None):
+        super().__init__(cfg, shapes, normalization=normalization, timestep_ns=timestep_ns)
         d = cfg.d_model
         self.cls = nn.ParameterDict({m: nn.Parameter(torch.randn(1, 1, d) * 0.02) for m in self.modalities})
         self.modal = nn.ModuleDict({m: _encoder(cfg, cfg.layers) for m in self.modalities})
@@ -345,8 +422,9 @@ class Bottleneck(_TokenModel):
 
     def forward(self, inputs, masks):
         kvs, pads, probes = [], [], []
+        extra = self.extras(inputs, masks)
         for i, m in enumerate(self.modalities):
-            t = self.tokens(m, inputs[m], masks[m]) + self.time
+            t = self.tokens(m, inputs[m], masks[m], extra.get(m)) + self.time
             B = t.shape[0]
             x = torch.cat([self.cls[m].expand(B, -1, -1), t], dim=1)  # [CLS] first, never masked
             pad = torch.cat([torch.zeros_like(_padding(masks[m][:, :1])), _padding(masks[m])], dim=1)
@@ -365,19 +443,22 @@ class Bottleneck(_TokenModel):
 KINDS: dict[str, type[SlipModel]] = {"pool_mlp": PoolMLP, "rnn_fusion": RNNFusion, "transformer": Transformer, "bottleneck": Bottleneck}
 
 
-def build_model(cfg: ModelConfig, shapes: dict[str, list[int]], normalization: dict | None = None) -> SlipModel:
+def build_model(cfg: ModelConfig, shapes: dict[str, list[int]], normalization: dict | None = None,
+                timestep_ns: int | None = None) -> SlipModel:
     """The model `cfg` describes for a dataset whose inputs have `shapes` (`dataset.info["inputs"]`: name → [T, ...]);
-    `normalization` (the dataset spec's, `model_for` passes it) is needed by `cfg.log_inputs` only.
+    `normalization` and `timestep_ns` (the dataset spec's, `model_for` passes them) are needed by `cfg.log_inputs`
+    (the normalisation) and `cfg.lift` (both) only.
     Raises ConfigError (naming the field) for a config that cannot be built, before any training."""
     cfg.validate(list(shapes))
     ordered = [m for m in INPUT_ORDER if m in cfg.modalities]
-    return KINDS[cfg.kind](cfg, _check_shapes(ordered, shapes), normalization=normalization)
+    return KINDS[cfg.kind](cfg, _check_shapes(ordered, shapes), normalization=normalization, timestep_ns=timestep_ns)
 
 
 def model_for(cfg: ModelConfig, dataset) -> SlipModel:
     """`build_model` for `dataset` (a `data.Dataset`, already `for_split` the run's rule): its input shapes and the
-    normalisation its ft / proprio are standardised with."""
-    return build_model(cfg, dataset.info["inputs"], normalization=dataset.spec.get("normalization"))
+    normalisation its ft / proprio are standardised with, and its timestep."""
+    return build_model(cfg, dataset.info["inputs"], normalization=dataset.spec.get("normalization"),
+                       timestep_ns=dataset.spec.get("timestep_ns"))
 
 
 class ExportWrapper(nn.Module):

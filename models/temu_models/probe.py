@@ -10,7 +10,7 @@ no hyper-parameters to choose). The features (one row per window; the window's l
 | modality | features |
 |---|---|
 | `gripper` | grasp-force command, measured width and measured force at the last timestep (proprio 12–14) |
-| `ft` | per-axis means of the last second's readings; the lift step (last second minus the window's first present second); torque magnitude; force spread within the last second (vibration) |
+| `ft` | per-axis means of the last second's readings; the window's step (last second minus the window's first present second: mostly the tool's weight turning with the pose); the lift step (the force `LIFT_S` after the gripper closes minus at its closing: the object's weight, `lift_step`); torque magnitude; force spread within the last second (vibration) |
 | `joints` | joint positions at the last timestep; mean |joint velocity| over the window |
 | `rgb` | the first 16 principal components of the main camera's last frame |
 | `tactile` | the first 16 principal components of the last (reference-subtracted) tactile frame; contact area (share of pixels that changed by more than 4 % of full scale); mean |change| inside it; shear proxy (mean |difference| between the last frame and the first one in contact: the markers' travel) |
@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data import Dataset
+from .data import Dataset, DatasetError
 from .metrics import observable_oracle_accuracy, oracle_accuracy
 
 MODALITIES = ("gripper", "ft", "joints", "rgb", "tactile")
@@ -76,7 +76,38 @@ def _raw_numeric(ds: Dataset, name: str) -> np.ndarray:
 GRIPPER_COLUMNS = ("width", "force", "command")
 FT_COLUMNS = (*(f"last {c}" for c in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")),
               *(f"step {c}" for c in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")),
-              "torque", "spread Fx", "spread Fy", "spread Fz")
+              "torque", "spread Fx", "spread Fy", "spread Fz",
+              *(f"lift {c}" for c in ("Fx", "Fy", "Fz")))
+# `lift_step`: the gripper has closed at the first present timestep whose measured grip force (proprio 13) is at
+# least CLOSED_N; the object is off the table LIFT_S later (the simulator lifts it over the 2 s after closing).
+CLOSED_N = 1.0
+LIFT_S = 2.0
+
+
+def lift_step(ds: Dataset) -> np.ndarray:
+    """[N, 3]: the F/T force (mean of a timestep's readings, sensor frame) `LIFT_S` after the gripper closes minus
+    at its closing — the object's weight once lifted, read before the pose turns the tool (the window's step,
+    last second minus first, is mostly the tool's own weight turning with the pose: on the default dataset its
+    z correlates with the object's weight at −0.01, this one at 0.96). The closing is the first timestep present
+    in both `ft` and `proprio` with a measured grip force ≥ `CLOSED_N` (proprio's gripper force is read for the
+    timing only); the later timestep is the last present F/T one up to `LIFT_S` after it (a window that ends
+    sooner, or a gap, takes the one before); a window whose gripper never closes, or without proprio, has its first
+    present F/T second as the closing. `models.lift_step` is the same in the model's graph (`model.lift`)."""
+    timestep_ns = ds.spec.get("timestep_ns")
+    if not timestep_ns:
+        raise DatasetError(f"{ds.root}: the spec has no timestep_ns (the lift step is {LIFT_S} s after the closing)")
+    f = _raw_numeric(ds, "ft")[..., :3].mean(axis=2)  # [N, T, 3]
+    present = ds.masks["ft"] > 0
+    closing = _first_present(ds.masks["ft"])
+    if "proprio" in ds.inputs:
+        closed = present & (ds.masks["proprio"] > 0) & (_raw_numeric(ds, "proprio")[:, :, 13] >= CLOSED_N)
+        closing = np.where(closed.any(axis=1), np.argmax(closed, axis=1), closing)
+    steps = max(1, int(round(LIFT_S * 1e9 / timestep_ns)))
+    t = np.arange(present.shape[1])[None, :]
+    # The last present F/T timestep in [closing, closing + steps] (the closing itself when none later is).
+    span = present & (t >= closing[:, None]) & (t <= closing[:, None] + steps)
+    later = np.where(span.any(axis=1), present.shape[1] - 1 - np.argmax(span[:, ::-1], axis=1), closing)
+    return _at(f, later) - _at(f, closing)
 
 
 def numeric_features(ds: Dataset) -> dict[str, np.ndarray]:
@@ -97,7 +128,7 @@ def numeric_features(ds: Dataset) -> dict[str, np.ndarray]:
         step = last_mean - first.mean(axis=1)
         torque = np.linalg.norm(last_mean[:, 3:6], axis=1, keepdims=True)
         spread = last[:, :, :3].std(axis=1)
-        out["ft"] = np.concatenate([last_mean, step, torque, spread], axis=1)
+        out["ft"] = np.concatenate([last_mean, step, torque, spread, lift_step(ds)], axis=1)
     return out
 
 

@@ -11,7 +11,7 @@ from torch import nn
 
 from temu_models.config import ConfigError, ModelConfig
 from temu_models.encoders import FeatureCache, FrameEncoder, FrozenBackbone, ResNet50
-from temu_models.models import LOG_SCALE, ExportWrapper, SlipModel, build_model, signed_log, tared
+from temu_models.models import LOG_SCALE, ExportWrapper, SlipModel, build_model, lift_step, signed_log, tared
 
 torch.set_num_threads(1)
 
@@ -36,7 +36,11 @@ VARIANTS = {
     "rnn_lstm_tare": dict(kind="rnn_fusion", tare=["ft"]),
     "bottleneck_log_tare": dict(kind="bottleneck", tare=["ft"], log_inputs=["ft", "proprio"]),
     "rnn_lstm_log": dict(kind="rnn_fusion", log_inputs=["ft"]),
+    "bottleneck_lift": dict(kind="bottleneck", lift=True),
+    "transformer_lift_tare": dict(kind="transformer", lift=True, tare=["ft"]),
+    "rnn_lstm_lift_log": dict(kind="rnn_fusion", lift=True, log_inputs=["ft"]),
 }
+TIMESTEP_NS = 1_000_000_000  # the default spec's: `model.lift` reads the lift 2 timesteps after the closing
 # A normalisation like a spec's (per-channel means and positive stds), for `log_inputs`.
 NORM = {"ft_mean": [0.4, -0.2, 9.0, 0.01, -0.02, 0.0], "ft_std": [0.5, 0.5, 3.0, 0.02, 0.02, 0.01],
         "proprio_mean": [0.1 * i for i in range(12)] + [0.04, 12.0, 14.0],
@@ -51,7 +55,7 @@ def tiny_cfg(**kw) -> ModelConfig:
 
 def make_model(name: str) -> SlipModel:
     torch.manual_seed(0)
-    return build_model(tiny_cfg(**VARIANTS[name]), SHAPES, normalization=NORM)
+    return build_model(tiny_cfg(**VARIANTS[name]), SHAPES, normalization=NORM, timestep_ns=TIMESTEP_NS)
 
 
 def batch(model: SlipModel, B: int, seed: int = 1, partial_masks: bool = True):
@@ -322,6 +326,72 @@ def test_log_inputs_are_the_raw_readings_on_a_signed_log_scale_and_need_the_norm
     other = build_model(cfg, SHAPES, normalization={**NORM, "proprio_mean": [0.0] * 15})
     other.load_state_dict(sd)
     assert torch.allclose(other.log_offset_proprio, mean / std)
+
+
+def test_the_lift_is_the_probes_lift_step_in_the_graph_and_reaches_every_ft_reading():
+    from pathlib import Path as _Path
+
+    from temu_models import probe
+    from temu_models.data import Dataset
+
+    cfg = tiny_cfg(kind="bottleneck", modalities=["ft", "proprio"], lift=True)
+    model = build_model(cfg, SHAPES, normalization=NORM, timestep_ns=TIMESTEP_NS).eval()
+    assert model.encoders["ft"].net[0].in_channels == 6 + 3 and model.lift_delay == 2
+    # Windows in newtons: the gripper closes at `closing` (grip force 20 N from there), the object weighs on the
+    # sensor's z from two seconds later; a gap, a window that ends early, a gripper that never closes, no F/T.
+    n = 6
+    g = torch.Generator().manual_seed(7)
+    f_mean, f_std = torch.tensor(NORM["ft_mean"]), torch.tensor(NORM["ft_std"])
+    p_mean, p_std = torch.tensor(NORM["proprio_mean"]), torch.tensor(NORM["proprio_std"])
+    f_raw = f_mean + f_std * torch.randn(n, T, 5, 6, generator=g)
+    p_raw = p_mean + p_std * torch.randn(n, T, 15, generator=g)
+    closing = [0, 1, 0, 2, 1, 0]
+    p_raw[..., 13] = 0.0
+    for i, c in enumerate(closing):
+        p_raw[i, c:, 13] = 20.0
+    p_raw[2, :, 13] = 0.5  # never closed
+    fm = torch.ones(n, T)
+    pm = torch.ones(n, T)
+    fm[1, 3] = 0.0  # a gap where the lift would be read
+    fm[3, 3] = 0.0  # F/T ends one second after the closing
+    fm[5] = 0.0  # no F/T at all
+    pm[4, 1] = 0.0  # no proprio at the closing: the next present one
+    fz = (f_raw - f_mean) / f_std * fm.view(n, T, 1, 1)
+    pz = (p_raw - p_mean) / p_std * pm.view(n, T, 1)
+    with torch.no_grad():
+        lift = model.lift_of({"ft": fz, "proprio": pz}, {"ft": fm, "proprio": pm})
+    means = f_raw[..., :3].mean(dim=2)
+    want = {0: (0, 2), 1: (1, 2), 2: (0, 2), 3: (2, 2), 4: (2, 3)}
+    for i, (a, b) in want.items():
+        assert torch.allclose(lift[i], means[i, b] - means[i, a], atol=1e-4), (i, lift[i])
+    assert torch.count_nonzero(lift[5]) == 0
+    # The same numbers as the probe's numpy version on the same windows (as a dataset standardised with NORM).
+    ds = Dataset(root=_Path("."), spec={"timestep_ns": TIMESTEP_NS, "normalization": NORM},
+                 info={"inputs": {"ft": SHAPES["ft"], "proprio": SHAPES["proprio"]}},
+                 inputs={"ft": fz.numpy(), "proprio": pz.numpy()}, masks={"ft": fm.numpy(), "proprio": pm.numpy()},
+                 labels=np.zeros(n, np.float32), splits={}, meta={})
+    np.testing.assert_allclose(probe.lift_step(ds)[:5], lift[:5].numpy(), atol=1e-4)
+    # Every present F/T reading carries it (the encoder's input), masked timesteps zero.
+    seen = {}
+    model.encoders["ft"].register_forward_hook(lambda mod, args, out: seen.__setitem__("ft", args[0]))
+    with torch.no_grad():
+        model({"ft": fz, "proprio": pz}, {"ft": fm, "proprio": pm})
+    got = seen["ft"].reshape(n, T, 5, 9)
+    assert torch.allclose(got[..., :6], fz)
+    assert torch.allclose(got[0, :, :, 6:], lift[0].expand(T, 5, 3))
+    assert torch.count_nonzero(got[1, 3, :, 6:]) == 0
+    # What it needs: ft and proprio, the normalisation, the timestep; the statistics travel in the state dict.
+    with pytest.raises(ConfigError, match="model.lift: needs ft and proprio"):
+        tiny_cfg(kind="bottleneck", modalities=["ft", "tactile"], lift=True).validate()
+    with pytest.raises(ConfigError, match="model.lift: needs the dataset's normalisation"):
+        build_model(cfg, SHAPES, timestep_ns=TIMESTEP_NS)
+    with pytest.raises(ConfigError, match="timestep_ns"):
+        build_model(cfg, SHAPES, normalization=NORM)
+    with pytest.raises(ConfigError, match="model.lift: the normalisation of 'proprio'"):
+        build_model(cfg, SHAPES, normalization={**NORM, "proprio_std": [1.0] * 14}, timestep_ns=TIMESTEP_NS)
+    assert build_model(cfg, SHAPES, normalization=NORM, timestep_ns=500_000_000).lift_delay == 4
+    sd = model.state_dict()
+    assert torch.allclose(sd["lift_grip"], torch.tensor([12.0, 6.0])) and torch.allclose(sd["lift_ft_std"], f_std[:3])
 
 
 def test_build_model_rejects_unknown_or_absent_modality():

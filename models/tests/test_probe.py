@@ -16,7 +16,7 @@ def dataset(n=600, seed=0) -> Dataset:
     rng = np.random.default_rng(seed)
     labels = (rng.random(n) < 0.4).astype(np.float32)
     ft = rng.normal(size=(n, T, 5, 6)).astype(np.float32)
-    # The lift step: the last second's mean force along z minus the first second's.
+    # The window's step: the last second's mean force along z minus the first second's.
     ft[:, -1, :, 2] += np.where(labels == 1, 2.0, -2.0)[:, None]
     proprio = rng.normal(size=(n, T, 15)).astype(np.float32)
     rgb = rng.random((n, T, 3, 6, 8), dtype=np.float32)
@@ -28,8 +28,8 @@ def dataset(n=600, seed=0) -> Dataset:
     oracle = np.array([0.9 if y else 0.1 for y in labels], dtype=object)
     meta = {"oracle_p_unstable": oracle, "observable_oracle_p_unstable": oracle}
     info = {"inputs": {k: list(v.shape[1:]) for k, v in inputs.items()}}
-    return Dataset(root=Path("."), spec={}, info=info, inputs=inputs, masks=masks, labels=labels, splits=splits,
-                   meta=meta)
+    return Dataset(root=Path("."), spec={"timestep_ns": 1_000_000_000}, info=info, inputs=inputs, masks=masks,
+                   labels=labels, splits=splits, meta=meta)
 
 
 def test_the_informative_modality_alone_and_all_together_score_the_rest_stay_at_chance():
@@ -185,8 +185,44 @@ def test_numeric_features_columns_are_the_named_ones():
     nf = probe.numeric_features(ds)
     assert nf["gripper"].shape[1] == len(probe.GRIPPER_COLUMNS) and nf["ft"].shape[1] == len(probe.FT_COLUMNS)
     p, f = ds.inputs["proprio"], ds.inputs["ft"]
-    # No normalisation in this spec: the raw values. Gripper force is proprio channel 13; the lift step along z is
+    # No normalisation in this spec: the raw values. Gripper force is proprio channel 13; the window's step along z is
     # the last timestep's mean Fz minus the first's.
     assert np.allclose(nf["gripper"][:, probe.GRIPPER_COLUMNS.index("force")], p[:, -1, 13])
     step = f[:, -1, :, 2].mean(axis=1) - f[:, 0, :, 2].mean(axis=1)
     assert np.allclose(nf["ft"][:, probe.FT_COLUMNS.index("step Fz")], step, atol=1e-5)
+
+
+def test_the_lift_step_reads_the_force_two_seconds_after_the_gripper_closes_against_at_its_closing():
+    import pytest
+
+    from temu_models.data import DatasetError
+
+    n, t = 6, 8
+    ds = dataset(n=n)
+    rng = np.random.default_rng(3)
+    ft = rng.normal(size=(n, t, 5, 6)).astype(np.float32)
+    proprio = np.zeros((n, t, 15), np.float32)
+    closing = np.array([1, 2, 0, 3, 1, 5])
+    for i, c in enumerate(closing):
+        proprio[i, c:, 13] = 20.0  # measured grip force once closed
+    proprio[2, :, 13] = 0.5  # row 2: never reaches CLOSED_N (1 N): its first present F/T second stands in
+    masks = {"ft": np.ones((n, t), np.float32), "proprio": np.ones((n, t), np.float32)}
+    masks["ft"][4, 0] = 0.0  # row 4: F/T starts later (still before the closing)
+    masks["ft"][5, 7:] = 0.0  # row 5: the window's F/T ends at 6, one second after the closing
+    masks["ft"][0, 3] = 0.0  # row 0: a gap where the lift would be read: the present second before it
+    masks["proprio"][3, 3] = 0.0  # row 3: no proprio at the first closed step: the next present one is the closing
+    ft[~(masks["ft"] > 0)] = 0.0
+    lifted = Dataset(**{**ds.__dict__, "inputs": {"ft": ft, "proprio": proprio}, "masks": masks,
+                        "info": {"inputs": {"ft": list(ft.shape[1:]), "proprio": list(proprio.shape[1:])}}})
+    lift = probe.lift_step(lifted)
+    means = ft[..., :3].mean(axis=2)
+    want = {0: (1, 2), 1: (2, 4), 2: (0, 2), 3: (4, 6), 4: (1, 3), 5: (5, 6)}
+    for i, (a, b) in want.items():
+        assert np.allclose(lift[i], means[i, b] - means[i, a], atol=1e-6), i
+    nf = probe.numeric_features(lifted)["ft"]
+    assert np.allclose(nf[:, [probe.FT_COLUMNS.index(f"lift {c}") for c in ("Fx", "Fy", "Fz")]], lift)
+    # Half-second timesteps: four of them.
+    half = Dataset(**{**lifted.__dict__, "spec": {"timestep_ns": 500_000_000}})
+    assert np.allclose(probe.lift_step(half)[0], means[0, 5] - means[0, 1], atol=1e-6)
+    with pytest.raises(DatasetError, match="timestep_ns"):
+        probe.lift_step(Dataset(**{**lifted.__dict__, "spec": {}}))

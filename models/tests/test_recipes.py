@@ -545,6 +545,36 @@ def test_log_inputs_train_with_the_datasets_normalisation_and_export_only_beside
     assert out["parity_max_abs"] < 1e-4
 
 
+def test_the_lift_trains_with_the_datasets_normalisation_and_timestep_and_exports_only_beside_them(tmp_path):
+    models = pytest.importorskip("temu_models.models")
+    from temu_models.export import export
+
+    norm = {"ft_mean": [0.1, 0.2, 9.0, 0.0, 0.01, -0.01], "ft_std": [0.5, 0.5, 2.0, 0.02, 0.02, 0.02],
+            "proprio_mean": [0.0] * 12 + [0.05, 15.0, 15.0], "proprio_std": [1.0] * 12 + [0.02, 5.0, 5.0]}
+    ds = synthetic(120, spec_extra={"normalization": norm, "timestep_ns": 1_000_000_000})
+    cfg = small_cfg(iterations=4, log_every=2)
+    cfg.model = ModelConfig(kind="bottleneck", modalities=["ft", "proprio"], lift=True, embed_dim=8, mlp_hidden=8,
+                            d_model=8, heads=2, layers=1, ff_dim=8, bottleneck_tokens=2, bottleneck_layers=1)
+    # Without the timestep the lift's delay is unknown: refused before any training.
+    with pytest.raises(ConfigError, match="timestep_ns"):
+        train(synthetic(120, spec_extra={"normalization": norm}), cfg, tmp_path / "bare", progress=False)
+    assert not (tmp_path / "bare" / "checkpoint.pt").exists()
+    res = train(ds, cfg, tmp_path / "run", progress=False)
+    ck = ck_of(res.checkpoint)["model"]
+    assert torch.allclose(ck["lift_grip"], torch.tensor([15.0, 5.0])) and torch.allclose(ck["lift_ft_mean"], torch.tensor([0.1, 0.2, 9.0]))
+    fresh = models.model_for(cfg.model, ds)
+    fresh.load_state_dict(ck)
+    # Exported beside another normalisation or timestep, the lift would be read in wrong units or at the wrong
+    # second: refused.
+    for other in ({"normalization": {**norm, "proprio_mean": [0.0] * 15}, "timestep_ns": 1_000_000_000},
+                  {"normalization": norm, "timestep_ns": 250_000_000}):
+        with pytest.raises(ValueError, match="model.lift"):
+            export(res.model, synthetic(120, spec_extra=other), tmp_path / "other.onnx", name="lift", version="0")
+        assert not (tmp_path / "other.onnx").exists()
+    out = export(res.model, ds, tmp_path / "lift.onnx", name="lift", version="0")
+    assert out["parity_max_abs"] < 1e-4
+
+
 # ----------------------------------------------------------------------------- modality dropout
 
 

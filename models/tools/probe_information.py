@@ -50,14 +50,23 @@ G = 9.81
 
 def derived(ds) -> dict[str, np.ndarray]:
     """Per window: log(measured grip force / |lift step along z|), and log|x| of the gripper features (width, force,
-    command), the F/T lift step (x, y, z) and the torque magnitude (`probe.numeric_features`' columns)."""
+    command), the F/T lift step (x, y, z: `probe.lift_step`) and the torque magnitude (`probe.numeric_features`'
+    columns)."""
     nf = probe.numeric_features(ds)
     g, ft = nf["gripper"], nf["ft"]
     gcol, fcol = probe.GRIPPER_COLUMNS.index, probe.FT_COLUMNS.index
     log = lambda x: np.log(np.abs(x) + 1e-3)  # noqa: E731
-    steps = [fcol(f"step {c}") for c in ("Fx", "Fy", "Fz")]
-    return {"grip/lift": log(g[:, gcol("force")]) - log(ft[:, fcol("step Fz")]),
-            "logs": log(np.concatenate([g, ft[:, steps], ft[:, [fcol("torque")]]], axis=1))}
+    lifts = [fcol(f"lift {c}") for c in ("Fx", "Fy", "Fz")]
+    return {"grip/lift": log(g[:, gcol("force")]) - log(ft[:, fcol("lift Fz")]),
+            "logs": log(np.concatenate([g, ft[:, lifts], ft[:, [fcol("torque")]]], axis=1))}
+
+
+def weight_seen(ds, mass_kg: np.ndarray) -> dict[str, float]:
+    """How well the F/T features along z show the object's weight m·g: each one's correlation with it over the
+    windows (`probe.FT_COLUMNS`' `step Fz`, the window's last second minus its first, and `lift Fz`)."""
+    ft = probe.numeric_features(ds)["ft"]
+    w = mass_kg * G
+    return {c: float(np.corrcoef(ft[:, probe.FT_COLUMNS.index(c)], w)[0, 1]) for c in ("step Fz", "lift Fz")}
 
 
 def markdown(result: dict) -> str:
@@ -79,6 +88,11 @@ def markdown(result: dict) -> str:
             lines.append(f"| {r['fraction']:g} | {r['mean_train_objects']:.1f} | {r['mean_train_windows']:.0f} | "
                          f"{_pct(r['accuracy']['logistic'])} | {_pct(r['accuracy']['boosted'])} |")
         lines += [""]
+    if "weight_seen" in result:
+        lines += ["## What the F/T features show of the object's weight", "",
+                  "Correlation with m·g over the windows (mass from calibrate's CSV): "
+                  + "; ".join(f"`{c}` {v:+.3f}" for c, v in result["weight_seen"].items())
+                  + " (`step Fz`: the window's last second minus its first; `lift Fz`: `probe.lift_step`).", ""]
     if "hidden" in result:
         h = result["hidden"]
         lines += ["## `all` with features appended (simulator truths from calibrate's CSV; sensor features recast)", "", "| features | logistic | boosted |", "|---|---:|---:|"]
@@ -114,6 +128,7 @@ def main(argv: list[str] | None = None) -> int:
             cols = calibrate_columns(ds, a.calibrate_csv, tuple(HIDDEN), flag="--calibrate-csv")
             hidden = {HIDDEN[c]: v for c, v in cols.items()}
             hidden["margin"] = np.log(hidden["friction"] * hidden["actual force"] / (hidden["mass"] * G))
+            result["weight_seen"] = weight_seen(ds, hidden["mass"])
         folds = probe.fold_features(ds, a.folds, a.seed)  # the features once, for both questions
         if fractions:
             result["learning_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed, folds=folds)

@@ -148,6 +148,9 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
                           "+ all four", "+ the friction margin log(μN / mg)", "+ log(grip force / lift step)",
                           "+ logs of the gripper, lift-step and torque features"]
     assert sets["all"]["accuracy"] == full["accuracy"]
+    # The lift step reads the object's weight; the window's step (the tool turning with the pose) does not.
+    seen = result["weight_seen"]
+    assert set(seen) == {"step Fz", "lift Fz"} and seen["lift Fz"] > 0.8 and abs(seen["step Fz"]) < seen["lift Fz"], seen
     assert all(0.0 <= v <= 1.0 for s in sets.values() for v in s["accuracy"].values())
     md = (out / "INFORMATION.md").read_text()
     assert "## Learning curve" in md and "## Learning curve over objects" in md and "| + lever arm |" in md and result["dataset_hash"] in md and "--folds 3" in md
