@@ -88,7 +88,7 @@ def lift_step(ds: Dataset) -> np.ndarray:
     """[N, 3]: the F/T force (mean of a timestep's readings, sensor frame) `LIFT_S` after the gripper closes minus
     at its closing — the object's weight once lifted, read before the pose turns the tool (the window's step,
     last second minus first, is mostly the tool's own weight turning with the pose: on the default dataset its
-    z correlates with the object's weight at −0.01, this one at 0.96). The closing is the first timestep present
+    z correlates with the object's weight at +0.16, this one at +0.96: `models/tools/probe_information.py`). The closing is the first timestep present
     in both `ft` and `proprio` with a measured grip force ≥ `CLOSED_N` (proprio's gripper force is read for the
     timing only); the later timestep is the last present F/T one up to `LIFT_S` after it (a window that ends
     sooner, or a gap, takes the one before); a window whose gripper never closes, or without proprio, has its first
