@@ -52,7 +52,7 @@ SURE = 0.4  # `error_analysis`: the observable oracle is sure of a window where 
 def fold_parts(fold: np.ndarray, f: int, k: int, val: bool = True) -> np.ndarray:
     """Each window's part for fold `f` of `k`: test = fold f, val = fold (f + 1) mod k (none when not `val`),
     train = the rest."""
-    held = (fold == (f + 1) % k) if val else np.zeros(len(fold), bool)
+    held = val & (fold == (f + 1) % k)
     return np.where(fold == f, "test", np.where(held, "val", "train"))
 
 
@@ -164,9 +164,9 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
     if cfg.train.split != "objects":
         raise ConfigError(f"train.split: cross-validation is over object folds; the config says {cfg.train.split!r}, "
                           "set it to \"objects\"")
-    if k < (3 if val else 2):
-        raise ConfigError(f"--folds: at least 3 (a test fold, a val fold and one to train on), not {k}" if val else
-                          f"--folds: at least 2 (a test fold and one to train on), not {k}")
+    need, parts = (3, "a test fold, a val fold and one to train on") if val else (2, "a test fold and one to train on")
+    if k < need:
+        raise ConfigError(f"--folds: at least {need} ({parts}), not {k}")
     try:
         fold_of, fold = _folds(ds, k, seed)
         # The rows every score is on (`Dataset.split`: pre-decision rows only train).
