@@ -44,7 +44,7 @@ class ModelConfig:
     # through the dataset's normalisation, which the model keeps as a buffer (`models.model_for`).
     log_inputs: list[str] | None = None
     # The F/T lift step as 3 extra channels of every F/T reading: the mean force (Fx, Fy, Fz, newtons) LIFT_S after
-    # the gripper closes minus at its closing (`models.lift_step`, `probe.lift_step` in the graph) — the object's
+    # the gripper closes minus at its closing (`probe.lift_step`; in the graph `models.lift_step`) — the object's
     # weight once lifted, before the pose turns the tool; the closing is read from proprio's measured grip force,
     # so it needs `ft` and `proprio` among the modalities and the dataset's normalisation and timestep.
     lift: bool = False

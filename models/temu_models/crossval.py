@@ -206,17 +206,18 @@ def crossval(ds: Dataset, cfg: RunConfig, out: str | Path, k: int = 6, seed: int
                 cached["ablations"] = _ablations(res.model, fds)
             write_predictions(res.model, fds, windows, run_dir / PREDICTIONS)
             (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
-        else:
-            has_model = (run_dir / "checkpoint.pt").is_file()
-            stale = not _predictions_of(run_dir / PREDICTIONS, windows)
-            if has_model and (stale or (len(cfg.model.modalities) > 1 and "ablations" not in cached)):
-                model = _fold_model(run_dir, fds, cfg, build_model)
-                if stale:
-                    write_predictions(model, fds, windows, run_dir / PREDICTIONS)
-                if len(cfg.model.modalities) > 1 and "ablations" not in cached:
-                    cached["ablations"] = _ablations(model, fds)
-                    (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
-        rows = _predictions_of(run_dir / PREDICTIONS, windows) or []
+        rows = _predictions_of(run_dir / PREDICTIONS, windows)
+        no_ablations = len(cfg.model.modalities) > 1 and "ablations" not in cached
+        if (rows is None or no_ablations) and (run_dir / "checkpoint.pt").is_file():
+            # A finished fold of an older result: what it lacks comes from its checkpoint, without training.
+            model = _fold_model(run_dir, fds, cfg, build_model)
+            if rows is None:
+                write_predictions(model, fds, windows, run_dir / PREDICTIONS)
+                rows = _predictions_of(run_dir / PREDICTIONS, windows)
+            if no_ablations:
+                cached["ablations"] = _ablations(model, fds)
+                (run_dir / "result.json").write_text(json.dumps(cached, indent=1) + "\n")
+        rows = rows or []
         for r in rows:
             r["fold"] = f
             if unseen_oracle is not None:
@@ -285,8 +286,10 @@ def _predictions_of(path: Path, windows: np.ndarray) -> list[dict] | None:
              "observable_oracle_p_unstable": num(r["observable_oracle_p_unstable"])} for r in rows]
 
 
-ORACLES = (("observable_oracle", "observable_oracle_p_unstable"), ("oracle", "oracle_p_unstable"),
-           ("unseen_object_oracle", "unseen_object_oracle_p_unstable"))
+# (the key prefix in `error_analysis`' counts, the rows' column, the name CROSSVAL.md gives it)
+ORACLES = (("observable_oracle", "observable_oracle_p_unstable", "observable oracle"),
+           ("oracle", "oracle_p_unstable", "full oracle"),
+           ("unseen_object_oracle", "unseen_object_oracle_p_unstable", "unseen-object oracle"))
 
 
 def _calls(rows: list[dict]) -> dict:
@@ -301,7 +304,7 @@ def _calls(rows: list[dict]) -> dict:
         out[f"{prefix}misses"] = int(np.sum(~called & y))
 
     add("", np.array([r["predicted"] for r in rows], bool))
-    for name, column in ORACLES:
+    for name, column, _ in ORACLES:
         if rows and all(r.get(column) is not None for r in rows):
             add(f"{name}_", np.array([r[column] for r in rows], float) >= 0.5)
     return out
@@ -438,8 +441,7 @@ def markdown(r: dict) -> str:
 
 
 def _errors_markdown(e: dict) -> list[str]:
-    names = [(n, label) for n, label in (("observable_oracle", "observable oracle"), ("oracle", "full oracle"),
-                                         ("unseen_object_oracle", "unseen-object oracle")) if f"{n}_accuracy" in e["stable"]]
+    names = [(n, label) for n, _, label in ORACLES if f"{n}_accuracy" in e["stable"]]
 
     def against(c: dict, count: str) -> str:
         return "; ".join(f"{label} {_pct(c[f'{n}_accuracy'])} ({c[f'{n}_{count}']})" for n, label in names)

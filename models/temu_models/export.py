@@ -37,8 +37,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from .config import ConfigError
 from .data import Dataset
-from .models import ExportWrapper, lift_delay, log_offsets
+from .models import ExportWrapper, lift_buffers, lift_delay, log_offsets
 
 OUTPUTS = ("slip_logit", "probe_logits")
 
@@ -107,12 +108,11 @@ def _check_embedded_normalisation(model: nn.Module, ds: Dataset) -> None:
             raise ValueError(f"model.log_inputs: the model's {m!r} normalisation is not the one of {ds.root}'s spec "
                              f"(normalised for {ds.normalized_for!r}): export with the dataset it was trained on")
     if getattr(getattr(model, "cfg", None), "lift", False):
-        norm = ds.spec.get("normalization") or {}
-        want = {"lift_ft_mean": torch.as_tensor(norm.get("ft_mean", [])[:3], dtype=torch.float32),
-                "lift_ft_std": torch.as_tensor(norm.get("ft_std", [])[:3], dtype=torch.float32),
-                "lift_grip": torch.as_tensor([norm["proprio_mean"][13], norm["proprio_std"][13]]
-                                             if len(norm.get("proprio_mean", [])) > 13 and len(norm.get("proprio_std", [])) > 13
-                                             else [], dtype=torch.float32)}
+        try:
+            want = lift_buffers(ds.spec.get("normalization") or {}, int(ds.inputs["ft"].shape[-1]),
+                                int(ds.inputs["proprio"].shape[-1]))
+        except ConfigError as err:
+            raise ValueError(f"{err} ({ds.root}'s spec): export with the dataset it was trained on") from None
         for name, w in want.items():
             have = getattr(model, name).detach().cpu()
             if have.shape != w.shape or not torch.allclose(have, w, rtol=1e-5, atol=1e-6):

@@ -44,7 +44,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from . import IMAGE_INPUTS, INPUT_ORDER
+from . import CLOSED_N, GRIP_FORCE, IMAGE_INPUTS, INPUT_ORDER, LIFT_S, lift_timesteps
 from .config import ConfigError, ModelConfig
 from .encoders import FT_FEATURES, FeatureCache, FrameEncoder, FrozenBackbone, FtFeaturizer, ImageCNN, ProprioMLP, SeriesCNN
 
@@ -132,20 +132,25 @@ def log_offsets(name: str, normalization: dict, channels: int) -> Tensor:
     return mean / std
 
 
-# `lift_step` (the same constants as `probe.lift_step`): closed at a measured grip force ≥ CLOSED_N (proprio channel
-# GRIP_FORCE), lifted LIFT_S later; three channels (Fx, Fy, Fz).
-CLOSED_N = 1.0
-LIFT_S = 2.0
-GRIP_FORCE = 13
-LIFT_CHANNELS = 3
+LIFT_CHANNELS = 3  # `lift_step`'s: Fx, Fy, Fz
 
 
 def lift_delay(timestep_ns) -> int:
     """Timesteps from the gripper's closing to the lifted reading (`LIFT_S` at the spec's `timestep_ns`)."""
-    if not timestep_ns or timestep_ns <= 0:
+    steps = lift_timesteps(timestep_ns)
+    if steps is None:
         raise ConfigError("model.lift: needs the dataset spec's timestep_ns (the lift is read "
                           f"{LIFT_S} s after the closing)")
-    return max(1, int(round(LIFT_S * 1e9 / float(timestep_ns))))
+    return steps
+
+
+def lift_buffers(normalization: dict, ft_channels: int, proprio_channels: int) -> dict[str, Tensor]:
+    """What `model.lift` reads newtons with, from a spec's `normalization`: the F/T force channels' means and stds
+    (`lift_ft_mean`, `lift_ft_std`) and the grip force's mean and std (`lift_grip`)."""
+    ft_mean, ft_std = _stats_of("model.lift", "ft", normalization, ft_channels)
+    p_mean, p_std = _stats_of("model.lift", "proprio", normalization, proprio_channels)
+    return {"lift_ft_mean": ft_mean[:LIFT_CHANNELS].clone(), "lift_ft_std": ft_std[:LIFT_CHANNELS].clone(),
+            "lift_grip": torch.stack([p_mean[GRIP_FORCE], p_std[GRIP_FORCE]])}
 
 
 def lift_step(ft: Tensor, ft_mask: Tensor, grip_force: Tensor, proprio_mask: Tensor, delay: int) -> Tensor:
@@ -197,12 +202,9 @@ class SlipModel(nn.Module):
                 raise ConfigError("model.lift: needs the dataset's normalisation (a spec with `normalization`) to "
                                   "read the F/T and grip forces in newtons")
             self.lift_delay = lift_delay(timestep_ns)
-            ft_mean, ft_std = _stats_of("model.lift", "ft", normalization, self.shapes["ft"][-1])
-            p_mean, p_std = _stats_of("model.lift", "proprio", normalization, self.shapes["proprio"][-1])
             # Buffers: the checkpoint and the exported graph carry the statistics the model was trained with.
-            self.register_buffer("lift_ft_mean", ft_mean[:LIFT_CHANNELS].clone())
-            self.register_buffer("lift_ft_std", ft_std[:LIFT_CHANNELS].clone())
-            self.register_buffer("lift_grip", torch.stack([p_mean[GRIP_FORCE], p_std[GRIP_FORCE]]))
+            for name, value in lift_buffers(normalization, self.shapes["ft"][-1], self.shapes["proprio"][-1]).items():
+                self.register_buffer(name, value)
 
     def lift_of(self, inputs: dict[str, Tensor], masks: dict[str, Tensor]) -> Tensor:
         """`[B, 3]`: `lift_step` of the window, from the standardised ft and proprio inputs (zero where masked)."""

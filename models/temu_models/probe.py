@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import CLOSED_N, GRIP_FORCE, LIFT_S, lift_timesteps
 from .data import Dataset, DatasetError
 from .metrics import observable_oracle_accuracy, oracle_accuracy
 
@@ -78,10 +79,6 @@ FT_COLUMNS = (*(f"last {c}" for c in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")),
               *(f"step {c}" for c in ("Fx", "Fy", "Fz", "Tx", "Ty", "Tz")),
               "torque", "spread Fx", "spread Fy", "spread Fz",
               *(f"lift {c}" for c in ("Fx", "Fy", "Fz")))
-# `lift_step`: the gripper has closed at the first present timestep whose measured grip force (proprio 13) is at
-# least CLOSED_N; the object is off the table LIFT_S later (the simulator lifts it over the 2 s after closing).
-CLOSED_N = 1.0
-LIFT_S = 2.0
 
 
 def lift_step(ds: Dataset) -> np.ndarray:
@@ -93,16 +90,15 @@ def lift_step(ds: Dataset) -> np.ndarray:
     timing only); the later timestep is the last present F/T one up to `LIFT_S` after it (a window that ends
     sooner, or a gap, takes the one before); a window whose gripper never closes, or without proprio, has its first
     present F/T second as the closing. `models.lift_step` is the same in the model's graph (`model.lift`)."""
-    timestep_ns = ds.spec.get("timestep_ns")
-    if not timestep_ns:
+    steps = lift_timesteps(ds.spec.get("timestep_ns"))
+    if steps is None:
         raise DatasetError(f"{ds.root}: the spec has no timestep_ns (the lift step is {LIFT_S} s after the closing)")
     f = _raw_numeric(ds, "ft")[..., :3].mean(axis=2)  # [N, T, 3]
     present = ds.masks["ft"] > 0
     closing = _first_present(ds.masks["ft"])
     if "proprio" in ds.inputs:
-        closed = present & (ds.masks["proprio"] > 0) & (_raw_numeric(ds, "proprio")[:, :, 13] >= CLOSED_N)
+        closed = present & (ds.masks["proprio"] > 0) & (_raw_numeric(ds, "proprio")[:, :, GRIP_FORCE] >= CLOSED_N)
         closing = np.where(closed.any(axis=1), np.argmax(closed, axis=1), closing)
-    steps = max(1, int(round(LIFT_S * 1e9 / timestep_ns)))
     t = np.arange(present.shape[1])[None, :]
     # The last present F/T timestep in [closing, closing + steps] (the closing itself when none later is).
     span = present & (t >= closing[:, None]) & (t <= closing[:, None] + steps)

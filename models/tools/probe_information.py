@@ -48,11 +48,11 @@ DERIVED = {"+ log(grip force / lift step)": ["grip/lift"],
 G = 9.81
 
 
-def derived(ds) -> dict[str, np.ndarray]:
+def derived(ds, nf: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Per window: log(measured grip force / |lift step along z|), and log|x| of the gripper features (width, force,
     command), the F/T lift step (x, y, z: `probe.lift_step`) and the torque magnitude (`probe.numeric_features`'
-    columns)."""
-    nf = probe.numeric_features(ds)
+    columns; `nf`: those features when already computed)."""
+    nf = probe.numeric_features(ds) if nf is None else nf
     g, ft = nf["gripper"], nf["ft"]
     gcol, fcol = probe.GRIPPER_COLUMNS.index, probe.FT_COLUMNS.index
     log = lambda x: np.log(np.abs(x) + 1e-3)  # noqa: E731
@@ -61,10 +61,9 @@ def derived(ds) -> dict[str, np.ndarray]:
             "logs": log(np.concatenate([g, ft[:, lifts], ft[:, [fcol("torque")]]], axis=1))}
 
 
-def weight_seen(ds, mass_kg: np.ndarray) -> dict[str, float]:
-    """How well the F/T features along z show the object's weight m·g: each one's correlation with it over the
-    windows (`probe.FT_COLUMNS`' `step Fz`, the window's last second minus its first, and `lift Fz`)."""
-    ft = probe.numeric_features(ds)["ft"]
+def weight_seen(ft: np.ndarray, mass_kg: np.ndarray) -> dict[str, float]:
+    """How well the F/T features along z (`probe.numeric_features`' `ft`) show the object's weight m·g: each one's
+    correlation with it over the windows (`step Fz`, the window's last second minus its first, and `lift Fz`)."""
     w = mass_kg * G
     return {c: float(np.corrcoef(ft[:, probe.FT_COLUMNS.index(c)], w)[0, 1]) for c in ("step Fz", "lift Fz")}
 
@@ -128,13 +127,15 @@ def main(argv: list[str] | None = None) -> int:
             cols = calibrate_columns(ds, a.calibrate_csv, tuple(HIDDEN), flag="--calibrate-csv")
             hidden = {HIDDEN[c]: v for c, v in cols.items()}
             hidden["margin"] = np.log(hidden["friction"] * hidden["actual force"] / (hidden["mass"] * G))
-            result["weight_seen"] = weight_seen(ds, hidden["mass"])
         folds = probe.fold_features(ds, a.folds, a.seed)  # the features once, for both questions
         if fractions:
             result["learning_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed, folds=folds)
             result["object_curve"] = probe.learning_curve(ds, fractions, a.folds, a.seed, folds=folds, by="objects")
         # The truths' sets only with calibrate's CSV; the recast sensor features always.
-        result["hidden"] = probe.with_hidden(ds, (hidden or {}) | derived(ds), (SETS if hidden else {}) | DERIVED,
+        nf = probe.numeric_features(ds)  # once, for the weight's correlations and the recast features
+        if hidden:
+            result["weight_seen"] = weight_seen(nf["ft"], hidden["mass"])
+        result["hidden"] = probe.with_hidden(ds, (hidden or {}) | derived(ds, nf), (SETS if hidden else {}) | DERIVED,
                                              a.folds, a.seed, folds=folds)
     except (DatasetError, ValueError, OSError) as err:
         print(f"probe_information.py: {err}", file=sys.stderr)
