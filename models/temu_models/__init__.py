@@ -10,6 +10,14 @@ IMAGE_INPUTS = ("tactile", "rgb", "side_cam", "top_cam")
 GRIP_FORCE = 13
 CLOSED_N = 1.0
 LIFT_S = 2.0
+# The grip margin (`model.margin`, `probe.grip_margin`): log of a grip force (the measured one, GRIP_FORCE, and the
+# command, GRIP_COMMAND; at least MARGIN_FORCE_N) minus log of the lift step's Fz (the object's weight, at least 0)
+# plus MARGIN_WEIGHT_N — friction · grip force against weight is what holds the object, a difference on a log scale.
+# MARGIN_WEIGHT_N keeps the log finite for light objects (the sensor's noise about their weight is ~0.2 N);
+# MARGIN_FORCE_N for the open gripper.
+GRIP_COMMAND = 14
+MARGIN_FORCE_N = 1.0
+MARGIN_WEIGHT_N = 0.1
 
 
 def lift_timesteps(timestep_ns) -> int | None:

@@ -48,6 +48,11 @@ class ModelConfig:
     # weight once lifted, before the pose turns the tool; the closing is read from proprio's measured grip force,
     # so it needs `ft` and `proprio` among the modalities and the dataset's normalisation and timestep.
     lift: bool = False
+    # With `lift`: 2 extra channels of every proprio reading, the grip margin of the measured grip force and of the
+    # command against the lift step's weight (log F − log(max(lift Fz, 0) + 0.1 N); `models.grip_margin`). Whether
+    # a grasp holds turns on that product of two modalities (friction · grip force against weight): on the default
+    # dataset the models follow the command and hardly the weight, and a gradient-boosted probe gains from it.
+    margin: bool = False
     embed_dim: int = 128
     mlp_hidden: int = 128
     dropout: float = 0.3
@@ -102,6 +107,8 @@ class ModelConfig:
         if self.lift and not {"ft", "proprio"} <= set(self.modalities):
             raise ConfigError("model.lift: needs ft and proprio among the modalities (the F/T step from the "
                               "gripper's closing)")
+        if self.margin and not self.lift:
+            raise ConfigError("model.margin: needs model.lift (the margin is of the grip force against the lift step)")
         if self.rnn not in ("lstm", "gru"):
             raise ConfigError(f"model.rnn: {self.rnn!r} is not lstm or gru")
         if self.projections is not None:

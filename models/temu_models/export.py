@@ -110,7 +110,7 @@ def _check_embedded_normalisation(model: nn.Module, ds: Dataset) -> None:
     if getattr(getattr(model, "cfg", None), "lift", False):
         try:
             want = lift_buffers(ds.spec.get("normalization") or {}, int(ds.inputs["ft"].shape[-1]),
-                                int(ds.inputs["proprio"].shape[-1]))
+                                int(ds.inputs["proprio"].shape[-1]), margin=bool(model.cfg.margin))
         except ConfigError as err:
             raise ValueError(f"{err} ({ds.root}'s spec): export with the dataset it was trained on") from None
         for name, w in want.items():

@@ -31,8 +31,8 @@ readings); `proprio` → `ProprioMLP` (transformers) or `FtFeaturizer` (rnn_fusi
 model"). Transformer blocks and heads use `cfg.dropout`. `cfg.motion` (images) appends each timestep's
 difference to the previous one, `cfg.tare` (ft, proprio) each reading's difference to the window's first present
 timestep, `cfg.log_inputs` (ft, proprio) the raw readings (and tared differences) on a signed log scale (`signed_log`),
-`cfg.lift` (ft) the window's F/T lift step (`lift_step`, newtons) on every reading, as extra channels before the
-encoder.
+`cfg.lift` (ft) the window's F/T lift step (`lift_step`, newtons) on every reading, `cfg.margin` (proprio) each
+timestep's grip margin against that step (`grip_margin`), as extra channels before the encoder.
 
 Parts the recipes use (`recipes.py`): `model.head` (the slip head: a `Linear(D, 1)`, or a `Sequential` ending in
 one; forward returns `head(z).squeeze(-1)`), `model.probes` (ModuleDict name → `Linear(D, 1)`),
@@ -44,7 +44,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from . import CLOSED_N, GRIP_FORCE, IMAGE_INPUTS, INPUT_ORDER, LIFT_S, lift_timesteps
+from . import (CLOSED_N, GRIP_COMMAND, GRIP_FORCE, IMAGE_INPUTS, INPUT_ORDER, LIFT_S, MARGIN_FORCE_N, MARGIN_WEIGHT_N,
+               lift_timesteps)
 from .config import ConfigError, ModelConfig
 from .encoders import FT_FEATURES, FeatureCache, FrameEncoder, FrozenBackbone, FtFeaturizer, ImageCNN, ProprioMLP, SeriesCNN
 
@@ -76,6 +77,8 @@ def make_encoder(cfg: ModelConfig, name: str, shape: tuple[int, ...], flat_serie
         step = (*step[:-1], step[-1] * 2)
     if name == "ft" and cfg.lift:
         step = (*step[:-1], step[-1] + LIFT_CHANNELS)
+    if name == "proprio" and cfg.margin:
+        step = (*step[:-1], step[-1] + MARGIN_CHANNELS)
     if name in IMAGE_INPUTS:
         if cfg.encoder == "cnn":
             return ImageCNN(step[0] * (2 if name in (cfg.motion or []) else 1), cfg.embed_dim)
@@ -133,6 +136,7 @@ def log_offsets(name: str, normalization: dict, channels: int) -> Tensor:
 
 
 LIFT_CHANNELS = 3  # `lift_step`'s: Fx, Fy, Fz
+MARGIN_CHANNELS = 2  # `grip_margin`'s: of the measured grip force, of the command
 
 
 def lift_delay(timestep_ns) -> int:
@@ -144,13 +148,17 @@ def lift_delay(timestep_ns) -> int:
     return steps
 
 
-def lift_buffers(normalization: dict, ft_channels: int, proprio_channels: int) -> dict[str, Tensor]:
+def lift_buffers(normalization: dict, ft_channels: int, proprio_channels: int, margin: bool = False) -> dict[str, Tensor]:
     """What `model.lift` reads newtons with, from a spec's `normalization`: the F/T force channels' means and stds
-    (`lift_ft_mean`, `lift_ft_std`) and the grip force's mean and std (`lift_grip`)."""
+    (`lift_ft_mean`, `lift_ft_std`) and the grip force's mean and std (`lift_grip`); with `margin` (`model.margin`)
+    the command's too (`lift_command`)."""
     ft_mean, ft_std = _stats_of("model.lift", "ft", normalization, ft_channels)
     p_mean, p_std = _stats_of("model.lift", "proprio", normalization, proprio_channels)
-    return {"lift_ft_mean": ft_mean[:LIFT_CHANNELS].clone(), "lift_ft_std": ft_std[:LIFT_CHANNELS].clone(),
-            "lift_grip": torch.stack([p_mean[GRIP_FORCE], p_std[GRIP_FORCE]])}
+    out = {"lift_ft_mean": ft_mean[:LIFT_CHANNELS].clone(), "lift_ft_std": ft_std[:LIFT_CHANNELS].clone(),
+           "lift_grip": torch.stack([p_mean[GRIP_FORCE], p_std[GRIP_FORCE]])}
+    if margin:
+        out["lift_command"] = torch.stack([p_mean[GRIP_COMMAND], p_std[GRIP_COMMAND]])
+    return out
 
 
 def lift_step(ft: Tensor, ft_mask: Tensor, grip_force: Tensor, proprio_mask: Tensor, delay: int) -> Tensor:
@@ -171,6 +179,14 @@ def lift_step(ft: Tensor, ft_mask: Tensor, grip_force: Tensor, proprio_mask: Ten
     span = ft_mask * (pos >= at).to(f.dtype) * (pos <= at + delay).to(f.dtype) * closing.sum(dim=1, keepdim=True)
     later = span * (torch.cumsum(span, dim=1) == span.sum(dim=1, keepdim=True)).to(f.dtype)
     return (later.unsqueeze(-1) * f).sum(dim=1) - (closing.unsqueeze(-1) * f).sum(dim=1)
+
+
+def grip_margin(forces: Tensor, lift: Tensor) -> Tensor:
+    """`forces [B, T, C]` (grip forces, newtons), `lift [B, 3]` (`lift_step`) → `[B, T, C]`: log(max(F,
+    MARGIN_FORCE_N)) − log(max(lift Fz, 0) + MARGIN_WEIGHT_N) — what friction · grip force holds against the weight,
+    up to log μ (`probe.grip_margin` in numpy)."""
+    weight = torch.log(torch.clamp(lift[:, 2], min=0.0) + MARGIN_WEIGHT_N)
+    return torch.log(torch.clamp(forces, min=MARGIN_FORCE_N)) - weight.reshape(-1, 1, 1)
 
 
 def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
@@ -203,7 +219,8 @@ class SlipModel(nn.Module):
                                   "read the F/T and grip forces in newtons")
             self.lift_delay = lift_delay(timestep_ns)
             # Buffers: the checkpoint and the exported graph carry the statistics the model was trained with.
-            for name, value in lift_buffers(normalization, self.shapes["ft"][-1], self.shapes["proprio"][-1]).items():
+            for name, value in lift_buffers(normalization, self.shapes["ft"][-1], self.shapes["proprio"][-1],
+                                            margin=cfg.margin).items():
                 self.register_buffer(name, value)
 
     def lift_of(self, inputs: dict[str, Tensor], masks: dict[str, Tensor]) -> Tensor:
@@ -212,17 +229,29 @@ class SlipModel(nn.Module):
         grip = inputs["proprio"][..., GRIP_FORCE] * self.lift_grip[1] + self.lift_grip[0]
         return lift_step(ft, masks["ft"], grip, masks["proprio"], self.lift_delay)
 
+    def margin_of(self, inputs: dict[str, Tensor], lift: Tensor) -> Tensor:
+        """`[B, T, 2]`: `grip_margin` of each timestep's measured grip force and command against `lift`."""
+        p = inputs["proprio"]
+        forces = torch.stack([p[..., GRIP_FORCE] * self.lift_grip[1] + self.lift_grip[0],
+                              p[..., GRIP_COMMAND] * self.lift_command[1] + self.lift_command[0]], dim=-1)
+        return grip_margin(forces, lift)
+
     def extras(self, inputs: dict[str, Tensor], masks: dict[str, Tensor]) -> dict[str, Tensor]:
-        """What `encode` appends beyond a modality's own input: `{"ft": lift}` with `cfg.lift`, else nothing."""
-        return {"ft": self.lift_of(inputs, masks)} if self.cfg.lift else {}
+        """What `encode` appends beyond a modality's own input: `{"ft": lift}` with `cfg.lift`, and `{"proprio":
+        margin}` with `cfg.margin`, else nothing."""
+        if not self.cfg.lift:
+            return {}
+        lift = self.lift_of(inputs, masks)
+        return {"ft": lift, "proprio": self.margin_of(inputs, lift)} if self.cfg.margin else {"ft": lift}
 
     def encode(self, m: str, x: Tensor, mask: Tensor | None = None, lift: Tensor | None = None) -> Tensor:
         """`[B, T, *step]` → `[B, T, D]` (T folded into the batch for the encoder). For an image input named in
         `cfg.motion`, each timestep's frames get their difference to the previous timestep's as extra channels
         (zero at the first timestep, and where either timestep is masked when `mask` [B, T] is given). For a series
         input named in `cfg.tare`, each reading gets its difference to the window's first present timestep (ft: the
-        mean of that timestep's readings) as extra channels on the last axis (zero where masked). `lift` (`[B, 3]`,
-        `cfg.lift`, ft only): appended to every reading of every timestep (zero where masked)."""
+        mean of that timestep's readings) as extra channels on the last axis (zero where masked). `lift` (what
+        `extras` gives: `[B, C]` for the window, `[B, T, C]` per timestep): appended to every reading of every
+        timestep (zero where masked)."""
         step = self.shapes[m][1:]
         if m in (self.cfg.tare or []):
             x = torch.cat([x, tared(x, mask)], dim=-1)
@@ -238,7 +267,8 @@ class SlipModel(nn.Module):
             x = torch.cat([x, logs], dim=-1)
             step = (*step[:-1], step[-1] * 2)
         if lift is not None:
-            shape = (lift.shape[0], 1, *([1] * (x.dim() - 3)), lift.shape[-1])
+            per_step = lift.dim() == 3
+            shape = (lift.shape[0], lift.shape[1] if per_step else 1, *([1] * (x.dim() - 3)), lift.shape[-1])
             extra = lift.reshape(shape).expand(*x.shape[:-1], lift.shape[-1])
             if mask is not None:
                 extra = extra * mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import CLOSED_N, GRIP_FORCE, LIFT_S, lift_timesteps
+from . import CLOSED_N, GRIP_COMMAND, GRIP_FORCE, LIFT_S, MARGIN_FORCE_N, MARGIN_WEIGHT_N, lift_timesteps
 from .data import Dataset, DatasetError
 from .metrics import observable_oracle_accuracy, oracle_accuracy
 
@@ -104,6 +104,17 @@ def lift_step(ds: Dataset) -> np.ndarray:
     span = present & (t >= closing[:, None]) & (t <= closing[:, None] + steps)
     later = np.where(span.any(axis=1), present.shape[1] - 1 - np.argmax(span[:, ::-1], axis=1), closing)
     return _at(f, later) - _at(f, closing)
+
+
+def grip_margin(ds: Dataset) -> np.ndarray:
+    """[N, T, 2]: per timestep, log(max(F, MARGIN_FORCE_N)) − log(max(lift Fz, 0) + MARGIN_WEIGHT_N) of the measured
+    grip force and of the command (proprio GRIP_FORCE, GRIP_COMMAND) against the window's `lift_step` — the grip
+    force against the object's weight, what friction must make up for; zero where proprio is masked.
+    `models.grip_margin` is the same in the model's graph (`model.margin`)."""
+    p = _raw_numeric(ds, "proprio")[:, :, [GRIP_FORCE, GRIP_COMMAND]]
+    weight = np.log(np.maximum(lift_step(ds)[:, 2], 0.0) + MARGIN_WEIGHT_N)
+    out = np.log(np.maximum(p, MARGIN_FORCE_N)) - weight[:, None, None]
+    return out * (ds.masks["proprio"] > 0)[..., None]
 
 
 def numeric_features(ds: Dataset) -> dict[str, np.ndarray]:

@@ -39,6 +39,8 @@ VARIANTS = {
     "bottleneck_lift": dict(kind="bottleneck", lift=True),
     "transformer_lift_tare": dict(kind="transformer", lift=True, tare=["ft"]),
     "rnn_lstm_lift_log": dict(kind="rnn_fusion", lift=True, log_inputs=["ft"]),
+    "bottleneck_lift_margin": dict(kind="bottleneck", lift=True, margin=True),
+    "rnn_lstm_lift_margin_tare": dict(kind="rnn_fusion", lift=True, margin=True, tare=["proprio"]),
 }
 TIMESTEP_NS = 1_000_000_000  # the default spec's: `model.lift` reads the lift 2 timesteps after the closing
 # A normalisation like a spec's (per-channel means and positive stds), for `log_inputs`.
@@ -392,6 +394,70 @@ def test_the_lift_is_the_probes_lift_step_in_the_graph_and_reaches_every_ft_read
     assert build_model(cfg, SHAPES, normalization=NORM, timestep_ns=500_000_000).lift_delay == 4
     sd = model.state_dict()
     assert torch.allclose(sd["lift_grip"], torch.tensor([12.0, 6.0])) and torch.allclose(sd["lift_ft_std"], f_std[:3])
+
+
+def test_the_margin_is_each_grip_force_against_the_lift_on_every_proprio_reading():
+    from pathlib import Path as _Path
+
+    from temu_models import probe
+    from temu_models.data import Dataset
+
+    cfg = tiny_cfg(kind="bottleneck", modalities=["ft", "proprio"], lift=True, margin=True)
+    model = build_model(cfg, SHAPES, normalization=NORM, timestep_ns=TIMESTEP_NS).eval()
+    assert model.encoders["proprio"].net[0].in_features == 15 + 2
+    # Windows in newtons: the gripper closes at timestep 1 with `force` N measured and `command` N commanded, the
+    # object's weight shows on the F/T z two timesteps later: a heavy object, a light one, one whose lift reads
+    # below zero (noise about a light object), a gripper that never closes (below MARGIN_FORCE_N: its lift is read
+    # from the first F/T second, before the weight shows), a masked timestep.
+    n = 4
+    f_mean, f_std = torch.tensor(NORM["ft_mean"]), torch.tensor(NORM["ft_std"])
+    p_mean, p_std = torch.tensor(NORM["proprio_mean"]), torch.tensor(NORM["proprio_std"])
+    f_raw = f_mean.expand(n, T, 5, 6).clone()
+    p_raw = p_mean.expand(n, T, 15).clone()
+    weight = torch.tensor([2.0, 0.3, -0.2, 1.0])
+    force = torch.tensor([15.0, 40.0, 15.0, 0.4])
+    command = torch.tensor([15.0, 40.0, 15.0, 0.0])
+    p_raw[:, 0, 13:15] = 0.0
+    p_raw[:, 1:, 13] = force[:, None]
+    p_raw[:, 1:, 14] = command[:, None]
+    f_raw[:, 3:, :, 2] += weight[:, None, None]
+    fm, pm = torch.ones(n, T), torch.ones(n, T)
+    pm[1, 3] = 0.0
+    fz = (f_raw - f_mean) / f_std
+    pz = (p_raw - p_mean) / p_std * pm.view(n, T, 1)
+    inputs, masks = {"ft": fz, "proprio": pz}, {"ft": fm, "proprio": pm}
+    with torch.no_grad():
+        lift = model.lift_of(inputs, masks)
+        margin = model.margin_of(inputs, lift)
+    assert torch.allclose(lift[:3, 2], weight[:3], atol=1e-4) and abs(float(lift[3, 2])) < 1e-4
+    w = torch.log(torch.clamp(lift[:, 2], min=0.0) + 0.1)
+    want_held = torch.stack([torch.log(torch.clamp(force, min=1.0)), torch.log(torch.clamp(command, min=1.0))], -1) - w[:, None]
+    assert torch.allclose(margin[:, 2], want_held, atol=1e-4)
+    assert torch.allclose(margin[2, 2], torch.log(torch.tensor([15.0, 15.0]) / 0.1), atol=1e-4)  # weight below 0 → 0
+    assert torch.allclose(margin[0, 0], -w[0].expand(2), atol=1e-4)  # open gripper: log(MARGIN_FORCE_N) = 0
+    # A heavier object at the same grip has a smaller margin; a firmer grip on the same object a larger one.
+    assert margin[0, 2, 0] < margin[2, 2, 0] and margin[1, 2, 0] > torch.log(torch.tensor(15.0)) - w[1]
+    # The probe's numpy version gives the same numbers on the same windows (as a dataset standardised with NORM).
+    ds = Dataset(root=_Path("."), spec={"timestep_ns": TIMESTEP_NS, "normalization": NORM},
+                 info={"inputs": {"ft": SHAPES["ft"], "proprio": SHAPES["proprio"]}},
+                 inputs={"ft": fz.numpy(), "proprio": pz.numpy()}, masks={"ft": fm.numpy(), "proprio": pm.numpy()},
+                 labels=np.zeros(n, np.float32), splits={}, meta={})
+    np.testing.assert_allclose(probe.grip_margin(ds), (margin * pm.unsqueeze(-1)).numpy(), atol=1e-4)
+    # Every present proprio reading carries its timestep's margin (the encoder's input), masked timesteps zero.
+    seen = {}
+    model.encoders["proprio"].register_forward_hook(lambda mod, args, out: seen.__setitem__("p", args[0]))
+    with torch.no_grad():
+        model(inputs, masks)
+    got = seen["p"].reshape(n, T, 17)
+    assert torch.allclose(got[..., :15], pz)
+    assert torch.allclose(got[0, :, 15:], margin[0], atol=1e-5)
+    assert torch.count_nonzero(got[1, 3, 15:]) == 0
+    # It needs the lift; the command's statistics travel in the state dict.
+    with pytest.raises(ConfigError, match="model.margin: needs model.lift"):
+        tiny_cfg(kind="bottleneck", modalities=["ft", "proprio"], margin=True).validate()
+    assert torch.allclose(model.state_dict()["lift_command"], torch.tensor([14.0, 6.0]))
+    assert "lift_command" not in build_model(tiny_cfg(kind="bottleneck", modalities=["ft", "proprio"], lift=True),
+                                             SHAPES, normalization=NORM, timestep_ns=TIMESTEP_NS).state_dict()
 
 
 def test_build_model_rejects_unknown_or_absent_modality():

@@ -545,7 +545,8 @@ def test_log_inputs_train_with_the_datasets_normalisation_and_export_only_beside
     assert out["parity_max_abs"] < 1e-4
 
 
-def test_the_lift_trains_with_the_datasets_normalisation_and_timestep_and_exports_only_beside_them(tmp_path):
+@pytest.mark.parametrize("margin", [False, True])
+def test_the_lift_trains_with_the_datasets_normalisation_and_timestep_and_exports_only_beside_them(tmp_path, margin):
     models = pytest.importorskip("temu_models.models")
     from temu_models.export import export
 
@@ -553,7 +554,7 @@ def test_the_lift_trains_with_the_datasets_normalisation_and_timestep_and_export
             "proprio_mean": [0.0] * 12 + [0.05, 15.0, 15.0], "proprio_std": [1.0] * 12 + [0.02, 5.0, 5.0]}
     ds = synthetic(120, spec_extra={"normalization": norm, "timestep_ns": 1_000_000_000})
     cfg = small_cfg(iterations=4, log_every=2)
-    cfg.model = ModelConfig(kind="bottleneck", modalities=["ft", "proprio"], lift=True, embed_dim=8, mlp_hidden=8,
+    cfg.model = ModelConfig(kind="bottleneck", modalities=["ft", "proprio"], lift=True, margin=margin, embed_dim=8, mlp_hidden=8,
                             d_model=8, heads=2, layers=1, ff_dim=8, bottleneck_tokens=2, bottleneck_layers=1)
     # Without the timestep the lift's delay is unknown: refused before any training.
     with pytest.raises(ConfigError, match="timestep_ns"):
@@ -562,6 +563,10 @@ def test_the_lift_trains_with_the_datasets_normalisation_and_timestep_and_export
     res = train(ds, cfg, tmp_path / "run", progress=False)
     ck = ck_of(res.checkpoint)["model"]
     assert torch.allclose(ck["lift_grip"], torch.tensor([15.0, 5.0])) and torch.allclose(ck["lift_ft_mean"], torch.tensor([0.1, 0.2, 9.0]))
+    # The margin reads the command in newtons too (`model.margin`): its statistics travel with the rest.
+    assert ("lift_command" in ck) == margin
+    if margin:
+        assert torch.allclose(ck["lift_command"], torch.tensor([15.0, 5.0]))
     fresh = models.model_for(cfg.model, ds)
     fresh.load_state_dict(ck)
     # Exported beside another normalisation or timestep, the lift would be read in wrong units or at the wrong
@@ -571,6 +576,14 @@ def test_the_lift_trains_with_the_datasets_normalisation_and_timestep_and_export
         with pytest.raises(ValueError, match="model.lift"):
             export(res.model, synthetic(120, spec_extra=other), tmp_path / "other.onnx", name="lift", version="0")
         assert not (tmp_path / "other.onnx").exists()
+    # Another standardisation of the command only: wrong units for the margin, nothing the lift alone reads.
+    command_moved = synthetic(120, spec_extra={"normalization": {**norm, "proprio_mean": [0.0] * 12 + [0.05, 15.0, 20.0]},
+                                               "timestep_ns": 1_000_000_000})
+    if margin:
+        with pytest.raises(ValueError, match="lift_command"):
+            export(res.model, command_moved, tmp_path / "other.onnx", name="lift", version="0")
+    else:
+        assert export(res.model, command_moved, tmp_path / "moved.onnx", name="lift", version="0")["parity_max_abs"] < 1e-4
     out = export(res.model, ds, tmp_path / "lift.onnx", name="lift", version="0")
     assert out["parity_max_abs"] < 1e-4
 

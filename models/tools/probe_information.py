@@ -44,6 +44,7 @@ SETS = {"+ mass": ["mass"], "+ lever arm": ["lever arm"], "+ actual force": ["ac
         "+ the friction margin log(μN / mg)": ["margin"]}
 # Sensor features recast, no truth in them (no fitting either: computed on every window at once).
 DERIVED = {"+ log(grip force / lift step)": ["grip/lift"],
+           "+ the grip margin (`model.margin`'s)": ["grip margin"],
            "+ logs of the gripper, lift-step and torque features": ["logs"]}
 G = 9.81
 
@@ -51,13 +52,16 @@ G = 9.81
 def derived(ds, nf: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     """Per window: log(measured grip force / |lift step along z|), and log|x| of the gripper features (width, force,
     command), the F/T lift step (x, y, z: `probe.lift_step`) and the torque magnitude (`probe.numeric_features`'
-    columns; `nf`: those features when already computed)."""
+    columns; `nf`: those features when already computed); `probe.grip_margin` (measured force and command, what
+    `model.margin` gives the model) at the last present proprio timestep."""
     nf = probe.numeric_features(ds) if nf is None else nf
     g, ft = nf["gripper"], nf["ft"]
     gcol, fcol = probe.GRIPPER_COLUMNS.index, probe.FT_COLUMNS.index
     log = lambda x: np.log(np.abs(x) + 1e-3)  # noqa: E731
     lifts = [fcol(f"lift {c}") for c in ("Fx", "Fy", "Fz")]
+    margin = probe.grip_margin(ds)
     return {"grip/lift": log(g[:, gcol("force")]) - log(ft[:, fcol("lift Fz")]),
+            "grip margin": margin[np.arange(len(ds)), probe._last_present(ds.masks["proprio"])],
             "logs": log(np.concatenate([g, ft[:, lifts], ft[:, [fcol("torque")]]], axis=1))}
 
 
