@@ -11,6 +11,7 @@ import torch
 from sim_data import TEMU, built_dataset
 
 RUN_JSON = Path(__file__).resolve().parents[2] / "models" / "default" / "run.json"
+ERRORS_TOOL = Path(__file__).resolve().parents[2] / "models" / "tools" / "crossval_errors.py"
 # The simulator's `calibrate` example, built beside `temu` by `cargo test --release` (which builds the examples).
 CALIBRATE = Path(TEMU).resolve().parent / "examples" / "calibrate"
 
@@ -92,6 +93,25 @@ def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_res
     other = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out", str(out),
                     "--folds", "3", "--unseen-oracle", str(tmp_path / "unseen-6.csv"))
     assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
+    # Where the errors sit in the hidden physics (`models/tools/crossval_errors.py`): every test window in one
+    # command × weight cell, each cell's counts those of its windows; another seed's CSV refused.
+    tool = [sys.executable, str(ERRORS_TOOL), str(out), "--calibrate-csv"]
+    made = subprocess.run([*tool, str(tmp_path / "unseen-5.csv"), "--out", str(tmp_path / "errors.md")],
+                          capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr[-2000:]
+    cells = [line.split(" | ") for line in (tmp_path / "errors.md").read_text().splitlines()
+             if line.startswith("| ") and " N | " in line and line.split(" | ")[1] in ("light", "medium", "heavy")]
+    assert sum(int(c[2]) for c in cells) == result["n"]
+    for c in cells:
+        level, weight = float(c[0].strip("| N")), c[1]
+        lo, hi = {"light": (0, 0.06), "medium": (0.06, 0.15), "heavy": (0.15, 99)}[weight]
+        mine = [r for r in rows if float(sim[(r["robot"], r["episode"])]["force_level_n"]) == level
+                and lo <= float(sim[(r["robot"], r["episode"])]["mass_kg"]) < hi]
+        assert int(c[2]) == len(mine)
+        assert c[3] == f"{100 * sum(int(r['label']) for r in mine) / len(mine):.1f} %"
+        assert c[4] == f"{100 * sum(int(r['predicted']) for r in mine) / len(mine):.1f} %"
+    refused = subprocess.run([*tool, str(tmp_path / "unseen-6.csv")], capture_output=True, text=True)
+    assert refused.returncode == 2 and "another seed or config" in refused.stderr, refused.stderr[-2000:]
     # --no-val: every other fold trains (two folds are enough), the last state is scored, the command says so.
     noval = _models("crossval", "--dataset", str(ds), "--config", str(tmp_path / "run.json"), "--out",
                     str(tmp_path / "noval"), "--folds", "2", "--no-val")
@@ -157,6 +177,25 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     # Another seed's episodes are refused before any fitting.
     other = run("--fractions", "", "--calibrate-csv", str(tmp_path / "cal-8.csv"))
     assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
+    # Where the errors sit in the hidden physics (`models/tools/crossval_errors.py`): every test window in one
+    # command × weight cell, each cell's counts those of its windows; another seed's CSV refused.
+    tool = [sys.executable, str(ERRORS_TOOL), str(out), "--calibrate-csv"]
+    made = subprocess.run([*tool, str(tmp_path / "unseen-5.csv"), "--out", str(tmp_path / "errors.md")],
+                          capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr[-2000:]
+    cells = [line.split(" | ") for line in (tmp_path / "errors.md").read_text().splitlines()
+             if line.startswith("| ") and " N | " in line and line.split(" | ")[1] in ("light", "medium", "heavy")]
+    assert sum(int(c[2]) for c in cells) == result["n"]
+    for c in cells:
+        level, weight = float(c[0].strip("| N")), c[1]
+        lo, hi = {"light": (0, 0.06), "medium": (0.06, 0.15), "heavy": (0.15, 99)}[weight]
+        mine = [r for r in rows if float(sim[(r["robot"], r["episode"])]["force_level_n"]) == level
+                and lo <= float(sim[(r["robot"], r["episode"])]["mass_kg"]) < hi]
+        assert int(c[2]) == len(mine)
+        assert c[3] == f"{100 * sum(int(r['label']) for r in mine) / len(mine):.1f} %"
+        assert c[4] == f"{100 * sum(int(r['predicted']) for r in mine) / len(mine):.1f} %"
+    refused = subprocess.run([*tool, str(tmp_path / "unseen-6.csv")], capture_output=True, text=True)
+    assert refused.returncode == 2 and "another seed or config" in refused.stderr, refused.stderr[-2000:]
     # Without the CSV, the recast sensor features alone.
     alone = run("--fractions", "", "--out", str(tmp_path / "alone"))
     assert alone.returncode == 0, alone.stderr[-3000:]
