@@ -11,6 +11,9 @@ the lever arm, the actual force, the friction).
 3. The false alarms on the stable windows the observable oracle is sure of (P < 0.1) against the model's correct
    calls on those windows: the medians of the hidden physics.
 
+With a calibrate CSV that has `lever_blind_oracle` (the observable oracle that also redraws where the grasp sits on
+the object), each run's header gives its accuracy beside the model's and the observable oracle's.
+
     python models/tools/crossval_errors.py RUN [RUN ...] --calibrate-csv CSV [--out FILE.md]
 
 RUN: a crossval output directory (`fold-*/predictions.csv`). Prints markdown; `--out` also writes it. Exit 2 on a
@@ -54,7 +57,7 @@ def load(run: Path, calibrate: dict[tuple[str, int], dict[str, str]]) -> dict[st
         raise InputError(f"{run}: no fold-*/predictions.csv (a `temu-models crossval` output directory)")
     rows = [r for f in files for r in _read_csv(f, {"robot", "episode", "object", "label", "logit", "predicted",
                                                      "observable_oracle_p_unstable"})]
-    out: dict[str, list] = {k: [] for k in ("object", "label", "logit", "predicted", "observable", *HIDDEN)}
+    out: dict[str, list] = {k: [] for k in ("object", "label", "logit", "predicted", "observable", "lever_blind", *HIDDEN)}
     for r in rows:
         try:
             key = (r["robot"].removeprefix("r"), int(r["episode"]))
@@ -76,6 +79,8 @@ def load(run: Path, calibrate: dict[tuple[str, int], dict[str, str]]) -> dict[st
         out["observable"].append(obs)
         for c in HIDDEN:
             out[c].append(float(cal[c]))
+        # Calibrate's observable oracle without the lever arm (`physics::lever_blind_oracle`), where the CSV has it.
+        out["lever_blind"].append(float(cal["lever_blind_oracle"]) if cal.get("lever_blind_oracle") else np.nan)
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -100,7 +105,10 @@ def _pct(v: float) -> str:
 
 def markdown(run: str, w: dict[str, np.ndarray], top: int = 8) -> str:
     y, called, obs = w["label"], w["predicted"] == 1, w["observable"] >= 0.5
-    lines = [f"## `{run}` ({len(y)} test windows)", "",
+    lines = [f"## `{run}` ({len(y)} test windows)", "", f"Accuracy {_pct(np.mean(called == y))}; observable oracle "
+             f"{_pct(np.mean(obs == y))}" + ("" if np.isnan(w["lever_blind"]).any() else
+             f"; observable oracle without the lever arm (calibrate's `lever_blind_oracle`) "
+             f"{_pct(np.mean((w['lever_blind'] >= 0.5) == y))}") + ".", "",
              "| command | weight | windows | unstable | model calls unstable | observable oracle calls unstable "
              "| model accuracy | observable oracle accuracy |", "|---:|---|---:|---:|---:|---:|---:|---:|"]
     weights = weight_class(w["mass_kg"])

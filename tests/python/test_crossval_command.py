@@ -110,6 +110,9 @@ def test_crossval_holds_every_object_out_once_with_its_own_normalisation_and_res
         assert int(c[2]) == len(mine)
         assert c[3] == f"{100 * sum(int(r['label']) for r in mine) / len(mine):.1f} %"
         assert c[4] == f"{100 * sum(int(r['predicted']) for r in mine) / len(mine):.1f} %"
+    # calibrate's oracle without the lever arm, scored on the run's windows.
+    blind = sum((float(sim[(r["robot"], r["episode"])]["lever_blind_oracle"]) >= 0.5) == (r["label"] == "1") for r in rows)
+    assert f"without the lever arm (calibrate's `lever_blind_oracle`) {100 * blind / len(rows):.1f} %" in made.stdout
     refused = subprocess.run([*tool, str(tmp_path / "unseen-6.csv")], capture_output=True, text=True)
     assert refused.returncode == 2 and "another seed or config" in refused.stderr, refused.stderr[-2000:]
     # --no-val: every other fold trains (two folds are enough), the last state is scored, the command says so.
@@ -194,6 +197,9 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
         assert int(c[2]) == len(mine)
         assert c[3] == f"{100 * sum(int(r['label']) for r in mine) / len(mine):.1f} %"
         assert c[4] == f"{100 * sum(int(r['predicted']) for r in mine) / len(mine):.1f} %"
+    # calibrate's oracle without the lever arm, scored on the run's windows.
+    blind = sum((float(sim[(r["robot"], r["episode"])]["lever_blind_oracle"]) >= 0.5) == (r["label"] == "1") for r in rows)
+    assert f"without the lever arm (calibrate's `lever_blind_oracle`) {100 * blind / len(rows):.1f} %" in made.stdout
     refused = subprocess.run([*tool, str(tmp_path / "unseen-6.csv")], capture_output=True, text=True)
     assert refused.returncode == 2 and "another seed or config" in refused.stderr, refused.stderr[-2000:]
     # Without the CSV, the recast sensor features alone.

@@ -4,8 +4,9 @@
 //! config as `temu sim --config` takes it (TOML; unset fields keep their
 //! defaults); OUT gets one row per labelled episode — robot, episode, object,
 //! command, pose, lever arm, friction, actual force, shake, label and the
-//! three oracles (full-information, observable, observable for an unseen
-//! object) — for analysing what decides the label. The physics is seed S's
+//! four oracles (full-information, observable, observable for an unseen
+//! object, observable without the lever arm) — for analysing what decides
+//! the label. The physics is seed S's
 //! (default 1) robot R's (default 0): with `--seed 0` the rows are the
 //! episodes of robot `r0` in `temu sim --seed 0` with the same config (an
 //! empty CONFIG such as `/dev/null` is the default simulator), so
@@ -51,7 +52,7 @@ fn main() {
     let mut csv = positional.get(2).map(|p| {
         let file = std::fs::File::create(p).unwrap_or_else(|e| usage(&format!("{p}: {e}")));
         let mut f = std::io::BufWriter::new(file);
-        writeln!(f, "robot,episode,object,mass_kg,force_level_n,pose,lever_arm_m,friction,actual_force_n,shake_accel_mps2,unstable,oracle,observable_oracle,unseen_object_oracle").unwrap();
+        writeln!(f, "robot,episode,object,mass_kg,force_level_n,pose,lever_arm_m,friction,actual_force_n,shake_accel_mps2,unstable,oracle,observable_oracle,unseen_object_oracle,lever_blind_oracle").unwrap();
         f
     });
     let sim = Simulator::new(cfg.clone(), seed, robot).unwrap_or_else(|e| usage(&format!("simulator config: {e}")));
@@ -61,6 +62,7 @@ fn main() {
     let mut oracle_right = 0u64;
     let mut observable_right = 0u64;
     let mut unseen_right = 0u64;
+    let mut lever_blind_right = 0u64;
     let mut labelled = 0u64;
     // (object, command bits, unstable) of each labelled episode.
     let mut cells: Vec<(usize, u64, bool)> = Vec::new();
@@ -82,10 +84,12 @@ fn main() {
             if (observable.unwrap() >= 0.5) == o.is_unstable() { observable_right += 1; }
             let unseen = sim.unseen_object_oracle(&plan, &h, &traj);
             if (unseen.unwrap() >= 0.5) == o.is_unstable() { unseen_right += 1; }
+            let lever_blind = sim.lever_blind_oracle(&plan, &h, &traj);
+            if (lever_blind.unwrap() >= 0.5) == o.is_unstable() { lever_blind_right += 1; }
             if let Some(f) = csv.as_mut() {
-                writeln!(f, "{},{},{},{},{},{},{},{},{},{},{},{},{},{}", robot, plan.index, h.object.name, h.object.mass_kg, plan.force_level_n, plan.pose,
+                writeln!(f, "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}", robot, plan.index, h.object.name, h.object.mass_kg, plan.force_level_n, plan.pose,
                     h.lever_arm_m(), h.friction, h.actual_force_n, shake.accel_mps2, o.is_unstable() as u8,
-                    full.unwrap(), observable.unwrap(), unseen.unwrap()).unwrap();
+                    full.unwrap(), observable.unwrap(), unseen.unwrap(), lever_blind.unwrap()).unwrap();
             }
         }
     }
@@ -95,10 +99,11 @@ fn main() {
         100.0 * counts[1] as f64 / labelled as f64, 100.0 * counts[2] as f64 / labelled as f64, 100.0 * counts[3] as f64 / labelled as f64,
         100.0 * counts[0] as f64 / n as f64);
     println!(
-        "oracle accuracy {:.3}, observable oracle {:.3}, observable oracle of an unseen object {:.3}",
+        "oracle accuracy {:.3}, observable oracle {:.3}, observable oracle of an unseen object {:.3}, without the lever arm {:.3}",
         oracle_right as f64 / labelled as f64,
         observable_right as f64 / labelled as f64,
         unseen_right as f64 / labelled as f64,
+        lever_blind_right as f64 / labelled as f64,
     );
     println!(
         "label from the majority of the other episodes with the same command {:.3}, object + command {:.3}",

@@ -26,6 +26,7 @@ const PURPOSE_BIAS: u64 = 5;
 const PURPOSE_RIG: u64 = 6;
 const PURPOSE_OBSERVABLE_ORACLE: u64 = 7;
 const PURPOSE_UNSEEN_OBJECT_ORACLE: u64 = 8;
+const PURPOSE_LEVER_BLIND_ORACLE: u64 = 9;
 const PURPOSE_SENSOR: u64 = 100;
 
 /// What an episode is and when it runs, decided before any physics.
@@ -165,6 +166,19 @@ impl Simulator {
             traj.at_stability,
             &OBJECTS,
             &mut self.rng(plan.index, PURPOSE_UNSEEN_OBJECT_ORACLE),
+        )
+    }
+
+    /// The episode's observable oracle without the lever arm
+    /// ([`physics::lever_blind_oracle`]); its own random stream, so the
+    /// archive is unchanged.
+    pub fn lever_blind_oracle(&self, plan: &EpisodePlan, hidden: &Hidden, traj: &Trajectory) -> Option<f64> {
+        physics::lever_blind_oracle(
+            hidden,
+            &self.cfg,
+            &plan.timing,
+            traj.at_stability,
+            &mut self.rng(plan.index, PURPOSE_LEVER_BLIND_ORACLE),
         )
     }
 

@@ -20,7 +20,13 @@
 //! full-information one estimates P(unstable | hidden physics), the ceiling
 //! no model reaches; the observable one also redraws what no sensor observes
 //! (friction, actual grip force) from their priors — about what a model that
-//! reads every sensor perfectly could know.
+//! reads every sensor perfectly could know. It keeps the exact lever arm,
+//! which the sensors show poorly (through the wrist torque of the object's
+//! weight, hundredths of a newton-metre against the sensor's 0.01 N·m noise
+//! and 0.04 N·m bias, and the camera); `calibrate` also prints
+//! the observable oracle that redraws the grasp's placement too
+//! ([`physics::lever_blind_oracle`]), and a sensor-reading model lies
+//! between the two as far as its sensors show the lever.
 //!
 //! Output is deterministic: the same seed and config give byte-identical
 //! messages ([`rng`] is a fixed generator, and every random draw has its own

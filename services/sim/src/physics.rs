@@ -257,6 +257,18 @@ impl Hidden {
         }
     }
 
+    /// As [`Hidden::redraw_unobservable`], and the grasp's placement on the
+    /// object too — the lever arm from the grasp to the centre of mass (its
+    /// sideways and along-the-object offsets) drawn again from their priors
+    /// (`placement_sigma_m`, `lever_sigma_m` about the object's `com_offset_m`),
+    /// as [`Hidden::draw`] draws it: one rollout of [`lever_blind_oracle`].
+    pub fn redraw_unobservable_and_placement(&self, p: &Physics, rng: &mut Rng) -> Hidden {
+        let o = &self.object;
+        let side = p.placement_sigma_m * rng.normal();
+        let along = (o.com_offset_m + p.lever_sigma_m * rng.normal()).clamp(0.0, o.length_m * 0.45);
+        Hidden { lever: [0.0, side, along], grasp_height_m: along + o.length_m / 2.0, ..self.redraw_unobservable(p, rng) }
+    }
+
     /// As [`Hidden::redraw_unobservable`] for an object no model has seen:
     /// the friction is drawn from the prior of another object of `catalog`
     /// (drawn uniformly among those with another name; its median and
@@ -733,6 +745,17 @@ pub fn observable_oracle(
     rng: &mut Rng,
 ) -> Option<f64> {
     rollouts(h, cfg, timing, at_stability, rng, |h, rng| h.redraw_unobservable(&cfg.physics, rng))
+}
+
+/// The observable oracle without the lever arm: each rollout also redraws
+/// where on the object the grasp sits ([`Hidden::redraw_unobservable_and_placement`]).
+/// The observable oracle keeps the exact lever arm, which the sensors show only
+/// through the wrist torque of the object's weight (a few hundredths of a
+/// newton-metre, against the sensor's 0.01 N·m noise and 0.04 N·m bias) and
+/// the camera; a model reading the sensors lies between the two as far as they
+/// show it. Not on the ground-truth event: `calibrate` prints it.
+pub fn lever_blind_oracle(h: &Hidden, cfg: &SimConfig, timing: &Timing, at_stability: SlipState, rng: &mut Rng) -> Option<f64> {
+    rollouts(h, cfg, timing, at_stability, rng, |h, rng| h.redraw_unobservable_and_placement(&cfg.physics, rng))
 }
 
 /// The observable oracle of a model that has never seen the object (a

@@ -237,3 +237,39 @@ fn the_unseen_object_oracle_draws_the_friction_from_the_other_objects_priors() {
     let unseen = physics::unseen_object_oracle(&h, &cfg, &timing, at, &catalog, &mut Rng::new(11)).unwrap();
     assert!(own < 0.5 && unseen > 0.9, "an 80 N grasp of the block holds with its own friction ({own}), not with the slick one's ({unseen})");
 }
+
+#[test]
+fn the_lever_blind_oracle_redraws_where_the_grasp_sits_from_its_prior() {
+    let cfg = SimConfig::default();
+    let p = &cfg.physics;
+    let (h, _, timing) = held("markerPen", 15.0);
+    let mut rng = Rng::new(5);
+    let draws: Vec<Hidden> = (0..4000).map(|_| h.redraw_unobservable_and_placement(p, &mut rng)).collect();
+    for r in &draws {
+        assert_eq!(
+            (r.object.name, r.force_level_n, r.gel_modulus_pa, r.inertia_x),
+            (h.object.name, h.force_level_n, h.gel_modulus_pa, h.inertia_x),
+            "what the sensors show (and the object's own inertia) stays"
+        );
+        assert!((0.0..=h.object.length_m * 0.45).contains(&r.lever[2]));
+        assert!((r.grasp_height_m - (r.lever[2] + h.object.length_m / 2.0)).abs() < 1e-12);
+    }
+    // The sideways offset is the prior's: mean 0, sd placement_sigma_m; friction and force redrawn as the
+    // observable oracle's.
+    let side: Vec<f64> = draws.iter().map(|r| r.lever[1]).collect();
+    let mean = side.iter().sum::<f64>() / side.len() as f64;
+    let sd = (side.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (side.len() - 1) as f64).sqrt();
+    assert!(mean.abs() < 0.1 * p.placement_sigma_m && (sd / p.placement_sigma_m - 1.0).abs() < 0.05, "{mean} {sd}");
+    assert!(draws.iter().filter(|r| r.lever != h.lever).count() == draws.len());
+    assert!(draws.iter().filter(|r| r.friction != h.friction).count() > 3900);
+    // A lever drawn near the centre of mass changes the verdict of a grasp whose lever is long: the oracle
+    // without it is a rollout over placements, not the observable oracle's exact one.
+    let long = Hidden { lever: [0.0, 0.0, h.object.length_m * 0.45], grasp_height_m: h.object.length_m * 0.95, ..h };
+    let shake = physics::Shake::draw(p, &mut Rng::new(3));
+    let at = physics::simulate(&long, &cfg, &timing, shake).at_stability;
+    let exact = physics::observable_oracle(&long, &cfg, &timing, at, &mut Rng::new(11));
+    let blind = physics::lever_blind_oracle(&long, &cfg, &timing, at, &mut Rng::new(11));
+    assert!(exact.is_some() && blind.is_some());
+    assert_ne!(exact, blind, "the lever arm is part of what the observable oracle knows");
+}
+
