@@ -244,14 +244,14 @@ class SlipModel(nn.Module):
         lift = self.lift_of(inputs, masks)
         return {"ft": lift, "proprio": self.margin_of(inputs, lift)} if self.cfg.margin else {"ft": lift}
 
-    def encode(self, m: str, x: Tensor, mask: Tensor | None = None, lift: Tensor | None = None) -> Tensor:
+    def encode(self, m: str, x: Tensor, mask: Tensor | None = None, appended: Tensor | None = None) -> Tensor:
         """`[B, T, *step]` → `[B, T, D]` (T folded into the batch for the encoder). For an image input named in
         `cfg.motion`, each timestep's frames get their difference to the previous timestep's as extra channels
         (zero at the first timestep, and where either timestep is masked when `mask` [B, T] is given). For a series
         input named in `cfg.tare`, each reading gets its difference to the window's first present timestep (ft: the
-        mean of that timestep's readings) as extra channels on the last axis (zero where masked). `lift` (what
-        `extras` gives: `[B, C]` for the window, `[B, T, C]` per timestep): appended to every reading of every
-        timestep (zero where masked)."""
+        mean of that timestep's readings) as extra channels on the last axis (zero where masked). `appended` (what
+        `extras` gives the modality: `[B, C]` for the window, `[B, T, C]` per timestep): appended to every reading of
+        every timestep (zero where masked)."""
         step = self.shapes[m][1:]
         if m in (self.cfg.tare or []):
             x = torch.cat([x, tared(x, mask)], dim=-1)
@@ -266,14 +266,14 @@ class SlipModel(nn.Module):
                 logs = logs * mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))
             x = torch.cat([x, logs], dim=-1)
             step = (*step[:-1], step[-1] * 2)
-        if lift is not None:
-            per_step = lift.dim() == 3
-            shape = (lift.shape[0], lift.shape[1] if per_step else 1, *([1] * (x.dim() - 3)), lift.shape[-1])
-            extra = lift.reshape(shape).expand(*x.shape[:-1], lift.shape[-1])
+        if appended is not None:
+            a = appended
+            shape = (a.shape[0], a.shape[1] if a.dim() == 3 else 1, *([1] * (x.dim() - 3)), a.shape[-1])
+            extra = a.reshape(shape).expand(*x.shape[:-1], a.shape[-1])
             if mask is not None:
                 extra = extra * mask.reshape(*mask.shape, *([1] * (x.dim() - 2)))
             x = torch.cat([x, extra], dim=-1)
-            step = (*step[:-1], step[-1] + lift.shape[-1])
+            step = (*step[:-1], step[-1] + a.shape[-1])
         if m in (self.cfg.motion or []):
             prev = torch.cat([x[:, :1], x[:, :-1]], dim=1)
             diff = x - prev
@@ -384,8 +384,8 @@ class _TokenModel(SlipModel):
     def branch_parameters(self, m):
         return super().branch_parameters(m) + [p for p in self.tok[m].parameters() if p.requires_grad]
 
-    def tokens(self, m: str, x: Tensor, mask: Tensor | None = None, lift: Tensor | None = None) -> Tensor:
-        return self.tok[m](self.encode(m, x, mask, lift))
+    def tokens(self, m: str, x: Tensor, mask: Tensor | None = None, appended: Tensor | None = None) -> Tensor:
+        return self.tok[m](self.encode(m, x, mask, appended))
 
 
 class Transformer(_TokenModel):
