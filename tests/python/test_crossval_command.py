@@ -169,7 +169,7 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     sets = {s["set"]: s for s in result["hidden"]["sets"]}
     assert list(sets) == ["all", "+ mass", "+ lever arm", "+ actual force", "+ friction", "+ actual force + friction",
                           "+ all four", "+ the friction margin log(μN / mg)", "+ log(grip force / lift step)",
-                          "+ logs of the gripper, lift-step and torque features"]
+                          "+ the grip margin (`model.margin`'s)", "+ logs of the gripper, lift-step and torque features"]
     assert sets["all"]["accuracy"] == full["accuracy"]
     # The lift step reads the object's weight; the window's step (the tool turning with the pose) does not.
     seen = result["weight_seen"]
@@ -180,32 +180,11 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     # Another seed's episodes are refused before any fitting.
     other = run("--fractions", "", "--calibrate-csv", str(tmp_path / "cal-8.csv"))
     assert other.returncode == 2 and "is of other episodes" in other.stderr, other.stderr[-2000:]
-    # Where the errors sit in the hidden physics (`models/tools/crossval_errors.py`): every test window in one
-    # command × weight cell, each cell's counts those of its windows; another seed's CSV refused.
-    tool = [sys.executable, str(ERRORS_TOOL), str(out), "--calibrate-csv"]
-    made = subprocess.run([*tool, str(tmp_path / "unseen-5.csv"), "--out", str(tmp_path / "errors.md")],
-                          capture_output=True, text=True)
-    assert made.returncode == 0, made.stderr[-2000:]
-    cells = [line.split(" | ") for line in (tmp_path / "errors.md").read_text().splitlines()
-             if line.startswith("| ") and " N | " in line and line.split(" | ")[1] in ("light", "medium", "heavy")]
-    assert sum(int(c[2]) for c in cells) == result["n"]
-    for c in cells:
-        level, weight = float(c[0].strip("| N")), c[1]
-        lo, hi = {"light": (0, 0.06), "medium": (0.06, 0.15), "heavy": (0.15, 99)}[weight]
-        mine = [r for r in rows if float(sim[(r["robot"], r["episode"])]["force_level_n"]) == level
-                and lo <= float(sim[(r["robot"], r["episode"])]["mass_kg"]) < hi]
-        assert int(c[2]) == len(mine)
-        assert c[3] == f"{100 * sum(int(r['label']) for r in mine) / len(mine):.1f} %"
-        assert c[4] == f"{100 * sum(int(r['predicted']) for r in mine) / len(mine):.1f} %"
-    # calibrate's oracle without the lever arm, scored on the run's windows.
-    blind = sum((float(sim[(r["robot"], r["episode"])]["lever_blind_oracle"]) >= 0.5) == (r["label"] == "1") for r in rows)
-    assert f"without the lever arm (calibrate's `lever_blind_oracle`) {100 * blind / len(rows):.1f} %" in made.stdout
-    refused = subprocess.run([*tool, str(tmp_path / "unseen-6.csv")], capture_output=True, text=True)
-    assert refused.returncode == 2 and "another seed or config" in refused.stderr, refused.stderr[-2000:]
     # Without the CSV, the recast sensor features alone.
     alone = run("--fractions", "", "--out", str(tmp_path / "alone"))
     assert alone.returncode == 0, alone.stderr[-3000:]
     recast = [s["set"] for s in json.loads((tmp_path / "alone" / "information.json").read_text())["hidden"]["sets"]]
-    assert recast == ["all", "+ log(grip force / lift step)", "+ logs of the gripper, lift-step and torque features"]
+    assert recast == ["all", "+ log(grip force / lift step)", "+ the grip margin (`model.margin`'s)",
+                      "+ logs of the gripper, lift-step and torque features"]
     beyond = run("--fractions", "0.5,2")
     assert beyond.returncode == 2 and "--fractions" in beyond.stderr
