@@ -55,14 +55,14 @@ def load(run: Path, calibrate: dict[tuple[str, int], dict[str, str]]) -> dict[st
     files = sorted(run.glob("fold-*/predictions.csv"))
     if not files:
         raise InputError(f"{run}: no fold-*/predictions.csv (a `temu-models crossval` output directory)")
-    rows = [r for f in files for r in _read_csv(f, {"robot", "episode", "object", "label", "logit", "predicted",
+    rows = [r for f in files for r in _read_csv(f, {"robot", "episode", "object", "label", "predicted",
                                                      "observable_oracle_p_unstable"})]
-    out: dict[str, list] = {k: [] for k in ("object", "label", "logit", "predicted", "observable", "lever_blind", *HIDDEN)}
+    out: dict[str, list] = {k: [] for k in ("object", "label", "predicted", "observable", "lever_blind", *HIDDEN)}
     for r in rows:
         try:
             key = (r["robot"].removeprefix("r"), int(r["episode"]))
             label, predicted = int(r["label"]), int(r["predicted"])
-            logit, obs = float(r["logit"]), float(r["observable_oracle_p_unstable"])
+            obs = float(r["observable_oracle_p_unstable"])
         except ValueError as e:
             raise InputError(f"{run}: a malformed predictions row ({e})") from None
         cal = calibrate.get(key)
@@ -74,7 +74,6 @@ def load(run: Path, calibrate: dict[tuple[str, int], dict[str, str]]) -> dict[st
                              f"calibrate says {cal['object']}, {cal['unstable']} (the CSV of another seed or config?)")
         out["object"].append(r["object"])
         out["label"].append(label)
-        out["logit"].append(logit)
         out["predicted"].append(predicted)
         out["observable"].append(obs)
         for c in HIDDEN:
@@ -122,11 +121,8 @@ def markdown(run: str, w: dict[str, np.ndarray], top: int = 8) -> str:
     lines += ["", f"Light: under {WEIGHTS[1][1] * 1000:.0f} g; medium: under {WEIGHTS[2][1] * 1000:.0f} g. "
               "The command is calibrate's `force_level_n`.", "",
               "| object | command | windows (stable) | model's false alarms | observable oracle's |", "|---|---:|---:|---:|---:|"]
-    cells = {}
-    for o, level in zip(w["object"], w["force_level_n"]):
-        cells[(o, level)] = None
     ranked = []
-    for o, level in cells:
+    for o, level in dict.fromkeys(zip(w["object"], w["force_level_n"])):
         s = (w["object"] == o) & (w["force_level_n"] == level)
         stable = s & (y == 0)
         ranked.append((int(np.sum(called & stable)), int(np.sum(obs & stable)), o, level, int(s.sum()), int(stable.sum())))
