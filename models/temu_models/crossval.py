@@ -98,13 +98,11 @@ def unseen_object_oracle(ds: Dataset, path: str | Path) -> np.ndarray:
     return calibrate_columns(ds, path, ("unseen_object_oracle",), flag="--unseen-oracle")["unseen_object_oracle"]
 
 
-def calibrate_columns(ds: Dataset, path: str | Path, columns: tuple[str, ...], flag: str = "--calibrate-csv"
-                      ) -> dict[str, np.ndarray]:
-    """Each window's values of the numeric `columns` of the simulator's `calibrate` CSV (its episodes' hidden
-    physics and oracles: `mass_kg`, `lever_arm_m`, `friction`, `actual_force_n`, `unseen_object_oracle`, …). Rows
-    are matched by robot (`r<robot>`) and episode; every window needs its row, and each row's full-information
-    oracle must equal the dataset's (the same episodes, the same physics) — else a DatasetError, led by `flag`,
-    says what differs."""
+def read_calibrate_csv(path: str | Path, need: set[str] | tuple[str, ...], flag: str = "--calibrate-csv"
+                       ) -> dict[tuple[str, int], dict[str, str]]:
+    """The simulator's `calibrate` CSV (one row per episode: its hidden physics and oracles), keyed as datasets
+    and predictions name an episode: (`r<robot>`, episode). A DatasetError, led by `flag`, for a missing file, a
+    CSV without the columns `need` (and `robot`, `episode`) or a malformed robot or episode."""
     import csv
 
     path = Path(path)
@@ -113,13 +111,26 @@ def calibrate_columns(ds: Dataset, path: str | Path, columns: tuple[str, ...], f
             rows = list(csv.DictReader(fh))
     except OSError as e:
         raise DatasetError(f"{flag}: {path}: {e.strerror}") from None
-    need = {"robot", "episode", "oracle", *columns}
+    need = {"robot", "episode", *need}
     if not rows or not need <= set(rows[0]):
         raise DatasetError(f"{flag}: {path}: not calibrate's CSV (needs the columns "
                            f"{', '.join(sorted(need))}; write it with `calibrate ... OUT.csv --seed S`)")
     try:
-        by = {(f"r{int(r['robot'])}", int(r["episode"])): (float(r["oracle"]), [float(r[c]) for c in columns])
-              for r in rows}
+        return {(f"r{int(r['robot'])}", int(r["episode"])): r for r in rows}
+    except ValueError as e:
+        raise DatasetError(f"{flag}: {path}: a malformed row ({e})") from None
+
+
+def calibrate_columns(ds: Dataset, path: str | Path, columns: tuple[str, ...], flag: str = "--calibrate-csv"
+                      ) -> dict[str, np.ndarray]:
+    """Each window's values of the numeric `columns` of the simulator's `calibrate` CSV (its episodes' hidden
+    physics and oracles: `mass_kg`, `lever_arm_m`, `friction`, `actual_force_n`, `unseen_object_oracle`, …). Rows
+    are matched by robot (`r<robot>`) and episode (`read_calibrate_csv`); every window needs its row, and each
+    row's full-information oracle must equal the dataset's (the same episodes, the same physics) — else a
+    DatasetError, led by `flag`, says what differs."""
+    rows = read_calibrate_csv(path, {"oracle", *columns}, flag)
+    try:
+        by = {k: (float(r["oracle"]), [float(r[c]) for c in columns]) for k, r in rows.items()}
     except ValueError as e:
         raise DatasetError(f"{flag}: {path}: a malformed row ({e})") from None
     robots, episodes = ds.meta["robot"], ds.meta["episode"]

@@ -30,6 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from temu_models.crossval import read_calibrate_csv  # noqa: E402
+from temu_models.data import DatasetError  # noqa: E402
+
 WEIGHTS = (("light", 0.0, 0.06), ("medium", 0.06, 0.15), ("heavy", 0.15, float("inf")))  # mass_kg bins
 HIDDEN = ("force_level_n", "mass_kg", "lever_arm_m", "actual_force_n", "friction")
 SURE = 0.1  # the observable oracle is sure a window is stable below this P(unstable)
@@ -60,7 +65,7 @@ def load(run: Path, calibrate: dict[tuple[str, int], dict[str, str]]) -> dict[st
     out: dict[str, list] = {k: [] for k in ("object", "label", "predicted", "observable", "lever_blind", *HIDDEN)}
     for r in rows:
         try:
-            key = (r["robot"].removeprefix("r"), int(r["episode"]))
+            key = (r["robot"], int(r["episode"]))
             label, predicted = int(r["label"]), int(r["predicted"])
             obs = float(r["observable_oracle_p_unstable"])
         except ValueError as e:
@@ -84,11 +89,10 @@ def load(run: Path, calibrate: dict[tuple[str, int], dict[str, str]]) -> dict[st
 
 
 def read_calibrate(path: Path) -> dict[tuple[str, int], dict[str, str]]:
-    rows = _read_csv(path, {"robot", "episode", "object", "unstable", *HIDDEN})
     try:
-        return {(r["robot"], int(r["episode"])): r for r in rows}
-    except ValueError as e:
-        raise InputError(f"{path}: a malformed row ({e})") from None
+        return read_calibrate_csv(path, {"object", "unstable", *HIDDEN}, flag="--calibrate-csv")
+    except DatasetError as e:
+        raise InputError(str(e)) from None
 
 
 def weight_class(mass_kg: np.ndarray) -> np.ndarray:

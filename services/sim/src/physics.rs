@@ -199,8 +199,7 @@ pub struct Hidden {
 impl Hidden {
     pub fn draw(object: ObjectSpec, pose: PoseSpec, force_level_n: f64, p: &Physics, rng: &mut Rng) -> Hidden {
         let friction = Self::draw_friction(&object, p, rng);
-        let side = p.placement_sigma_m * rng.normal();
-        let along = (object.com_offset_m + p.lever_sigma_m * rng.normal()).clamp(0.0, object.length_m * 0.45);
+        let (lever, grasp_height_m) = Self::draw_placement(&object, p, rng);
         let inertia_x = object.mass_kg * (object.depth_m.powi(2) + object.length_m.powi(2)) / 12.0;
         let actual_force_n = Self::draw_actual_force(&object, force_level_n, p, rng);
         let gel_modulus_pa = p.gel_modulus_pa * rng.lognormal(p.gel_modulus_sigma);
@@ -210,9 +209,9 @@ impl Hidden {
             force_level_n,
             actual_force_n,
             friction,
-            lever: [0.0, side, along],
+            lever,
             inertia_x,
-            grasp_height_m: along + object.length_m / 2.0,
+            grasp_height_m,
             gel_modulus_pa,
         }
     }
@@ -228,6 +227,16 @@ impl Hidden {
         p.friction_scale * median * rng.lognormal(object.friction_spread)
     }
 
+    /// Where the pads land on the object: the lever arm at rest from the
+    /// grasp to the centre of mass — sideways `placement_sigma_m`, along the
+    /// object `lever_sigma_m` about its `com_offset_m`, kept on the object's
+    /// upper half — and the grasp point's height when the object stands on
+    /// the table.
+    pub fn draw_placement(object: &ObjectSpec, p: &Physics, rng: &mut Rng) -> (V3, f64) {
+        let side = p.placement_sigma_m * rng.normal();
+        let along = (object.com_offset_m + p.lever_sigma_m * rng.normal()).clamp(0.0, object.length_m * 0.45);
+        ([0.0, side, along], along + object.length_m / 2.0)
+    }
 }
 
 /// The geometric mean of the catalog's median frictions
@@ -260,13 +269,11 @@ impl Hidden {
     /// As [`Hidden::redraw_unobservable`], and the grasp's placement on the
     /// object too — the lever arm from the grasp to the centre of mass (its
     /// sideways and along-the-object offsets) drawn again from their priors
-    /// (`placement_sigma_m`, `lever_sigma_m` about the object's `com_offset_m`),
-    /// as [`Hidden::draw`] draws it: one rollout of [`lever_blind_oracle`].
+    /// ([`Hidden::draw_placement`], as [`Hidden::draw`] draws it): one rollout
+    /// of [`lever_blind_oracle`].
     pub fn redraw_unobservable_and_placement(&self, p: &Physics, rng: &mut Rng) -> Hidden {
-        let o = &self.object;
-        let side = p.placement_sigma_m * rng.normal();
-        let along = (o.com_offset_m + p.lever_sigma_m * rng.normal()).clamp(0.0, o.length_m * 0.45);
-        Hidden { lever: [0.0, side, along], grasp_height_m: along + o.length_m / 2.0, ..self.redraw_unobservable(p, rng) }
+        let (lever, grasp_height_m) = Self::draw_placement(&self.object, p, rng);
+        Hidden { lever, grasp_height_m, ..self.redraw_unobservable(p, rng) }
     }
 
     /// As [`Hidden::redraw_unobservable`] for an object no model has seen:
