@@ -11,6 +11,11 @@
    A truth that closes most of the gap is one the sensors (or the features) do not show well enough. Without the
    CSV, and after the truths with it: the sensor features recast (logs, the grip-force-to-lift ratio) — what a
    probe gains from a feature that takes the physics' shape.
+3. perfect perception (with `--calibrate-csv`): the same probes fitted on a few truths alone, no sensor feature —
+   the command, the pose, the mass, the lever arm (logs of the positive ones; the pose one-hot), then the same with
+   the F/T's lift step in place of the mass (with and without the lever arm), then with the actual force and the
+   friction. What a model that read those truths exactly could reach with these probes and these training
+   objects: near the observable oracle, the gap is the sensors' (what they show of the truths), not the data's.
 
     python models/tools/probe_information.py DATASET [--fractions 0.25,0.5,1] [--calibrate-csv CSV]
         [--folds 6] [--seed 0] [--out DIR]
@@ -37,7 +42,8 @@ from temu_models.crossval import calibrate_columns  # noqa: E402
 from temu_models.data import DatasetError, load  # noqa: E402
 
 # calibrate's columns → their names here; the sets appended to `all`.
-HIDDEN = {"mass_kg": "mass", "lever_arm_m": "lever arm", "actual_force_n": "actual force", "friction": "friction"}
+HIDDEN = {"mass_kg": "mass", "lever_arm_m": "lever arm", "actual_force_n": "actual force", "friction": "friction",
+          "force_level_n": "command", "pose": "pose"}
 SETS = {"+ mass": ["mass"], "+ lever arm": ["lever arm"], "+ actual force": ["actual force"],
         "+ friction": ["friction"], "+ actual force + friction": ["actual force", "friction"],
         "+ all four": ["mass", "lever arm", "actual force", "friction"],
@@ -47,6 +53,41 @@ DERIVED = {"+ log(grip force / lift step)": ["grip/lift"],
            "+ the grip margin (`model.margin`'s)": ["grip margin"],
            "+ logs of the gripper, lift-step and torque features": ["logs"]}
 G = 9.81
+# Question 3: sets of truths fitted alone (`perfect_perception`); "lift step" is the F/T's view of the mass.
+PERCEPTION = {"command, pose": ["command", "pose"],
+              "command, pose, mass": ["command", "pose", "mass"],
+              "command, pose, the F/T's lift step (for the mass)": ["command", "pose", "lift step"],
+              "command, pose, mass, lever arm": ["command", "pose", "mass", "lever arm"],
+              "command, pose, the lift step, lever arm": ["command", "pose", "lift step", "lever arm"],
+              "command, pose, mass, lever arm, actual force, friction": ["command", "pose", "mass", "lever arm",
+                                                                          "actual force", "friction"]}
+
+
+def perfect_perception(ds, hidden: dict[str, np.ndarray], nf: dict[str, np.ndarray], k: int, seed: int) -> dict:
+    """Question 3: the probes (`probe._hits`) on each `PERCEPTION` set alone over the probe's object folds
+    (`probe.object_folds`' deal), pooled: logs of the command, mass, lever arm, actual force and friction and of the
+    |lift step along z| over g (`probe.lift_step`, in kg), the pose one-hot."""
+    _, fold = probe._folds(ds, k, seed)
+    pose = np.rint(hidden["pose"]).astype(int)
+    if (pose < 0).any() or not np.allclose(pose, hidden["pose"]):
+        raise ValueError("--calibrate-csv: its pose column is not a pose index")
+    lift = np.abs(nf["ft"][:, probe.FT_COLUMNS.index("lift Fz")]) / G
+    cols = {c: np.log(np.maximum(hidden[c], 1e-6))[:, None]
+            for c in ("command", "mass", "lever arm", "actual force", "friction")}
+    cols["lift step"] = np.log(np.maximum(lift, 1e-4))[:, None]  # 0.1 g: a step lost in the noise
+    cols["pose"] = np.eye(pose.max() + 1)[pose]
+    y = ds.labels.astype(int)
+    rows = []
+    for name, want in PERCEPTION.items():
+        x = np.concatenate([cols[c] for c in want], axis=1)
+        hits: dict[str, int] = {}
+        for f in range(k):
+            te = fold == f
+            for m, h in probe._hits(x[~te], y[~te], x[te], y[te], seed).items():
+                hits[m] = hits.get(m, 0) + h
+        rows.append({"set": name, "truths": want, "accuracy": {m: h / len(ds) for m, h in hits.items()}})
+    return {"k": k, "seed": seed, "n": len(ds), "observable_oracle_accuracy": probe.observable_oracle_accuracy(ds),
+            "sets": rows}
 
 
 def derived(ds, nf: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
@@ -104,6 +145,15 @@ def markdown(result: dict) -> str:
         lines += ["", f"Observable oracle {_pct(h['observable_oracle_accuracy'])} (knows the object, the pose, the "
                   f"command, the lever arm and the state at the shake's start; redraws friction and actual force), "
                   f"full-information oracle {_pct(h['oracle_accuracy'])}.", ""]
+    if "perception" in result:
+        pp = result["perception"]
+        lines += ["## Perfect perception: the probes on truths alone, no sensor feature but the lift step", "",
+                  "| truths (logs; the pose one-hot) | logistic | boosted |", "|---|---:|---:|"]
+        for r in pp["sets"]:
+            lines.append(f"| {r['set']} | {_pct(r['accuracy']['logistic'])} | {_pct(r['accuracy']['boosted'])} |")
+        lines += ["", f"Observable oracle {_pct(pp['observable_oracle_accuracy'])}. The command is calibrate's "
+                  "`force_level_n`, the pose its `pose`; the lift step (`probe.lift_step`'s z over g) is the one "
+                  "sensor feature, in place of the mass.", ""]
     return "\n".join(lines)
 
 
@@ -141,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
             result["weight_seen"] = weight_seen(nf["ft"], hidden["mass"])
         result["hidden"] = probe.with_hidden(ds, (hidden or {}) | derived(ds, nf), (SETS if hidden else {}) | DERIVED,
                                              a.folds, a.seed, folds=folds)
+        if hidden:
+            result["perception"] = perfect_perception(ds, hidden, nf, a.folds, a.seed)
     except (DatasetError, ValueError, OSError) as err:
         print(f"probe_information.py: {err}", file=sys.stderr)
         return 2

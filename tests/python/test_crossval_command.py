@@ -1,5 +1,6 @@
 """`temu-models crossval` and `probe --folds` on a real (small) simulator dataset built by `temu dataset build`."""
 
+import csv
 import json
 import os
 import subprocess
@@ -175,7 +176,34 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     seen = result["weight_seen"]
     assert set(seen) == {"step Fz", "lift Fz"} and seen["lift Fz"] > 0.8 and abs(seen["step Fz"]) < seen["lift Fz"], seen
     assert all(0.0 <= v <= 1.0 for s in sets.values() for v in s["accuracy"].values())
+    # Perfect perception: the probes on truths alone, over the same object folds. The first set recomputed here
+    # from calibrate's rows (log command, one-hot pose), with the probe's own models and fold deal.
+    pp = {s["set"]: s for s in result["perception"]["sets"]}
+    assert list(pp) == ["command, pose", "command, pose, mass", "command, pose, the F/T's lift step (for the mass)",
+                        "command, pose, mass, lever arm", "command, pose, the lift step, lever arm",
+                        "command, pose, mass, lever arm, actual force, friction"]
+    sys.path.insert(0, str(TOOL.parents[1]))
+    import numpy as np
+    from temu_models import probe
+    from temu_models.data import load
+
+    d = load(ds)
+    sim7 = {(f"r{r['robot']}", int(r["episode"])): r for r in csv.DictReader((tmp_path / "cal-7.csv").open())}
+    rows = [sim7[(rb, int(e))] for rb, e in zip(d.meta["robot"], d.meta["episode"])]
+    poses = np.array([int(r["pose"]) for r in rows])
+    x = np.column_stack([np.log([float(r["force_level_n"]) for r in rows]), np.eye(poses.max() + 1)[poses]])
+    fold_of = probe.fold_of_objects(d.meta["object"], 3, 0)
+    fold = np.array([fold_of[o] for o in d.meta["object"]])
+    y = d.labels.astype(int)
+    for name, make in probe._models(0).items():
+        hits = 0
+        for f in range(3):
+            te = fold == f
+            hits += int(np.sum(make().fit(x[~te], y[~te]).predict(x[te]) == y[te])) if len(set(y[~te])) > 1 \
+                else int(np.sum(y[te] == y[~te][0]))
+        assert pp["command, pose"]["accuracy"][name] == hits / len(y), (name, pp["command, pose"], hits)
     md = (out / "INFORMATION.md").read_text()
+    assert "## Perfect perception" in md and "| command, pose, mass, lever arm |" in md
     assert "## Learning curve" in md and "## Learning curve over objects" in md and "| + lever arm |" in md and result["dataset_hash"] in md and "--folds 3" in md
     # Another seed's episodes are refused before any fitting.
     other = run("--fractions", "", "--calibrate-csv", str(tmp_path / "cal-8.csv"))
@@ -183,7 +211,9 @@ def test_probe_information_joins_calibrates_truths_and_draws_the_learning_curve(
     # Without the CSV, the recast sensor features alone.
     alone = run("--fractions", "", "--out", str(tmp_path / "alone"))
     assert alone.returncode == 0, alone.stderr[-3000:]
-    recast = [s["set"] for s in json.loads((tmp_path / "alone" / "information.json").read_text())["hidden"]["sets"]]
+    alone_result = json.loads((tmp_path / "alone" / "information.json").read_text())
+    assert "perception" not in alone_result  # the truths need calibrate's CSV
+    recast = [s["set"] for s in alone_result["hidden"]["sets"]]
     assert recast == ["all", "+ log(grip force / lift step)", "+ the grip margin (`model.margin`'s)",
                       "+ logs of the gripper, lift-step and torque features"]
     beyond = run("--fractions", "0.5,2")
