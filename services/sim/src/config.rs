@@ -48,7 +48,24 @@ pub struct Resolutions {
     pub rgb: ImageSize,
     pub side_cam: ImageSize,
     pub top_cam: ImageSize,
+    /// Samples per pixel side of the three cameras. A camera's pixel
+    /// integrates the light that falls on it, so where an edge crosses a
+    /// pixel shows in that pixel's value (at 32 × 24 the side view's pixel is
+    /// about 1.6 cm, wider than the grasp placement's spread); `n` renders each
+    /// filled shape at n × n points per pixel and gives the pixel the share
+    /// that fell inside. 1: one point at each pixel's centre, edges move in
+    /// whole pixels — the default simulator's images until its retrain, left
+    /// out of the serialised config so that its archives keep their bytes.
+    #[serde(skip_serializing_if = "is_one_u32")]
+    pub camera_samples: u32,
 }
+
+fn is_one_u32(v: &u32) -> bool {
+    *v == 1
+}
+
+/// Most samples per pixel side ([`Resolutions::camera_samples`]).
+pub const MAX_CAMERA_SAMPLES: u32 = 16;
 
 impl Default for Resolutions {
     fn default() -> Self {
@@ -57,6 +74,7 @@ impl Default for Resolutions {
             rgb: ImageSize { width: 32, height: 24 },
             side_cam: ImageSize { width: 32, height: 24 },
             top_cam: ImageSize { width: 32, height: 24 },
+            camera_samples: 1,
         }
     }
 }
@@ -307,6 +325,12 @@ impl SimConfig {
             if sz.width == 0 || sz.height == 0 || sz.width > MAX_IMAGE_SIDE || sz.height > MAX_IMAGE_SIDE {
                 return bad(field, format!("must be 1..={MAX_IMAGE_SIDE} pixels a side, got {}x{}", sz.width, sz.height));
             }
+        }
+        if s.camera_samples == 0 || s.camera_samples > MAX_CAMERA_SAMPLES {
+            return bad(
+                "resolutions.camera_samples",
+                format!("must be 1..={MAX_CAMERA_SAMPLES} samples per pixel side, got {}", s.camera_samples),
+            );
         }
         let p = &self.phases;
         for (field, v) in [

@@ -294,12 +294,12 @@ impl Simulator {
                     Stream::Tactile => {
                         Message::Tactile(sensors::tactile(&self.rig, &bias, h, s, res.tactile, header, &mut rng))
                     }
-                    Stream::Rgb => Message::Rgb(sensors::camera(View::Full, &bias, h, s, res.rgb, header, &mut rng)),
+                    Stream::Rgb => Message::Rgb(sensors::camera(View::Full, &bias, h, s, res.rgb, res.camera_samples, header, &mut rng)),
                     Stream::SideCam => {
-                        Message::SideCam(sensors::camera(View::Side, &bias, h, s, res.side_cam, header, &mut rng))
+                        Message::SideCam(sensors::camera(View::Side, &bias, h, s, res.side_cam, res.camera_samples, header, &mut rng))
                     }
                     Stream::TopCam => {
-                        Message::TopCam(sensors::camera(View::Top, &bias, h, s, res.top_cam, header, &mut rng))
+                        Message::TopCam(sensors::camera(View::Top, &bias, h, s, res.top_cam, res.camera_samples, header, &mut rng))
                     }
                     Stream::ForceTorque => Message::ForceTorque(sensors::force_torque(
                         &self.rig,

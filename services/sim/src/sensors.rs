@@ -27,7 +27,10 @@
 //!   top. Per-episode illumination (log-normal σ 0.15 overall, 3 % per
 //!   channel), 2 % per-frame flicker, a per-episode camera offset of 1 % of
 //!   the width and 0.3 % per-frame jitter, per-pixel noise σ 3 DN (*assumed*,
-//!   a webcam-class sensor).
+//!   a webcam-class sensor). Each pixel takes the colour at its centre (edges
+//!   move in whole pixels), or with `resolutions.camera_samples` n > 1 the
+//!   share of each shape among n × n points in it, as a real pixel integrates
+//!   the light on it.
 //! - Force/torque at the wrist ([`force_torque`]): gravity and inertia of
 //!   the tool (a WSG 50 weighs about 1.2 kg — Weiss's datasheet figure as
 //!   recalled, not checked against a stored source; with fingers and flange
@@ -201,8 +204,10 @@ impl Canvas {
         ImageFrame { header, width: self.w as u32, height: self.h as u32, encoding: ImageEncoding::Rgb8, data }
     }
 
-    /// Fills the convex hull of `pts` (pixel coordinates) with `color`.
-    fn fill_convex(&mut self, pts: &[[f64; 2]], color: [f32; 3]) {
+    /// Fills the convex hull of `pts` (pixel coordinates) with `color`: each
+    /// pixel tested at `samples` × `samples` points and blended by the share
+    /// inside (1: the pixel's centre alone, the pixel taken or left whole).
+    fn fill_convex(&mut self, pts: &[[f64; 2]], color: [f32; 3], samples: u32) {
         let hull = convex_hull(pts);
         if hull.len() < 3 {
             return;
@@ -221,16 +226,64 @@ impl Canvas {
         if xe < 0.0 || ye < 0.0 {
             return;
         }
+        let inside = |q: [f64; 2]| {
+            (0..hull.len()).all(|i| {
+                let a = hull[i];
+                let b = hull[(i + 1) % hull.len()];
+                (b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0]) >= 0.0
+            })
+        };
+        let n = samples.max(1);
+        // Each edge: its start, its direction and its length.
+        let edges: Vec<([f64; 2], [f64; 2], f64)> = if n == 1 {
+            Vec::new()
+        } else {
+            (0..hull.len())
+                .map(|i| {
+                    let (a, b) = (hull[i], hull[(i + 1) % hull.len()]);
+                    let d = [b[0] - a[0], b[1] - a[1]];
+                    (a, d, d[0].hypot(d[1]).max(1e-12))
+                })
+                .collect()
+        };
+        const HALF_DIAGONAL: f64 = std::f64::consts::FRAC_1_SQRT_2;
         for y in ys..=ye as usize {
             for x in xs..=xe as usize {
+                if n == 1 {
+                    if inside([x as f64 + 0.5, y as f64 + 0.5]) {
+                        self.px[y * self.w + x] = color;
+                    }
+                    continue;
+                }
+                // Distances of the pixel's centre from the edges' lines (positive
+                // inside): a pixel wholly inside every edge or wholly outside one
+                // needs no samples; only the pixels an edge crosses are sampled.
                 let q = [x as f64 + 0.5, y as f64 + 0.5];
-                let inside = (0..hull.len()).all(|i| {
-                    let a = hull[i];
-                    let b = hull[(i + 1) % hull.len()];
-                    (b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0]) >= 0.0
-                });
-                if inside {
-                    self.px[y * self.w + x] = color;
+                let (mut nearest, mut outside) = (f64::MAX, false);
+                for &(a, d, len) in &edges {
+                    let dist = (d[0] * (q[1] - a[1]) - d[1] * (q[0] - a[0])) / len;
+                    nearest = nearest.min(dist);
+                    outside |= dist <= -HALF_DIAGONAL;
+                }
+                let share = if outside {
+                    0.0
+                } else if nearest >= HALF_DIAGONAL {
+                    1.0
+                } else {
+                    let step = 1.0 / n as f64;
+                    let mut hit = 0u32;
+                    for j in 0..n {
+                        for i in 0..n {
+                            hit += inside([x as f64 + (i as f64 + 0.5) * step, y as f64 + (j as f64 + 0.5) * step]) as u32;
+                        }
+                    }
+                    hit as f32 / (n * n) as f32
+                };
+                if share > 0.0 {
+                    let p = &mut self.px[y * self.w + x];
+                    for (v, c) in p.iter_mut().zip(color) {
+                        *v += share * (c - *v);
+                    }
                 }
             }
         }
@@ -454,6 +507,7 @@ pub fn camera(
     h: &Hidden,
     s: &Sample,
     size: ImageSize,
+    samples: u32,
     header: Header,
     rng: &mut Rng,
 ) -> ImageFrame {
@@ -476,14 +530,14 @@ pub fn camera(
             .iter()
             .map(|p| project(view, *p, size, offset))
             .collect();
-        c.fill_convex(&pts, [120.0, 100.0, 80.0]);
+        c.fill_convex(&pts, [120.0, 100.0, 80.0], samples);
     }
     let k = &s.kin;
     let rot = gripper_rotation(k.tilt_x, k.tilt_y, k.roll);
     let proj = |corners: [V3; 8]| -> Vec<[f64; 2]> { corners.iter().map(|p| project(view, *p, size, offset)).collect() };
     // Wrist and fingers.
     let wrist = add(k.pos, mat_vec(&rot, [0.0, 0.0, -0.09]));
-    c.fill_convex(&proj(box_corners(wrist, [0.045, 0.03, 0.06], &rot)), [70.0, 70.0, 75.0]);
+    c.fill_convex(&proj(box_corners(wrist, [0.045, 0.03, 0.06], &rot)), [70.0, 70.0, 75.0], samples);
     let o = &h.object;
     let opening = OPEN_WIDTH_M + (o.width_m - OPEN_WIDTH_M) * k.closure;
     // Object.
@@ -499,10 +553,10 @@ pub fn camera(
         // Standing on the table where it was (or will be) grasped.
         box_corners([0.0, -h.lever[1], h.object.length_m / 2.0], half, &crate::physics::R0)
     };
-    c.fill_convex(&proj(obj_corners), color);
+    c.fill_convex(&proj(obj_corners), color, samples);
     for side in [-1.0, 1.0] {
         let f = add(k.pos, mat_vec(&rot, [side * (opening / 2.0 + 0.006), 0.0, -0.01]));
-        c.fill_convex(&proj(box_corners(f, [0.006, 0.012, 0.025], &rot)), [40.0, 40.0, 45.0]);
+        c.fill_convex(&proj(box_corners(f, [0.006, 0.012, 0.025], &rot)), [40.0, 40.0, 45.0], samples);
     }
     let flicker = (1.0 + 0.02 * rng.normal()) as f32;
     c.finish(header, bias.illumination.map(|g| g * flicker), 3.0, rng)

@@ -273,3 +273,53 @@ fn the_lever_blind_oracle_redraws_where_the_grasp_sits_from_its_prior() {
     assert_ne!(exact, blind, "the lever arm is part of what the observable oracle knows");
 }
 
+
+/// The side camera's frame of `h` held as in `held`, rendered at
+/// `samples` per pixel side, always with the same noise draws.
+fn side_view(h: &Hidden, s: &physics::Sample, samples: u32) -> Vec<u8> {
+    let bias = EpisodeBias::draw(&mut Rng::new(2));
+    let size = ImageSize { width: 32, height: 24 };
+    sensors::camera(sensors::View::Side, &bias, h, s, size, samples, Header::default(), &mut Rng::new(4)).data
+}
+
+fn moved(a: &[u8], b: &[u8]) -> u64 {
+    a.iter().zip(b).map(|(x, y)| x.abs_diff(*y) as u64).sum()
+}
+
+#[test]
+fn cameras_integrate_over_the_pixel_so_a_sub_pixel_grasp_placement_shows() {
+    // The side view's pixel is 1.6 cm at 32 × 24; move where the fingers hold
+    // the object by 1, 2, 3 mm along it (a tenth to a fifth of a pixel).
+    let (h, s, _) = held("tvRemote", 40.0);
+    let shifted = |mm: f64| Hidden { lever: [h.lever[0], h.lever[1], h.lever[2] + mm * 1e-3], ..h };
+    let base = side_view(&h, &s, 8);
+    let d: Vec<u64> = [1.0, 2.0, 3.0].iter().map(|&mm| moved(&base, &side_view(&shifted(mm), &s, 8))).collect();
+    // Integrated pixels: every millimetre shows, and more shift shows more.
+    assert!(0 < d[0] && d[0] < d[1] && d[1] < d[2], "area-sampled differences {d:?}");
+    // Point-sampled pixels change whole or not at all: a pixel that changes
+    // changes by most of the object-to-background contrast, never by a share.
+    let point = side_view(&h, &s, 1);
+    let one = side_view(&shifted(3.0), &s, 1);
+    let small = point.iter().zip(&one).filter(|(a, b)| (1..20).contains(&a.abs_diff(**b))).count();
+    assert_eq!(small, 0, "point sampling changed {small} channel values by a share of a pixel");
+    // At the pixel centre the two renderings agree wherever no edge crosses a pixel.
+    let agree = point.iter().zip(&base).filter(|(a, b)| a == b).count();
+    assert!(agree as f64 > 0.8 * point.len() as f64, "{agree} of {} bytes agree", point.len());
+}
+
+#[test]
+fn camera_samples_are_validated_and_left_out_of_the_default_config() {
+    // Archives carry the serialised config: the default's stays as it was.
+    let text = serde_json::to_string(&SimConfig::default()).unwrap();
+    assert!(!text.contains("camera_samples"), "the default's serialised config changed: {text}");
+    let mut cfg: SimConfig = toml::from_str("[resolutions]\ncamera_samples = 4\n").unwrap();
+    assert_eq!(cfg.resolutions.camera_samples, 4);
+    assert_eq!(cfg.resolutions.rgb, SimConfig::default().resolutions.rgb);
+    assert!(serde_json::to_string(&cfg).unwrap().contains("\"camera_samples\":4"));
+    cfg.validate().unwrap();
+    for bad in [0, 17] {
+        cfg.resolutions.camera_samples = bad;
+        let e = cfg.validate().unwrap_err();
+        assert_eq!(e.field, "resolutions.camera_samples", "{e}");
+    }
+}

@@ -125,7 +125,13 @@ fn full_resolution_mix() -> Result<Vec<(Stream, Vec<u8>)>> {
     use temu_sim::config::{ImageSize, Phases, Resolutions};
     let vga = ImageSize { width: 640, height: 480 };
     let cfg = SimConfig {
-        resolutions: Resolutions { tactile: vga, rgb: ImageSize { width: 1280, height: 720 }, side_cam: vga, top_cam: vga },
+        resolutions: Resolutions {
+            tactile: vga,
+            rgb: ImageSize { width: 1280, height: 720 },
+            side_cam: vga,
+            top_cam: vga,
+            ..Resolutions::default()
+        },
         phases: Phases { grasping_s: 1.0, pose_s: 1.0, stability_s: 2.0, retract_s: 0.5, release_s: 0.5, jitter_s: 0.0 },
         oracle_rollouts: 1,
         ..SimConfig::default()
