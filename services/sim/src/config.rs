@@ -160,6 +160,43 @@ pub struct Physics {
     pub drop_threshold_m: f64,
     /// Cumulative rotation at which the object twists out, radians.
     pub drop_threshold_rad: f64,
+    /// How stiffly the GelSight's gel resists the twist the torque about the
+    /// pad normal puts on it — what the marker rotation shows
+    /// ([`GelTwist`]). Left out of the serialised config at `fixed`, so that
+    /// archives of the default simulator keep their bytes.
+    #[serde(skip_serializing_if = "GelTwist::is_fixed")]
+    pub gel_twist: GelTwist,
+}
+
+/// The gel's torsional stiffness (N·m/rad) in the tactile image's marker
+/// field.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GelTwist {
+    /// 0.4 N·m/rad (× the episode's pad stiffness) whatever the contact:
+    /// the default simulator's until its retrain. Against the pad's shear
+    /// stiffness (2500 N/m) that is the twist of a 25 mm contact — larger
+    /// than the 20 mm pad — so a sideways grasp placement under an object's
+    /// weight twists the markers by about their tracking noise.
+    #[default]
+    Fixed,
+    /// From the contact patch, as an elastic layer bonded to the rigid
+    /// backing twists (*assumed*: a thin layer, where each point of the
+    /// patch shears in proportion to its displacement): the same shear
+    /// modulus per thickness that gives the pad's shear stiffness `k_s` over
+    /// the patch area `A` gives `k_t = k_s · J / A`, `J` the patch's polar
+    /// moment of area — `a² / 2` on a disc of radius `a`, `(h_y² + h_z²) / 3`
+    /// on a rectangle of half-sides `h_y`, `h_z`. A half-space gives about
+    /// twice that (`k_t / k_s ≈ a²` for a disc, Mindlin's torsion over his
+    /// tangential stiffness at ν = 0.5). A 4 mm disc: 0.02 N·m/rad; a face
+    /// filling the pad: 0.17.
+    Contact,
+}
+
+impl GelTwist {
+    pub fn is_fixed(&self) -> bool {
+        *self == GelTwist::Fixed
+    }
 }
 
 fn is_one(v: &f64) -> bool {
@@ -189,6 +226,7 @@ impl Default for Physics {
             slip_threshold_rad: 0.06,
             drop_threshold_m: 0.02,
             drop_threshold_rad: 0.8,
+            gel_twist: GelTwist::Fixed,
         }
     }
 }

@@ -292,7 +292,7 @@ impl Simulator {
                 let s = traj.at(t, stamp_ns);
                 let msg = match stream {
                     Stream::Tactile => {
-                        Message::Tactile(sensors::tactile(&self.rig, &bias, h, s, res.tactile, header, &mut rng))
+                        Message::Tactile(sensors::tactile(&self.rig, &bias, h, s, res.tactile, cfg.physics.gel_twist, header, &mut rng))
                     }
                     Stream::Rgb => Message::Rgb(sensors::camera(View::Full, &bias, h, s, res.rgb, res.camera_samples, header, &mut rng)),
                     Stream::SideCam => {

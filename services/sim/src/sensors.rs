@@ -16,7 +16,9 @@
 //!   (log-normal σ 0.15, *assumed*); the object's surface texture; a 6 × 6
 //!   marker grid displaced by the elastic shear and twist through a
 //!   per-episode pad stiffness (log-normal σ 0.25, *assumed*) with 80 µm
-//!   tracking noise (*assumed*); the incipient-slip annulus (markers there lag
+//!   tracking noise (*assumed*) — the twist's stiffness fixed, or with
+//!   `physics.gel_twist = "contact"` the contact patch's
+//!   ([`crate::config::GelTwist`]); the incipient-slip annulus (markers there lag
 //!   the stick region) whose extent follows a *noisy* load ratio (per-episode
 //!   log-normal σ 0.25 and per-frame σ 0.1, *assumed*: the local friction
 //!   under the pad is not the grasp's mean); per-pixel sensor noise σ 2 DN and
@@ -55,7 +57,7 @@
 use temu_schemas::{ForceTorque, GripperState, Header, ImageEncoding, ImageFrame, JointState};
 
 use crate::catalog::Surface;
-use crate::config::ImageSize;
+use crate::config::{GelTwist, ImageSize};
 use crate::physics::{add, gripper_rotation, mat_vec, Hidden, Sample, M3, PAD_HALF_M, V3, G};
 use crate::rng::Rng;
 
@@ -326,6 +328,22 @@ fn texture_of(name: &str) -> [f64; 2] {
     [f(h), f(h >> 16)]
 }
 
+/// Most the gel twists before its patch slips, radians (*assumed*: under
+/// [`GelTwist::Contact`] a tiny patch at first touch would otherwise spin the
+/// marker grid).
+const MAX_GEL_TWIST_RAD: f64 = 0.3;
+
+/// `J / A` of a contact patch, m²: its polar moment of area over its area
+/// ([`GelTwist::Contact`]).
+fn twist_area_ratio(c: &crate::physics::Contact) -> f64 {
+    let [hy, hz] = c.half;
+    if c.hertzian && hy == hz {
+        hy * hy / 2.0 // a disc
+    } else {
+        (hy * hy + hz * hz) / 3.0 // a rectangle: a cylinder's strip, a flat face
+    }
+}
+
 /// Renders a GelSight frame.
 pub fn tactile(
     rig: &SensorRig,
@@ -333,6 +351,7 @@ pub fn tactile(
     h: &Hidden,
     s: &Sample,
     size: ImageSize,
+    gel_twist: GelTwist,
     header: Header,
     rng: &mut Rng,
 ) -> ImageFrame {
@@ -426,8 +445,12 @@ pub fn tactile(
     let sigma = (0.022 * w as f64).max(0.5);
     let (shear_px, twist) = if touching {
         let k_shear = 2500.0 * bias.pad_stiffness; // N/m, pad shear stiffness
-        let k_twist = 0.4 * bias.pad_stiffness; // N·m/rad
-        ([s.loads.force[1] / k_shear * px_per_m, s.loads.force[2] / k_shear * px_per_m], s.loads.torque_x / k_twist)
+        let k_twist = match gel_twist {
+            GelTwist::Fixed => 0.4 * bias.pad_stiffness, // N·m/rad
+            GelTwist::Contact => k_shear * twist_area_ratio(&contact),
+        };
+        let twist = (s.loads.torque_x / k_twist).clamp(-MAX_GEL_TWIST_RAD, MAX_GEL_TWIST_RAD);
+        ([s.loads.force[1] / k_shear * px_per_m, s.loads.force[2] / k_shear * px_per_m], twist)
     } else {
         ([0.0, 0.0], 0.0)
     };

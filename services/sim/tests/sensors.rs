@@ -3,7 +3,7 @@
 
 use temu_schemas::{Header, Message, Phase, Stream};
 use temu_sim::catalog::{self, Surface, OBJECTS};
-use temu_sim::config::ImageSize;
+use temu_sim::config::{GelTwist, ImageSize};
 use temu_sim::physics::{self, Hidden};
 use temu_sim::rng::Rng;
 use temu_sim::sensors::{self, EpisodeBias, SensorRig};
@@ -37,10 +37,10 @@ fn contact_pixels(name: &str, force: f64) -> usize {
     let rig = SensorRig::new(&mut Rng::new(1));
     let bias = EpisodeBias::draw(&mut Rng::new(2));
     let (h, s, _) = held(name, force);
-    let frame = sensors::tactile(&rig, &bias, &h, &s, size, Header::default(), &mut Rng::new(4));
+    let frame = sensors::tactile(&rig, &bias, &h, &s, size, GelTwist::Fixed, Header::default(), &mut Rng::new(4));
     let mut free = s;
     free.kin.closure = 0.0;
-    let bg = sensors::tactile(&rig, &bias, &h, &free, size, Header::default(), &mut Rng::new(4));
+    let bg = sensors::tactile(&rig, &bias, &h, &free, size, GelTwist::Fixed, Header::default(), &mut Rng::new(4));
     frame.data.chunks(3).zip(bg.data.chunks(3)).filter(|(a, b)| a.iter().zip(*b).any(|(x, y)| x.abs_diff(*y) > 12)).count()
 }
 
@@ -322,4 +322,48 @@ fn camera_samples_are_validated_and_left_out_of_the_default_config() {
         let e = cfg.validate().unwrap_err();
         assert_eq!(e.field, "resolutions.camera_samples", "{e}");
     }
+}
+
+/// A 64 × 64 tactile frame of `name` held at 5 N (as in `held`) with the
+/// torque about the pad normal set to `torque` N·m, with noise draws `noise`.
+fn twisted(name: &str, gel_twist: GelTwist, torque: f64, noise: u64) -> Vec<u8> {
+    let size = ImageSize { width: 64, height: 64 };
+    let rig = SensorRig::new(&mut Rng::new(1));
+    let bias = EpisodeBias::draw(&mut Rng::new(2));
+    let (h, mut s, _) = held(name, 5.0);
+    assert!(!s.slip.slipping, "{name} slips in the held sample");
+    s.loads.torque_x = torque;
+    sensors::tactile(&rig, &bias, &h, &s, size, gel_twist, Header::default(), &mut Rng::new(noise)).data
+}
+
+#[test]
+fn the_gel_twists_with_the_torque_as_stiffly_as_its_contact_patch_makes_it() {
+    // 4 mN·m: a 4 mm sideways grasp placement under a 100 g object's weight.
+    let torque = 0.004;
+    let shown = |name: &str, mode: GelTwist, t: f64| moved(&twisted(name, mode, 0.0, 4), &twisted(name, mode, t, 4));
+    let ball = shown("tennisBall", GelTwist::Contact, torque);
+    let block = shown("woodenBlock", GelTwist::Contact, torque);
+    let (ball_fixed, block_fixed) = (shown("tennisBall", GelTwist::Fixed, torque), shown("woodenBlock", GelTwist::Fixed, torque));
+    // The fixed 0.4 N·m/rad is stiffer than either patch: k_s · J / A is
+    // 0.03 N·m/rad on the ball's 4.8 mm disc at 5 N and 0.13 on the block's
+    // face (8.8 mm half-sides), so the same torque moves the markers more,
+    // and more so on the smaller patch.
+    let (ball_k, block_k) = (ball as f64 / ball_fixed as f64, block as f64 / block_fixed as f64);
+    assert!(ball_k > 5.0 && block_k > 2.0, "contact / fixed: ball {ball_k:.1}, block {block_k:.1}");
+    assert!(ball_k > 2.0 * block_k, "a smaller patch twists more under the same torque: {ball_k:.1} vs {block_k:.1}");
+    // And a larger torque twists it further.
+    assert!(shown("tennisBall", GelTwist::Contact, 2.0 * torque) > ball);
+    let c = held("tennisBall", 5.0).0.contact(5.0);
+    assert!(c.hertzian && (c.half[0] - 4.8e-3).abs() < 0.3e-3, "{c:?}");
+}
+
+#[test]
+fn gel_twist_is_left_out_of_the_default_config() {
+    let text = serde_json::to_string(&SimConfig::default()).unwrap();
+    assert!(!text.contains("gel_twist"), "the default's serialised config changed: {text}");
+    let cfg: SimConfig = toml::from_str("[physics]\ngel_twist = \"contact\"\n").unwrap();
+    assert_eq!(cfg.physics.gel_twist, GelTwist::Contact);
+    assert!(serde_json::to_string(&cfg).unwrap().contains("\"gel_twist\":\"contact\""));
+    let e = toml::from_str::<SimConfig>("[physics]\ngel_twist = \"soft\"\n").unwrap_err();
+    assert!(e.to_string().contains("gel_twist") || e.to_string().contains("soft"), "{e}");
 }
