@@ -290,17 +290,21 @@ impl Simulator {
                 let stamp_ns = k * period;
                 let header = Header { stamp_ns, seq: k as u64 };
                 let s = traj.at(t, stamp_ns);
+                let cam = |view, size, rng: &mut Rng| sensors::camera(view, &bias, h, s, size, res.camera_samples, header, rng);
                 let msg = match stream {
-                    Stream::Tactile => {
-                        Message::Tactile(sensors::tactile(&self.rig, &bias, h, s, res.tactile, cfg.physics.gel_twist, header, &mut rng))
-                    }
-                    Stream::Rgb => Message::Rgb(sensors::camera(View::Full, &bias, h, s, res.rgb, res.camera_samples, header, &mut rng)),
-                    Stream::SideCam => {
-                        Message::SideCam(sensors::camera(View::Side, &bias, h, s, res.side_cam, res.camera_samples, header, &mut rng))
-                    }
-                    Stream::TopCam => {
-                        Message::TopCam(sensors::camera(View::Top, &bias, h, s, res.top_cam, res.camera_samples, header, &mut rng))
-                    }
+                    Stream::Tactile => Message::Tactile(sensors::tactile(
+                        &self.rig,
+                        &bias,
+                        h,
+                        s,
+                        res.tactile,
+                        cfg.physics.gel_twist,
+                        header,
+                        &mut rng,
+                    )),
+                    Stream::Rgb => Message::Rgb(cam(View::Full, res.rgb, &mut rng)),
+                    Stream::SideCam => Message::SideCam(cam(View::Side, res.side_cam, &mut rng)),
+                    Stream::TopCam => Message::TopCam(cam(View::Top, res.top_cam, &mut rng)),
                     Stream::ForceTorque => Message::ForceTorque(sensors::force_torque(
                         &self.rig,
                         h,

@@ -228,26 +228,18 @@ impl Canvas {
         if xe < 0.0 || ye < 0.0 {
             return;
         }
-        let inside = |q: [f64; 2]| {
-            (0..hull.len()).all(|i| {
-                let a = hull[i];
-                let b = hull[(i + 1) % hull.len()];
-                (b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0]) >= 0.0
-            })
-        };
-        let n = samples.max(1);
         // Each edge: its start, its direction and its length.
-        let edges: Vec<([f64; 2], [f64; 2], f64)> = if n == 1 {
-            Vec::new()
-        } else {
-            (0..hull.len())
-                .map(|i| {
-                    let (a, b) = (hull[i], hull[(i + 1) % hull.len()]);
-                    let d = [b[0] - a[0], b[1] - a[1]];
-                    (a, d, d[0].hypot(d[1]).max(1e-12))
-                })
-                .collect()
-        };
+        let edges: Vec<([f64; 2], [f64; 2], f64)> = (0..hull.len())
+            .map(|i| {
+                let (a, b) = (hull[i], hull[(i + 1) % hull.len()]);
+                let d = [b[0] - a[0], b[1] - a[1]];
+                (a, d, d[0].hypot(d[1]).max(1e-12))
+            })
+            .collect();
+        // How far inside an edge's line a point is, times the edge's length.
+        let side = |&(a, d, _): &([f64; 2], [f64; 2], f64), q: [f64; 2]| d[0] * (q[1] - a[1]) - d[1] * (q[0] - a[0]);
+        let inside = |q: [f64; 2]| edges.iter().all(|e| side(e, q) >= 0.0);
+        let n = samples.max(1);
         const HALF_DIAGONAL: f64 = std::f64::consts::FRAC_1_SQRT_2;
         for y in ys..=ye as usize {
             for x in xs..=xe as usize {
@@ -262,8 +254,8 @@ impl Canvas {
                 // needs no samples; only the pixels an edge crosses are sampled.
                 let q = [x as f64 + 0.5, y as f64 + 0.5];
                 let (mut nearest, mut outside) = (f64::MAX, false);
-                for &(a, d, len) in &edges {
-                    let dist = (d[0] * (q[1] - a[1]) - d[1] * (q[0] - a[0])) / len;
+                for e in &edges {
+                    let dist = side(e, q) / e.2;
                     nearest = nearest.min(dist);
                     outside |= dist <= -HALF_DIAGONAL;
                 }
@@ -445,11 +437,13 @@ pub fn tactile(
     let sigma = (0.022 * w as f64).max(0.5);
     let (shear_px, twist) = if touching {
         let k_shear = 2500.0 * bias.pad_stiffness; // N/m, pad shear stiffness
-        let k_twist = match gel_twist {
-            GelTwist::Fixed => 0.4 * bias.pad_stiffness, // N·m/rad
-            GelTwist::Contact => k_shear * twist_area_ratio(&contact),
+        let twist = match gel_twist {
+            GelTwist::Fixed => s.loads.torque_x / (0.4 * bias.pad_stiffness), // 0.4 N·m/rad
+            GelTwist::Contact => {
+                let k_twist = k_shear * twist_area_ratio(&contact);
+                (s.loads.torque_x / k_twist).clamp(-MAX_GEL_TWIST_RAD, MAX_GEL_TWIST_RAD)
+            }
         };
-        let twist = (s.loads.torque_x / k_twist).clamp(-MAX_GEL_TWIST_RAD, MAX_GEL_TWIST_RAD);
         ([s.loads.force[1] / k_shear * px_per_m, s.loads.force[2] / k_shear * px_per_m], twist)
     } else {
         ([0.0, 0.0], 0.0)
