@@ -175,7 +175,7 @@ pub struct Physics {
 pub enum GelTwist {
     /// 0.4 N·m/rad (× the episode's pad stiffness) whatever the contact:
     /// the default simulator's until its retrain. Against the pad's shear
-    /// stiffness (2500 N/m) that is the twist of a 25 mm contact — larger
+    /// stiffness (2500 N/m) that is the twist of a disc 36 mm across — wider
     /// than the 20 mm pad — so a sideways grasp placement under an object's
     /// weight twists the markers by about their tracking noise.
     #[default]
